@@ -1,0 +1,67 @@
+"""The compiled probe plugin: locating, registering, and calling into it."""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import os
+from pathlib import Path
+
+import mujoco
+
+PLUGIN_NAME = "afmsim.probe"
+_LIB_NAME = "libafmsim_probe.so"
+
+
+class PluginNotFoundError(RuntimeError):
+    """The compiled plugin library is missing (the package was not built)."""
+
+
+def plugin_path() -> Path:
+    """Path of the plugin library: $AFMSIM_PLUGIN if set, else next to this module."""
+    env = os.environ.get("AFMSIM_PLUGIN")
+    path = Path(env) if env else Path(__file__).with_name(_LIB_NAME)
+    if not path.is_file():
+        raise PluginNotFoundError(
+            f"afmsim plugin library not found at {path}; build and install the package "
+            "with 'pip install .' (or point AFMSIM_PLUGIN at a built library)"
+        )
+    return path
+
+
+@functools.lru_cache(maxsize=1)
+def load_plugin() -> ctypes.CDLL:
+    """Register the plugin with MuJoCo (once per process) and return the library."""
+    path = plugin_path()
+    mujoco.mj_loadPluginLibrary(str(path))
+    lib = ctypes.CDLL(str(path))
+    lib.afmsim_probe_slot.restype = ctypes.c_int
+    lib.afmsim_probe_slot.argtypes = [ctypes.c_char_p]
+    lib.afmsim_probe_nsensor.restype = ctypes.c_int
+    return lib
+
+
+def state_slot(name: str) -> int:
+    """Index of a named scalar in the plugin state, after the modal coordinates."""
+    i = load_plugin().afmsim_probe_slot(name.encode())
+    if i < 0:
+        raise KeyError(name)
+    return i
+
+
+@functools.lru_cache(maxsize=1)
+def _libmujoco() -> ctypes.CDLL:
+    folder = Path(mujoco.__file__).parent
+    libs = sorted(folder.glob("libmujoco.so.*"))
+    if not libs:
+        raise PluginNotFoundError(f"libmujoco.so.* not found in {folder}")
+    return ctypes.CDLL(str(libs[-1]))
+
+
+def disable_profiling_timer() -> None:
+    """Remove the profiling timer the bindings install with every MjData.
+
+    It costs 2-3x on small models (see the engineering notes) and only feeds
+    MuJoCo's internal timers, which afmsim does not use.
+    """
+    ctypes.c_void_p.in_dll(_libmujoco(), "mjcb_time").value = None

@@ -1,0 +1,424 @@
+/* afmsim: pure C physics of the tapping-mode AFM probe (see afm_physics.h). */
+#include "afm_physics.h"
+
+#include <float.h>
+#include <math.h>
+#include <string.h>
+
+#ifndef M_PI
+#define M_PI 3.14159265358979323846
+#endif
+
+/* ------------------------------------------------------------------------ */
+/* force laws                                                                */
+
+double afm_effective_modulus(double e_tip, double nu_tip, double e_sample, double nu_sample) {
+  return 1.0 / ((1.0 - nu_tip * nu_tip) / e_tip + (1.0 - nu_sample * nu_sample) / e_sample);
+}
+
+void afm_force_prepare(afm_force_params* p) {
+  p->sqrt_r = sqrt(p->radius);
+  p->vdw = p->hamaker * p->radius / 6.0;
+  p->elastic = (4.0 / 3.0) * p->estar * p->sqrt_r;
+}
+
+double afm_indentation(const afm_force_params* p, double gap) {
+  if (p->model == AFM_FORCE_DMT || p->model == AFM_FORCE_LJ) return p->a0 - gap;
+  return -gap;
+}
+
+/* Kelvin-Voigt term added to DMT or Hertz (Garcia, dForce): -eta sqrt(R delta) ddot,
+ * repulsive while the gap closes. */
+static double kelvin_voigt(const afm_force_params* p, double delta, double gap_rate) {
+  if (p->viscosity == 0.0 || delta <= 0.0) return 0.0;
+  return -p->viscosity * p->sqrt_r * sqrt(delta) * gap_rate;
+}
+
+static double jkr_c(const afm_force_params* p) {
+  return sqrt(2.0 * M_PI * p->adhesion / p->estar);
+}
+
+double afm_jkr_contact_radius(const afm_force_params* p, double delta) {
+  /* delta = a^2/R - c sqrt(a); with s = sqrt(a): f(s) = s^4/R - c s - delta.
+   * f is convex on s > 0, so Newton from a point where f >= 0 on the stable
+   * branch converges monotonically from above. */
+  const double r = p->radius, c = jkr_c(p);
+  double s = cbrt(2.0 * c * r);
+  if (delta > 0.0) {
+    double s_hertz = sqrt(sqrt(2.0 * delta * r));
+    if (s_hertz > s) s = s_hertz;
+  }
+  const double s_crit = cbrt(c * r / 4.0);
+  for (int it = 0; it < 200; it++) {
+    double f = s * s * s * s / r - c * s - delta;
+    double fp = 4.0 * s * s * s / r - c;
+    if (fp <= 0.0) break;
+    double ds = f / fp;
+    s -= ds;
+    if (s < s_crit) { s = s_crit; break; }
+    if (fabs(ds) <= 4.0 * DBL_EPSILON * s) break;
+  }
+  return s * s;
+}
+
+double afm_jkr_critical_indentation(const afm_force_params* p) {
+  const double r = p->radius, c = jkr_c(p);
+  const double s_crit = cbrt(c * r / 4.0);
+  const double a_crit = s_crit * s_crit;
+  return a_crit * a_crit / r - c * s_crit;
+}
+
+int afm_jkr_update_contact(const afm_force_params* p, double gap, int jkr_contact) {
+  const double delta = -gap;
+  if (!jkr_contact) return delta >= 0.0;
+  return delta >= afm_jkr_critical_indentation(p);
+}
+
+static inline double force_eval(const afm_force_params* p, double gap, double gap_rate,
+                                int jkr_contact) {
+  const double r = p->radius;
+  switch (p->model) {
+    case AFM_FORCE_DMT: {
+      /* F = -HR/(6 d^2) for d > a0; -HR/(6 a0^2) + 4/3 E* sqrt(R) (a0 - d)^3/2 */
+      if (gap > p->a0) return -p->vdw / (gap * gap);
+      double delta = p->a0 - gap;
+      return -p->vdw / (p->a0 * p->a0) + p->elastic * delta * sqrt(delta)
+             + kelvin_voigt(p, delta, gap_rate);
+    }
+    case AFM_FORCE_HERTZ: {
+      double delta = -gap;
+      if (delta <= 0.0) return 0.0;
+      return p->elastic * delta * sqrt(delta) + kelvin_voigt(p, delta, gap_rate);
+    }
+    case AFM_FORCE_LJ: {
+      /* sphere-flat integral of a 6-12 pair potential, zero force at d = a0:
+       * F = -HR/(6 d^2) [1 - (a0/d)^6] */
+      double g = gap > 0.05 * p->a0 ? gap : 0.05 * p->a0;  /* keep it finite */
+      double s2 = (p->a0 / g) * (p->a0 / g);
+      return -p->vdw / (g * g) * (1.0 - s2 * s2 * s2);
+    }
+    case AFM_FORCE_JKR: {
+      if (!jkr_contact) return 0.0;
+      double delta = -gap;
+      double a = afm_jkr_contact_radius(p, delta);
+      return 4.0 * p->estar * a * a * a / (3.0 * r)
+             - sqrt(8.0 * M_PI * p->adhesion * p->estar * a * a * a);
+    }
+    default:
+      return 0.0;
+  }
+}
+
+double afm_force(const afm_force_params* p, double gap, double gap_rate, int jkr_contact) {
+  return force_eval(p, gap, gap_rate, jkr_contact);
+}
+
+/* ------------------------------------------------------------------------ */
+/* tip-dilated heightfield                                                   */
+
+static double hf_z(const afm_hfield* hf, int r, int c) {
+  return (double)hf->data[r * hf->ncol + c] * hf->scale_z;
+}
+
+static int clampi(int v, int lo, int hi) { return v < lo ? lo : (v > hi ? hi : v); }
+
+/* height of the triangulated surface at (x, y), (x, y) inside the grid */
+static double surface_height(const afm_hfield* hf, double x, double y) {
+  const double dx = 2.0 * hf->half_x / (hf->ncol - 1), dy = 2.0 * hf->half_y / (hf->nrow - 1);
+  double fx = (x + hf->half_x) / dx, fy = (y + hf->half_y) / dy;
+  int c = clampi((int)floor(fx), 0, hf->ncol - 2), r = clampi((int)floor(fy), 0, hf->nrow - 2);
+  double u = fx - c, v = fy - r;
+  double z00 = hf_z(hf, r, c), z10 = hf_z(hf, r, c + 1);
+  double z01 = hf_z(hf, r + 1, c), z11 = hf_z(hf, r + 1, c + 1);
+  if (u >= v) return z00 + u * (z10 - z00) + v * (z11 - z10);  /* lower-right triangle */
+  return z00 + v * (z01 - z00) + u * (z11 - z01);                 /* upper-left triangle */
+}
+
+/* centre height of a sphere of radius R resting on segment p0-p1 above (x, y) */
+static double edge_contact(const double p0[3], const double p1[3], double x, double y, double r2,
+                           double best) {
+  double e[3] = {p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]};
+  double len = sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]);
+  e[0] /= len; e[1] /= len; e[2] /= len;
+  double wx = x - p0[0], wy = y - p0[1];
+  double alpha = wx * e[0] + wy * e[1];
+  double a = 1.0 - e[2] * e[2];
+  double disc = alpha * alpha * e[2] * e[2] - a * (wx * wx + wy * wy - alpha * alpha - r2);
+  if (disc < 0.0) return best;
+  double s = (alpha * e[2] + sqrt(disc)) / a;
+  double t = alpha + e[2] * s;  /* foot of the perpendicular along the edge */
+  if (t < 0.0 || t > len) return best;
+  double h = p0[2] + s;
+  return h > best ? h : best;
+}
+
+/* centre height of a sphere tangent to the face (a, b, c) above (x, y), if the
+ * tangent point lies inside the face */
+static double face_contact(const double a[3], const double b[3], const double c[3], double x,
+                           double y, double radius, double best) {
+  double e1[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
+  double e2[3] = {c[0] - a[0], c[1] - a[1], c[2] - a[2]};
+  double n[3] = {e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2],
+                 e1[0] * e2[1] - e1[1] * e2[0]};
+  double nn = sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+  if (n[2] < 0.0) nn = -nn;
+  n[0] /= nn; n[1] /= nn; n[2] /= nn;
+  double h = a[2] + (radius - n[0] * (x - a[0]) - n[1] * (y - a[1])) / n[2];
+  if (h <= best) return best;
+  /* tangent point, in barycentric coordinates of the face's projection */
+  double px = x - radius * n[0] - a[0], py = y - radius * n[1] - a[1];
+  double det = e1[0] * e2[1] - e1[1] * e2[0];
+  double l1 = (px * e2[1] - py * e2[0]) / det;
+  double l2 = (e1[0] * py - e1[1] * px) / det;
+  const double tol = 1e-12;
+  if (l1 < -tol || l2 < -tol || l1 + l2 > 1.0 + tol) return best;
+  return h;
+}
+
+double afm_dilated_height(const afm_hfield* hf, double x, double y, double radius) {
+  if (x < -hf->half_x) x = -hf->half_x;
+  if (x > hf->half_x) x = hf->half_x;
+  if (y < -hf->half_y) y = -hf->half_y;
+  if (y > hf->half_y) y = hf->half_y;
+  if (radius <= 0.0) return surface_height(hf, x, y);
+
+  const double dx = 2.0 * hf->half_x / (hf->ncol - 1), dy = 2.0 * hf->half_y / (hf->nrow - 1);
+  int c0 = clampi((int)floor((x - radius + hf->half_x) / dx), 0, hf->ncol - 2);
+  int c1 = clampi((int)floor((x + radius + hf->half_x) / dx), 0, hf->ncol - 2);
+  int r0 = clampi((int)floor((y - radius + hf->half_y) / dy), 0, hf->nrow - 2);
+  int r1 = clampi((int)floor((y + radius + hf->half_y) / dy), 0, hf->nrow - 2);
+
+  /* flat neighbourhood: the sphere rests on the plane */
+  const float ref = hf->data[r0 * hf->ncol + c0];
+  int flat = 1;
+  for (int r = r0; r <= r1 + 1 && flat; r++)
+    for (int c = c0; c <= c1 + 1; c++)
+      if (hf->data[r * hf->ncol + c] != ref) { flat = 0; break; }
+  if (flat) return (double)ref * hf->scale_z;
+
+  const double r2 = radius * radius;
+  double best = -DBL_MAX;
+#define VTX(P, R, C) double P[3] = {-hf->half_x + (C) * dx, -hf->half_y + (R) * dy, hf_z(hf, R, C)}
+  for (int r = r0; r <= r1 + 1; r++) {
+    for (int c = c0; c <= c1 + 1; c++) {
+      VTX(p, r, c);
+      double rho2 = (p[0] - x) * (p[0] - x) + (p[1] - y) * (p[1] - y);
+      if (rho2 <= r2) {
+        double h = p[2] + sqrt(r2 - rho2);
+        if (h > best) best = h;
+      }
+      if (c <= c1) { VTX(q, r, c + 1); best = edge_contact(p, q, x, y, r2, best); }
+      if (r <= r1) { VTX(q, r + 1, c); best = edge_contact(p, q, x, y, r2, best); }
+      if (r <= r1 && c <= c1) {
+        VTX(p10, r, c + 1);
+        VTX(p11, r + 1, c + 1);
+        VTX(p01, r + 1, c);
+        best = edge_contact(p, p11, x, y, r2, best);
+        best = face_contact(p, p10, p11, x, y, radius, best);
+        best = face_contact(p, p11, p01, x, y, radius, best);
+      }
+    }
+  }
+#undef VTX
+  if (best == -DBL_MAX) return surface_height(hf, x, y);
+  return best - radius;
+}
+
+/* ------------------------------------------------------------------------ */
+/* low-pass cascades                                                         */
+
+double afm_lowpass_alpha(int order, double bandwidth_hz, double h) {
+  /* n equal sections have |H|^2 = (1 + (f/fc)^2)^-n: -3 dB at fc sqrt(2^(1/n) - 1) */
+  double fc = bandwidth_hz / sqrt(pow(2.0, 1.0 / order) - 1.0);
+  return -expm1(-2.0 * M_PI * fc * h);
+}
+
+double afm_lowpass_step(double* restrict state, int order, double alpha, double x) {
+  for (int i = 0; i < order; i++) {
+    state[i] += alpha * (x - state[i]);
+    x = state[i];
+  }
+  return x;
+}
+
+/* ------------------------------------------------------------------------ */
+/* noise: SplitMix64 (Steele, Lea, Flood 2014) as a counter-based generator   */
+
+static uint64_t splitmix64(uint64_t z) {
+  z += 0x9E3779B97F4A7C15ull;
+  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+  z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+  return z ^ (z >> 31);
+}
+
+double afm_normal(uint64_t seed, uint64_t counter) {
+  uint64_t key = splitmix64(seed);
+  uint64_t b1 = splitmix64(key + 2 * counter * 0x9E3779B97F4A7C15ull);
+  uint64_t b2 = splitmix64(key + (2 * counter + 1) * 0x9E3779B97F4A7C15ull);
+  double u1 = ((double)(b1 >> 11) + 1.0) * 0x1.0p-53;  /* (0, 1] */
+  double u2 = (double)(b2 >> 11) * 0x1.0p-53;          /* [0, 1) */
+  return sqrt(-2.0 * log(u1)) * cos(2.0 * M_PI * u2);  /* Box-Muller */
+}
+
+/* ------------------------------------------------------------------------ */
+/* cantilever                                                                */
+
+static void damped_propagator(double w, double q, double t, double e[4]) {
+  /* exact flow of x'' + (w/Q) x' + w^2 x = 0 over t (underdamped, Q > 1/2) */
+  double sigma = 0.5 * w / q;
+  double wd = w * sqrt(1.0 - 0.25 / (q * q));
+  double ex = exp(-sigma * t), cs = cos(wd * t), sn = sin(wd * t);
+  e[0] = ex * (cs + sigma / wd * sn);
+  e[1] = ex * sn / wd;
+  e[2] = -ex * w * w / wd * sn;
+  e[3] = ex * (cs - sigma / wd * sn);
+}
+
+int afm_cantilever_prepare(afm_cantilever* c, double h) {
+  if (c->nmodes < 1 || c->nmodes > AFM_MAX_MODES || !(h > 0.0)) return -1;
+  for (int n = 0; n < c->nmodes; n++) {
+    if (!(c->mass[n] > 0.0) || !(c->omega[n] > 0.0) || !(c->q[n] > 0.5)) return -1;
+    damped_propagator(c->omega[n], c->q[n], 0.5 * h, c->e_half[n]);
+    damped_propagator(c->omega[n], c->q[n], h, c->e_full[n]);
+  }
+  c->h = h;
+  return 0;
+}
+
+/* tip-sample force at modal state x and interval time tau; also the gap and its rate */
+static double stage_force(const afm_cantilever* c, const double* x, double tau,
+                          const afm_contact* k, double* gap_out, double* rate_out) {
+  double z = 0.0, zdot = 0.0;
+  for (int n = 0; n < c->nmodes; n++) { z += x[2 * n]; zdot += x[2 * n + 1]; }
+  double gap = k->tip_rest + z - (k->surface0 + k->surface_rate * tau);
+  double rate = zdot - k->surface_rate;
+  *gap_out = gap;
+  *rate_out = rate;
+  return force_eval(k->force, gap, rate, k->jkr_contact);
+}
+
+/* The same scheme for one mode, written out: the default cantilever's hot loop. */
+static void step_one_mode(const afm_cantilever* c, double* x, double t, const afm_contact* k,
+                          const double drive[3], double noise, afm_substep_out* out) {
+  const double h = c->h, hm = h / c->mass[0];
+  const double* e1 = c->e_half[0];
+  const double* e2 = c->e_full[0];
+  const double q = x[0], v = x[1];
+  const double aq = e1[0] * q + e1[1] * v, av = e1[2] * q + e1[3] * v;
+  const double bq = e2[0] * q + e2[1] * v, bv = e2[2] * q + e2[3] * v;
+  const double s0 = k->surface0 + k->surface_rate * t, sr = k->surface_rate;
+  const double base = k->tip_rest - s0;
+  const afm_force_params* p = k->force;
+  const int jc = k->jkr_contact;
+  double g, f1, f2, f3, f4, r1, r2, r3, r4, gmin;
+
+  g = base + q; r1 = v - sr; gmin = g;
+  f1 = force_eval(p, g, r1, jc);
+  const double ka = hm * (f1 + drive[0] + noise);
+  double uq = aq + 0.5 * ka * e1[1], uv = av + 0.5 * ka * e1[3];
+  g = base - sr * 0.5 * h + uq; r2 = uv - sr; if (g < gmin) gmin = g;
+  f2 = force_eval(p, g, r2, jc);
+  const double kb = hm * (f2 + drive[1] + noise);
+  uq = aq; uv = av + 0.5 * kb;
+  g = base - sr * 0.5 * h + uq; r3 = uv - sr; if (g < gmin) gmin = g;
+  f3 = force_eval(p, g, r3, jc);
+  const double kc = hm * (f3 + drive[1] + noise);
+  uq = bq + kc * e1[1]; uv = bv + kc * e1[3];
+  g = base - sr * h + uq; r4 = uv - sr; if (g < gmin) gmin = g;
+  f4 = force_eval(p, g, r4, jc);
+  const double kd = hm * (f4 + drive[2] + noise);
+  const double bc = kb + kc;
+  x[0] = bq + (ka * e2[1] + 2.0 * bc * e1[1]) / 6.0;
+  x[1] = bv + (ka * e2[3] + 2.0 * bc * e1[3] + kd) / 6.0;
+
+  out->mean_force = (f1 + 2.0 * (f2 + f3) + f4) / 6.0;
+  double fmax = f1 > f2 ? f1 : f2;
+  if (f3 > fmax) fmax = f3;
+  if (f4 > fmax) fmax = f4;
+  out->max_force = fmax;
+  out->min_gap = gmin;
+  out->work = h * (f1 * r1 + 2.0 * (f2 * r2 + f3 * r3) + f4 * r4) / 6.0;
+}
+
+void afm_cantilever_step(const afm_cantilever* c, double* x, double t, const afm_contact* k,
+                         double drive_force, double cos0, double sin0, double cos_half,
+                         double sin_half, const double* noise, afm_substep_out* out) {
+  const int nm = c->nmodes;
+  const double h = c->h;
+  double ea[AFM_MAX_MODES][2], eb[AFM_MAX_MODES][2];  /* E_half x, E_full x */
+  double u[2 * AFM_MAX_MODES] = {0};
+  double ka[AFM_MAX_MODES], kb[AFM_MAX_MODES], kc[AFM_MAX_MODES], kd[AFM_MAX_MODES];
+  double f[4], gap, rate, gmin, p[4];
+
+  /* drive phasor at t, t + h/2, t + h */
+  const double cm = cos0 * cos_half - sin0 * sin_half, sm = sin0 * cos_half + cos0 * sin_half;
+  const double ce = cm * cos_half - sm * sin_half;
+  const double drive[3] = {drive_force * cos0, drive_force * cm, drive_force * ce};
+  if (nm == 1 && c->drive[0] == 1.0) {
+    step_one_mode(c, x, t, k, drive, noise ? noise[0] : 0.0, out);
+    return;
+  }
+
+  for (int n = 0; n < nm; n++) {
+    const double* e1 = c->e_half[n];
+    const double* e2 = c->e_full[n];
+    ea[n][0] = e1[0] * x[2 * n] + e1[1] * x[2 * n + 1];
+    ea[n][1] = e1[2] * x[2 * n] + e1[3] * x[2 * n + 1];
+    eb[n][0] = e2[0] * x[2 * n] + e2[1] * x[2 * n + 1];
+    eb[n][1] = e2[2] * x[2 * n] + e2[3] * x[2 * n + 1];
+  }
+#define ACCEL(K, F, DRV)                                                         \
+  for (int n = 0; n < nm; n++) {                                                 \
+    double fn = (F) + c->drive[n] * (DRV) + (noise ? noise[n] : 0.0);             \
+    K[n] = h * fn / c->mass[n];                                                  \
+  }
+
+  /* stage 1: at the start */
+  f[0] = stage_force(c, x, t, k, &gap, &rate);
+  gmin = gap; p[0] = f[0] * rate;
+  ACCEL(ka, f[0], drive[0]);
+  /* stage 2: u_a = E_half (x + (0, ka/2)) */
+  for (int n = 0; n < nm; n++) {
+    u[2 * n] = ea[n][0] + 0.5 * ka[n] * c->e_half[n][1];
+    u[2 * n + 1] = ea[n][1] + 0.5 * ka[n] * c->e_half[n][3];
+  }
+  f[1] = stage_force(c, u, t + 0.5 * h, k, &gap, &rate);
+  if (gap < gmin) gmin = gap;
+  p[1] = f[1] * rate;
+  ACCEL(kb, f[1], drive[1]);
+  /* stage 3: u_b = E_half x + (0, kb/2) */
+  for (int n = 0; n < nm; n++) {
+    u[2 * n] = ea[n][0];
+    u[2 * n + 1] = ea[n][1] + 0.5 * kb[n];
+  }
+  f[2] = stage_force(c, u, t + 0.5 * h, k, &gap, &rate);
+  if (gap < gmin) gmin = gap;
+  p[2] = f[2] * rate;
+  ACCEL(kc, f[2], drive[1]);
+  /* stage 4: u_c = E_full x + E_half (0, kc) */
+  for (int n = 0; n < nm; n++) {
+    u[2 * n] = eb[n][0] + kc[n] * c->e_half[n][1];
+    u[2 * n + 1] = eb[n][1] + kc[n] * c->e_half[n][3];
+  }
+  f[3] = stage_force(c, u, t + h, k, &gap, &rate);
+  if (gap < gmin) gmin = gap;
+  p[3] = f[3] * rate;
+  ACCEL(kd, f[3], drive[2]);
+#undef ACCEL
+
+  /* x+ = E_full x + (E_full (0, ka) + 2 E_half (0, kb + kc) + (0, kd)) / 6 */
+  for (int n = 0; n < nm; n++) {
+    const double* e1 = c->e_half[n];
+    const double* e2 = c->e_full[n];
+    double bc = kb[n] + kc[n];
+    x[2 * n] = eb[n][0] + (ka[n] * e2[1] + 2.0 * bc * e1[1]) / 6.0;
+    x[2 * n + 1] = eb[n][1] + (ka[n] * e2[3] + 2.0 * bc * e1[3] + kd[n]) / 6.0;
+  }
+
+  out->mean_force = (f[0] + 2.0 * (f[1] + f[2]) + f[3]) / 6.0;
+  double fmax = f[0];
+  for (int i = 1; i < 4; i++) if (f[i] > fmax) fmax = f[i];
+  out->max_force = fmax;
+  out->min_gap = gmin;
+  out->work = h * (p[0] + 2.0 * (p[1] + p[2]) + p[3]) / 6.0;
+}

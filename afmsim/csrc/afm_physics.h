@@ -1,0 +1,155 @@
+/* afmsim: pure C physics of the tapping-mode AFM probe.
+ *
+ * Nothing in this file knows about MuJoCo: the same functions serve the MuJoCo
+ * engine plugin (afm_plugin.c), the FMU, and the tests (through ctypes).
+ * SI units throughout. Sign convention: z points up, from the sample to the
+ * probe; the gap d is tip apex height minus the (tip-dilated) sample height;
+ * a positive force is repulsive (pushes the tip up and the sample down).
+ */
+#ifndef AFMSIM_AFM_PHYSICS_H_
+#define AFMSIM_AFM_PHYSICS_H_
+
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define AFM_MAX_MODES 4
+#define AFM_MAX_LP_ORDER 8
+
+/* ------------------------------------------------------------------------ */
+/* tip-sample force laws                                                     */
+
+typedef enum {
+  AFM_FORCE_DMT = 0,    /* Derjaguin-Muller-Toporov with van der Waals tail */
+  AFM_FORCE_HERTZ = 1,  /* Hertz contact, no adhesion                       */
+  AFM_FORCE_LJ = 2,     /* Lennard-Jones sphere-flat (Hamaker integrated)   */
+  AFM_FORCE_JKR = 3,    /* Johnson-Kendall-Roberts, hysteretic              */
+} afm_force_model;
+
+typedef struct {
+  int model;          /* afm_force_model */
+  double radius;      /* tip radius R, m */
+  double estar;       /* effective modulus E*, Pa */
+  double hamaker;     /* Hamaker constant H, J */
+  double a0;          /* intermolecular distance a0, m */
+  double viscosity;   /* Kelvin-Voigt viscosity eta, Pa s (DMT, Hertz only) */
+  double adhesion;    /* JKR work of adhesion w, J/m^2 */
+  /* derived by afm_force_prepare */
+  double vdw;         /* H R / 6 */
+  double elastic;     /* 4/3 E* sqrt(R) */
+  double sqrt_r;      /* sqrt(R) */
+} afm_force_params;
+
+/* Fills the derived constants; call after setting the parameters above. */
+void afm_force_prepare(afm_force_params* p);
+
+/* E* = [(1 - nu_t^2)/E_t + (1 - nu_s^2)/E_s]^-1 */
+double afm_effective_modulus(double e_tip, double nu_tip, double e_sample, double nu_sample);
+
+/* Indentation (m) that each model counts as contact: a0 - d for DMT and LJ,
+ * -d for Hertz and JKR (may be negative: no contact). */
+double afm_indentation(const afm_force_params* p, double gap);
+
+/* Tip-sample force (N) at gap d (m) and gap rate ddot (m/s).
+ * jkr_contact: the JKR branch (0: approach, no contact; 1: in contact); ignored
+ * by the other models. */
+double afm_force(const afm_force_params* p, double gap, double gap_rate, int jkr_contact);
+
+/* JKR branch after a gap change: contact forms at d <= 0, breaks at d > -delta_c
+ * where delta_c is the (negative) critical indentation of fixed-grip pull-off. */
+int afm_jkr_update_contact(const afm_force_params* p, double gap, int jkr_contact);
+
+/* JKR critical indentation (m, negative) at which contact breaks. */
+double afm_jkr_critical_indentation(const afm_force_params* p);
+
+/* JKR contact radius a (m) at indentation delta on the stable branch (Newton). */
+double afm_jkr_contact_radius(const afm_force_params* p, double delta);
+
+/* ------------------------------------------------------------------------ */
+/* heightfield: sample height under a spherical tip                          */
+
+typedef struct {
+  const float* data;  /* nrow x ncol, row-major, rows from -y to +y, in [0, 1] */
+  int nrow, ncol;
+  double half_x, half_y;  /* half extents, m */
+  double scale_z;         /* elevation of data == 1, m */
+} afm_hfield;
+
+/* Apex height (m, in the heightfield frame) of a sphere of radius R lowered
+ * vertically at (x, y) until it touches the triangulated heightfield surface
+ * (each cell split along its (c, r)-(c+1, r+1) diagonal). This is the tip-dilated
+ * surface: image(x) = max_u [s(x + u) - tip(u)] (Villarrubia 1997), evaluated
+ * exactly against every vertex, edge and face within R. R = 0 gives the surface.
+ * Points outside the grid are clamped to its edge. */
+double afm_dilated_height(const afm_hfield* hf, double x, double y, double radius);
+
+/* ------------------------------------------------------------------------ */
+/* low-pass cascades (lock-in and RMS-to-DC converter)                       */
+
+/* Per-section smoothing factor for a cascade of `order` equal first-order
+ * sections whose overall -3 dB frequency is bandwidth_hz, at sample step h. */
+double afm_lowpass_alpha(int order, double bandwidth_hz, double h);
+
+/* One sample through the cascade (state has `order` entries); returns output. */
+double afm_lowpass_step(double* state, int order, double alpha, double x);
+
+/* ------------------------------------------------------------------------ */
+/* reproducible noise                                                        */
+
+/* Standard normal deviate, a pure function of (seed, counter). */
+double afm_normal(uint64_t seed, uint64_t counter);
+
+/* ------------------------------------------------------------------------ */
+/* the multi-mode cantilever                                                 */
+
+typedef struct {
+  int nmodes;
+  double mass[AFM_MAX_MODES];   /* modal mass m_n = k_n / w_n^2, kg        */
+  double omega[AFM_MAX_MODES];  /* modal angular frequency w_n, rad/s      */
+  double q[AFM_MAX_MODES];      /* quality factor Q_n                       */
+  double drive[AFM_MAX_MODES];  /* drive force on mode n per unit drive force */
+  /* Exact propagators of the free damped modes over h/2 and h, row-major
+   * 2x2 acting on (displacement, velocity). Filled by afm_cantilever_prepare. */
+  double e_half[AFM_MAX_MODES][4];
+  double e_full[AFM_MAX_MODES][4];
+  double h;
+} afm_cantilever;
+
+/* Everything that enters the tip-sample force during one integration interval. */
+typedef struct {
+  const afm_force_params* force;
+  int jkr_contact;
+  double surface0;     /* dilated surface height at the interval start, m      */
+  double surface_rate; /* its rate of change (linear over the interval), m/s    */
+  double tip_rest;     /* tip apex height with all modes at rest, m            */
+} afm_contact;
+
+/* Result of one sub-step, integrated with the RK4 quadrature weights. */
+typedef struct {
+  double mean_force;   /* time average of the tip-sample force, N             */
+  double max_force;    /* largest force at the stage evaluations, N           */
+  double min_gap;      /* smallest gap at the stage evaluations, m            */
+  double work;         /* integral of F * d(gap)/dt, J (negative: dissipated) */
+} afm_substep_out;
+
+/* Fills the propagators for step h. Returns 0, or -1 if a parameter is invalid. */
+int afm_cantilever_prepare(afm_cantilever* c, double h);
+
+/* Advances the modal state x = (q_0, v_0, q_1, v_1, ...) by one step h from time
+ * offset t (s, from the interval start) with the integrating-factor RK4 scheme of
+ * Lawson (1967): the free damped modes are propagated exactly, the drive (on mode
+ * n: drive[n] * drive_force * cos(phase), phasor given as cos/sin at the step start and the
+ * rotation over h/2) and tip-sample forces (on every mode) by RK4. noise[n] is a
+ * force held over the step on mode n (or NULL). */
+void afm_cantilever_step(const afm_cantilever* c, double* x, double t,
+                         const afm_contact* k, double drive_force,
+                         double cos0, double sin0, double cos_half, double sin_half,
+                         const double* noise, afm_substep_out* out);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif  /* AFMSIM_AFM_PHYSICS_H_ */

@@ -1,0 +1,753 @@
+/* afmsim: MuJoCo engine plugin "afmsim.probe": the tapping-mode probe.
+ *
+ * Thin callbacks over afm_physics.c. One instance is the cantilever, the
+ * tip-sample interaction, the dither drive and the measurement electronics.
+ *
+ * mode="fast" (default): the cantilever's modes live in plugin_state and are
+ *   integrated in `advance` by many exact-propagator RK4 sub-steps per MuJoCo
+ *   step, while MuJoCo steps only the slow stage and scanner joints; the
+ *   step-averaged tip-sample force acts on the sample body during the next step.
+ * mode="reference": the first mode is the MuJoCo slide joint `cantilever_joint`
+ *   stepped by MuJoCo (RK4); `compute` applies the drive and the tip-sample force
+ *   to it and the reaction to the sample body at every stage evaluation.
+ *
+ * State is changed only in `advance`; `compute` is read-only, so any integrator
+ * and any number of mj_forward calls give the same trajectory.
+ */
+#include <math.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include <mujoco/mujoco.h>
+
+#include "afm_physics.h"
+
+#ifndef M_PI
+#define M_PI 3.14159265358979323846
+#endif
+
+#define AFM_BOLTZMANN 1.380649e-23 /* J/K, exact (SI 2019) */
+
+/* sensor layout: one plugin sensor of AFM_NSENSOR values */
+enum {
+  OUT_LOCKIN_AMPLITUDE = 0, /* m   */
+  OUT_LOCKIN_PHASE,         /* rad, of the deflection relative to the drive */
+  OUT_RMS_AMPLITUDE,        /* m, sqrt(2) x RMS of the deflection */
+  OUT_DEFLECTION,           /* m   */
+  OUT_TIP_VELOCITY,         /* m/s */
+  OUT_GAP,                  /* m   */
+  OUT_FORCE,                /* N   */
+  OUT_MEAN_FORCE,           /* N, over the last servo period */
+  OUT_PEAK_FORCE,           /* N, over the last servo period */
+  OUT_MIN_GAP,              /* m, over the last servo period */
+  OUT_PEAK_INDENTATION,     /* m, over the last servo period */
+  OUT_DISSIPATED_ENERGY,    /* J per drive cycle, over the last servo period */
+  OUT_SURFACE_HEIGHT,       /* m, world z of the tip-dilated surface under the tip */
+  AFM_NSENSOR
+};
+
+/* scalar state slots, after the 2 * nmodes modal coordinates */
+enum {
+  S_THETA = 0,  /* drive phase at the current time, rad in [0, 2 pi) */
+  S_DRIVE_F,    /* drive force amplitude on mode 1, N (settable at run time) */
+  S_DRIVE_W,    /* drive angular frequency, rad/s (settable at run time) */
+  S_STEP,       /* MuJoCo steps into the current servo period */
+  S_SURF_PREV,  /* surface height at the last advance, m */
+  S_VALID,      /* 1 once S_SURF_PREV and S_F are set */
+  S_FAVG,       /* fast: mean tip-sample force over the last step, N */
+  S_JKR,        /* JKR branch: 1 in contact */
+  S_NOISE_CTR,  /* noise counter */
+  S_REF_T0,     /* reference: d->time at the last advance */
+  S_REF_NOISE,  /* reference: thermal force held over the step, N */
+  S_ACC_IMPULSE, S_ACC_FMAX, S_ACC_GMIN, S_ACC_WORK,
+  S_LAT_FMEAN, S_LAT_FMAX, S_LAT_GMIN, S_LAT_EDIS,
+  S_F, S_GAP, S_Z, S_ZDOT, S_SURF, S_RATE,
+  S_LI_AMP, S_LI_PHASE, S_RMS_AMP,
+  S_NSCALAR
+};
+
+static const char* kAttributes[] = {
+  "mode", "force_model", "tip_radius", "tip_youngs_modulus", "tip_poisson_ratio",
+  "sample_youngs_modulus", "sample_poisson_ratio", "hamaker", "a0", "viscosity",
+  "work_of_adhesion", "f0", "k", "q", "nmodes", "mode_frequency_ratios",
+  "mode_stiffness_ratios", "mode_q", "mode_drive_ratios", "free_amplitude", "drive_frequency",
+  "lockin_order",
+  "lockin_bandwidth", "rms_order", "rms_bandwidth", "temperature", "seed", "servo_period",
+  "substeps_per_cycle", "coarse_ratio", "fine_gap", "sample_geom", "tip_site",
+  "cantilever_joint",
+};
+#define NATTR ((int)(sizeof(kAttributes) / sizeof(kAttributes[0])))
+
+typedef struct {
+  int reference;
+  afm_force_params force;
+  afm_cantilever cant;    /* fast mode propagators at the fine sub-step */
+  afm_cantilever cant_c;  /* ... and at the coarse sub-step (free flight) */
+  int ncoarse, coarse_ratio;
+  double fine_gap, accel_margin;
+  double k1, q1, f0, free_amplitude, drive_frequency;
+  int lockin_order, rms_order;
+  double lockin_bandwidth, rms_bandwidth;
+  double alpha_lockin, alpha_rms;  /* at the demodulator's sample step */
+  double temperature, noise_sigma[AFM_MAX_MODES];
+  double drive_ratio[AFM_MAX_MODES];  /* modal drive force relative to mode 1 */
+  uint64_t seed;
+  int steps_per_servo, nsub;
+  double timestep, servo_period;
+  int geom, hfield, sample_body, site, tip_body, cant_dof, cant_qpos;
+  int sensor_adr;
+  int xadr, nscalar_adr, li_adr, rms_adr;
+} afm_data;
+
+/* ------------------------------------------------------------------------ */
+/* configuration                                                             */
+
+static int cfg_double(const mjModel* m, int inst, const char* key, double dflt, double* out) {
+  const char* s = mj_getPluginConfig(m, inst, key);
+  if (!s || !s[0]) { *out = dflt; return 0; }
+  char* end;
+  double v = strtod(s, &end);
+  while (*end == ' ') end++;
+  if (end == s || *end) {
+    mju_warning("afmsim.probe: config %s='%s' is not a number", key, s);
+    return -1;
+  }
+  *out = v;
+  return 0;
+}
+
+static int cfg_list(const mjModel* m, int inst, const char* key, double* out, int nmax) {
+  const char* s = mj_getPluginConfig(m, inst, key);
+  int n = 0;
+  if (!s) return 0;
+  while (*s && n < nmax) {
+    char* end;
+    double v = strtod(s, &end);
+    if (end == s) break;
+    out[n++] = v;
+    s = end;
+  }
+  return n;
+}
+
+static const char* cfg_string(const mjModel* m, int inst, const char* key, const char* dflt) {
+  const char* s = mj_getPluginConfig(m, inst, key);
+  return (s && s[0]) ? s : dflt;
+}
+
+static int cfg_nmodes(const mjModel* m, int inst) {
+  double v;
+  if (cfg_double(m, inst, "nmodes", 1, &v)) return -1;
+  return (int)v;
+}
+
+static int cfg_order(const mjModel* m, int inst, const char* key) {
+  double v;
+  if (cfg_double(m, inst, key, 3, &v)) return -1;
+  return (int)v;
+}
+
+static int layout(const mjModel* m, int inst, afm_data* a) {
+  int nm = cfg_nmodes(m, inst), lo = cfg_order(m, inst, "lockin_order"),
+      ro = cfg_order(m, inst, "rms_order");
+  if (nm < 1 || nm > AFM_MAX_MODES || lo < 1 || lo > AFM_MAX_LP_ORDER || ro < 1 ||
+      ro > AFM_MAX_LP_ORDER)
+    return -1;
+  a->xadr = 0;
+  a->nscalar_adr = 2 * nm;
+  a->li_adr = a->nscalar_adr + S_NSCALAR;
+  a->rms_adr = a->li_adr + 2 * lo;
+  return a->rms_adr + ro;
+}
+
+static int afm_nstate(const mjModel* m, int inst) {
+  afm_data a;
+  int n = layout(m, inst, &a);
+  return n < 0 ? 0 : n;
+}
+
+static int afm_nsensordata(const mjModel* m, int inst, int sensor_id) {
+  (void)m; (void)inst; (void)sensor_id;
+  return AFM_NSENSOR;
+}
+
+#define FAIL(...) do { mju_warning(__VA_ARGS__); return -1; } while (0)
+
+static int check_slide_chain(const mjModel* m, int body, const char* what) {
+  for (int b = body; b > 0; b = m->body_parentid[b]) {
+    if (m->body_mocapid[b] >= 0) FAIL("afmsim.probe: %s: mocap bodies are not supported", what);
+    for (int j = 0; j < m->body_jntnum[b]; j++) {
+      if (m->jnt_type[m->body_jntadr[b] + j] != mjJNT_SLIDE)
+        FAIL("afmsim.probe: %s must be carried by slide joints only", what);
+    }
+  }
+  return 0;
+}
+
+static int parse(const mjModel* m, int inst, afm_data* a) {
+  memset(a, 0, sizeof(*a));
+  if (layout(m, inst, a) < 0)
+    FAIL("afmsim.probe: nmodes must be 1..%d and filter orders 1..%d", AFM_MAX_MODES,
+         AFM_MAX_LP_ORDER);
+
+  const char* mode = cfg_string(m, inst, "mode", "fast");
+  if (!strcmp(mode, "fast")) a->reference = 0;
+  else if (!strcmp(mode, "reference")) a->reference = 1;
+  else FAIL("afmsim.probe: mode='%s' is not one of fast, reference", mode);
+
+  const char* fm = cfg_string(m, inst, "force_model", "dmt");
+  if (!strcmp(fm, "dmt")) a->force.model = AFM_FORCE_DMT;
+  else if (!strcmp(fm, "hertz")) a->force.model = AFM_FORCE_HERTZ;
+  else if (!strcmp(fm, "lj")) a->force.model = AFM_FORCE_LJ;
+  else if (!strcmp(fm, "jkr")) a->force.model = AFM_FORCE_JKR;
+  else FAIL("afmsim.probe: force_model='%s' is not one of dmt, hertz, lj, jkr", fm);
+
+  double et, nt, es, ns, seed, nmodes, lo, ro, spc;
+  int err = 0;
+  err |= cfg_double(m, inst, "tip_radius", 7e-9, &a->force.radius);
+  err |= cfg_double(m, inst, "tip_youngs_modulus", 130e9, &et);
+  err |= cfg_double(m, inst, "tip_poisson_ratio", 0.28, &nt);
+  err |= cfg_double(m, inst, "sample_youngs_modulus", 70e9, &es);
+  err |= cfg_double(m, inst, "sample_poisson_ratio", 0.17, &ns);
+  err |= cfg_double(m, inst, "hamaker", 1e-19, &a->force.hamaker);
+  err |= cfg_double(m, inst, "a0", 0.165e-9, &a->force.a0);
+  err |= cfg_double(m, inst, "viscosity", 0.0, &a->force.viscosity);
+  err |= cfg_double(m, inst, "f0", 350e3, &a->f0);
+  err |= cfg_double(m, inst, "k", 42.0, &a->k1);
+  err |= cfg_double(m, inst, "q", 436.0, &a->q1);
+  err |= cfg_double(m, inst, "nmodes", 1, &nmodes);
+  err |= cfg_double(m, inst, "free_amplitude", 52e-9, &a->free_amplitude);
+  err |= cfg_double(m, inst, "drive_frequency", a->f0, &a->drive_frequency);
+  err |= cfg_double(m, inst, "lockin_order", 3, &lo);
+  err |= cfg_double(m, inst, "lockin_bandwidth", 10e3, &a->lockin_bandwidth);
+  err |= cfg_double(m, inst, "rms_order", 3, &ro);
+  err |= cfg_double(m, inst, "rms_bandwidth", 10e3, &a->rms_bandwidth);
+  err |= cfg_double(m, inst, "temperature", 0.0, &a->temperature);
+  err |= cfg_double(m, inst, "seed", 0.0, &seed);
+  err |= cfg_double(m, inst, "servo_period", 2e-4, &a->servo_period);
+  err |= cfg_double(m, inst, "substeps_per_cycle", 100, &spc);
+  double cr;
+  err |= cfg_double(m, inst, "coarse_ratio", 5, &cr);
+  err |= cfg_double(m, inst, "fine_gap", 2e-9, &a->fine_gap);
+  a->coarse_ratio = (int)cr;
+  if (err) return -1;
+  a->lockin_order = (int)lo;
+  a->rms_order = (int)ro;
+  a->seed = (uint64_t)seed;
+  a->force.estar = afm_effective_modulus(et, nt, es, ns);
+  double w_default = a->force.hamaker / (12.0 * M_PI * a->force.a0 * a->force.a0);
+  if (cfg_double(m, inst, "work_of_adhesion", w_default, &a->force.adhesion)) return -1;
+  afm_force_prepare(&a->force);
+
+  if (!(a->force.radius >= 0.0)) FAIL("afmsim.probe: tip_radius=%g must be >= 0", a->force.radius);
+  if (!(et > 0.0) || !(es > 0.0)) FAIL("afmsim.probe: Young's moduli must be > 0");
+  if (!(nt > -1.0 && nt < 0.5) || !(ns > -1.0 && ns < 0.5))
+    FAIL("afmsim.probe: Poisson ratios must be in (-1, 0.5)");
+  if (!(a->force.hamaker >= 0.0)) FAIL("afmsim.probe: hamaker=%g must be >= 0", a->force.hamaker);
+  if (!(a->force.a0 > 0.0)) FAIL("afmsim.probe: a0=%g must be > 0", a->force.a0);
+  if (!(a->force.viscosity >= 0.0)) FAIL("afmsim.probe: viscosity must be >= 0");
+  if (a->force.viscosity > 0.0 && a->force.model != AFM_FORCE_DMT &&
+      a->force.model != AFM_FORCE_HERTZ)
+    FAIL("afmsim.probe: viscosity (Kelvin-Voigt) applies to dmt or hertz only, not '%s'", fm);
+  if (a->force.model == AFM_FORCE_JKR && !(a->force.adhesion > 0.0 && a->force.radius > 0.0))
+    FAIL("afmsim.probe: jkr needs work_of_adhesion > 0 and tip_radius > 0");
+  if (!(a->f0 > 0.0)) FAIL("afmsim.probe: f0=%g must be > 0", a->f0);
+  if (!(a->k1 > 0.0)) FAIL("afmsim.probe: k=%g must be > 0", a->k1);
+  if (!(a->q1 > 0.5)) FAIL("afmsim.probe: q=%g must be > 0.5 (underdamped)", a->q1);
+  if (!(a->free_amplitude >= 0.0)) FAIL("afmsim.probe: free_amplitude must be >= 0");
+  if (!(a->drive_frequency > 0.0)) FAIL("afmsim.probe: drive_frequency must be > 0");
+  if (!(a->lockin_bandwidth > 0.0) || !(a->rms_bandwidth > 0.0))
+    FAIL("afmsim.probe: demodulator bandwidths must be > 0");
+  if (!(a->temperature >= 0.0)) FAIL("afmsim.probe: temperature must be >= 0");
+  if (!(spc >= 8.0)) FAIL("afmsim.probe: substeps_per_cycle=%g must be >= 8", spc);
+  if (a->coarse_ratio < 1 || cr != a->coarse_ratio)
+    FAIL("afmsim.probe: coarse_ratio=%g must be a whole number >= 1", cr);
+  if (!(a->fine_gap >= 0.0)) FAIL("afmsim.probe: fine_gap must be >= 0");
+
+  /* modes: Euler-Bernoulli clamped-free defaults */
+  const int nm = (int)nmodes;
+  double fr[AFM_MAX_MODES] = {1.0, 6.2669, 17.5475, 34.386};
+  double kr[AFM_MAX_MODES] = {1.0, 6.2669 * 6.2669, 17.5475 * 17.5475, 34.386 * 34.386};
+  double qs[AFM_MAX_MODES];
+  double tmp[AFM_MAX_MODES];
+  int n;
+  n = cfg_list(m, inst, "mode_frequency_ratios", tmp, AFM_MAX_MODES - 1);
+  for (int i = 0; i < n; i++) fr[i + 1] = tmp[i];
+  n = cfg_list(m, inst, "mode_stiffness_ratios", tmp, AFM_MAX_MODES - 1);
+  for (int i = 0; i < n; i++) kr[i + 1] = tmp[i];
+  for (int i = 0; i < AFM_MAX_MODES; i++) qs[i] = a->q1 * fr[i];
+  n = cfg_list(m, inst, "mode_q", tmp, AFM_MAX_MODES - 1);
+  for (int i = 0; i < n; i++) qs[i + 1] = tmp[i];
+  a->drive_ratio[0] = 1.0;
+  n = cfg_list(m, inst, "mode_drive_ratios", tmp, AFM_MAX_MODES - 1);
+  for (int i = 0; i < n; i++) a->drive_ratio[i + 1] = tmp[i];
+  a->cant.nmodes = nm;
+  for (int i = 0; i < nm; i++) {
+    if (!(fr[i] > 0.0) || !(kr[i] > 0.0) || !(qs[i] > 0.5))
+      FAIL("afmsim.probe: mode %d needs frequency and stiffness ratios > 0 and Q > 0.5", i + 1);
+    a->cant.omega[i] = 2.0 * M_PI * a->f0 * fr[i];
+    a->cant.mass[i] = a->k1 * kr[i] / (a->cant.omega[i] * a->cant.omega[i]);
+    a->cant.q[i] = qs[i];
+    a->cant.drive[i] = a->drive_ratio[i];
+  }
+
+  /* model objects */
+  const char* gname = cfg_string(m, inst, "sample_geom", "sample");
+  a->geom = mj_name2id(m, mjOBJ_GEOM, gname);
+  if (a->geom < 0) FAIL("afmsim.probe: sample_geom '%s' not found", gname);
+  if (m->geom_type[a->geom] != mjGEOM_HFIELD)
+    FAIL("afmsim.probe: sample_geom '%s' is not a heightfield", gname);
+  a->hfield = m->geom_dataid[a->geom];
+  a->sample_body = m->geom_bodyid[a->geom];
+  if (check_slide_chain(m, a->sample_body, "the sample")) return -1;
+  const char* sname = cfg_string(m, inst, "tip_site", "tip");
+  a->site = mj_name2id(m, mjOBJ_SITE, sname);
+  if (a->site < 0) FAIL("afmsim.probe: tip_site '%s' not found", sname);
+  a->tip_body = m->site_bodyid[a->site];
+  if (check_slide_chain(m, a->tip_body, "the tip")) return -1;
+  a->cant_dof = a->cant_qpos = -1;
+  if (a->reference) {
+    if (nm != 1) FAIL("afmsim.probe: mode=reference supports nmodes=1 only");
+    const char* jname = cfg_string(m, inst, "cantilever_joint", "cantilever");
+    int j = mj_name2id(m, mjOBJ_JOINT, jname);
+    if (j < 0 || m->jnt_type[j] != mjJNT_SLIDE)
+      FAIL("afmsim.probe: cantilever_joint '%s' must be a slide joint", jname);
+    a->cant_dof = m->jnt_dofadr[j];
+    a->cant_qpos = m->jnt_qposadr[j];
+  }
+
+  /* timing */
+  a->timestep = m->opt.timestep;
+  double ratio = a->servo_period / a->timestep;
+  a->steps_per_servo = (int)llround(ratio);
+  if (a->steps_per_servo < 1 || fabs(ratio - a->steps_per_servo) > 1e-6)
+    FAIL("afmsim.probe: servo_period=%g s is not a whole number of timesteps (%g s)",
+         a->servo_period, a->timestep);
+  double fmax = a->f0 * fr[nm - 1];
+  for (int i = 0; i < nm; i++) if (a->f0 * fr[i] > fmax) fmax = a->f0 * fr[i];
+  /* fine sub-steps: spc per cycle of the highest mode, a whole number of coarse steps */
+  const int cr_ = a->reference ? 1 : a->coarse_ratio;
+  a->ncoarse = a->reference ? 1 : (int)ceil(spc * fmax * a->timestep / cr_ - 1e-9);
+  if (a->ncoarse < 1) a->ncoarse = 1;
+  a->nsub = a->ncoarse * cr_;
+  double h = a->timestep / a->nsub;
+  a->cant_c = a->cant;
+  if (!a->reference && (afm_cantilever_prepare(&a->cant, h) ||
+                        afm_cantilever_prepare(&a->cant_c, h * cr_)))
+    FAIL("afmsim.probe: invalid cantilever parameters");
+  /* largest acceleration the attraction beyond fine_gap can give any mode */
+  a->accel_margin = 0.0;
+  if (a->fine_gap > 0.0) {
+    for (int i = 0; i < nm; i++) {
+      double f = fabs(afm_force(&a->force, a->fine_gap, 0.0, 0)) / a->cant.mass[i];
+      if (f > a->accel_margin) a->accel_margin = f;
+    }
+    a->accel_margin *= nm;
+  }
+  /* the demodulators sample the deflection once per coarse step */
+  h *= cr_;
+  a->alpha_lockin = afm_lowpass_alpha(a->lockin_order, a->lockin_bandwidth, h);
+  a->alpha_rms = afm_lowpass_alpha(a->rms_order, a->rms_bandwidth, h);
+  /* white force noise of one-sided PSD 4 kB T c, held over each fine step */
+  for (int i = 0; i < nm; i++) {
+    double c = a->cant.mass[i] * a->cant.omega[i] / a->cant.q[i];
+    a->noise_sigma[i] = sqrt(2.0 * AFM_BOLTZMANN * a->temperature * c / (a->timestep / a->nsub));
+  }
+
+  a->sensor_adr = -1;
+  for (int i = 0; i < m->nsensor; i++) {
+    if (m->sensor_type[i] == mjSENS_PLUGIN && m->sensor_plugin[i] == inst) {
+      a->sensor_adr = m->sensor_adr[i];
+      break;
+    }
+  }
+  return 0;
+}
+
+/* ------------------------------------------------------------------------ */
+/* kinematics of slide-only chains, from qpos/qvel (valid inside `advance`)  */
+
+static void chain_point(const mjModel* m, const mjData* d, int body, const mjtNum local[3],
+                        const mjtNum lquat[4], mjtNum pos[3], mjtNum* zdot, mjtNum quat[4]) {
+  int chain[64], n = 0;
+  for (int b = body; b > 0 && n < 64; b = m->body_parentid[b]) chain[n++] = b;
+  mjtNum p[3] = {0, 0, 0}, q[4] = {1, 0, 0, 0}, v = 0, tmp[3], tq[4];
+  for (int i = n - 1; i >= 0; i--) {
+    int b = chain[i];
+    mju_rotVecQuat(tmp, m->body_pos + 3 * b, q);
+    mju_addTo3(p, tmp);
+    mju_mulQuat(tq, q, m->body_quat + 4 * b);
+    mju_copy4(q, tq);
+    for (int j = m->body_jntadr[b]; j < m->body_jntadr[b] + m->body_jntnum[b]; j++) {
+      mjtNum axis[3];
+      mju_rotVecQuat(axis, m->jnt_axis + 3 * j, q);
+      int qa = m->jnt_qposadr[j];
+      mju_addToScl3(p, axis, d->qpos[qa] - m->qpos0[qa]);
+      v += axis[2] * d->qvel[m->jnt_dofadr[j]];
+    }
+  }
+  mju_rotVecQuat(tmp, local, q);
+  mju_add3(pos, p, tmp);
+  if (zdot) *zdot = v;
+  if (quat) mju_mulQuat(quat, q, lquat);
+}
+
+typedef struct {
+  mjtNum tip[3];    /* world position of the tip apex (at rest in fast mode) */
+  mjtNum tip_zdot;  /* its vertical velocity (reference mode) */
+  mjtNum surface;   /* world z of the tip-dilated surface under the tip */
+  mjtNum surface_zdot;
+  mjtNum sample_point[3];
+} afm_geometry;
+
+static void geometry(const mjModel* m, const mjData* d, const afm_data* a, afm_geometry* g) {
+  chain_point(m, d, a->tip_body, m->site_pos + 3 * a->site, m->site_quat + 4 * a->site, g->tip,
+              &g->tip_zdot, NULL);
+  mjtNum gpos[3], gquat[4], rel[3], local[3], inv[4];
+  chain_point(m, d, a->sample_body, m->geom_pos + 3 * a->geom, m->geom_quat + 4 * a->geom, gpos,
+              &g->surface_zdot, gquat);
+  mju_sub3(rel, g->tip, gpos);
+  mju_negQuat(inv, gquat);
+  mju_rotVecQuat(local, rel, inv);
+  const int h = a->hfield;
+  afm_hfield hf = {m->hfield_data + m->hfield_adr[h], m->hfield_nrow[h], m->hfield_ncol[h],
+                   m->hfield_size[4 * h], m->hfield_size[4 * h + 1], m->hfield_size[4 * h + 2]};
+  double hz = afm_dilated_height(&hf, local[0], local[1], a->force.radius);
+  /* the heightfield frame's z axis is vertical (checked at init) */
+  g->surface = gpos[2] + hz;
+  g->sample_point[0] = g->tip[0];
+  g->sample_point[1] = g->tip[1];
+  g->sample_point[2] = g->surface;
+}
+
+/* ------------------------------------------------------------------------ */
+/* callbacks                                                                 */
+
+static void afm_reset(const mjModel* m, mjtNum* state, void* pdata, int inst) {
+  (void)m; (void)inst;
+  const afm_data* a = (const afm_data*)pdata;
+  int n = a->rms_adr + a->rms_order;
+  memset(state, 0, sizeof(mjtNum) * n);
+  mjtNum* s = state + a->nscalar_adr;
+  s[S_DRIVE_F] = a->k1 * a->free_amplitude / a->q1;  /* A = F Q / k at resonance */
+  s[S_DRIVE_W] = 2.0 * M_PI * a->drive_frequency;
+  s[S_ACC_FMAX] = -INFINITY;
+  s[S_ACC_GMIN] = INFINITY;
+  s[S_LAT_GMIN] = INFINITY;
+}
+
+static int afm_init(const mjModel* m, mjData* d, int inst) {
+  afm_data* a = (afm_data*)malloc(sizeof(afm_data));
+  if (!a) return -1;
+  if (parse(m, inst, a)) { free(a); return -1; }
+  /* heightfield frame must have a vertical z axis */
+  mjtNum gq[4], zax[3], ez[3] = {0, 0, 1}, pos[3];
+  chain_point(m, d, a->sample_body, m->geom_pos + 3 * a->geom, m->geom_quat + 4 * a->geom, pos,
+              NULL, gq);
+  mju_rotVecQuat(zax, ez, gq);
+  if (fabs(zax[2] - 1.0) > 1e-9) {
+    mju_warning("afmsim.probe: the sample heightfield must lie flat (z axis vertical)");
+    free(a);
+    return -1;
+  }
+  d->plugin_data[inst] = (uintptr_t)a;
+  afm_reset(m, d->plugin_state + m->plugin_stateadr[inst], a, inst);
+  return 0;
+}
+
+static void afm_destroy(mjData* d, int inst) {
+  free((void*)d->plugin_data[inst]);
+  d->plugin_data[inst] = 0;
+}
+
+static void afm_copy(mjData* dest, const mjModel* m, const mjData* src, int inst) {
+  (void)m;
+  afm_data* a = (afm_data*)malloc(sizeof(afm_data));
+  memcpy(a, (const void*)src->plugin_data[inst], sizeof(afm_data));
+  dest->plugin_data[inst] = (uintptr_t)a;
+}
+
+/* add a vertical force fz on `body` to qfrc_passive: for a slide-only chain the
+ * generalized force on each joint is fz times the world z component of its axis */
+static void apply_vertical(const mjModel* m, mjData* d, int body, mjtNum fz) {
+  if (fz == 0.0) return;
+  mjtNum q[4], tq[4], axis[3];
+  int chain[64], n = 0;
+  for (int b = body; b > 0 && n < 64; b = m->body_parentid[b]) chain[n++] = b;
+  mju_copy4(q, (mjtNum[4]){1, 0, 0, 0});
+  for (int i = n - 1; i >= 0; i--) {
+    int b = chain[i];
+    mju_mulQuat(tq, q, m->body_quat + 4 * b);
+    mju_copy4(q, tq);
+    for (int j = m->body_jntadr[b]; j < m->body_jntadr[b] + m->body_jntnum[b]; j++) {
+      mju_rotVecQuat(axis, m->jnt_axis + 3 * j, q);
+      d->qfrc_passive[m->jnt_dofadr[j]] += fz * axis[2];
+    }
+  }
+}
+
+static void afm_compute(const mjModel* m, mjData* d, int inst, int capability) {
+  const afm_data* a = (const afm_data*)d->plugin_data[inst];
+  const mjtNum* s = d->plugin_state + m->plugin_stateadr[inst] + a->nscalar_adr;
+  if (capability & mjPLUGIN_PASSIVE) {
+    if (!a->reference) {
+      apply_vertical(m, d, a->sample_body, -s[S_FAVG]);
+    } else {
+      afm_geometry g;
+      geometry(m, d, a, &g);
+      double gap = g.tip[2] - g.surface;
+      double rate = g.tip_zdot - g.surface_zdot;
+      double f = afm_force(&a->force, gap, rate, (int)s[S_JKR]);
+      double theta = s[S_THETA] + s[S_DRIVE_W] * (d->time - s[S_REF_T0]);
+      d->qfrc_passive[a->cant_dof] += s[S_DRIVE_F] * cos(theta) + s[S_REF_NOISE];
+      apply_vertical(m, d, a->tip_body, f);
+      apply_vertical(m, d, a->sample_body, -f);
+    }
+  }
+  if ((capability & mjPLUGIN_SENSOR) && a->sensor_adr >= 0) {
+    mjtNum* out = d->sensordata + a->sensor_adr;
+    out[OUT_LOCKIN_AMPLITUDE] = s[S_LI_AMP];
+    out[OUT_LOCKIN_PHASE] = s[S_LI_PHASE];
+    out[OUT_RMS_AMPLITUDE] = s[S_RMS_AMP];
+    out[OUT_DEFLECTION] = s[S_Z];
+    out[OUT_TIP_VELOCITY] = s[S_ZDOT];
+    out[OUT_GAP] = s[S_GAP];
+    out[OUT_FORCE] = s[S_F];
+    out[OUT_MEAN_FORCE] = s[S_LAT_FMEAN];
+    out[OUT_PEAK_FORCE] = s[S_LAT_FMAX];
+    out[OUT_MIN_GAP] = s[S_LAT_GMIN];
+    double ind = afm_indentation(&a->force, s[S_LAT_GMIN]);
+    out[OUT_PEAK_INDENTATION] = ind > 0.0 ? ind : 0.0;
+    out[OUT_DISSIPATED_ENERGY] = s[S_LAT_EDIS];
+    out[OUT_SURFACE_HEIGHT] = s[S_SURF];
+  }
+}
+
+/* demodulators: one sample of the deflection z at drive phase (c, sn) */
+static void demodulate(const afm_data* a, mjtNum* st, double z, double c, double sn) {
+  mjtNum* li = st + a->li_adr;
+  afm_lowpass_step(li, a->lockin_order, a->alpha_lockin, z * c);
+  afm_lowpass_step(li + a->lockin_order, a->lockin_order, a->alpha_lockin, z * sn);
+  afm_lowpass_step(st + a->rms_adr, a->rms_order, a->alpha_rms, z * z);
+}
+
+/* demodulator outputs from the last section of each cascade */
+static void demodulator_outputs(const afm_data* a, mjtNum* st) {
+  const mjtNum* li = st + a->li_adr;
+  double x = li[a->lockin_order - 1], y = li[2 * a->lockin_order - 1];
+  double r = st[a->rms_adr + a->rms_order - 1];
+  mjtNum* s = st + a->nscalar_adr;
+  /* z = A cos(theta + phi): X = A cos(phi), Y = -A sin(phi) */
+  s[S_LI_AMP] = 2.0 * sqrt(x * x + y * y);
+  s[S_LI_PHASE] = atan2(-y, x);
+  s[S_RMS_AMP] = sqrt(2.0 * (r > 0.0 ? r : 0.0));
+}
+
+static void servo_tick(const afm_data* a, mjtNum* s) {
+  s[S_STEP] += 1.0;
+  if ((int)s[S_STEP] < a->steps_per_servo) return;
+  const double period = a->steps_per_servo * a->timestep;
+  s[S_LAT_FMEAN] = s[S_ACC_IMPULSE] / period;
+  s[S_LAT_FMAX] = s[S_ACC_FMAX];
+  s[S_LAT_GMIN] = s[S_ACC_GMIN];
+  double cycles = s[S_DRIVE_W] / (2.0 * M_PI) * period;
+  s[S_LAT_EDIS] = -s[S_ACC_WORK] / cycles;
+  s[S_STEP] = 0.0;
+  s[S_ACC_IMPULSE] = 0.0;
+  s[S_ACC_WORK] = 0.0;
+  s[S_ACC_FMAX] = -INFINITY;
+  s[S_ACC_GMIN] = INFINITY;
+}
+
+static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st) {
+  mjtNum* s = st + a->nscalar_adr;
+  mjtNum* x = st + a->xadr;
+  const int nm = a->cant.nmodes;
+  const double dt = a->timestep, h = a->cant.h;
+  afm_geometry g;
+  geometry(m, d, a, &g);
+  if (!s[S_VALID]) { s[S_SURF_PREV] = g.surface; s[S_VALID] = 1.0; }
+
+  afm_contact k = {&a->force, (int)s[S_JKR], s[S_SURF_PREV], (g.surface - s[S_SURF_PREV]) / dt,
+                   g.tip[2]};
+  const double w = s[S_DRIVE_W], fd = s[S_DRIVE_F];
+  const int cr = a->coarse_ratio;
+  const double hc = a->cant_c.h;
+  double c = cos(s[S_THETA]), sn = sin(s[S_THETA]);
+  const double ch = cos(0.5 * w * h), sh = sin(0.5 * w * h);
+  const double cf = ch * ch - sh * sh, sf = 2.0 * sh * ch;  /* rotation over h */
+  const double cch = cos(0.5 * w * hc), sch = sin(0.5 * w * hc);
+  const double ccf = cch * cch - sch * sch, scf = 2.0 * sch * cch;  /* over hc */
+  double impulse = 0.0, work = 0.0, fmax = s[S_ACC_FMAX], gmin = s[S_ACC_GMIN];
+  double noise[AFM_MAX_MODES];
+  const int thermal = a->temperature > 0.0;
+  uint64_t ctr = (uint64_t)s[S_NOISE_CTR];
+  afm_substep_out out;
+  double amax0 = a->accel_margin;
+  for (int n = 0; n < nm; n++) amax0 += fabs(fd * a->cant.drive[n]) / a->cant.mass[n];
+  for (int ic = 0; ic < a->ncoarse; ic++) {
+    const double t0 = ic * hc;
+    /* Free flight (one coarse step) unless the gap could come within fine_gap during
+     * it: z(t0 + tau) >= z + zdot tau - amax tau^2 / 2, with |zddot| <= amax bounded
+     * by the free modes (sum w_n^2 A_n) plus the drive and the largest attraction
+     * beyond fine_gap, over the modal masses. */
+    int coarse = !thermal && cr > 1;
+    if (coarse) {
+      double z = 0.0, zdot = 0.0, amax = amax0;
+      for (int n = 0; n < nm; n++) {
+        double wn = a->cant.omega[n], qn = x[2 * n], vn = x[2 * n + 1];
+        z += qn;
+        zdot += vn;
+        amax += wn * sqrt(wn * wn * qn * qn + vn * vn);
+      }
+      double rate = zdot - k.surface_rate;
+      double reach = (rate < 0.0 ? -rate * hc : 0.0) + 0.5 * amax * hc * hc;
+      double gap = k.tip_rest + z - (k.surface0 + k.surface_rate * t0);
+      coarse = gap - reach > a->fine_gap;
+    }
+    if (coarse) {
+      afm_cantilever_step(&a->cant_c, x, t0, &k, fd, c, sn, cch, sch, NULL, &out);
+      impulse += out.mean_force * hc;
+      work += out.work;
+      if (out.max_force > fmax) fmax = out.max_force;
+      if (out.min_gap < gmin) gmin = out.min_gap;
+      double cn = c * ccf - sn * scf;
+      sn = sn * ccf + c * scf;
+      c = cn;
+    } else {
+      for (int i = 0; i < cr; i++) {
+        if (thermal) {
+          for (int n = 0; n < nm; n++) noise[n] = a->noise_sigma[n] * afm_normal(a->seed, ctr++);
+        }
+        afm_cantilever_step(&a->cant, x, t0 + i * h, &k, fd, c, sn, ch, sh,
+                            thermal ? noise : NULL, &out);
+        impulse += out.mean_force * h;
+        work += out.work;
+        if (out.max_force > fmax) fmax = out.max_force;
+        if (out.min_gap < gmin) gmin = out.min_gap;
+        double cn = c * cf - sn * sf;
+        sn = sn * cf + c * sf;
+        c = cn;
+        if (a->force.model == AFM_FORCE_JKR) {
+          double z = 0.0;
+          for (int n = 0; n < nm; n++) z += x[2 * n];
+          k.jkr_contact = afm_jkr_update_contact(
+              &a->force, k.tip_rest + z - (k.surface0 + k.surface_rate * (t0 + (i + 1) * h)),
+              k.jkr_contact);
+        }
+      }
+    }
+    double z = 0.0;
+    for (int n = 0; n < nm; n++) z += x[2 * n];
+    demodulate(a, st, z, c, sn);
+  }
+  s[S_NOISE_CTR] = (double)ctr;
+  s[S_JKR] = k.jkr_contact;
+  s[S_FAVG] = impulse / dt;
+  s[S_ACC_IMPULSE] += impulse;
+  s[S_ACC_WORK] += work;
+  s[S_ACC_FMAX] = fmax;
+  s[S_ACC_GMIN] = gmin;
+
+  double z = 0.0, zdot = 0.0;
+  for (int n = 0; n < nm; n++) { z += x[2 * n]; zdot += x[2 * n + 1]; }
+  s[S_Z] = z;
+  s[S_ZDOT] = zdot;
+  s[S_SURF] = g.surface;
+  s[S_RATE] = k.surface_rate;
+  s[S_GAP] = g.tip[2] + z - g.surface;
+  s[S_F] = afm_force(&a->force, s[S_GAP], zdot - k.surface_rate, k.jkr_contact);
+  s[S_SURF_PREV] = g.surface;
+  double th = s[S_THETA] + w * dt;
+  th = fmod(th, 2.0 * M_PI);
+  s[S_THETA] = th;
+  demodulator_outputs(a, st);
+  servo_tick(a, s);
+}
+
+static void advance_reference(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st) {
+  mjtNum* s = st + a->nscalar_adr;
+  const double dt = a->timestep;
+  afm_geometry g;
+  geometry(m, d, a, &g);
+  double z = d->qpos[a->cant_qpos] - m->qpos_spring[a->cant_qpos];
+  double zdot = d->qvel[a->cant_dof];
+  double gap = g.tip[2] - g.surface, rate = g.tip_zdot - g.surface_zdot;
+  int jkr = (int)s[S_JKR];
+  double f = afm_force(&a->force, gap, rate, jkr);
+  if (!s[S_VALID]) { s[S_F] = f; s[S_GAP] = gap; s[S_RATE] = rate; s[S_VALID] = 1.0; }
+  /* trapezoidal quadrature over the step */
+  s[S_ACC_IMPULSE] += 0.5 * (s[S_F] + f) * dt;
+  s[S_ACC_WORK] += 0.5 * (s[S_F] * s[S_RATE] + f * rate) * dt;
+  if (f > s[S_ACC_FMAX]) s[S_ACC_FMAX] = f;
+  if (gap < s[S_ACC_GMIN]) s[S_ACC_GMIN] = gap;
+  if (a->force.model == AFM_FORCE_JKR) s[S_JKR] = afm_jkr_update_contact(&a->force, gap, jkr);
+
+  double th = fmod(s[S_THETA] + s[S_DRIVE_W] * dt, 2.0 * M_PI);
+  s[S_THETA] = th;
+  s[S_REF_T0] = d->time;
+  demodulate(a, st, z, cos(th), sin(th));
+  if (a->temperature > 0.0) {
+    uint64_t ctr = (uint64_t)s[S_NOISE_CTR];
+    s[S_REF_NOISE] = a->noise_sigma[0] * afm_normal(a->seed, ctr++);
+    s[S_NOISE_CTR] = (double)ctr;
+  }
+  s[S_Z] = z;
+  s[S_ZDOT] = zdot;
+  s[S_SURF] = g.surface;
+  s[S_GAP] = gap;
+  s[S_RATE] = rate;
+  s[S_F] = f;
+  s[S_SURF_PREV] = g.surface;
+  demodulator_outputs(a, st);
+  servo_tick(a, s);
+}
+
+static void afm_advance(const mjModel* m, mjData* d, int inst) {
+  const afm_data* a = (const afm_data*)d->plugin_data[inst];
+  mjtNum* st = d->plugin_state + m->plugin_stateadr[inst];
+  if (m->opt.timestep != a->timestep) {
+    mju_error("afmsim.probe: timestep changed from %g s to %g s after init; rebuild the data",
+              a->timestep, m->opt.timestep);
+    return;
+  }
+  if (a->reference) advance_reference(m, d, a, st);
+  else advance_fast(m, d, a, st);
+}
+
+mjPLUGIN_LIB_INIT(afmsim_probe) {
+  mjpPlugin p;
+  mjp_defaultPlugin(&p);
+  p.name = "afmsim.probe";
+  p.capabilityflags = mjPLUGIN_PASSIVE | mjPLUGIN_SENSOR;
+  p.nattribute = NATTR;
+  p.attributes = kAttributes;
+  p.needstage = mjSTAGE_POS;
+  p.nstate = afm_nstate;
+  p.nsensordata = afm_nsensordata;
+  p.init = afm_init;
+  p.destroy = afm_destroy;
+  p.copy = afm_copy;
+  p.reset = afm_reset;
+  p.compute = afm_compute;
+  p.advance = afm_advance;
+  mjp_registerPlugin(&p);
+}
+
+/* State layout for hosts (Python, FMU): the index of a named scalar slot after the
+ * 2 * nmodes modal coordinates, or -1. The lock-in cascades (2 x lockin_order)
+ * and the RMS cascade (rms_order) follow the AFM_NSCALAR scalars. */
+int afmsim_probe_slot(const char* name) {
+  static const char* names[S_NSCALAR + 1] = {
+    "theta", "drive_force", "drive_omega", "step", "surface_prev", "valid", "force_step_mean",
+    "jkr_contact", "noise_counter", "ref_t0", "ref_noise", "acc_impulse", "acc_fmax",
+    "acc_gmin", "acc_work", "lat_fmean", "lat_fmax", "lat_gmin", "lat_edis", "force", "gap",
+    "deflection", "velocity", "surface", "surface_rate", "lockin_amplitude", "lockin_phase",
+    "rms_amplitude", "nscalar"};
+  for (int i = 0; i <= S_NSCALAR; i++) if (!strcmp(names[i], name)) return i;
+  return -1;
+}
+
+int afmsim_probe_nsensor(void) { return AFM_NSENSOR; }

@@ -1,0 +1,496 @@
+"""The plant: the MuJoCo model of the AFM with the probe plugin, stepped per servo tick.
+
+The controller sends a z command (and scanner commands) each servo period; the
+physics runs many MuJoCo steps inside one :meth:`Plant.step`, and the plugin
+integrates the cantilever in many sub-steps inside each MuJoCo step.
+
+Commands beyond the travel of an axis are refused with a ValueError (never
+clipped silently): a controller is expected to limit its own output.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+import mujoco
+import numpy as np
+
+from afmsim import _native
+from afmsim.samples import HeightMap
+
+#: Values of the probe sensor, in the plugin's order (afm_plugin.c, OUT_*).
+PROBE_OUTPUTS = (
+    "lockin_amplitude_m",
+    "lockin_phase_rad",
+    "rms_amplitude_m",
+    "deflection_m",
+    "tip_velocity_m_s",
+    "gap_m",
+    "force_n",
+    "mean_force_n",
+    "peak_force_n",
+    "min_gap_m",
+    "peak_indentation_m",
+    "dissipated_energy_j",
+    "surface_height_m",
+)
+
+
+def default_model_path() -> Path:
+    """The default plant's MJCF (installed with the package, or the source tree's)."""
+    here = Path(__file__).parent
+    for candidate in (here / "models" / "afm.xml", here.parent / "models" / "afm.xml"):
+        if candidate.is_file():
+            return candidate
+    raise FileNotFoundError(f"default model afm.xml not found under {here}")
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the plant reports at the end of one servo period (SI units).
+
+    mean_force_n, peak_force_n, min_gap_m, peak_indentation_m and
+    dissipated_energy_j (per drive cycle) cover the servo period just finished;
+    the others are instantaneous. Forces are positive when repulsive.
+    """
+
+    time_s: float
+    stage_z_m: float
+    scanner_x_m: float
+    scanner_y_m: float
+    lockin_amplitude_m: float
+    lockin_phase_rad: float
+    rms_amplitude_m: float
+    deflection_m: float
+    tip_velocity_m_s: float
+    gap_m: float
+    force_n: float
+    mean_force_n: float
+    peak_force_n: float
+    min_gap_m: float
+    peak_indentation_m: float
+    dissipated_energy_j: float
+    surface_height_m: float
+
+
+MEASUREMENT_FIELDS = tuple(f.name for f in fields(Measurement))
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One physical parameter of the plant, with its unit and where it comes from."""
+
+    name: str
+    value: Any
+    unit: str
+    description: str
+
+
+# Probe plugin configuration: key -> (unit, description, check). check(value) returns
+# an error message or None. The defaults live in models/afm.xml.
+def _num(lo=None, hi=None, lo_open=False, hi_open=False, integer=False):
+    def check(v: Any) -> str | None:
+        try:
+            x = float(v)
+        except (TypeError, ValueError):
+            return f"{v!r} is not a number"
+        if not math.isfinite(x):
+            return f"{v!r} is not finite"
+        if integer and x != int(x):
+            return f"{v!r} is not a whole number"
+        if lo is not None and (x <= lo if lo_open else x < lo):
+            return f"{x!r} must be {'>' if lo_open else '>='} {lo!r}"
+        if hi is not None and (x >= hi if hi_open else x > hi):
+            return f"{x!r} must be {'<' if hi_open else '<='} {hi!r}"
+        return None
+
+    return check
+
+
+def _choice(*options: str):
+    def check(v: Any) -> str | None:
+        return None if v in options else f"{v!r} is not one of {', '.join(options)}"
+
+    return check
+
+
+def _list(check_item):
+    def check(v: Any) -> str | None:
+        items = str(v).split()
+        for it in items:
+            msg = check_item(it)
+            if msg:
+                return msg
+        return None
+
+    return check
+
+
+PROBE_KEYS: dict[str, tuple[str, str, Any]] = {
+    "mode": ("", "fast (plugin-integrated cantilever) or reference (MuJoCo joint)",
+             _choice("fast", "reference")),
+    "force_model": ("", "tip-sample force model", _choice("dmt", "hertz", "lj", "jkr")),
+    "tip_radius": ("m", "tip radius R", _num(0)),
+    "tip_youngs_modulus": ("Pa", "tip Young's modulus", _num(0, lo_open=True)),
+    "tip_poisson_ratio": ("", "tip Poisson ratio", _num(-1, 0.5, True, True)),
+    "sample_youngs_modulus": ("Pa", "sample Young's modulus", _num(0, lo_open=True)),
+    "sample_poisson_ratio": ("", "sample Poisson ratio", _num(-1, 0.5, True, True)),
+    "hamaker": ("J", "Hamaker constant H", _num(0)),
+    "a0": ("m", "intermolecular distance a0", _num(0, lo_open=True)),
+    "viscosity": ("Pa s", "Kelvin-Voigt viscosity (dmt, hertz)", _num(0)),
+    "work_of_adhesion": ("J/m^2", "JKR work of adhesion (default H / (12 pi a0^2))",
+                         _num(0, lo_open=True)),
+    "f0": ("Hz", "first resonance frequency", _num(0, lo_open=True)),
+    "k": ("N/m", "first-mode stiffness", _num(0, lo_open=True)),
+    "q": ("", "first-mode quality factor", _num(0.5, lo_open=True)),
+    "nmodes": ("", "number of eigenmodes", _num(1, 4, integer=True)),
+    "mode_frequency_ratios": ("", "f_n / f_1 for modes 2.. (Euler-Bernoulli default)",
+                              _list(_num(0, lo_open=True))),
+    "mode_stiffness_ratios": ("", "k_n / k_1 for modes 2.. (default (f_n/f_1)^2)",
+                              _list(_num(0, lo_open=True))),
+    "mode_q": ("", "Q of modes 2.. (default Q_1 f_n / f_1)", _list(_num(0.5, lo_open=True))),
+    "mode_drive_ratios": ("", "drive force on modes 2.. relative to mode 1 (default 0)",
+                          _list(_num())),
+    "free_amplitude": ("m", "free amplitude the drive gives at resonance", _num(0)),
+    "drive_frequency": ("Hz", "drive frequency (default f0)", _num(0, lo_open=True)),
+    "lockin_order": ("", "lock-in low-pass order", _num(1, 8, integer=True)),
+    "lockin_bandwidth": ("Hz", "lock-in low-pass -3 dB bandwidth", _num(0, lo_open=True)),
+    "rms_order": ("", "RMS-to-DC converter low-pass order", _num(1, 8, integer=True)),
+    "rms_bandwidth": ("Hz", "RMS-to-DC converter -3 dB bandwidth", _num(0, lo_open=True)),
+    "temperature": ("K", "thermal noise temperature (0: off)", _num(0)),
+    "seed": ("", "thermal noise seed", _num(0, 2**53, integer=True)),
+    "servo_period": ("s", "servo period T", _num(0, lo_open=True)),
+    "substeps_per_cycle": ("", "fine sub-steps per cycle of the highest mode", _num(8)),
+    "coarse_ratio": ("", "fine sub-steps per coarse (free-flight) sub-step",
+                     _num(1, integer=True)),
+    "fine_gap": ("m", "gap below which fine sub-steps are used", _num(0)),
+    "sample_geom": ("", "heightfield geom of the sample", lambda v: None),
+    "tip_site": ("", "site at the tip apex", lambda v: None),
+    "cantilever_joint": ("", "reference mode: the cantilever's slide joint", lambda v: None),
+}
+
+
+def _format(v: Any) -> str:
+    if isinstance(v, str):
+        return v
+    if isinstance(v, (list, tuple)):
+        return " ".join(_format(x) for x in v)
+    return repr(float(v)) if not isinstance(v, bool) else str(int(v))
+
+
+def validate_probe_config(config: Mapping[str, Any]) -> dict[str, str]:
+    """Check probe overrides and return them as plugin config strings.
+
+    Raises ValueError naming the key, the value and the limit.
+    """
+    out: dict[str, str] = {}
+    for key, value in config.items():
+        if key not in PROBE_KEYS:
+            known = ", ".join(sorted(PROBE_KEYS))
+            raise ValueError(f"unknown probe parameter {key!r}; known: {known}")
+        msg = PROBE_KEYS[key][2](value if isinstance(value, str) else _format(value)
+                                 if not isinstance(value, (int, float)) else value)
+        if msg:
+            raise ValueError(f"probe parameter {key}={value!r}: {msg}")
+        out[key] = _format(value)
+    return out
+
+
+def _finite(name: str, v: float) -> float:
+    x = float(v)
+    if not math.isfinite(x):
+        raise ValueError(f"{name} command {v!r} is not finite")
+    return x
+
+
+class Plant:
+    """The AFM plant: stage, scanner, sample and probe, stepped per servo period.
+
+    model: path of an MJCF (default: the package's models/afm.xml).
+    sample: a HeightMap to put into the sample heightfield (default: the model's).
+    probe: overrides of the probe plugin configuration (see PROBE_KEYS).
+    reference: replace the fast cantilever by an ordinary MuJoCo slide joint
+        stepped by MuJoCo's RK4 at reference_steps_per_cycle steps per cycle.
+    """
+
+    def __init__(
+        self,
+        model: str | Path | None = None,
+        *,
+        sample: HeightMap | None = None,
+        probe: Mapping[str, Any] | None = None,
+        reference: bool = False,
+        reference_steps_per_cycle: int = 200,
+    ) -> None:
+        _native.load_plugin()
+        path = Path(model) if model is not None else default_model_path()
+        if not path.is_file():
+            raise FileNotFoundError(f"model file not found: {path}")
+        try:
+            spec = mujoco.MjSpec.from_file(str(path))
+        except Exception as e:  # MuJoCo raises ValueError with its parser message
+            raise ValueError(f"invalid model file {path}: {e}") from None
+        self.model_path = path
+        overrides = validate_probe_config(dict(probe or {}))
+        plugin = self._probe_plugin(spec)
+        config = dict(plugin.config)
+        config.update(overrides)
+        if reference:
+            if int(float(config.get("nmodes", "1"))) != 1:
+                raise ValueError("the reference configuration supports nmodes=1 only")
+            if reference_steps_per_cycle < 48:
+                raise ValueError(
+                    f"reference_steps_per_cycle={reference_steps_per_cycle} must be >= 48"
+                )
+            config["mode"] = "reference"
+            self._make_reference(spec, config, int(reference_steps_per_cycle))
+        plugin.config = config
+        self.config: dict[str, str] = config
+        if sample is not None:
+            self._set_sample_spec(spec, sample)
+        try:
+            self.model = spec.compile()
+        except Exception as e:
+            raise ValueError(f"cannot build the plant from {path}: {e}") from None
+        self.spec = spec
+        if sample is not None:
+            self._write_sample(sample)
+        self.sample = sample
+        self.data = mujoco.MjData(self.model)
+        _native.disable_profiling_timer()
+        self._index()
+        self.reset()
+
+    # ------------------------------------------------------------------ building
+    @staticmethod
+    def _probe_plugin(spec: mujoco.MjSpec):
+        for p in spec.plugins:
+            if p.plugin_name == _native.PLUGIN_NAME:
+                return p
+        raise ValueError(f"model has no {_native.PLUGIN_NAME} plugin instance")
+
+    @staticmethod
+    def _make_reference(spec: mujoco.MjSpec, config: dict[str, str], spc: int) -> None:
+        f0 = float(config.get("f0", "350e3"))
+        k = float(config.get("k", "42"))
+        q = float(config.get("q", "436"))
+        w = 2 * math.pi * f0
+        mass = k / w**2
+        site_name = config.get("tip_site", "tip")
+        site = spec.site(site_name)
+        if site is None:
+            raise ValueError(f"tip_site {site_name!r} not found in the model")
+        parent = site.parent
+        pos = np.array(site.pos)
+        spec.delete(site)
+        body = parent.add_body(name="cantilever", pos=[0, 0, 0])
+        body.add_joint(name="cantilever", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, 1],
+                       stiffness=[k], damping=[mass * w / q])
+        body.mass = mass
+        body.inertia = [mass * 1e-12 + 1e-15] * 3
+        body.explicitinertial = True
+        body.add_site(name=site_name, pos=pos)
+        config["cantilever_joint"] = "cantilever"
+        spec.option.timestep = 1.0 / (f0 * spc)
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
+
+    @staticmethod
+    def _set_sample_spec(spec: mujoco.MjSpec, sample: HeightMap) -> None:
+        hf = spec.hfield("sample")
+        if hf is None:
+            raise ValueError("model has no heightfield named 'sample'")
+        hf.file = ""
+        hf.nrow, hf.ncol = sample.heights_m.shape
+        base = hf.size[3]
+        hf.size = [sample.half_x_m, sample.half_y_m, max(sample.elevation_m, 1e-12), base]
+
+    def _write_sample(self, sample: HeightMap) -> None:
+        i = self.model.hfield("sample").id
+        adr, n = self.model.hfield_adr[i], sample.heights_m.size
+        self.model.hfield_data[adr:adr + n] = sample.normalized().ravel()
+
+    def _index(self) -> None:
+        m = self.model
+        self._act = {n: m.actuator(n).id for n in ("scanner_x", "scanner_y", "stage_z")}
+        self.travel_m = {n: tuple(m.actuator_ctrlrange[i]) for n, i in self._act.items()}
+        self._stage_act = m.actuator_actadr[self._act["stage_z"]]
+        self._jnt = {n: m.joint(n) for n in ("scanner_x", "scanner_y", "stage_z")}
+        self._sens = {n: m.sensor(n).adr[0] for n in ("stage_z", "scanner_x", "scanner_y")}
+        self._probe_adr = m.sensor("probe").adr[0]
+        if m.sensor("probe").dim[0] != len(PROBE_OUTPUTS):
+            raise RuntimeError("plugin sensor layout does not match this afmsim version")
+        self.timestep_s = float(m.opt.timestep)
+        self.servo_period_s = float(self.config.get("servo_period", "2e-4"))
+        self.steps_per_tick = int(round(self.servo_period_s / self.timestep_s))
+        self._state_adr = int(m.plugin_stateadr[0])
+        self.nmodes = int(float(self.config.get("nmodes", "1")))
+        self._scalar = self._state_adr + 2 * self.nmodes
+        self._nstate = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)
+
+    # ------------------------------------------------------------------ stepping
+    def reset(self, stage_z_m: float = 0.0, x_m: float = 0.0, y_m: float = 0.0) -> Measurement:
+        """Reset to rest: the stage and scanner held still at the given positions,
+        the cantilever at rest, the demodulators empty, time zero."""
+        mujoco.mj_resetData(self.model, self.data)
+        cmds = self._commands(stage_z_m, x_m, y_m)
+        for name, value in cmds.items():
+            j = self._jnt[name]
+            self.data.qpos[j.qposadr[0]] = value
+            self.data.ctrl[self._act[name]] = value
+        self.data.act[self._stage_act] = cmds["stage_z"]
+        mujoco.mj_forward(self.model, self.data)
+        return self.measure()
+
+    def _commands(self, z_m: float, x_m: float | None, y_m: float | None) -> dict[str, float]:
+        out = {"stage_z": _finite("z", z_m)}
+        if x_m is not None:
+            out["scanner_x"] = _finite("x", x_m)
+        if y_m is not None:
+            out["scanner_y"] = _finite("y", y_m)
+        for name, v in out.items():
+            lo, hi = self.travel_m[name]
+            if not lo <= v <= hi:
+                raise ValueError(
+                    f"{name} command {v!r} m is beyond its travel [{lo!r}, {hi!r}] m"
+                )
+        return out
+
+    def step(self, z_m: float, x_m: float | None = None, y_m: float | None = None) -> Measurement:
+        """Apply the commands (m) for one servo period and advance it.
+
+        Scanner commands left as None keep their previous values.
+        """
+        for name, value in self._commands(z_m, x_m, y_m).items():
+            self.data.ctrl[self._act[name]] = value
+        mujoco.mj_step(self.model, self.data, nstep=self.steps_per_tick)
+        mujoco.mj_forward(self.model, self.data)
+        if not np.isfinite(self.data.qpos).all():
+            raise FloatingPointError(f"the simulation diverged at t = {self.data.time!r} s")
+        return self.measure()
+
+    def measure(self) -> Measurement:
+        """The current measurement (as returned by the last step)."""
+        sd = self.data.sensordata
+        probe = sd[self._probe_adr:self._probe_adr + len(PROBE_OUTPUTS)]
+        return Measurement(
+            float(self.data.time),
+            float(sd[self._sens["stage_z"]]),
+            float(sd[self._sens["scanner_x"]]),
+            float(sd[self._sens["scanner_y"]]),
+            *(float(v) for v in probe),
+        )
+
+    # ------------------------------------------------------------------ drive, state
+    def set_drive(self, force_n: float | None = None, frequency_hz: float | None = None,
+                  free_amplitude_m: float | None = None) -> None:
+        """Change the dither drive at run time: its force amplitude on the first mode
+        (or the free amplitude it gives at resonance, A = F Q / k) and its frequency."""
+        s = self.data.plugin_state
+        if free_amplitude_m is not None:
+            if force_n is not None:
+                raise ValueError("give force_n or free_amplitude_m, not both")
+            a = _finite("free amplitude", free_amplitude_m)
+            if a < 0:
+                raise ValueError(f"free_amplitude_m={a!r} must be >= 0")
+            force_n = float(self.config["k"]) * a / float(self.config["q"])
+        if force_n is not None:
+            f = _finite("drive force", force_n)
+            s[self._scalar + _native.state_slot("drive_force")] = f
+        if frequency_hz is not None:
+            f = _finite("drive frequency", frequency_hz)
+            if f <= 0:
+                raise ValueError(f"frequency_hz={f!r} must be > 0")
+            s[self._scalar + _native.state_slot("drive_omega")] = 2 * math.pi * f
+
+    def get_state(self) -> np.ndarray:
+        """Full integration state (mjSTATE_INTEGRATION, including the plugin's)."""
+        out = np.empty(self._nstate)
+        mujoco.mj_getState(self.model, self.data, out, mujoco.mjtState.mjSTATE_INTEGRATION)
+        return out
+
+    def set_state(self, state: np.ndarray) -> None:
+        """Restore a state from get_state; the continuation is bit-identical."""
+        state = np.asarray(state, dtype=float)
+        if state.shape != (self._nstate,):
+            raise ValueError(f"state must have shape ({self._nstate},), got {state.shape}")
+        mujoco.mj_setState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(self.model, self.data)
+
+    # ------------------------------------------------------------------ parameters
+    def parameters(self) -> list[Parameter]:
+        """The plant's physical parameters with units (from the compiled model)."""
+        m = self.model
+        out = [Parameter(f"probe.{k}", v, PROBE_KEYS[k][0], PROBE_KEYS[k][1])
+               for k, v in self.config.items() if k in PROBE_KEYS]
+        for name in ("scanner_x", "scanner_y", "stage_z"):
+            j = m.joint(name)
+            out.append(Parameter(f"{name}.stiffness", float(j.stiffness[0]), "N/m",
+                                 f"{name} flexure stiffness"))
+            out.append(Parameter(f"{name}.damping", float(j.damping[0]), "N s/m",
+                                 f"{name} flexure damping"))
+            lo, hi = self.travel_m[name]
+            out.append(Parameter(f"{name}.travel", (lo, hi), "m", f"{name} command range"))
+        stage = m.body("stage")
+        out.append(Parameter("stage.mass", float(stage.mass[0]), "kg", "z-stage moving mass"))
+        out.append(Parameter("timestep", self.timestep_s, "s", "MuJoCo timestep"))
+        return out
+
+
+class PlantBatch:
+    """Many copies of one plant stepped together through mujoco.batch (for sweeps).
+
+    Each simulation starts from the plant's current state; commands are arrays
+    of shape (nsim,). Results are bit-identical to stepping each plant alone.
+    """
+
+    def __init__(self, plant: Plant, nsim: int, nthread: int = 0) -> None:
+        from mujoco import batch as mjbatch
+
+        if nsim < 1:
+            raise ValueError(f"nsim={nsim} must be >= 1")
+        self.plant = plant
+        self.batch = mjbatch.Batch(plant.model, nsim=nsim, nthread=nthread)
+        state = plant.get_state()
+        self.batch.state[:] = state
+        self._ctrl = self.batch.bind("ctrl")
+        self._sensor = self.batch.bind("sensordata")
+
+    def step(self, z_m: np.ndarray, x_m: np.ndarray | None = None,
+             y_m: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """One servo period for every simulation; returns arrays keyed like Measurement."""
+        p = self.plant
+        n = self.batch.nsim
+        for name, cmd in (("stage_z", z_m), ("scanner_x", x_m), ("scanner_y", y_m)):
+            if cmd is None:
+                continue
+            c = np.broadcast_to(np.asarray(cmd, dtype=float), (n,))
+            if not np.isfinite(c).all():
+                raise ValueError(f"{name} commands contain NaN or infinite values")
+            lo, hi = p.travel_m[name]
+            bad = (c < lo) | (c > hi)
+            if bad.any():
+                raise ValueError(
+                    f"{name} command {c[bad][0]!r} m is beyond its travel [{lo!r}, {hi!r}] m"
+                )
+            self._ctrl[:, p._act[name]] = c
+        self.batch.step(nstep=p.steps_per_tick, stage=mujoco.mjtStage.mjSTAGE_ACC.value)
+        sd = self._sensor
+        out = {
+            "stage_z_m": sd[:, p._sens["stage_z"]].copy(),
+            "scanner_x_m": sd[:, p._sens["scanner_x"]].copy(),
+            "scanner_y_m": sd[:, p._sens["scanner_y"]].copy(),
+        }
+        for i, name in enumerate(PROBE_OUTPUTS):
+            out[name] = sd[:, p._probe_adr + i].copy()
+        return out
+
+    def set_drive_frequency(self, frequency_hz: np.ndarray) -> None:
+        """Per-simulation drive frequency, Hz."""
+        f = np.broadcast_to(np.asarray(frequency_hz, dtype=float), (self.batch.nsim,))
+        if not (np.isfinite(f).all() and (f > 0).all()):
+            raise ValueError("drive frequencies must be finite and > 0 Hz")
+        ps = self.batch.bind("plugin_state")
+        ps[:, self.plant._scalar + _native.state_slot("drive_omega")] = 2 * math.pi * f

@@ -1,0 +1,142 @@
+"""Samples: height maps that become the model's heightfield.
+
+A :class:`HeightMap` is a grid of heights in metres over a rectangle centred on
+the sample holder; row 0 is at -y, column 0 at -x (MuJoCo's heightfield order).
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class HeightMap:
+    """Sample topography.
+
+    heights_m: (nrow, ncol) heights in metres, >= 0 (the lowest point is 0).
+    half_x_m, half_y_m: half extents of the grid in x and y, metres.
+    name: a short label for reports.
+    """
+
+    heights_m: np.ndarray
+    half_x_m: float
+    half_y_m: float
+    name: str = "sample"
+
+    def __post_init__(self) -> None:
+        h = np.asarray(self.heights_m, dtype=float)
+        if h.ndim != 2 or h.shape[0] < 2 or h.shape[1] < 2:
+            raise ValueError(f"heights_m must be a 2-D grid of at least 2 x 2, got shape {h.shape}")
+        if not np.all(np.isfinite(h)):
+            raise ValueError("heights_m contains NaN or infinite values")
+        if not (self.half_x_m > 0 and self.half_y_m > 0):
+            raise ValueError(
+                f"half extents must be > 0 m, got {self.half_x_m!r} x {self.half_y_m!r}"
+            )
+        object.__setattr__(self, "heights_m", h - h.min())
+
+    @property
+    def pixel_x_m(self) -> float:
+        return 2 * self.half_x_m / (self.heights_m.shape[1] - 1)
+
+    @property
+    def pixel_y_m(self) -> float:
+        return 2 * self.half_y_m / (self.heights_m.shape[0] - 1)
+
+    @property
+    def elevation_m(self) -> float:
+        """Largest height, metres (MuJoCo's hfield size[2])."""
+        return float(self.heights_m.max())
+
+    def x_m(self) -> np.ndarray:
+        return np.linspace(-self.half_x_m, self.half_x_m, self.heights_m.shape[1])
+
+    def y_m(self) -> np.ndarray:
+        return np.linspace(-self.half_y_m, self.half_y_m, self.heights_m.shape[0])
+
+    def normalized(self) -> np.ndarray:
+        """Heights scaled to [0, 1] by the elevation, float32 (MuJoCo's storage)."""
+        e = self.elevation_m
+        if e == 0.0:
+            return np.zeros(self.heights_m.shape, dtype=np.float32)
+        return (self.heights_m / e).astype(np.float32)
+
+
+def grating(
+    pitch_m: float = 3.0e-6,
+    step_height_m: float = 82.5e-9,
+    duty: float = 0.5,
+    angle_rad: float = 0.0,
+    half_x_m: float = 6e-6,
+    half_y_m: float = 6e-6,
+    pixel_m: float = 2e-9,
+) -> HeightMap:
+    """Calibration grating: lines of a rectangular profile, `duty` of each pitch raised.
+
+    A raised line is centred on x = 0 (for angle 0), its edges at +-duty * pitch / 2.
+    With angle 0 the profile does not depend on y and the grid has only two rows.
+    """
+    if not pitch_m > 0:
+        raise ValueError(f"pitch_m must be > 0, got {pitch_m!r}")
+    if not step_height_m >= 0:
+        raise ValueError(f"step_height_m must be >= 0, got {step_height_m!r}")
+    if not 0 < duty < 1:
+        raise ValueError(f"duty must be in (0, 1), got {duty!r}")
+    if not pixel_m > 0:
+        raise ValueError(f"pixel_m must be > 0, got {pixel_m!r}")
+    ncol = int(round(2 * half_x_m / pixel_m)) + 1
+    x = np.linspace(-half_x_m, half_x_m, ncol)
+    if angle_rad == 0.0:
+        y = np.array([-half_y_m, half_y_m])
+    else:
+        nrow = int(round(2 * half_y_m / pixel_m)) + 1
+        y = np.linspace(-half_y_m, half_y_m, nrow)
+    xx, yy = np.meshgrid(x, y)
+    u = xx * np.cos(angle_rad) + yy * np.sin(angle_rad)
+    phase = np.mod(u / pitch_m + duty / 2, 1.0)
+    h = np.where(phase < duty, step_height_m, 0.0)
+    return HeightMap(h, half_x_m, half_y_m, name=f"grating {pitch_m * 1e6:g} um")
+
+
+def flat(half_x_m: float = 6e-6, half_y_m: float = 6e-6) -> HeightMap:
+    """A flat sample."""
+    return HeightMap(np.zeros((2, 2)), half_x_m, half_y_m, name="flat")
+
+
+def step(
+    height_m: float, edge_x_m: float = 0.0, half_x_m: float = 1e-6, pixel_m: float = 1e-9
+) -> HeightMap:
+    """A single step edge along y: 0 for x < edge_x_m, height_m above it."""
+    ncol = int(round(2 * half_x_m / pixel_m)) + 1
+    x = np.linspace(-half_x_m, half_x_m, ncol)
+    h = np.where(x >= edge_x_m, height_m, 0.0)
+    return HeightMap(np.vstack([h, h]), half_x_m, half_x_m, name="step")
+
+
+def write_mujoco_bin(hm: HeightMap, path: str | Path) -> None:
+    """Write MuJoCo's binary heightfield format: int32 nrow, int32 ncol, float32 data."""
+    data = hm.normalized()
+    with open(path, "wb") as f:
+        f.write(struct.pack("<ii", data.shape[0], data.shape[1]))
+        f.write(data.astype("<f4").tobytes())
+
+
+def dilate(hm: HeightMap, tip_radius_m: float, x_m: np.ndarray, y_m: float = 0.0) -> np.ndarray:
+    """Reference tip dilation along a line, by brute force over the grid vertices.
+
+    image(x) = max_u [s(x + u) - tip(u)], tip(u) = R - sqrt(R^2 - |u|^2)
+    (Villarrubia 1997). Vertices only: a check for the plugin's exact version on
+    surfaces whose steps are sharper than the tip.
+    """
+    gx, gy = np.meshgrid(hm.x_m(), hm.y_m())
+    out = np.empty(len(x_m))
+    r2 = tip_radius_m**2
+    for i, x in enumerate(np.asarray(x_m, dtype=float)):
+        rho2 = (gx - x) ** 2 + (gy - y_m) ** 2
+        mask = rho2 <= r2
+        out[i] = np.max(hm.heights_m[mask] + np.sqrt(r2 - rho2[mask])) - tip_radius_m
+    return out
