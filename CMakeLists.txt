@@ -33,8 +33,6 @@ set_target_properties(afmsim_probe PROPERTIES
   INSTALL_RPATH "$ORIGIN/../mujoco"
   BUILD_RPATH "${MUJOCO_DIR}")
 
-if(DEFINED SKBUILD_PLATLIB_DIR)
-  install(TARGETS afmsim_probe LIBRARY DESTINATION afmsim)
-else()
-  install(TARGETS afmsim_probe LIBRARY DESTINATION lib)
-endif()
+# the wheel: the plugin next to the Python package, and the default model with it
+install(TARGETS afmsim_probe LIBRARY DESTINATION afmsim)
+install(FILES models/afm.xml models/grating_3um.bin DESTINATION afmsim/models)

@@ -304,6 +304,7 @@ class Plant:
             raise ValueError("model has no heightfield named 'sample'")
         hf.file = ""
         hf.nrow, hf.ncol = sample.heights_m.shape
+        hf.userdata = sample.normalized().ravel().tolist()
         base = hf.size[3]
         hf.size = [sample.half_x_m, sample.half_y_m, max(sample.elevation_m, 1e-12), base]
 
