@@ -7,4 +7,6 @@ plugin, stepped from the controller at the servo rate.
 from afmsim.plant import Measurement, Parameter, Plant, PlantBatch
 from afmsim.samples import HeightMap, flat, grating, step
 
-__all__ = ["HeightMap", "Measurement", "Parameter", "Plant", "PlantBatch", "flat", "grating", "step"]
+__all__ = [
+    "HeightMap", "Measurement", "Parameter", "Plant", "PlantBatch", "flat", "grating", "step",
+]

@@ -76,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("info", help="print the default plant's parameters and installed versions")
     t = sub.add_parser("tap", help="steady tapping at a fixed stage height; prints a summary")
     t.add_argument("--z", type=float, default=9.8815e-6,
-                   help="stage z command, m (default 9.8815e-6: about 0.7 of the free amplitude on a grating line)")
+                   help="stage z command, m (default 9.8815e-6: about 0.7 of the free "
+                        "amplitude on a grating line)")
     t.add_argument("--x", type=float, default=0.0, help="scanner x command, m (default 0)")
     t.add_argument("--duration", type=float, default=0.02,
                    help="simulated time, s (default 0.02)")

@@ -11,9 +11,10 @@ clipped silently): a controller is expected to limit its own output.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -316,11 +317,18 @@ class Plant:
     def _index(self) -> None:
         m = self.model
         self._act = {n: m.actuator(n).id for n in ("scanner_x", "scanner_y", "stage_z")}
-        self.travel_m = {n: tuple(m.actuator_ctrlrange[i]) for n, i in self._act.items()}
+        self.travel_m = {n: tuple(float(v) for v in m.actuator_ctrlrange[i])
+                         for n, i in self._act.items()}
+        self._z_travel = self.travel_m["stage_z"]
+        self._x_travel = self.travel_m["scanner_x"]
+        self._y_travel = self.travel_m["scanner_y"]
         self._stage_act = m.actuator_actadr[self._act["stage_z"]]
         self._jnt = {n: m.joint(n) for n in ("scanner_x", "scanner_y", "stage_z")}
         self._sens = {n: m.sensor(n).adr[0] for n in ("stage_z", "scanner_x", "scanner_y")}
         self._probe_adr = m.sensor("probe").adr[0]
+        self._measure_idx = np.array(
+            [self._sens[n] for n in ("stage_z", "scanner_x", "scanner_y")]
+            + list(range(self._probe_adr, self._probe_adr + len(PROBE_OUTPUTS))))
         if m.sensor("probe").dim[0] != len(PROBE_OUTPUTS):
             raise RuntimeError("plugin sensor layout does not match this afmsim version")
         self.timestep_s = float(m.opt.timestep)
@@ -364,25 +372,26 @@ class Plant:
 
         Scanner commands left as None keep their previous values.
         """
-        for name, value in self._commands(z_m, x_m, y_m).items():
-            self.data.ctrl[self._act[name]] = value
+        ctrl = self.data.ctrl
+        for name, value, lo_hi in (("stage_z", z_m, self._z_travel),
+                                   ("scanner_x", x_m, self._x_travel),
+                                   ("scanner_y", y_m, self._y_travel)):
+            if value is None:
+                continue
+            if not (lo_hi[0] <= value <= lo_hi[1]):  # also false for NaN
+                self._commands(z_m, x_m, y_m)  # raises the specific error
+            ctrl[self._act[name]] = value
         mujoco.mj_step(self.model, self.data, nstep=self.steps_per_tick)
         mujoco.mj_forward(self.model, self.data)
-        if not np.isfinite(self.data.qpos).all():
-            raise FloatingPointError(f"the simulation diverged at t = {self.data.time!r} s")
-        return self.measure()
+        m = self.measure()
+        if not math.isfinite(m.deflection_m + m.stage_z_m + m.scanner_x_m + m.scanner_y_m):
+            raise FloatingPointError(f"the simulation diverged at t = {m.time_s!r} s")
+        return m
 
     def measure(self) -> Measurement:
         """The current measurement (as returned by the last step)."""
-        sd = self.data.sensordata
-        probe = sd[self._probe_adr:self._probe_adr + len(PROBE_OUTPUTS)]
-        return Measurement(
-            float(self.data.time),
-            float(sd[self._sens["stage_z"]]),
-            float(sd[self._sens["scanner_x"]]),
-            float(sd[self._sens["scanner_y"]]),
-            *(float(v) for v in probe),
-        )
+        v = self.data.sensordata[self._measure_idx].tolist()
+        return Measurement(float(self.data.time), *v)
 
     # ------------------------------------------------------------------ drive, state
     def set_drive(self, force_n: float | None = None, frequency_hz: float | None = None,

@@ -1,0 +1,105 @@
+"""Free cantilever: resonance, Q, amplitude, higher eigenmodes, thermal noise."""
+
+import math
+
+import numpy as np
+
+from afmsim import flat
+
+FAR_Z = 9.0e-6  # the sample 1 um below the resting tip: free oscillation
+
+
+def test_free_amplitude_and_phase_at_resonance(plant_cls):
+    plant = plant_cls(sample=flat())
+    plant.reset(FAR_Z)
+    for _ in range(40):  # 8 ms = 20 amplitude time constants (2Q/w0 = 0.40 ms)
+        m = plant.step(FAR_Z)
+    assert abs(m.lockin_amplitude_m / 52e-9 - 1) < 0.005
+    assert abs(m.rms_amplitude_m / 52e-9 - 1) < 0.005
+    assert abs(math.degrees(m.lockin_phase_rad) + 90) < 0.05
+
+
+def test_ring_down_gives_f0_and_q(plant_cls):
+    """Switch the drive off in steady state; the lock-in keeps its reference at f0.
+
+    The amplitude decays as exp(-t w0 / 2Q) and the phase drifts at the damped
+    frequency minus the reference frequency.
+    """
+    plant = plant_cls(sample=flat())
+    plant.reset(FAR_Z)
+    for _ in range(40):
+        plant.step(FAR_Z)
+    plant.set_drive(force_n=0.0)
+    t, amp, ph = [], [], []
+    for _ in range(12):
+        m = plant.step(FAR_Z)
+        t.append(m.time_s)
+        amp.append(m.lockin_amplitude_m)
+        ph.append(m.lockin_phase_rad)
+    t, amp, ph = np.array(t[2:]), np.array(amp[2:]), np.unwrap(ph[2:])
+    decay = -np.polyfit(t, np.log(amp), 1)[0]
+    drift = np.polyfit(t, ph, 1)[0]
+    w_ref = 2 * math.pi * 350e3
+    w_damped = w_ref + drift
+    # w_d = w0 sqrt(1 - 1/(4 Q^2)), decay = w0 / (2 Q)
+    w0 = math.sqrt(w_damped**2 + decay**2)
+    q = w0 / (2 * decay)
+    assert abs(w0 / w_ref - 1) < 1e-4
+    assert abs(q / 436 - 1) < 0.005
+
+
+def _complex_response(plant, f_hz, settle_ticks):
+    plant.reset(FAR_Z)
+    plant.set_drive(frequency_hz=f_hz)
+    for _ in range(settle_ticks):
+        m = plant.step(FAR_Z)
+    force = float(plant.config["k"]) * float(plant.config["free_amplitude"]) / float(
+        plant.config["q"]
+    )
+    return m.lockin_amplitude_m / force * np.exp(1j * m.lockin_phase_rad)
+
+
+def test_higher_mode_frequency_ratios(plant_cls):
+    """Drive each higher mode; for one mode 1/H = k - m w^2 + i c w, so Re(1/H) is
+    linear in w^2 and its zero is the mode's frequency."""
+    plant = plant_cls(
+        sample=flat(),
+        probe={"nmodes": 3, "mode_q": "50 50", "mode_drive_ratios": "1 1", "q": 50,
+               "substeps_per_cycle": 8, "lockin_bandwidth": 50e3, "servo_period": 4e-5},
+    )
+    f0 = 350e3
+    for ratio in (6.2669, 17.5475):
+        pts = []
+        for f in (ratio * f0 * 0.99, ratio * f0 * 1.01):
+            pts.append((f, (1 / _complex_response(plant, f, 5)).real))
+        (fa, ra), (fb, rb) = pts
+        w2 = fa**2 + (0 - ra) * (fb**2 - fa**2) / (rb - ra)
+        assert abs(math.sqrt(w2) / f0 / ratio - 1) < 0.005
+
+
+def test_thermal_equipartition(plant_cls):
+    """k <z^2> = k_B T. Q = 10 gives a 9 us correlation time, so the 20000 samples,
+    50 us apart, are independent: the relative standard error of <z^2> is
+    sqrt(2 / 20000) = 1 %; the test allows 4 of them."""
+    kb, temp, k = 1.380649e-23, 300.0, 42.0
+    plant = plant_cls(
+        sample=flat(),
+        probe={"temperature": temp, "free_amplitude": 0.0, "q": 10, "seed": 7,
+               "servo_period": 4e-5},
+    )
+    plant.reset(FAR_Z)
+    z = np.empty(20000)
+    for i in range(len(z)):
+        z[i] = plant.step(FAR_Z).deflection_m
+    ratio = k * np.mean(z[100:] ** 2) / (kb * temp)
+    assert abs(ratio - 1) < 0.04
+
+
+def test_thermal_noise_is_seeded(plant_cls):
+    a = plant_cls(sample=flat(), probe={"temperature": 300.0, "seed": 3})
+    b = plant_cls(sample=flat(), probe={"temperature": 300.0, "seed": 3})
+    c = plant_cls(sample=flat(), probe={"temperature": 300.0, "seed": 4})
+    za = [a.step(FAR_Z).deflection_m for _ in range(5)]
+    zb = [b.step(FAR_Z).deflection_m for _ in range(5)]
+    zc = [c.step(FAR_Z).deflection_m for _ in range(5)]
+    assert za == zb and za != zc

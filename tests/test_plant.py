@@ -1,0 +1,102 @@
+"""Plant behaviour: determinism, state replay, batches, and clear errors."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+Z = 9.8815e-6
+
+
+def test_state_replays_bit_exactly(plant_cls):
+    plant = plant_cls()
+    plant.reset(Z)
+    for _ in range(5):
+        plant.step(Z)
+    state = plant.get_state()
+    first = [plant.step(Z, 1e-8 * i) for i in range(5)]
+    plant.set_state(state)
+    again = [plant.step(Z, 1e-8 * i) for i in range(5)]
+    assert first == again
+
+
+def test_same_inputs_same_outputs(plant_cls):
+    a, b = plant_cls(), plant_cls()
+    a.reset(Z)
+    b.reset(Z)
+    assert [a.step(Z) for _ in range(5)] == [b.step(Z) for _ in range(5)]
+
+
+def test_batch_equals_single(plant_cls):
+    from afmsim import PlantBatch
+
+    plant = plant_cls()
+    plant.reset(Z)
+    zs = np.array([Z, Z - 5e-9, Z + 5e-9])
+    batch = PlantBatch(plant, 3, nthread=2)
+    out = [batch.step(zs) for _ in range(3)]
+    for i, z in enumerate(zs):
+        single = plant_cls()
+        single.reset(Z)
+        for tick in range(3):
+            m = single.step(z)
+            assert out[tick]["lockin_amplitude_m"][i] == m.lockin_amplitude_m
+            assert out[tick]["mean_force_n"][i] == m.mean_force_n
+
+
+def test_drive_is_settable_at_run_time(plant_cls):
+    plant = plant_cls()
+    plant.reset(9.0e-6)
+    plant.set_drive(free_amplitude_m=26e-9)
+    for _ in range(40):
+        m = plant.step(9.0e-6)
+    assert abs(m.lockin_amplitude_m / 26e-9 - 1) < 0.005
+
+
+@pytest.mark.parametrize("probe,fragment", [
+    ({"force_model": "maugis"}, "is not one of"),
+    ({"k": 0}, "k=0"),
+    ({"q": -3}, "q=-3"),
+    ({"tip_radius": -1e-9}, "tip_radius"),
+    ({"f0": float("nan")}, "not finite"),
+    ({"stiffness": 1}, "unknown probe parameter"),
+    ({"viscosity": 10, "force_model": "lj"}, "applies to dmt or hertz"),
+])
+def test_bad_parameters_are_refused(plant_cls, probe, fragment):
+    with pytest.raises(ValueError, match=fragment):
+        plant_cls(probe=probe)
+
+
+def test_bad_commands_are_refused(plant_cls):
+    plant = plant_cls()
+    with pytest.raises(ValueError, match="not finite"):
+        plant.step(float("nan"))
+    with pytest.raises(ValueError, match="travel"):
+        plant.step(25e-6)
+    with pytest.raises(ValueError, match="travel"):
+        plant.step(Z, x_m=60e-6)
+
+
+def test_bad_model_files(plant_cls, tmp_path):
+    with pytest.raises(FileNotFoundError):
+        plant_cls(tmp_path / "missing.xml")
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<mujoco><worldbody><body></mujoco>")
+    with pytest.raises(ValueError, match="invalid model file"):
+        plant_cls(bad)
+
+
+def test_missing_plugin_library_is_reported():
+    env = dict(os.environ, AFMSIM_PLUGIN="/nonexistent/libafmsim_probe.so")
+    r = subprocess.run([sys.executable, "-c", "import afmsim; afmsim.Plant()"],
+                       env=env, capture_output=True, text=True)
+    assert r.returncode != 0
+    assert "plugin library not found at /nonexistent/libafmsim_probe.so" in r.stderr
+
+
+def test_cli_info_runs():
+    r = subprocess.run([sys.executable, "-m", "afmsim.cli", "info"], capture_output=True,
+                       text=True, check=True, cwd="/")
+    assert "probe.k" in r.stdout and "mujoco" in r.stdout
