@@ -24,8 +24,9 @@ endif()
 add_library(afmsim_probe SHARED afmsim/csrc/afm_physics.c afmsim/csrc/afm_plugin.c)
 target_include_directories(afmsim_probe PRIVATE "${MUJOCO_DIR}/include" afmsim/csrc)
 target_link_libraries(afmsim_probe PRIVATE "${MUJOCO_LIBRARY}" m)
-# no -ffast-math: results must be bit-reproducible and IEEE exact
-target_compile_options(afmsim_probe PRIVATE -O3 -Wall -Wextra -Wno-unused-parameter -std=c11)
+# no -ffast-math: results must be bit-reproducible and IEEE exact (-fno-math-errno
+# only lets sqrt be inlined; it changes no result)
+target_compile_options(afmsim_probe PRIVATE -O3 -fno-math-errno -Wall -Wextra -Wno-unused-parameter -std=c11)
 set_target_properties(afmsim_probe PROPERTIES
   C_VISIBILITY_PRESET default
   INTERPROCEDURAL_OPTIMIZATION TRUE

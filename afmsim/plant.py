@@ -49,7 +49,7 @@ def default_model_path() -> Path:
     raise FileNotFoundError(f"default model afm.xml not found under {here}")
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Measurement:
     """What the plant reports at the end of one servo period (SI units).
 
@@ -168,6 +168,7 @@ PROBE_KEYS: dict[str, tuple[str, str, Any]] = {
     "coarse_ratio": ("", "fine sub-steps per coarse (free-flight) sub-step",
                      _num(1, integer=True)),
     "fine_gap": ("m", "gap below which fine sub-steps are used", _num(0)),
+    "far_gap": ("m", "gap beyond which coarse sub-steps use the two-stage scheme", _num(0)),
     "sample_geom": ("", "heightfield geom of the sample", lambda v: None),
     "tip_site": ("", "site at the tip apex", lambda v: None),
     "cantilever_joint": ("", "reference mode: the cantilever's slide joint", lambda v: None),
@@ -320,6 +321,7 @@ class Plant:
         self.travel_m = {n: tuple(float(v) for v in m.actuator_ctrlrange[i])
                          for n, i in self._act.items()}
         self._z_travel = self.travel_m["stage_z"]
+        self._z_ctrl = self._act["stage_z"]
         self._x_travel = self.travel_m["scanner_x"]
         self._y_travel = self.travel_m["scanner_y"]
         self._stage_act = m.actuator_actadr[self._act["stage_z"]]
@@ -372,17 +374,18 @@ class Plant:
 
         Scanner commands left as None keep their previous values.
         """
+        zlo, zhi = self._z_travel
+        if not (zlo <= z_m <= zhi):  # also refuses NaN
+            self._commands(z_m, x_m, y_m)  # raises the specific error
         ctrl = self.data.ctrl
-        for name, value, lo_hi in (("stage_z", z_m, self._z_travel),
-                                   ("scanner_x", x_m, self._x_travel),
-                                   ("scanner_y", y_m, self._y_travel)):
-            if value is None:
-                continue
-            if not (lo_hi[0] <= value <= lo_hi[1]):  # also false for NaN
-                self._commands(z_m, x_m, y_m)  # raises the specific error
-            ctrl[self._act[name]] = value
+        ctrl[self._z_ctrl] = z_m
+        if x_m is not None or y_m is not None:
+            for name, value in self._commands(z_m, x_m, y_m).items():
+                ctrl[self._act[name]] = value
         mujoco.mj_step(self.model, self.data, nstep=self.steps_per_tick)
-        mujoco.mj_forward(self.model, self.data)
+        # sensors at the new state (mj_step leaves them one MuJoCo step behind)
+        mujoco.mj_fwdPosition(self.model, self.data)
+        mujoco.mj_sensorPos(self.model, self.data)
         m = self.measure()
         if not math.isfinite(m.deflection_m + m.stage_z_m + m.scanner_x_m + m.scanner_y_m):
             raise FloatingPointError(f"the simulation diverged at t = {m.time_s!r} s")

@@ -233,14 +233,6 @@ double afm_lowpass_alpha(int order, double bandwidth_hz, double h) {
   return -expm1(-2.0 * M_PI * fc * h);
 }
 
-double afm_lowpass_step(double* restrict state, int order, double alpha, double x) {
-  for (int i = 0; i < order; i++) {
-    state[i] += alpha * (x - state[i]);
-    x = state[i];
-  }
-  return x;
-}
-
 /* ------------------------------------------------------------------------ */
 /* noise: SplitMix64 (Steele, Lea, Flood 2014) as a counter-based generator   */
 
@@ -285,9 +277,29 @@ int afm_cantilever_prepare(afm_cantilever* c, double h) {
   return 0;
 }
 
-/* tip-sample force at modal state x and interval time tau; also the gap and its rate */
-static double stage_force(const afm_cantilever* c, const double* x, double tau,
-                          const afm_contact* k, double* gap_out, double* rate_out) {
+void afm_drive_response_init(const afm_cantilever* c, double force, double omega,
+                             afm_drive_response* r) {
+  /* z = Re(Z e^{i theta}), Z = F / (k - m w^2 + i c w) for each mode */
+  r->omega = omega;
+  for (int n = 0; n < c->nmodes; n++) {
+    double m = c->mass[n], wn = c->omega[n];
+    double re = m * (wn * wn - omega * omega), im = m * wn / c->q[n] * omega;
+    double den = re * re + im * im, f = force * c->drive[n];
+    r->zr[n] = f * re / den;
+    r->zi[n] = -f * im / den;
+  }
+}
+
+/* the driven steady state of mode n at drive phase (cs, sn) */
+static inline void particular(const afm_drive_response* r, int n, double cs, double sn,
+                              double* q, double* v) {
+  *q = r->zr[n] * cs - r->zi[n] * sn;
+  *v = -r->omega * (r->zr[n] * sn + r->zi[n] * cs);
+}
+
+/* tip-sample force at modal positions/velocities x and interval time tau */
+static inline double stage_force(const afm_cantilever* c, const double* x, double tau,
+                                 const afm_contact* k, double* gap_out, double* rate_out) {
   double z = 0.0, zdot = 0.0;
   for (int n = 0; n < c->nmodes; n++) { z += x[2 * n]; zdot += x[2 * n + 1]; }
   double gap = k->tip_rest + z - (k->surface0 + k->surface_rate * tau);
@@ -297,39 +309,44 @@ static double stage_force(const afm_cantilever* c, const double* x, double tau,
   return force_eval(k->force, gap, rate, k->jkr_contact);
 }
 
-/* The same scheme for one mode, written out: the default cantilever's hot loop. */
+/* afm_cantilever_step written out for one mode: the default cantilever's hot loop. */
 static void step_one_mode(const afm_cantilever* c, double* x, double t, const afm_contact* k,
-                          const double drive[3], double noise, afm_substep_out* out) {
+                          const afm_drive_response* dr, const double cs[6], double noise,
+                          afm_substep_out* out) {
   const double h = c->h, hm = h / c->mass[0];
   const double* e1 = c->e_half[0];
   const double* e2 = c->e_full[0];
-  const double q = x[0], v = x[1];
-  const double aq = e1[0] * q + e1[1] * v, av = e1[2] * q + e1[3] * v;
-  const double bq = e2[0] * q + e2[1] * v, bv = e2[2] * q + e2[3] * v;
-  const double s0 = k->surface0 + k->surface_rate * t, sr = k->surface_rate;
-  const double base = k->tip_rest - s0;
+  const double zr = dr->zr[0], zi = dr->zi[0], w = dr->omega;
+  const double p0q = zr * cs[0] - zi * cs[1], p0v = -w * (zr * cs[1] + zi * cs[0]);
+  const double p1q = zr * cs[2] - zi * cs[3], p1v = -w * (zr * cs[3] + zi * cs[2]);
+  const double p2q = zr * cs[4] - zi * cs[5], p2v = -w * (zr * cs[5] + zi * cs[4]);
+  const double yq = x[0] - p0q, yv = x[1] - p0v;
+  const double aq = e1[0] * yq + e1[1] * yv, av = e1[2] * yq + e1[3] * yv;
+  const double bq = e2[0] * yq + e2[1] * yv, bv = e2[2] * yq + e2[3] * yv;
+  const double sr = k->surface_rate;
+  const double base = k->tip_rest - (k->surface0 + sr * t);
   const afm_force_params* p = k->force;
   const int jc = k->jkr_contact;
-  double g, f1, f2, f3, f4, r1, r2, r3, r4, gmin;
+  double g, f1, f2, f3, f4, r1, r2, r3, r4, gmin, uq, uv;
 
-  g = base + q; r1 = v - sr; gmin = g;
+  g = base + x[0]; r1 = x[1] - sr; gmin = g;
   f1 = force_eval(p, g, r1, jc);
-  const double ka = hm * (f1 + drive[0] + noise);
-  double uq = aq + 0.5 * ka * e1[1], uv = av + 0.5 * ka * e1[3];
+  const double ka = hm * (f1 + noise);
+  uq = aq + 0.5 * ka * e1[1] + p1q; uv = av + 0.5 * ka * e1[3] + p1v;
   g = base - sr * 0.5 * h + uq; r2 = uv - sr; if (g < gmin) gmin = g;
   f2 = force_eval(p, g, r2, jc);
-  const double kb = hm * (f2 + drive[1] + noise);
-  uq = aq; uv = av + 0.5 * kb;
+  const double kb = hm * (f2 + noise);
+  uq = aq + p1q; uv = av + 0.5 * kb + p1v;
   g = base - sr * 0.5 * h + uq; r3 = uv - sr; if (g < gmin) gmin = g;
   f3 = force_eval(p, g, r3, jc);
-  const double kc = hm * (f3 + drive[1] + noise);
-  uq = bq + kc * e1[1]; uv = bv + kc * e1[3];
+  const double kc = hm * (f3 + noise);
+  uq = bq + kc * e1[1] + p2q; uv = bv + kc * e1[3] + p2v;
   g = base - sr * h + uq; r4 = uv - sr; if (g < gmin) gmin = g;
   f4 = force_eval(p, g, r4, jc);
-  const double kd = hm * (f4 + drive[2] + noise);
+  const double kd = hm * (f4 + noise);
   const double bc = kb + kc;
-  x[0] = bq + (ka * e2[1] + 2.0 * bc * e1[1]) / 6.0;
-  x[1] = bv + (ka * e2[3] + 2.0 * bc * e1[3] + kd) / 6.0;
+  x[0] = bq + (ka * e2[1] + 2.0 * bc * e1[1]) / 6.0 + p2q;
+  x[1] = bv + (ka * e2[3] + 2.0 * bc * e1[3] + kd) / 6.0 + p2v;
 
   out->mean_force = (f1 + 2.0 * (f2 + f3) + f4) / 6.0;
   double fmax = f1 > f2 ? f1 : f2;
@@ -340,85 +357,142 @@ static void step_one_mode(const afm_cantilever* c, double* x, double t, const af
   out->work = h * (f1 * r1 + 2.0 * (f2 * r2 + f3 * r3) + f4 * r4) / 6.0;
 }
 
+/* The deviation y = x - x_p from the driven steady state x_p obeys the free damped
+ * modes plus the tip-sample force, so the drive is integrated exactly and only the
+ * tip-sample force (and noise) goes through the Runge-Kutta stages. */
 void afm_cantilever_step(const afm_cantilever* c, double* x, double t, const afm_contact* k,
-                         double drive_force, double cos0, double sin0, double cos_half,
-                         double sin_half, const double* noise, afm_substep_out* out) {
+                         const afm_drive_response* dr, const double cs[6], const double* noise,
+                         afm_substep_out* out) {
   const int nm = c->nmodes;
-  const double h = c->h;
-  double ea[AFM_MAX_MODES][2], eb[AFM_MAX_MODES][2];  /* E_half x, E_full x */
-  double u[2 * AFM_MAX_MODES] = {0};
-  double ka[AFM_MAX_MODES], kb[AFM_MAX_MODES], kc[AFM_MAX_MODES], kd[AFM_MAX_MODES];
-  double f[4], gap, rate, gmin, p[4];
-
-  /* drive phasor at t, t + h/2, t + h */
-  const double cm = cos0 * cos_half - sin0 * sin_half, sm = sin0 * cos_half + cos0 * sin_half;
-  const double ce = cm * cos_half - sm * sin_half;
-  const double drive[3] = {drive_force * cos0, drive_force * cm, drive_force * ce};
-  if (nm == 1 && c->drive[0] == 1.0) {
-    step_one_mode(c, x, t, k, drive, noise ? noise[0] : 0.0, out);
+  if (nm == 1) {
+    step_one_mode(c, x, t, k, dr, cs, noise ? noise[0] : 0.0, out);
     return;
   }
+  const double h = c->h;
+  double ey[AFM_MAX_MODES][2], fy[AFM_MAX_MODES][2];  /* E_half y, E_full y */
+  double xp[3][AFM_MAX_MODES][2];
+  double u[2 * AFM_MAX_MODES] = {0};
+  double ka[AFM_MAX_MODES], kb[AFM_MAX_MODES], kc[AFM_MAX_MODES];
+  double f[4], g[4], r[4];
 
+  for (int n = 0; n < nm; n++) {
+    for (int j = 0; j < 3; j++)
+      particular(dr, n, cs[2 * j], cs[2 * j + 1], &xp[j][n][0], &xp[j][n][1]);
+    const double* e1 = c->e_half[n];
+    const double* e2 = c->e_full[n];
+    double yq = x[2 * n] - xp[0][n][0], yv = x[2 * n + 1] - xp[0][n][1];
+    ey[n][0] = e1[0] * yq + e1[1] * yv;
+    ey[n][1] = e1[2] * yq + e1[3] * yv;
+    fy[n][0] = e2[0] * yq + e2[1] * yv;
+    fy[n][1] = e2[2] * yq + e2[3] * yv;
+  }
+#define KICK(K, F) \
+  for (int n = 0; n < nm; n++) K[n] = h * ((F) + (noise ? noise[n] : 0.0)) / c->mass[n];
+
+  f[0] = stage_force(c, x, t, k, &g[0], &r[0]);
+  KICK(ka, f[0]);
+  for (int n = 0; n < nm; n++) {  /* E_half (y + (0, ka/2)) + x_p(t + h/2) */
+    u[2 * n] = ey[n][0] + 0.5 * ka[n] * c->e_half[n][1] + xp[1][n][0];
+    u[2 * n + 1] = ey[n][1] + 0.5 * ka[n] * c->e_half[n][3] + xp[1][n][1];
+  }
+  f[1] = stage_force(c, u, t + 0.5 * h, k, &g[1], &r[1]);
+  KICK(kb, f[1]);
+  for (int n = 0; n < nm; n++) {  /* E_half y + (0, kb/2) + x_p(t + h/2) */
+    u[2 * n] = ey[n][0] + xp[1][n][0];
+    u[2 * n + 1] = ey[n][1] + 0.5 * kb[n] + xp[1][n][1];
+  }
+  f[2] = stage_force(c, u, t + 0.5 * h, k, &g[2], &r[2]);
+  KICK(kc, f[2]);
+  for (int n = 0; n < nm; n++) {  /* E_full y + E_half (0, kc) + x_p(t + h) */
+    u[2 * n] = fy[n][0] + kc[n] * c->e_half[n][1] + xp[2][n][0];
+    u[2 * n + 1] = fy[n][1] + kc[n] * c->e_half[n][3] + xp[2][n][1];
+  }
+  f[3] = stage_force(c, u, t + h, k, &g[3], &r[3]);
   for (int n = 0; n < nm; n++) {
     const double* e1 = c->e_half[n];
     const double* e2 = c->e_full[n];
-    ea[n][0] = e1[0] * x[2 * n] + e1[1] * x[2 * n + 1];
-    ea[n][1] = e1[2] * x[2 * n] + e1[3] * x[2 * n + 1];
-    eb[n][0] = e2[0] * x[2 * n] + e2[1] * x[2 * n + 1];
-    eb[n][1] = e2[2] * x[2 * n] + e2[3] * x[2 * n + 1];
-  }
-#define ACCEL(K, F, DRV)                                                         \
-  for (int n = 0; n < nm; n++) {                                                 \
-    double fn = (F) + c->drive[n] * (DRV) + (noise ? noise[n] : 0.0);             \
-    K[n] = h * fn / c->mass[n];                                                  \
-  }
-
-  /* stage 1: at the start */
-  f[0] = stage_force(c, x, t, k, &gap, &rate);
-  gmin = gap; p[0] = f[0] * rate;
-  ACCEL(ka, f[0], drive[0]);
-  /* stage 2: u_a = E_half (x + (0, ka/2)) */
-  for (int n = 0; n < nm; n++) {
-    u[2 * n] = ea[n][0] + 0.5 * ka[n] * c->e_half[n][1];
-    u[2 * n + 1] = ea[n][1] + 0.5 * ka[n] * c->e_half[n][3];
-  }
-  f[1] = stage_force(c, u, t + 0.5 * h, k, &gap, &rate);
-  if (gap < gmin) gmin = gap;
-  p[1] = f[1] * rate;
-  ACCEL(kb, f[1], drive[1]);
-  /* stage 3: u_b = E_half x + (0, kb/2) */
-  for (int n = 0; n < nm; n++) {
-    u[2 * n] = ea[n][0];
-    u[2 * n + 1] = ea[n][1] + 0.5 * kb[n];
-  }
-  f[2] = stage_force(c, u, t + 0.5 * h, k, &gap, &rate);
-  if (gap < gmin) gmin = gap;
-  p[2] = f[2] * rate;
-  ACCEL(kc, f[2], drive[1]);
-  /* stage 4: u_c = E_full x + E_half (0, kc) */
-  for (int n = 0; n < nm; n++) {
-    u[2 * n] = eb[n][0] + kc[n] * c->e_half[n][1];
-    u[2 * n + 1] = eb[n][1] + kc[n] * c->e_half[n][3];
-  }
-  f[3] = stage_force(c, u, t + h, k, &gap, &rate);
-  if (gap < gmin) gmin = gap;
-  p[3] = f[3] * rate;
-  ACCEL(kd, f[3], drive[2]);
-#undef ACCEL
-
-  /* x+ = E_full x + (E_full (0, ka) + 2 E_half (0, kb + kc) + (0, kd)) / 6 */
-  for (int n = 0; n < nm; n++) {
-    const double* e1 = c->e_half[n];
-    const double* e2 = c->e_full[n];
+    double kd = h * (f[3] + (noise ? noise[n] : 0.0)) / c->mass[n];
     double bc = kb[n] + kc[n];
-    x[2 * n] = eb[n][0] + (ka[n] * e2[1] + 2.0 * bc * e1[1]) / 6.0;
-    x[2 * n + 1] = eb[n][1] + (ka[n] * e2[3] + 2.0 * bc * e1[3] + kd[n]) / 6.0;
+    x[2 * n] = fy[n][0] + (ka[n] * e2[1] + 2.0 * bc * e1[1]) / 6.0 + xp[2][n][0];
+    x[2 * n + 1] = fy[n][1] + (ka[n] * e2[3] + 2.0 * bc * e1[3] + kd) / 6.0 + xp[2][n][1];
   }
-
+#undef KICK
   out->mean_force = (f[0] + 2.0 * (f[1] + f[2]) + f[3]) / 6.0;
-  double fmax = f[0];
-  for (int i = 1; i < 4; i++) if (f[i] > fmax) fmax = f[i];
+  double fmax = f[0], gmin = g[0];
+  for (int i = 1; i < 4; i++) {
+    if (f[i] > fmax) fmax = f[i];
+    if (g[i] < gmin) gmin = g[i];
+  }
   out->max_force = fmax;
   out->min_gap = gmin;
-  out->work = h * (p[0] + 2.0 * (p[1] + p[2]) + p[3]) / 6.0;
+  out->work = h * (f[0] * r[0] + 2.0 * (f[1] * r[1] + f[2] * r[2]) + f[3] * r[3]) / 6.0;
+}
+
+static void step2_one_mode(const afm_cantilever* c, double* x, double t, const afm_contact* k,
+                           const afm_drive_response* dr, const double cs[6],
+                           afm_substep_out* out) {
+  const double h = c->h, hm = h / c->mass[0];
+  const double* e1 = c->e_half[0];
+  const double* e2 = c->e_full[0];
+  const double zr = dr->zr[0], zi = dr->zi[0], w = dr->omega;
+  const double yq = x[0] - (zr * cs[0] - zi * cs[1]);
+  const double yv = x[1] + w * (zr * cs[1] + zi * cs[0]);
+  const double sr = k->surface_rate;
+  const double base = k->tip_rest - (k->surface0 + sr * t);
+  const double g0 = base + x[0], r0 = x[1] - sr;
+  const double f0 = force_eval(k->force, g0, r0, k->jkr_contact);
+  const double vq = yv + 0.5 * hm * f0;
+  const double uq = e1[0] * yq + e1[1] * vq + (zr * cs[2] - zi * cs[3]);
+  const double uv = e1[2] * yq + e1[3] * vq - w * (zr * cs[3] + zi * cs[2]);
+  const double g1 = base - sr * 0.5 * h + uq, r1 = uv - sr;
+  const double f1 = force_eval(k->force, g1, r1, k->jkr_contact);
+  const double kb = hm * f1;
+  x[0] = e2[0] * yq + e2[1] * yv + kb * e1[1] + (zr * cs[4] - zi * cs[5]);
+  x[1] = e2[2] * yq + e2[3] * yv + kb * e1[3] - w * (zr * cs[5] + zi * cs[4]);
+  out->mean_force = f1;
+  out->max_force = f0 > f1 ? f0 : f1;
+  out->min_gap = g0 < g1 ? g0 : g1;
+  out->work = h * f1 * r1;
+  out->mid_deflection = uq;
+}
+
+void afm_cantilever_step2(const afm_cantilever* c, double* x, double t, const afm_contact* k,
+                          const afm_drive_response* dr, const double cs[6],
+                          afm_substep_out* out) {
+  const int nm = c->nmodes;
+  if (nm == 1) {
+    step2_one_mode(c, x, t, k, dr, cs, out);
+    return;
+  }
+  const double h = c->h;
+  double u[2 * AFM_MAX_MODES] = {0}, y[AFM_MAX_MODES][2], xpe[AFM_MAX_MODES][2];
+  double g0, r0, g1, r1;
+  const double f0 = stage_force(c, x, t, k, &g0, &r0);
+  for (int n = 0; n < nm; n++) {  /* midpoint E_half (y + (0, ka/2)) + x_p(t + h/2) */
+    const double* e1 = c->e_half[n];
+    double pq, pv;
+    particular(dr, n, cs[0], cs[1], &pq, &pv);
+    y[n][0] = x[2 * n] - pq;
+    y[n][1] = x[2 * n + 1] - pv;
+    double vq = y[n][1] + 0.5 * h * f0 / c->mass[n];
+    particular(dr, n, cs[2], cs[3], &pq, &pv);
+    u[2 * n] = e1[0] * y[n][0] + e1[1] * vq + pq;
+    u[2 * n + 1] = e1[2] * y[n][0] + e1[3] * vq + pv;
+    particular(dr, n, cs[4], cs[5], &xpe[n][0], &xpe[n][1]);
+  }
+  const double f1 = stage_force(c, u, t + 0.5 * h, k, &g1, &r1);
+  for (int n = 0; n < nm; n++) {  /* E_full y + E_half (0, kb) + x_p(t + h) */
+    const double* e1 = c->e_half[n];
+    const double* e2 = c->e_full[n];
+    double kb = h * f1 / c->mass[n];
+    x[2 * n] = e2[0] * y[n][0] + e2[1] * y[n][1] + kb * e1[1] + xpe[n][0];
+    x[2 * n + 1] = e2[2] * y[n][0] + e2[3] * y[n][1] + kb * e1[3] + xpe[n][1];
+  }
+  out->mean_force = f1;
+  out->max_force = f0 > f1 ? f0 : f1;
+  out->min_gap = g0 < g1 ? g0 : g1;
+  out->work = h * f1 * r1;
+  double zm = 0.0;
+  for (int n = 0; n < nm; n++) zm += u[2 * n];
+  out->mid_deflection = zm;
 }

@@ -93,7 +93,13 @@ double afm_dilated_height(const afm_hfield* hf, double x, double y, double radiu
 double afm_lowpass_alpha(int order, double bandwidth_hz, double h);
 
 /* One sample through the cascade (state has `order` entries); returns output. */
-double afm_lowpass_step(double* state, int order, double alpha, double x);
+static inline double afm_lowpass_step(double* state, int order, double alpha, double x) {
+  for (int i = 0; i < order; i++) {
+    state[i] += alpha * (x - state[i]);
+    x = state[i];
+  }
+  return x;
+}
 
 /* ------------------------------------------------------------------------ */
 /* reproducible noise                                                        */
@@ -132,21 +138,39 @@ typedef struct {
   double max_force;    /* largest force at the stage evaluations, N           */
   double min_gap;      /* smallest gap at the stage evaluations, m            */
   double work;         /* integral of F * d(gap)/dt, J (negative: dissipated) */
+  double mid_deflection; /* afm_cantilever_step2: deflection at the midpoint stage, m */
 } afm_substep_out;
+
+/* The driven steady state of the linear modes: z_n = zr_n cos(theta) - zi_n sin(theta). */
+typedef struct {
+  double zr[AFM_MAX_MODES], zi[AFM_MAX_MODES];
+  double omega;  /* drive angular frequency, rad/s */
+} afm_drive_response;
 
 /* Fills the propagators for step h. Returns 0, or -1 if a parameter is invalid. */
 int afm_cantilever_prepare(afm_cantilever* c, double h);
 
-/* Advances the modal state x = (q_0, v_0, q_1, v_1, ...) by one step h from time
- * offset t (s, from the interval start) with the integrating-factor RK4 scheme of
- * Lawson (1967): the free damped modes are propagated exactly, the drive (on mode
- * n: drive[n] * drive_force * cos(phase), phasor given as cos/sin at the step start and the
- * rotation over h/2) and tip-sample forces (on every mode) by RK4. noise[n] is a
- * force held over the step on mode n (or NULL). */
-void afm_cantilever_step(const afm_cantilever* c, double* x, double t,
-                         const afm_contact* k, double drive_force,
-                         double cos0, double sin0, double cos_half, double sin_half,
-                         const double* noise, afm_substep_out* out);
+/* Steady response of each mode to a drive force amplitude `force` (N, times the mode's
+ * drive ratio) at angular frequency omega. */
+void afm_drive_response_init(const afm_cantilever* c, double force, double omega,
+                             afm_drive_response* r);
+
+/* Advances the modal state x = (q_0, v_0, q_1, v_1, ...) by one step h from time offset
+ * t (s, from the interval start). The deviation from the driven steady state is
+ * propagated exactly through the free damped modes and the tip-sample force is added
+ * with the integrating-factor RK4 of Lawson (1967): the drive is exact, the nonlinear
+ * force fourth order. cs holds cos and sin of the drive phase at t, t + h/2 and t + h.
+ * noise[n] is a force held over the step on mode n (or NULL). */
+void afm_cantilever_step(const afm_cantilever* c, double* x, double t, const afm_contact* k,
+                         const afm_drive_response* dr, const double cs[6], const double* noise,
+                         afm_substep_out* out);
+
+/* The same with the two-stage (midpoint) Lawson scheme, for free flight where the only
+ * tip-sample force is a weak, distant attraction; mean_force and work by the midpoint
+ * rule. */
+void afm_cantilever_step2(const afm_cantilever* c, double* x, double t, const afm_contact* k,
+                          const afm_drive_response* dr, const double cs[6],
+                          afm_substep_out* out);
 
 #ifdef __cplusplus
 }

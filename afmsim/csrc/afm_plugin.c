@@ -75,7 +75,7 @@ static const char* kAttributes[] = {
   "mode_stiffness_ratios", "mode_q", "mode_drive_ratios", "free_amplitude", "drive_frequency",
   "lockin_order",
   "lockin_bandwidth", "rms_order", "rms_bandwidth", "temperature", "seed", "servo_period",
-  "substeps_per_cycle", "coarse_ratio", "fine_gap", "sample_geom", "tip_site",
+  "substeps_per_cycle", "coarse_ratio", "fine_gap", "far_gap", "sample_geom", "tip_site",
   "cantilever_joint",
 };
 #define NATTR ((int)(sizeof(kAttributes) / sizeof(kAttributes[0])))
@@ -85,8 +85,9 @@ typedef struct {
   afm_force_params force;
   afm_cantilever cant;    /* fast mode propagators at the fine sub-step */
   afm_cantilever cant_c;  /* ... and at the coarse sub-step (free flight) */
+  afm_cantilever cant_2c; /* ... and at two coarse sub-steps (far from the sample) */
   int ncoarse, coarse_ratio;
-  double fine_gap, accel_margin;
+  double fine_gap, far_gap, accel_margin;
   double k1, q1, f0, free_amplitude, drive_frequency;
   int lockin_order, rms_order;
   double lockin_bandwidth, rms_bandwidth;
@@ -230,7 +231,8 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   err |= cfg_double(m, inst, "substeps_per_cycle", 100, &spc);
   double cr;
   err |= cfg_double(m, inst, "coarse_ratio", 5, &cr);
-  err |= cfg_double(m, inst, "fine_gap", 2e-9, &a->fine_gap);
+  err |= cfg_double(m, inst, "fine_gap", 0.5e-9, &a->fine_gap);
+  err |= cfg_double(m, inst, "far_gap", 10e-9, &a->far_gap);
   a->coarse_ratio = (int)cr;
   if (err) return -1;
   a->lockin_order = (int)lo;
@@ -265,6 +267,7 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   if (a->coarse_ratio < 1 || cr != a->coarse_ratio)
     FAIL("afmsim.probe: coarse_ratio=%g must be a whole number >= 1", cr);
   if (!(a->fine_gap >= 0.0)) FAIL("afmsim.probe: fine_gap must be >= 0");
+  if (!(a->far_gap >= a->fine_gap)) FAIL("afmsim.probe: far_gap must be >= fine_gap");
 
   /* modes: Euler-Bernoulli clamped-free defaults */
   const int nm = (int)nmodes;
@@ -337,6 +340,10 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   if (!a->reference && (afm_cantilever_prepare(&a->cant, h) ||
                         afm_cantilever_prepare(&a->cant_c, h * cr_)))
     FAIL("afmsim.probe: invalid cantilever parameters");
+  if (!a->reference) {
+    a->cant_2c = a->cant;
+    afm_cantilever_prepare(&a->cant_2c, 2.0 * h * cr_);
+  }
   /* largest acceleration the attraction beyond fine_gap can give any mode */
   a->accel_margin = 0.0;
   if (a->fine_gap > 0.0) {
@@ -561,6 +568,34 @@ static void servo_tick(const afm_data* a, mjtNum* s) {
   s[S_ACC_GMIN] = INFINITY;
 }
 
+/* Lower bound of the gap over the next step of length cj->h from modal state x at
+ * drive phase (c, sn) and interval time t; (ce, se) is the drive phase at its end.
+ * The tip's path without tip-sample force is known exactly (free modes plus the
+ * driven steady state); the gap over the step is at least the smaller of its values
+ * at the two ends less amax h^2 / 8 (|gap''| <= amax: the free modes' sum w_n^2 A_n,
+ * the drive and the largest attraction beyond fine_gap, over the modal masses), less
+ * what that attraction can move the tip, accel_margin h^2 / 2. */
+static double gap_bound(const afm_data* a, const afm_cantilever* cj, const double* x,
+                        const afm_contact* k, const afm_drive_response* dr, double amax0,
+                        double t, double c, double sn, double ce, double se) {
+  const int nm = a->cant.nmodes;
+  const double hj = cj->h;
+  double z = 0.0, z_end = 0.0, amax = amax0;
+  for (int n = 0; n < nm; n++) {
+    double wn = a->cant.omega[n], qn = x[2 * n], vn = x[2 * n + 1];
+    const double* e2 = cj->e_full[n];
+    double pq = dr->zr[n] * c - dr->zi[n] * sn;
+    double pv = -dr->omega * (dr->zr[n] * sn + dr->zi[n] * c);
+    z += qn;
+    z_end += e2[0] * (qn - pq) + e2[1] * (vn - pv) + dr->zr[n] * ce - dr->zi[n] * se;
+    amax += wn * (wn * fabs(qn) + fabs(vn));  /* >= w^2 A, without a sqrt */
+  }
+  double surf0 = k->surface0 + k->surface_rate * t;
+  double gap = k->tip_rest + z - surf0;
+  double gap_end = k->tip_rest + z_end - (surf0 + k->surface_rate * hj);
+  return (gap < gap_end ? gap : gap_end) - (1.01 * amax / 8.0 + 0.5 * a->accel_margin) * hj * hj;
+}
+
 static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st) {
   mjtNum* s = st + a->nscalar_adr;
   mjtNum* x = st + a->xadr;
@@ -585,30 +620,49 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
   const int thermal = a->temperature > 0.0;
   uint64_t ctr = (uint64_t)s[S_NOISE_CTR];
   afm_substep_out out;
-  double amax0 = a->accel_margin;
+  afm_drive_response dr;
+  afm_drive_response_init(&a->cant, fd, w, &dr);
+  double cs[6];
+  double amax0 = a->accel_margin;  /* drive and attraction, per unit... over the masses */
   for (int n = 0; n < nm; n++) amax0 += fabs(fd * a->cant.drive[n]) / a->cant.mass[n];
   for (int ic = 0; ic < a->ncoarse; ic++) {
     const double t0 = ic * hc;
-    /* Free flight (one coarse step) unless the gap could come within fine_gap during
-     * it: z(t0 + tau) >= z + zdot tau - amax tau^2 / 2, with |zddot| <= amax bounded
-     * by the free modes (sum w_n^2 A_n) plus the drive and the largest attraction
-     * beyond fine_gap, over the modal masses. */
-    int coarse = !thermal && cr > 1;
-    if (coarse) {
-      double z = 0.0, zdot = 0.0, amax = amax0;
-      for (int n = 0; n < nm; n++) {
-        double wn = a->cant.omega[n], qn = x[2 * n], vn = x[2 * n + 1];
-        z += qn;
-        zdot += vn;
-        amax += wn * sqrt(wn * wn * qn * qn + vn * vn);
+    /* Far from the sample (gap_bound > far_gap) the only force left to integrate is
+     * a weak, distant attraction: two coarse intervals in one two-stage step, whose
+     * midpoint stage gives the demodulators their sample in between. Closer, one
+     * coarse step while the gap cannot come within fine_gap; else fine steps. */
+    int coarse = !thermal && cr > 1, far = 0;
+    const double ce = c * ccf - sn * scf, se = sn * ccf + c * scf;  /* phase at t0 + hc */
+    if (coarse && ic + 1 < a->ncoarse) {
+      const double ce2 = ce * ccf - se * scf, se2 = se * ccf + ce * scf;
+      if (gap_bound(a, &a->cant_2c, x, &k, &dr, amax0, t0, c, sn, ce2, se2) > a->far_gap) {
+        cs[0] = c; cs[1] = sn; cs[2] = ce; cs[3] = se; cs[4] = ce2; cs[5] = se2;
+        afm_cantilever_step2(&a->cant_2c, x, t0, &k, &dr, cs, &out);
+        impulse += out.mean_force * 2.0 * hc;
+        work += out.work;
+        if (out.max_force > fmax) fmax = out.max_force;
+        if (out.min_gap < gmin) gmin = out.min_gap;
+        demodulate(a, st, out.mid_deflection, ce, se);
+        c = ce2;
+        sn = se2;
+        double z = 0.0;
+        for (int n = 0; n < nm; n++) z += x[2 * n];
+        demodulate(a, st, z, c, sn);
+        ic++;
+        continue;
       }
-      double rate = zdot - k.surface_rate;
-      double reach = (rate < 0.0 ? -rate * hc : 0.0) + 0.5 * amax * hc * hc;
-      double gap = k.tip_rest + z - (k.surface0 + k.surface_rate * t0);
-      coarse = gap - reach > a->fine_gap;
     }
     if (coarse) {
-      afm_cantilever_step(&a->cant_c, x, t0, &k, fd, c, sn, cch, sch, NULL, &out);
+      double low = gap_bound(a, &a->cant_c, x, &k, &dr, amax0, t0, c, sn, ce, se);
+      coarse = low > a->fine_gap;
+      far = low > a->far_gap;
+    }
+    if (coarse) {
+      cs[0] = c; cs[1] = sn;
+      cs[2] = c * cch - sn * sch; cs[3] = sn * cch + c * sch;
+      cs[4] = ce; cs[5] = se;
+      if (far) afm_cantilever_step2(&a->cant_c, x, t0, &k, &dr, cs, &out);
+      else afm_cantilever_step(&a->cant_c, x, t0, &k, &dr, cs, NULL, &out);
       impulse += out.mean_force * hc;
       work += out.work;
       if (out.max_force > fmax) fmax = out.max_force;
@@ -621,8 +675,10 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
         if (thermal) {
           for (int n = 0; n < nm; n++) noise[n] = a->noise_sigma[n] * afm_normal(a->seed, ctr++);
         }
-        afm_cantilever_step(&a->cant, x, t0 + i * h, &k, fd, c, sn, ch, sh,
-                            thermal ? noise : NULL, &out);
+        cs[0] = c; cs[1] = sn;
+        cs[2] = c * ch - sn * sh; cs[3] = sn * ch + c * sh;
+        cs[4] = c * cf - sn * sf; cs[5] = sn * cf + c * sf;
+        afm_cantilever_step(&a->cant, x, t0 + i * h, &k, &dr, cs, thermal ? noise : NULL, &out);
         impulse += out.mean_force * h;
         work += out.work;
         if (out.max_force > fmax) fmax = out.max_force;
