@@ -12,9 +12,13 @@ a new point of the heightfield.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
-from afmsim import Plant
+# one core: keep numpy's BLAS threads from spinning on the other
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from afmsim import Plant  # noqa: E402
 
 Z = 9.8815e-6  # about 0.7 of the free amplitude on a grating line
 SPEED = 3e-6   # m/s
