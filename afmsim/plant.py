@@ -11,7 +11,7 @@ clipped silently): a controller is expected to limit its own output.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -216,6 +216,9 @@ class Plant:
     probe: overrides of the probe plugin configuration (see PROBE_KEYS).
     reference: replace the fast cantilever by an ordinary MuJoCo slide joint
         stepped by MuJoCo's RK4 at reference_steps_per_cycle steps per cycle.
+    edit: a function that changes any other parameter of the model before it is
+        compiled, given the mujoco.MjSpec (e.g. ``lambda s: setattr(s.joint("stage_z"),
+        "stiffness", [4e6, 0, 0])``).
     """
 
     def __init__(
@@ -226,6 +229,7 @@ class Plant:
         probe: Mapping[str, Any] | None = None,
         reference: bool = False,
         reference_steps_per_cycle: int = 200,
+        edit: Callable[[mujoco.MjSpec], None] | None = None,
     ) -> None:
         _native.load_plugin()
         path = Path(model) if model is not None else default_model_path()
@@ -236,6 +240,8 @@ class Plant:
         except Exception as e:  # MuJoCo raises ValueError with its parser message
             raise ValueError(f"invalid model file {path}: {e}") from None
         self.model_path = path
+        if edit is not None:
+            edit(spec)
         overrides = validate_probe_config(dict(probe or {}))
         plugin = self._probe_plugin(spec)
         config = dict(plugin.config)

@@ -123,13 +123,13 @@ def test_jkr_loaded_branch(plant_cls):
 
 
 def test_jkr_hysteresis(plant_cls):
-    """Approach then retract in tapping: contact forms at d = 0 and breaks at the
-    fixed-grip pull-off indentation, so the retract branch pulls (F < 0) at d > 0."""
-    plant = plant_cls(sample=flat(), probe={"force_model": "jkr"})
-    z = 10e-6 - 40e-9  # the resting tip 40 nm above the flat sample: tapping at 52 nm
-    plant.reset(z)
-    for _ in range(20):
-        m = plant.step(z)
-    assert m.peak_force_n > 0
-    # dissipated energy per cycle: JKR's hysteresis loop takes energy from the tip
-    assert m.dissipated_energy_j > 0
+    """Contact forms at d = 0 and breaks only at the pull-off indentation: on the way
+    out the tip is held (pulled, F < 0) at gaps up to -delta_c > 0."""
+    plant = make(plant_cls, force_model="jkr")
+    slot = plant._scalar + _native.state_slot("jkr_contact")
+    g = 0.02e-9  # between 0 and -delta_c (about 0.05 nm)
+    q = g - 10e-6 + Z_STAGE
+    plant.data.plugin_state[slot] = 0.0   # approaching: no contact yet
+    assert plugin_forces(plant, q)[0] == 0.0
+    plant.data.plugin_state[slot] = 1.0   # retracting: still in contact, adhesive
+    assert plugin_forces(plant, q)[0] < 0.0

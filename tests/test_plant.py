@@ -100,3 +100,12 @@ def test_cli_info_runs():
     r = subprocess.run([sys.executable, "-m", "afmsim.cli", "info"], capture_output=True,
                        text=True, check=True, cwd="/")
     assert "probe.k" in r.stdout and "mujoco" in r.stdout
+
+
+def test_any_model_parameter_can_be_overridden(plant_cls):
+    def stiffer(spec):
+        spec.joint("stage_z").stiffness = [4e6, 0, 0]
+
+    plant = plant_cls(edit=stiffer)
+    assert plant.model.joint("stage_z").stiffness[0] == 4e6
+    assert {p.name: p.value for p in plant.parameters()}["stage_z.stiffness"] == 4e6

@@ -70,3 +70,70 @@ def test_approach_curve_matches_scipy(plant_cls, gap0):
     z = 10e-6 - gap0
     m = run(plant, z, 35)  # 7 ms: 2450 cycles, as the scipy run
     assert abs(m.lockin_amplitude_m / _scipy_amplitude(gap0) - 1) < 0.005
+
+
+def _scipy_kv_dissipation(gap0, eta, cycles=2400, tail=200):
+    """Energy per cycle taken by a Kelvin-Voigt DMT contact, from an independent
+    DOP853 integration that carries the dissipated energy as a third state."""
+    f0, k, q, a_free = 350e3, 42.0, 436.0, 52e-9
+    r, h, a0 = 7e-9, 1e-19, 0.165e-9
+    estar = 1.0 / ((1 - 0.28**2) / 130e9 + (1 - 0.17**2) / 70e9)
+    w = 2 * math.pi * f0
+    m = k / w**2
+    f_drive = k * a_free / q
+
+    def rhs(t, y):
+        d, ddot = gap0 + y[0], y[1]
+        if d > a0:
+            f, p = -h * r / (6 * d * d), 0.0
+        else:
+            delta = a0 - d
+            fv = -eta * math.sqrt(r * delta) * ddot
+            f = -h * r / (6 * a0 * a0) + 4 / 3 * estar * math.sqrt(r) * delta**1.5 + fv
+            p = -fv * ddot
+        return [y[1], (-k * y[0] - m * w / q * y[1] + f_drive * math.cos(w * t) + f) / m, p]
+
+    period = 1 / f0
+    t1 = (cycles - tail) * period
+    sol = solve_ivp(rhs, (0, cycles * period), [0.0, 0.0, 0.0], method="DOP853", rtol=1e-11,
+                    atol=[1e-22, 1e-16, 1e-30], t_eval=[t1, cycles * period],
+                    max_step=period / 40)
+    return (sol.y[2][1] - sol.y[2][0]) / tail
+
+
+def test_viscous_dissipation_matches_scipy(plant_cls):
+    """The dissipated power eta sqrt(R delta) ddot^2 switches on as sqrt(delta) at
+    contact, so its quadrature over the ~10 fine steps in contact converges only as
+    h^1.5 (measured: +0.3 %, +0.7 %, -0.9 % at 100, 200, 400 steps per cycle); the
+    test allows 3 %."""
+    eta, gap0 = 20.0, 40e-9
+    plant = plant_cls(sample=flat(), probe={"viscosity": eta})
+    m = run(plant, 10e-6 - gap0, 35)
+    expected = _scipy_kv_dissipation(gap0, eta)
+    assert expected > 0
+    assert abs(m.dissipated_energy_j / expected - 1) < 0.03
+
+
+def test_jkr_loop_energy_per_cycle():
+    """JKR dissipates the area of its hysteresis loop once per tapping cycle: compare
+    with an independent quadrature of the analytic JKR curve."""
+    from scipy.integrate import quad
+
+    from afmsim import Plant
+
+    r, h, a0 = 7e-9, 1e-19, 0.165e-9
+    e = 1.0 / ((1 - 0.28**2) / 130e9 + (1 - 0.17**2) / 70e9)
+    w = h / (12 * math.pi * a0**2)
+    c = math.sqrt(2 * math.pi * w / e)
+    a_c = (math.pi * w * r * r / (8 * e)) ** (1 / 3)  # pull-off under fixed grips
+    a_0 = (2 * math.pi * w * r * r / e) ** (1 / 3)    # contact radius at delta = 0
+
+    def integrand(a):  # F(a) d(delta)/da
+        f = 4 * e * a**3 / (3 * r) - math.sqrt(8 * math.pi * w * e * a**3)
+        return f * (2 * a / r - 0.5 * c / math.sqrt(a))
+
+    loop = -quad(integrand, a_c, a_0, epsabs=0, epsrel=1e-12)[0]
+    plant = Plant(sample=flat(), probe={"force_model": "jkr"})
+    m = run(plant, 10e-6 - 40e-9, 30)
+    assert m.peak_force_n > 0
+    assert abs(m.dissipated_energy_j / loop - 1) < 1e-6

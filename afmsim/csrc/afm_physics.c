@@ -34,6 +34,18 @@ static double kelvin_voigt(const afm_force_params* p, double delta, double gap_r
   return -p->viscosity * p->sqrt_r * sqrt(delta) * gap_rate;
 }
 
+static inline double dissipation(const afm_force_params* p, double gap, double gap_rate) {
+  /* power the Kelvin-Voigt term takes from the motion: eta sqrt(R delta) ddot^2 */
+  if (p->viscosity == 0.0) return 0.0;
+  double delta = (p->model == AFM_FORCE_DMT) ? p->a0 - gap : -gap;
+  if (delta <= 0.0) return 0.0;
+  return p->viscosity * p->sqrt_r * sqrt(delta) * gap_rate * gap_rate;
+}
+
+double afm_dissipated_power(const afm_force_params* p, double gap, double gap_rate) {
+  return dissipation(p, gap, gap_rate);
+}
+
 static double jkr_c(const afm_force_params* p) {
   return sqrt(2.0 * M_PI * p->adhesion / p->estar);
 }
@@ -59,6 +71,26 @@ double afm_jkr_contact_radius(const afm_force_params* p, double delta) {
     if (fabs(ds) <= 4.0 * DBL_EPSILON * s) break;
   }
   return s * s;
+}
+
+double afm_jkr_loop_energy(const afm_force_params* p) {
+  /* -integral of F d(delta) from delta_c to 0 along the contact branch, in the
+   * contact radius a: delta(a) = a^2/R - c sqrt(a), F(a) = 4 E* a^3 / 3R -
+   * sqrt(8 pi w E* a^3); composite Simpson, 4000 intervals (smooth integrand) */
+  const double r = p->radius, c = jkr_c(p), e = p->estar, w = p->adhesion;
+  const double s_crit = cbrt(c * r / 4.0);
+  const double a_lo = s_crit * s_crit, a_hi = cbrt(2.0 * M_PI * w * r * r / e);
+  const int n = 4000;
+  const double da = (a_hi - a_lo) / n;
+  double sum = 0.0;
+  for (int i = 0; i <= n; i++) {
+    double a = a_lo + i * da;
+    double f = 4.0 * e * a * a * a / (3.0 * r) - sqrt(8.0 * M_PI * w * e * a * a * a);
+    double dd = 2.0 * a / r - 0.5 * c / sqrt(a);
+    double wt = (i == 0 || i == n) ? 1.0 : (i % 2 ? 4.0 : 2.0);
+    sum += wt * f * dd;
+  }
+  return -sum * da / 3.0;
 }
 
 double afm_jkr_critical_indentation(const afm_force_params* p) {
@@ -327,22 +359,22 @@ static void step_one_mode(const afm_cantilever* c, double* x, double t, const af
   const double base = k->tip_rest - (k->surface0 + sr * t);
   const afm_force_params* p = k->force;
   const int jc = k->jkr_contact;
-  double g, f1, f2, f3, f4, r1, r2, r3, r4, gmin, uq, uv;
+  double g1, g2, g3, g4, f1, f2, f3, f4, r1, r2, r3, r4, gmin, uq, uv;
 
-  g = base + x[0]; r1 = x[1] - sr; gmin = g;
-  f1 = force_eval(p, g, r1, jc);
+  g1 = base + x[0]; r1 = x[1] - sr; gmin = g1;
+  f1 = force_eval(p, g1, r1, jc);
   const double ka = hm * (f1 + noise);
   uq = aq + 0.5 * ka * e1[1] + p1q; uv = av + 0.5 * ka * e1[3] + p1v;
-  g = base - sr * 0.5 * h + uq; r2 = uv - sr; if (g < gmin) gmin = g;
-  f2 = force_eval(p, g, r2, jc);
+  g2 = base - sr * 0.5 * h + uq; r2 = uv - sr; if (g2 < gmin) gmin = g2;
+  f2 = force_eval(p, g2, r2, jc);
   const double kb = hm * (f2 + noise);
   uq = aq + p1q; uv = av + 0.5 * kb + p1v;
-  g = base - sr * 0.5 * h + uq; r3 = uv - sr; if (g < gmin) gmin = g;
-  f3 = force_eval(p, g, r3, jc);
+  g3 = base - sr * 0.5 * h + uq; r3 = uv - sr; if (g3 < gmin) gmin = g3;
+  f3 = force_eval(p, g3, r3, jc);
   const double kc = hm * (f3 + noise);
   uq = bq + kc * e1[1] + p2q; uv = bv + kc * e1[3] + p2v;
-  g = base - sr * h + uq; r4 = uv - sr; if (g < gmin) gmin = g;
-  f4 = force_eval(p, g, r4, jc);
+  g4 = base - sr * h + uq; r4 = uv - sr; if (g4 < gmin) gmin = g4;
+  f4 = force_eval(p, g4, r4, jc);
   const double kd = hm * (f4 + noise);
   const double bc = kb + kc;
   x[0] = bq + (ka * e2[1] + 2.0 * bc * e1[1]) / 6.0 + p2q;
@@ -354,7 +386,9 @@ static void step_one_mode(const afm_cantilever* c, double* x, double t, const af
   if (f4 > fmax) fmax = f4;
   out->max_force = fmax;
   out->min_gap = gmin;
-  out->work = h * (f1 * r1 + 2.0 * (f2 * r2 + f3 * r3) + f4 * r4) / 6.0;
+  out->work = p->viscosity == 0.0 ? 0.0 :
+      h * (dissipation(p, g1, r1) + 2.0 * (dissipation(p, g2, r2) + dissipation(p, g3, r3)) +
+           dissipation(p, g4, r4)) / 6.0;
 }
 
 /* The deviation y = x - x_p from the driven steady state x_p obeys the free damped
@@ -425,7 +459,10 @@ void afm_cantilever_step(const afm_cantilever* c, double* x, double t, const afm
   }
   out->max_force = fmax;
   out->min_gap = gmin;
-  out->work = h * (f[0] * r[0] + 2.0 * (f[1] * r[1] + f[2] * r[2]) + f[3] * r[3]) / 6.0;
+  const afm_force_params* p = k->force;
+  out->work = p->viscosity == 0.0 ? 0.0 :
+      h * (dissipation(p, g[0], r[0]) + 2.0 * (dissipation(p, g[1], r[1]) +
+           dissipation(p, g[2], r[2])) + dissipation(p, g[3], r[3])) / 6.0;
 }
 
 static void step2_one_mode(const afm_cantilever* c, double* x, double t, const afm_contact* k,
@@ -452,7 +489,7 @@ static void step2_one_mode(const afm_cantilever* c, double* x, double t, const a
   out->mean_force = f1;
   out->max_force = f0 > f1 ? f0 : f1;
   out->min_gap = g0 < g1 ? g0 : g1;
-  out->work = h * f1 * r1;
+  out->work = h * dissipation(k->force, g1, r1);
   out->mid_deflection = uq;
 }
 
@@ -491,7 +528,7 @@ void afm_cantilever_step2(const afm_cantilever* c, double* x, double t, const af
   out->mean_force = f1;
   out->max_force = f0 > f1 ? f0 : f1;
   out->min_gap = g0 < g1 ? g0 : g1;
-  out->work = h * f1 * r1;
+  out->work = h * dissipation(k->force, g1, r1);
   double zm = 0.0;
   for (int n = 0; n < nm; n++) zm += u[2 * n];
   out->mid_deflection = zm;

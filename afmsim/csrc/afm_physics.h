@@ -61,6 +61,13 @@ double afm_force(const afm_force_params* p, double gap, double gap_rate, int jkr
  * where delta_c is the (negative) critical indentation of fixed-grip pull-off. */
 int afm_jkr_update_contact(const afm_force_params* p, double gap, int jkr_contact);
 
+/* Power (W, >= 0) that the Kelvin-Voigt term takes from the motion. */
+double afm_dissipated_power(const afm_force_params* p, double gap, double gap_rate);
+
+/* Energy (J) lost in one JKR contact cycle: the area of the hysteresis loop between
+ * snap-in at d = 0 and pull-off at the critical indentation. */
+double afm_jkr_loop_energy(const afm_force_params* p);
+
 /* JKR critical indentation (m, negative) at which contact breaks. */
 double afm_jkr_critical_indentation(const afm_force_params* p);
 
@@ -137,7 +144,7 @@ typedef struct {
   double mean_force;   /* time average of the tip-sample force, N             */
   double max_force;    /* largest force at the stage evaluations, N           */
   double min_gap;      /* smallest gap at the stage evaluations, m            */
-  double work;         /* integral of F * d(gap)/dt, J (negative: dissipated) */
+  double work;         /* energy dissipated by the Kelvin-Voigt term, J (>= 0)     */
   double mid_deflection; /* afm_cantilever_step2: deflection at the midpoint stage, m */
 } afm_substep_out;
 

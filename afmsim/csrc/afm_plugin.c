@@ -61,7 +61,7 @@ enum {
   S_NOISE_CTR,  /* noise counter */
   S_REF_T0,     /* reference: d->time at the last advance */
   S_REF_NOISE,  /* reference: thermal force held over the step, N */
-  S_ACC_IMPULSE, S_ACC_FMAX, S_ACC_GMIN, S_ACC_WORK,
+  S_ACC_IMPULSE, S_ACC_FMAX, S_ACC_GMIN, S_ACC_DIS,
   S_LAT_FMEAN, S_LAT_FMAX, S_LAT_GMIN, S_LAT_EDIS,
   S_F, S_GAP, S_Z, S_ZDOT, S_SURF, S_RATE,
   S_LI_AMP, S_LI_PHASE, S_RMS_AMP,
@@ -88,6 +88,7 @@ typedef struct {
   afm_cantilever cant_2c; /* ... and at two coarse sub-steps (far from the sample) */
   int ncoarse, coarse_ratio;
   double fine_gap, far_gap, accel_margin;
+  double jkr_loop;  /* energy lost per JKR contact cycle, J */
   double k1, q1, f0, free_amplitude, drive_frequency;
   int lockin_order, rms_order;
   double lockin_bandwidth, rms_bandwidth;
@@ -242,6 +243,8 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   double w_default = a->force.hamaker / (12.0 * M_PI * a->force.a0 * a->force.a0);
   if (cfg_double(m, inst, "work_of_adhesion", w_default, &a->force.adhesion)) return -1;
   afm_force_prepare(&a->force);
+  a->jkr_loop = (a->force.model == AFM_FORCE_JKR && a->force.radius > 0.0 &&
+                 a->force.adhesion > 0.0) ? afm_jkr_loop_energy(&a->force) : 0.0;
 
   if (!(a->force.radius >= 0.0)) FAIL("afmsim.probe: tip_radius=%g must be >= 0", a->force.radius);
   if (!(et > 0.0) || !(es > 0.0)) FAIL("afmsim.probe: Young's moduli must be > 0");
@@ -560,10 +563,10 @@ static void servo_tick(const afm_data* a, mjtNum* s) {
   s[S_LAT_FMAX] = s[S_ACC_FMAX];
   s[S_LAT_GMIN] = s[S_ACC_GMIN];
   double cycles = s[S_DRIVE_W] / (2.0 * M_PI) * period;
-  s[S_LAT_EDIS] = -s[S_ACC_WORK] / cycles;
+  s[S_LAT_EDIS] = s[S_ACC_DIS] / cycles;
   s[S_STEP] = 0.0;
   s[S_ACC_IMPULSE] = 0.0;
-  s[S_ACC_WORK] = 0.0;
+  s[S_ACC_DIS] = 0.0;
   s[S_ACC_FMAX] = -INFINITY;
   s[S_ACC_GMIN] = INFINITY;
 }
@@ -689,9 +692,11 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
         if (a->force.model == AFM_FORCE_JKR) {
           double z = 0.0;
           for (int n = 0; n < nm; n++) z += x[2 * n];
+          int was = k.jkr_contact;
           k.jkr_contact = afm_jkr_update_contact(
               &a->force, k.tip_rest + z - (k.surface0 + k.surface_rate * (t0 + (i + 1) * h)),
               k.jkr_contact);
+          if (was && !k.jkr_contact) work += a->jkr_loop;  /* pull-off closes the loop */
         }
       }
     }
@@ -703,7 +708,7 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
   s[S_JKR] = k.jkr_contact;
   s[S_FAVG] = impulse / dt;
   s[S_ACC_IMPULSE] += impulse;
-  s[S_ACC_WORK] += work;
+  s[S_ACC_DIS] += work;
   s[S_ACC_FMAX] = fmax;
   s[S_ACC_GMIN] = gmin;
 
@@ -736,10 +741,14 @@ static void advance_reference(const mjModel* m, mjData* d, const afm_data* a, mj
   if (!s[S_VALID]) { s[S_F] = f; s[S_GAP] = gap; s[S_RATE] = rate; s[S_VALID] = 1.0; }
   /* trapezoidal quadrature over the step */
   s[S_ACC_IMPULSE] += 0.5 * (s[S_F] + f) * dt;
-  s[S_ACC_WORK] += 0.5 * (s[S_F] * s[S_RATE] + f * rate) * dt;
+  s[S_ACC_DIS] += 0.5 * (afm_dissipated_power(&a->force, s[S_GAP], s[S_RATE]) +
+                         afm_dissipated_power(&a->force, gap, rate)) * dt;
   if (f > s[S_ACC_FMAX]) s[S_ACC_FMAX] = f;
   if (gap < s[S_ACC_GMIN]) s[S_ACC_GMIN] = gap;
-  if (a->force.model == AFM_FORCE_JKR) s[S_JKR] = afm_jkr_update_contact(&a->force, gap, jkr);
+  if (a->force.model == AFM_FORCE_JKR) {
+    s[S_JKR] = afm_jkr_update_contact(&a->force, gap, jkr);
+    if (jkr && !s[S_JKR]) s[S_ACC_DIS] += a->jkr_loop;  /* pull-off closes the loop */
+  }
 
   double th = fmod(s[S_THETA] + s[S_DRIVE_W] * dt, 2.0 * M_PI);
   s[S_THETA] = th;
@@ -799,7 +808,7 @@ int afmsim_probe_slot(const char* name) {
   static const char* names[S_NSCALAR + 1] = {
     "theta", "drive_force", "drive_omega", "step", "surface_prev", "valid", "force_step_mean",
     "jkr_contact", "noise_counter", "ref_t0", "ref_noise", "acc_impulse", "acc_fmax",
-    "acc_gmin", "acc_work", "lat_fmean", "lat_fmax", "lat_gmin", "lat_edis", "force", "gap",
+    "acc_gmin", "acc_dissipated", "lat_fmean", "lat_fmax", "lat_gmin", "lat_edis", "force", "gap",
     "deflection", "velocity", "surface", "surface_rate", "lockin_amplitude", "lockin_phase",
     "rms_amplitude", "nscalar"};
   for (int i = 0; i <= S_NSCALAR; i++) if (!strcmp(names[i], name)) return i;
