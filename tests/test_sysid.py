@@ -1,0 +1,126 @@
+"""ARX identification and the empirical frequency response (paper Section IV)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from afmsim import sysid
+
+FILTERS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "paper_filters.json"
+T = 2e-4
+
+
+def published():
+    """The paper's G(z) if shared/ is beside the checkout, else a stand-in of the
+    same structure (a stable 3/7 model with a 4-sample delay)."""
+    if FILTERS.is_file():
+        g = json.loads(FILTERS.read_text())["G_stage"]
+        return np.array(g["num"]), np.array(g["den"])
+    den = np.poly([0.9, 0.6 + 0.4j, 0.6 - 0.4j, 0.3 + 0.7j, 0.3 - 0.7j, -0.4, 0.2])
+    num = np.poly([-0.7 + 0.5j, -0.7 - 0.5j, -0.4]) * 0.05
+    return num, den
+
+
+def simulate(num, den, u):
+    return signal.dlsim((num, den, T), u)[1].ravel()
+
+
+def test_arx_recovers_a_known_system_exactly():
+    num, den = published()
+    u = sysid.prbs(4000, 1e-7, seed=1, hold=3)
+    y = simulate(num, den, u)
+    m = sysid.arx(u, y, T, na=7, nb=3)
+    assert np.allclose(m.den, den, rtol=0, atol=1e-9)
+    assert np.allclose(m.num, num, rtol=0, atol=1e-9)
+    assert m.fit_error < 1e-9
+
+
+def test_arx_is_unbiased_with_equation_noise():
+    """With white equation error e (A y = B u + e, the noise ARX assumes), the
+    estimate is consistent: over 20 seeds its mean sits within 4 standard errors."""
+    num, den = published()
+    rng = np.random.default_rng(0)
+    est = []
+    for seed in range(20):
+        u = sysid.prbs(20000, 1.0, seed=seed, hold=2)
+        e = rng.normal(0, 0.05, u.size)
+        # A(q) y = B(q) u + e: filter u through B/A and e through 1/A
+        y = simulate(num, den, u) + signal.lfilter([1.0], den, np.concatenate([[0.0], e[:-1]]))
+        est.append(np.concatenate([sysid.arx(u, y, T).den[1:], sysid.arx(u, y, T).num]))
+    est = np.array(est)
+    truth = np.concatenate([den[1:], num])
+    se = est.std(axis=0, ddof=1) / np.sqrt(len(est))
+    assert np.all(np.abs(est.mean(axis=0) - truth) < 4 * se + 1e-12)
+
+
+def test_model_figures_of_the_published_stage():
+    num, den = published()
+    m = sysid.IdentifiedModel(num, den, T)
+    if not FILTERS.is_file():
+        pytest.skip("shared/data/paper_filters.json not beside the checkout")
+    s = m.summary()
+    assert abs(s["dc_gain"] - 0.990) < 0.001           # num(1) / den(1)
+    assert 75 < s["bandwidth_hz"] < 85                  # the paper: about 80 Hz
+    # the printed coefficients put the magnitude peak at 851 Hz (the paper: 993 Hz,
+    # read off its measured response); the check of resonance_hz itself is below
+    assert 800 < s["resonance_hz"] < 1100
+    assert abs(s["gain_margin"] - 3.61) < 0.01          # the paper prints 3.55 (rounding)
+    assert s["zeros_outside_unit_circle"] == 0
+
+
+def test_empirical_response_matches_the_model_where_excited():
+    num, den = published()
+    u = sysid.prbs(8192, 1e-7, seed=2)
+    y = simulate(num, den, u)
+    # a periodic excitation avoids leakage: repeat the sequence and keep the last period
+    u2 = np.tile(u, 2)
+    y2 = simulate(num, den, u2)[u.size:]
+    fr = sysid.empirical_frequency_response(u, y2, T)
+    model = sysid.IdentifiedModel(num, den, T).frequency_response(fr.f_hz)
+    assert len(fr.f_hz) > 1000
+    assert np.max(np.abs(fr.response / model - 1)) < 1e-6
+    assert y.size == u.size
+
+
+@pytest.mark.parametrize("kwargs,fragment", [
+    ({"na": 0}, "na > 0"),
+    ({"na": 3, "nb": 4}, "exceeds"),
+    ({"na": 2.5}, "whole numbers"),
+])
+def test_bad_orders_are_refused(kwargs, fragment):
+    u = np.ones(100)
+    with pytest.raises(ValueError, match=fragment):
+        sysid.arx(u, u, T, **kwargs)
+
+
+def test_bad_data_are_refused():
+    u = np.ones(10)
+    with pytest.raises(ValueError, match="too few"):
+        sysid.arx(u, u, T)
+    bad = np.ones(100)
+    bad[17] = np.nan
+    with pytest.raises(ValueError, match="NaN.*index 17"):
+        sysid.arx(np.ones(100), bad, T)
+    with pytest.raises(ValueError, match="dt"):
+        sysid.arx(np.ones(100), np.ones(100), 0.0)
+    with pytest.raises(ValueError, match="same length"):
+        sysid.arx(np.ones(100), np.ones(99), T)
+
+
+def test_resonance_and_bandwidth_of_a_second_order_system():
+    """A second-order system mapped to z by Tustin's rule: its magnitude peaks at the
+    analog peak w_n sqrt(1 - 2 zeta^2) warped by f_d = atan(pi f T) / (pi T)."""
+    fn, zeta = 400.0, 0.1
+    wn = 2 * np.pi * fn
+    num, den = signal.bilinear([wn**2], [1, 2 * zeta * wn, wn**2], fs=1 / T)
+    m = sysid.IdentifiedModel(np.atleast_1d(num), np.atleast_1d(den), T)
+    f_peak = fn * np.sqrt(1 - 2 * zeta**2)
+    f_warped = np.arctan(np.pi * f_peak * T) / (np.pi * T)
+    assert abs(m.resonance_hz / f_warped - 1) < 0.002
+    f_grid = np.linspace(1, 2000, 200001)
+    mag = np.abs(m.frequency_response(f_grid))
+    f3 = f_grid[np.argmax(mag < 1 / np.sqrt(2))]
+    assert abs(m.bandwidth_hz - f3) < 0.05
