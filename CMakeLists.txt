@@ -34,6 +34,10 @@ set_target_properties(afmsim_probe PROPERTIES
   INSTALL_RPATH "$ORIGIN/../mujoco"
   BUILD_RPATH "${MUJOCO_DIR}")
 
-# the wheel: the plugin next to the Python package, and the default model with it
-install(TARGETS afmsim_probe LIBRARY DESTINATION afmsim)
+# the controllers: plain C, no MuJoCo (also for the controller FMU)
+add_library(afmsim_control SHARED afmsim/csrc/afm_control.c)
+target_compile_options(afmsim_control PRIVATE -O3 -fno-math-errno -Wall -Wextra -std=c11)
+
+# the wheel: the libraries next to the Python package, and the default model with it
+install(TARGETS afmsim_probe afmsim_control LIBRARY DESTINATION afmsim)
 install(FILES models/afm.xml models/grating_3um.bin DESTINATION afmsim/models)

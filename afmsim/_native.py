@@ -65,3 +65,25 @@ def disable_profiling_timer() -> None:
     MuJoCo's internal timers, which afmsim does not use.
     """
     ctypes.c_void_p.in_dll(_libmujoco(), "mjcb_time").value = None
+
+
+@functools.lru_cache(maxsize=1)
+def control_lib() -> ctypes.CDLL:
+    """The controller library (plain C, no MuJoCo)."""
+    env = os.environ.get("AFMSIM_CONTROL_LIB")
+    path = Path(env) if env else Path(__file__).with_name("libafmsim_control.so")
+    if not path.is_file():
+        raise PluginNotFoundError(
+            f"afmsim controller library not found at {path}; build and install the package "
+            "with 'pip install .'"
+        )
+    lib = ctypes.CDLL(str(path))
+    dp = ctypes.POINTER(ctypes.c_double)
+    lib.afm_pirc_new.restype = ctypes.c_void_p
+    lib.afm_pirc_new.argtypes = [ctypes.c_double] * 4 + [ctypes.c_int] * 4 + [dp, ctypes.c_int, dp]
+    lib.afm_pirc_free.argtypes = [ctypes.c_void_p]
+    lib.afm_pirc_reset.argtypes = [ctypes.c_void_p]
+    lib.afm_pirc_enable_rc.argtypes = [ctypes.c_void_p, ctypes.c_int]
+    lib.afm_pirc_step.restype = ctypes.c_double
+    lib.afm_pirc_step.argtypes = [ctypes.c_void_p, ctypes.c_double, dp]
+    return lib

@@ -1,0 +1,157 @@
+"""Filters, PI, the repetitive controller and its analysis (paper Sections II and V)."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from afmsim import control as c
+
+FILTERS = (__import__("pathlib").Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+           / "paper_filters.json")
+T = 2e-4
+
+
+def stage():
+    if FILTERS.is_file():
+        return c.paper_filters(FILTERS)["G_stage"]
+    den = np.poly([0.9, 0.6 + 0.4j, 0.6 - 0.4j, 0.3 + 0.7j, 0.3 - 0.7j, -0.4, 0.2])
+    num = np.poly([-0.7 + 0.5j, -0.7 - 0.5j, -0.4]) * 0.05
+    return c.DiscreteFilter(num * np.sum(den) / np.sum(num), den, T, name="G")
+
+
+@pytest.fixture(scope="module")
+def design():
+    g = stage()
+    kp, ki = c.tune_pi(g, 15.0)
+    pi = c.pi_filter(kp, ki, T)
+    return g, kp, ki, pi, c.design_q(4, 80.0, T), c.design_b(g, pi)
+
+
+def test_designed_filters_satisfy_the_regeneration_condition(design):
+    g, kp, ki, pi, q, b = design
+    a = c.analyze(g, pi, q, b, period=5000, nq=7, nb=4)
+    assert a.rc_stable and a.max_regeneration < 1
+    assert abs(q.dc_gain - 1) < 1e-12 and abs(b.dc_gain - 1) < 1e-6
+    assert a.gain_margin_pi > 2 and 30 < a.phase_margin_pi_deg < 180
+
+
+def run_loop(g, ctrl, ref, rc_from=None):
+    """The controller in closed loop with the discrete stage model, tick by tick."""
+    sos = c.DiscreteFilter(g.num, g.den, T).sos()
+    zi = np.zeros((len(sos), 2))
+    y = 0.0
+    out = np.empty(ref.size)
+    for k, r in enumerate(ref):
+        if rc_from is not None and k == rc_from:
+            ctrl.set_rc(True)
+        u = ctrl.update(r - y)
+        yk, zi = signal.sosfilt(sos, [u], zi=zi)
+        out[k] = y
+        y = float(yk[0])
+    return out
+
+
+def square(n_periods, period, amp):
+    k = np.arange(n_periods * period)
+    return np.where((k % period) < period // 2, amp, -amp) * 0.5
+
+
+@pytest.mark.parametrize("f_hz", [1.0, 7.0])
+def test_rc_error_falls_period_after_period_and_beats_pi(design, f_hz):
+    g, kp, ki, pi, q, b = design
+    n = int(round(1 / (f_hz * T)))
+    ref = square(8, n, 100e-9)
+    pi_only = c.PIRC(kp, ki, T)
+    rc = c.PIRC(kp, ki, T, q=q, b=b, period=n, nq=7, nb=4, rc_enabled=True)
+    e_pi = (ref - run_loop(g, pi_only, ref)).reshape(8, n)
+    e_rc = (ref - run_loop(g, rc, ref)).reshape(8, n)
+    rms_pi = np.sqrt(np.mean(e_pi**2, axis=1))
+    rms_rc = np.sqrt(np.mean(e_rc**2, axis=1))
+    # the memory acts from the second period on: the error falls, then settles where
+    # the q filter stops the learning (the edges' harmonics above its cut-off remain)
+    assert rms_rc[1] < rms_pi[1] and rms_rc[2] < rms_rc[1]
+    assert abs(rms_rc[-1] / rms_rc[-2] - 1) < 0.01
+    assert rms_rc[-1] < 0.7 * rms_pi[-1]
+
+
+def test_rc_off_is_exactly_pi(design):
+    g, kp, ki, pi, q, b = design
+    n = 714
+    ref = square(3, n, 100e-9)
+    a = run_loop(g, c.PIRC(kp, ki, T), ref)
+    bb = run_loop(g, c.PIRC(kp, ki, T, q=q, b=b, period=n, nq=7, nb=4), ref)
+    assert np.array_equal(a, bb)
+
+
+def test_rc_switched_on_mid_run(design):
+    g, kp, ki, pi, q, b = design
+    n = 714
+    ref = square(8, n, 100e-9)
+    ctrl = c.PIRC(kp, ki, T, q=q, b=b, period=n, nq=7, nb=4)
+    y = run_loop(g, ctrl, ref, rc_from=2 * n)
+    y_pi = run_loop(g, c.PIRC(kp, ki, T), ref)
+    assert np.array_equal(y[:2 * n], y_pi[:2 * n])  # exactly the PI before switch-on
+    e = (ref - y).reshape(8, n)
+    e_pi = (ref - y_pi).reshape(8, n)
+    rms = np.sqrt(np.mean(e**2, axis=1))
+    rms_pi = np.sqrt(np.mean(e_pi**2, axis=1))
+    assert rms[-1] < 0.7 * rms_pi[-1]
+
+
+def test_amplitude_drop_transient_dies_out(design):
+    """A 1 Hz square wave whose amplitude drops 80 nm -> 5 nm: the remembered signal
+    overshoots for a line or two, then dies out."""
+    g, kp, ki, pi, q, b = design
+    n = 5000
+    ref = np.concatenate([square(4, n, 80e-9), square(6, n, 5e-9)])
+    ctrl = c.PIRC(kp, ki, T, q=q, b=b, period=n, nq=7, nb=4, rc_enabled=True)
+    e = (ref - run_loop(g, ctrl, ref)).reshape(10, n)
+    peak = np.max(np.abs(e), axis=1)
+    assert peak[4] > peak[-1]                      # the transient after the drop
+    assert peak[-1] < 0.1 * peak[4]                # gone within a few periods
+
+
+def test_pi_limits_and_anti_windup():
+    ctrl = c.PIRC(0.5, 100.0, T, u_min=-1.0, u_max=1.0)
+    for _ in range(1000):
+        u = ctrl.update(10.0)
+    assert u == 1.0
+    # without anti-windup the integral would hold the output at the limit for a long
+    # time after the error reverses; with it the output leaves the limit at once
+    assert ctrl.update(-1.0) < 1.0
+
+
+def test_unstable_or_wrong_gain_q_is_refused():
+    unstable = c.DiscreteFilter([0.1], [1.0, -1.05], T, name="q")
+    with pytest.raises(c.FilterError, match="unstable.*1.05"):
+        unstable.validate(unit_dc_gain=True)
+    wrong = c.DiscreteFilter([0.2], [1.0, -0.9], T, name="q")
+    with pytest.raises(c.FilterError, match="DC gain 2 is not 1"):
+        wrong.validate(unit_dc_gain=True)
+    with pytest.raises(c.FilterError, match="not causal"):
+        c.DiscreteFilter([1.0, 0.0, 0.0], [1.0, 0.5], T).validate()
+    with pytest.raises(c.FilterError):
+        c.PIRC(0.1, 10.0, T, q=unstable, b=c.design_q(2, 50.0, T), period=100)
+
+
+def test_printed_paper_filters_are_checked():
+    if not FILTERS.is_file():
+        pytest.skip("shared/data/paper_filters.json not beside the checkout")
+    pf = c.paper_filters(FILTERS)
+    # the printed q, rounded to 4 digits, has a pole at 1.022: it must be refused
+    with pytest.raises(c.FilterError, match="unstable"):
+        pf["q_filter"].validate(unit_dc_gain=True)
+    b = pf["b_filter"].validate()
+    assert abs(b.dc_gain - 1) < 0.01
+
+
+def test_controller_sos_matches_the_transfer_function(design):
+    """The C second-order sections realise the designed b (8th order) exactly."""
+    g, kp, ki, pi, q, b = design
+    x = np.random.default_rng(0).normal(size=500)
+    y_tf = signal.lfilter(np.concatenate([np.zeros(b.den.size - b.num.size), b.num]),
+                          b.den, x)
+    assert np.allclose(b.simulate(x), y_tf, rtol=1e-9, atol=1e-9 * np.abs(y_tf).max())
+    assert math.isfinite(b.dc_gain)
