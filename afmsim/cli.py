@@ -66,6 +66,130 @@ def cmd_tap(args: argparse.Namespace) -> int:
     return 0
 
 
+def _published(path: str | None):
+    """num, den of the paper's G(z) from paper_filters.json (given, or shared/ beside)."""
+    import json
+    from pathlib import Path
+
+    candidates = [Path(path)] if path else [
+        Path.cwd() / ".." / "shared" / "data" / "paper_filters.json",
+        Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "paper_filters.json",
+    ]
+    for c in candidates:
+        if c.is_file():
+            g = json.loads(c.read_text())["G_stage"]
+            return np.array(g["num"]), np.array(g["den"]), c
+    if path:
+        raise FileNotFoundError(f"target model file not found: {path}")
+    return None
+
+
+def cmd_sysid(args: argparse.Namespace) -> int:
+    """Identify the default stage as the paper did and compare with its G(z)."""
+    from pathlib import Path
+
+    from afmsim import sysid
+    from afmsim.plant import Plant
+
+    plant = Plant(args.model)
+    T = plant.servo_period_s
+    u = sysid.prbs(args.samples, args.amplitude, seed=args.seed, hold=4)
+    y = sysid.run_stage(plant, u, args.z)
+    m = sysid.arx(u, y, T, na=args.na, nb=args.nb)
+    pub = _published(args.target)
+    print(f"ARX {args.nb}/{args.na} of the simulated stage from a {args.samples}-sample PRBS "
+          f"({args.amplitude:g} m about z = {args.z:g} m), T = {T:g} s")
+    ref = sysid.IdentifiedModel(pub[0], pub[1], T) if pub else None
+    print(f"{'coefficient':12s} {'simulated':>12s} {'published':>12s}")
+    for i, a in enumerate(m.den[1:]):
+        name = f"a{args.na - 1 - i}"
+        other = f"{ref.den[1 + i]:12.4f}" if ref is not None and ref.den.size == m.den.size \
+            else f"{'':>12s}"
+        print(f"{name:12s} {a:12.4f} {other}")
+    for i, b in enumerate(m.num):
+        name = f"b{args.nb - i}"
+        other = f"{ref.num[i]:12.4f}" if ref is not None and ref.num.size == m.num.size \
+            else f"{'':>12s}"
+        print(f"{name:12s} {b:12.4f} {other}")
+    print()
+    s = m.summary()
+    r = ref.summary() if ref is not None else {}
+    labels = [("dc_gain", "DC gain", ""), ("bandwidth_hz", "-3 dB bandwidth", "Hz"),
+              ("resonance_hz", "resonance", "Hz"), ("gain_margin", "gain margin", ""),
+              ("zeros_outside_unit_circle", "zeros outside |z| = 1", ""),
+              ("fit_error", "fit error (relative RMS)", "")]
+    print(f"{'figure':28s} {'simulated':>12s} {'published':>12s}")
+    for key, label, unit in labels:
+        pv = f"{r[key]:12.4g}" if key in r else f"{'':>12s}"
+        print(f"{label + (' (' + unit + ')' if unit else ''):28s} {s[key]:12.4g} {pv}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    png = out / "sysid_bode.png"
+    _bode_png(png, m, ref, sysid.empirical_frequency_response(u, y, T, 0.05))
+    print(f"\nBode plot: {png}")
+    return 0
+
+
+def _bode_png(path, model, ref, empirical) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    f = np.logspace(0, np.log10(0.5 / model.dt * 0.999), 400)
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
+    for name, mod, style in (("identified (simulated stage)", model, "-"),
+                             ("published G(z)", ref, "--")):
+        if mod is None:
+            continue
+        h = mod.frequency_response(f)
+        ax1.semilogx(f, 20 * np.log10(np.abs(h)), style, label=name)
+        ax2.semilogx(f, np.degrees(np.unwrap(np.angle(h))), style)
+    ax1.semilogx(empirical.f_hz, empirical.magnitude_db, ".", ms=2, alpha=0.4,
+                 label="empirical (FFT)")
+    ax1.set_ylabel("magnitude (dB)")
+    ax2.set_ylabel("phase (deg)")
+    ax2.set_xlabel("frequency (Hz)")
+    ax1.legend()
+    ax1.grid(True, which="both", alpha=0.3)
+    ax2.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def cmd_stagefit(args: argparse.Namespace) -> int:
+    """Fit the physical stage to a target G(z) and print the MJCF values."""
+    import json
+
+    from afmsim import stagefit
+
+    if args.target:
+        data = json.loads(open(args.target).read())
+        g = data.get("G_stage", data)
+        num, den = np.array(g["num"]), np.array(g["den"])
+    else:
+        pub = _published(None)
+        if pub is None:
+            raise FileNotFoundError("no target: pass --target FILE (JSON with num, den)")
+        num, den, _ = pub
+    p, rep = stagefit.fit(num, den, servo_period_s=args.servo_period, timestep_s=args.timestep,
+                          progress=lambda d, c: print(f"  latency {d * 1e6:7.1f} us: cost {c:.4g}",
+                                                      file=sys.stderr))
+    print("fitted z-stage (for models/afm.xml):")
+    print(f'  <joint name="stage_z" ... stiffness="{p.stiffness_n_m:.8g}" '
+          f'damping="{p.damping_n_s_m:.8g}"/>   (mass {p.mass_kg:g} kg, '
+          f'{p.resonance_hz:.1f} Hz)')
+    for key, v in (("kp", p.kp_n_m), ("ki", p.ki_n_m_s), ("tau", p.tau_s),
+                   ("delay", p.delay_s)):
+        print(f'  <config key="{key}" value="{v:.8g}"/>')
+    print(f"max magnitude error {rep.max_magnitude_error_db:.3f} dB, max phase error "
+          f"{rep.max_phase_error_deg:.2f} deg (1 Hz - 1 kHz), step RMS error "
+          f"{100 * rep.step_rms_error:.2f} %: {'within' if rep.within() else 'NOT within'} "
+          "1 dB / 10 deg / 3 %")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="afmsim",
@@ -81,6 +205,21 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--x", type=float, default=0.0, help="scanner x command, m (default 0)")
     t.add_argument("--duration", type=float, default=0.02,
                    help="simulated time, s (default 0.02)")
+    si = sub.add_parser("sysid", help="identify the default z-stage (ARX, as the paper) and "
+                                      "compare with the published G(z); Bode plot to PNG")
+    si.add_argument("--samples", type=int, default=4000, help="PRBS length (default 4000)")
+    si.add_argument("--amplitude", type=float, default=50e-9, help="PRBS amplitude, m")
+    si.add_argument("--z", type=float, default=5e-6, help="operating point, m (default 5e-6)")
+    si.add_argument("--seed", type=int, default=0, help="PRBS seed")
+    si.add_argument("--na", type=int, default=7, help="denominator degree (default 7)")
+    si.add_argument("--nb", type=int, default=3, help="numerator degree (default 3)")
+    si.add_argument("--target", default=None, help="paper_filters.json with the published G")
+    si.add_argument("--out", default="afmsim-out", help="output folder (default afmsim-out)")
+    sf = sub.add_parser("stagefit", help="fit the physical z-stage to a target G(z)")
+    sf.add_argument("--target", default=None,
+                    help="JSON with num and den (or paper_filters.json); default: the paper's")
+    sf.add_argument("--servo-period", type=float, default=2e-4, help="T, s (default 2e-4)")
+    sf.add_argument("--timestep", type=float, default=2e-5, help="MuJoCo timestep, s")
     return p
 
 
@@ -91,6 +230,10 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_info(args)
         if args.command == "tap":
             return cmd_tap(args)
+        if args.command == "sysid":
+            return cmd_sysid(args)
+        if args.command == "stagefit":
+            return cmd_stagefit(args)
     except (ValueError, FileNotFoundError) as e:
         print(f"afmsim: error: {e}", file=sys.stderr)
         return 2

@@ -156,20 +156,34 @@ def design_q(order: int = 4, cutoff_hz: float = 80.0, dt: float = 2e-4) -> Discr
 
 
 def design_b(g: DiscreteFilter, pi: DiscreteFilter,
-             lowpass_poles: tuple[float, ...] | None = None) -> DiscreteFilter:
+             lowpass_poles: tuple[float, ...] | None = None,
+             reflect_unstable_zeros: bool = True) -> DiscreteFilter:
     """b = (PI G / (1 + PI G))^-1 times a unit-DC-gain low-pass whose poles (distinct,
-    near the origin) make it causal. Requires a minimum-phase closed loop."""
+    near the origin) make it causal.
+
+    The inverse needs a minimum-phase closed loop. A zero z0 outside the unit circle
+    (sampling zeros of a model fitted without noise often are) is replaced by 1/z0*,
+    which keeps the magnitude response of the inverse up to a constant (restored at
+    DC) and leaves its phase error to the advance nb; with reflect_unstable_zeros=False
+    such a model is refused instead."""
     t = closed_loop(g, pi)
+    zeros = t.zeros
+    outside = np.abs(zeros) >= 1
+    if outside.any():
+        if not reflect_unstable_zeros:
+            raise FilterError(
+                f"the closed loop has zeros outside the unit circle ({zeros[outside]}): its "
+                "inverse would be unstable")
+        zeros = np.where(outside, 1 / np.conj(zeros), zeros)
+        num = np.real(np.poly(zeros)) * t.num[0]
+        num *= np.sum(t.num) / np.sum(num)
+        t = DiscreteFilter(num, t.den, t.dt, name=t.name)
     rel = t.den.size - t.num.size
     if lowpass_poles is None:
         lowpass_poles = tuple(0.01 * (i + 1) for i in range(rel))
     if len(lowpass_poles) < rel:
         raise ValueError(f"b needs at least {rel} low-pass poles for causality, got "
                          f"{len(lowpass_poles)}")
-    zeros = t.zeros
-    if zeros.size and np.max(np.abs(zeros)) >= 1:
-        raise FilterError("the closed loop has zeros on or outside the unit circle: its "
-                          "inverse would be unstable")
     lp_den = np.poly(lowpass_poles)
     num = np.polymul(t.den, [np.prod(1 - np.asarray(lowpass_poles))])
     den = np.polymul(t.num, lp_den)

@@ -330,7 +330,14 @@ class Plant:
         self._z_ctrl = self._act["stage_z"]
         self._x_travel = self.travel_m["scanner_x"]
         self._y_travel = self.travel_m["scanner_y"]
-        self._stage_act = m.actuator_actadr[self._act["stage_z"]]
+        self._stage_act = int(m.actuator_actadr[self._act["stage_z"]])
+        self._servo = None
+        inst = int(m.actuator_plugin[self._act["stage_z"]])
+        if inst >= 0:
+            adr = int(m.plugin_stateadr[inst])
+            n = int(m.plugin_statenum[inst])
+            ki = float(self.servo_config().get("ki", "0") or 0.0)
+            self._servo = (adr, n, ki)
         self._jnt = {n: m.joint(n) for n in ("scanner_x", "scanner_y", "stage_z")}
         self._sens = {n: m.sensor(n).adr[0] for n in ("stage_z", "scanner_x", "scanner_y")}
         self._probe_adr = m.sensor("probe").adr[0]
@@ -342,10 +349,18 @@ class Plant:
         self.timestep_s = float(m.opt.timestep)
         self.servo_period_s = float(self.config.get("servo_period", "2e-4"))
         self.steps_per_tick = int(round(self.servo_period_s / self.timestep_s))
-        self._state_adr = int(m.plugin_stateadr[0])
+        probe_instance = int(m.sensor_plugin[m.sensor("probe").id])
+        self._state_adr = int(m.plugin_stateadr[probe_instance])
         self.nmodes = int(float(self.config.get("nmodes", "1")))
         self._scalar = self._state_adr + 2 * self.nmodes
         self._nstate = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)
+
+    def servo_config(self) -> dict[str, str]:
+        """Configuration of the z-stage's drive electronics (afmsim.stage_servo)."""
+        for p in self.spec.plugins:
+            if p.plugin_name == "afmsim.stage_servo":
+                return dict(p.config)
+        return {}
 
     # ------------------------------------------------------------------ stepping
     def reset(self, stage_z_m: float = 0.0, x_m: float = 0.0, y_m: float = 0.0) -> Measurement:
@@ -357,9 +372,25 @@ class Plant:
             j = self._jnt[name]
             self.data.qpos[j.qposadr[0]] = value
             self.data.ctrl[self._act[name]] = value
-        self.data.act[self._stage_act] = cmds["stage_z"]
+        self._hold_stage(cmds["stage_z"])
         mujoco.mj_forward(self.model, self.data)
         return self.measure()
+
+    def _hold_stage(self, z: float) -> None:
+        """Put the z drive electronics in the steady state that holds the stage at z:
+        the servo's integral supplies the flexure force, its amplifier output equals
+        it, and its latency line is full of z (state layout: afm_plugin.c)."""
+        if self._servo is None:
+            if self._stage_act >= 0:
+                self.data.act[self._stage_act] = z
+            return
+        adr, n, ki = self._servo
+        force = float(self.model.jnt_stiffness[self._jnt["stage_z"].id]) * z
+        s = self.data.plugin_state
+        s[adr] = force / ki if ki > 0 else 0.0
+        s[adr + 1] = force
+        s[adr + 2] = 0.0
+        s[adr + 3:adr + n] = z
 
     def _commands(self, z_m: float, x_m: float | None, y_m: float | None) -> dict[str, float]:
         out = {"stage_z": _finite("z", z_m)}

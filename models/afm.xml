@@ -11,9 +11,12 @@
   Sources: cantilever (f0, k, Q, R, free amplitude) and grating (3.0 um pitch,
   82.5 nm steps): the reference paper (Necipoglu et al., "A Robust Repetitive
   Controller for Fast AFM Imaging"). Stage: PI P-517.3CD class travel (100 x 100 x
-  20 um); z resonance near the paper's identified 993 Hz, drive lag for its 80 Hz
-  bandwidth (refined by the stage-fitting work). Tip-sample constants: typical
-  values of VEDA / dForce (Si tip on SiO2, E* about 48 GPa).
+  20 um); the z flexure and its drive electronics (latency, internal PI servo on the
+  position sensor, amplifier lag) fitted by afmsim.stagefit (`afmsim stagefit`) so
+  that the stage, driven through a zero-order hold at 0.2 ms and read by its sensor,
+  reproduces the paper's identified G(z) (0.38 dB, 6.3 deg from 1 Hz to 1 kHz; step
+  0.8 % RMS). Tip-sample constants: typical values of VEDA / dForce (Si tip on SiO2,
+  E* about 48 GPa).
 -->
 <mujoco model="afmsim">
   <compiler angle="radian" autolimits="true"/>
@@ -53,6 +56,15 @@
         <config key="tip_site" value="tip"/>
       </instance>
     </plugin>
+    <plugin plugin="afmsim.stage_servo">
+      <!-- the closed-loop stage's electronics: fitted by afmsim.stagefit -->
+      <instance name="zservo">
+        <config key="kp" value="293280.26"/>
+        <config key="ki" value="768423143"/>
+        <config key="tau" value="2.0643e-4"/>
+        <config key="delay" value="6e-4"/>
+      </instance>
+    </plugin>
   </extension>
 
   <asset>
@@ -72,8 +84,8 @@
         <joint name="scanner_y" type="slide" axis="0 1 0" stiffness="8.883e5" damping="659.7"/>
         <body name="stage">
           <inertial pos="0 0 0" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>
-          <!-- flexure: 993 Hz, damping ratio 0.05 -->
-          <joint name="stage_z" type="slide" axis="0 0 1" stiffness="1.9465e6" damping="31.2"/>
+          <!-- flexure (fitted): 880.6 Hz, damping ratio 0.227 -->
+          <joint name="stage_z" type="slide" axis="0 0 1" stiffness="1530667.4" damping="109.3372"/>
           <geom name="holder" type="box" size="8e-6 8e-6 1e-6" pos="0 0 -2e-6" rgba=".6 .6 .65 1"/>
           <geom name="sample" type="hfield" hfield="sample" pos="0 0 0" rgba=".8 .7 .3 1"/>
         </body>
@@ -91,9 +103,9 @@
     <!-- piezo drives: force = k * command, so the static position equals the command -->
     <general name="scanner_x" joint="scanner_x" gainprm="2.3095e6" ctrlrange="-50e-6 50e-6"/>
     <general name="scanner_y" joint="scanner_y" gainprm="8.883e5" ctrlrange="-50e-6 50e-6"/>
-    <!-- z piezo behind its drive electronics (first-order lag, 80 Hz) -->
-    <general name="stage_z" joint="stage_z" gainprm="1.9465e6" ctrlrange="0 20e-6"
-             dyntype="filter" dynprm="1.989e-3"/>
+    <!-- z piezo behind the stage's own servo electronics -->
+    <plugin name="stage_z" plugin="afmsim.stage_servo" instance="zservo" joint="stage_z"
+            ctrlrange="0 20e-6"/>
   </actuator>
 
   <sensor>

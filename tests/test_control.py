@@ -155,3 +155,18 @@ def test_controller_sos_matches_the_transfer_function(design):
                           b.den, x)
     assert np.allclose(b.simulate(x), y_tf, rtol=1e-9, atol=1e-9 * np.abs(y_tf).max())
     assert math.isfinite(b.dc_gain)
+
+
+def test_b_from_a_nonminimum_phase_model():
+    """A ZOH-sampled third-order lag has a sampling zero outside the unit circle: b
+    reflects it (stable, unit DC gain) or, when asked, refuses the model."""
+    num, den = signal.cont2discrete(([1.0], np.poly([-300.0, -2000.0, -2500.0]) / 1.5e9),
+                                    T, method="zoh")[:2]
+    g = c.DiscreteFilter(np.ravel(num), den, T, name="G")
+    assert np.any(np.abs(np.roots(np.trim_zeros(np.ravel(num), "f"))) > 1)
+    kp, ki = c.tune_pi(g, 10.0)
+    pi = c.pi_filter(kp, ki, T)
+    b = c.design_b(g, pi)
+    assert np.all(np.abs(b.poles) < 1) and abs(b.dc_gain - 1) < 1e-9
+    with pytest.raises(c.FilterError, match="outside the unit circle"):
+        c.design_b(g, pi, reflect_unstable_zeros=False)
