@@ -190,6 +190,40 @@ def cmd_stagefit(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_track(args: argparse.Namespace) -> int:
+    """The paper's stage tracking experiments, PI against PI + RC."""
+    from tqdm import tqdm
+
+    from afmsim import control
+    from afmsim import experiments as ex
+    from afmsim.plant import Plant
+
+    plant = Plant(args.model)
+    d = ex.design_for_stage(plant, nq=args.nq, nb=args.nb)
+    a = control.analyze(d.g, control.pi_filter(d.kp, d.ki, d.g.dt), d.q, d.b,
+                        int(round(1 / plant.servo_period_s)), d.nq, d.nb)
+    print(f"stage identified (ARX 3/7); PI kp = {d.kp:.4g}, ki = {d.ki:.4g} /s (crossover "
+          f"15 Hz); q: order 4, 80 Hz; b: order {d.b.den.size - 1}; nq = {d.nq}, nb = {d.nb}")
+    print(f"PI loop: gain margin {a.gain_margin_pi:.3g}, phase margin "
+          f"{a.phase_margin_pi_deg:.1f} deg; max R(w) = {a.max_regeneration:.3g} "
+          f"({'stable' if a.rc_stable else 'NOT guaranteed stable'})")
+    with tqdm(total=ex.total_ticks(plant, args.periods), unit="tick", desc="tracking",
+              disable=not sys.stderr.isatty()) as bar:
+        res = ex.tracking_experiments(plant, d, periods=args.periods, progress=bar.update)
+    print(f"\n{'experiment':24s} {'RMS error per period (nm)':>44s}  last: RC vs PI")
+    names = list(res)
+    for i in range(0, len(names), 2):
+        pi, rc = res[names[i]], res[names[i + 1]]
+        for r in (pi, rc):
+            per = " ".join(f"{v * 1e9:6.2f}" for v in r.rms_per_period_m)
+            extra = ""
+            if r is rc:
+                gain = 1 - rc.rms_per_period_m[-1] / pi.rms_per_period_m[-1]
+                extra = f"  {100 * gain:+.1f} %"
+            print(f"{r.name:24s} {per:>44s}{extra}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="afmsim",
@@ -220,6 +254,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="JSON with num and den (or paper_filters.json); default: the paper's")
     sf.add_argument("--servo-period", type=float, default=2e-4, help="T, s (default 2e-4)")
     sf.add_argument("--timestep", type=float, default=2e-5, help="MuJoCo timestep, s")
+    tr = sub.add_parser("track", help="stage tracking: 100 nm square waves at 1 and 7 Hz and "
+                                      "amplitude jumps, PI against PI + RC")
+    tr.add_argument("--periods", type=int, default=6, help="periods per run (default 6)")
+    tr.add_argument("--nq", type=int, default=7, help="q advance, samples (default 7)")
+    tr.add_argument("--nb", type=int, default=4, help="b advance, samples (default 4)")
     return p
 
 
@@ -234,6 +273,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_sysid(args)
         if args.command == "stagefit":
             return cmd_stagefit(args)
+        if args.command == "track":
+            return cmd_track(args)
     except (ValueError, FileNotFoundError) as e:
         print(f"afmsim: error: {e}", file=sys.stderr)
         return 2

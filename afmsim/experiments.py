@@ -1,0 +1,146 @@
+"""Scenarios of the reference paper, run on the plant. Each returns plain results and
+never prints.
+
+Stage tracking (Section VI-A): a square-wave z reference with the probe far from
+the sample, PI against PI + repetitive controller.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from afmsim import control, sysid
+from afmsim.plant import Plant
+
+Z0_M = 5e-6  # operating point of the stage experiments: mid-travel, probe 5 um away
+
+
+def square_wave(f_hz: float, amplitudes_m: list[float] | np.ndarray, dt: float) -> np.ndarray:
+    """Square wave of frequency f_hz, one period per amplitude (peak-to-peak), about 0:
+    +a/2 in the first half period, -a/2 in the second."""
+    n = int(round(1 / (f_hz * dt)))
+    if n < 2:
+        raise ValueError(f"f_hz={f_hz!r} is too high for the sample time {dt!r} s")
+    half = np.where(np.arange(n) < n // 2, 0.5, -0.5)
+    return np.concatenate([a * half for a in amplitudes_m])
+
+
+@dataclass
+class StageDesign:
+    """The stage model and the controllers designed for it."""
+
+    g: control.DiscreteFilter
+    kp: float
+    ki: float
+    q: control.DiscreteFilter
+    b: control.DiscreteFilter
+    nq: int = 7
+    nb: int = 4
+
+    def controller(self, period: int, rc: bool, z0_m: float, travel_m: tuple[float, float]
+                   ) -> control.PIRC:
+        return control.PIRC(self.kp, self.ki, self.g.dt, u_min=travel_m[0] - z0_m,
+                            u_max=travel_m[1] - z0_m, q=self.q, b=self.b, period=period,
+                            nq=self.nq, nb=self.nb, rc_enabled=rc)
+
+
+def design_for_stage(plant: Plant, crossover_hz: float = 15.0, q_order: int = 4,
+                     q_cutoff_hz: float = 80.0, nq: int = 7, nb: int = 4,
+                     seed: int = 0) -> StageDesign:
+    """Identify the plant's stage (ARX 3/7 on a PRBS, as the paper) and design the PI
+    (tune_pi's rule, for the 1 Hz square wave) and the q and b filters from it."""
+    dt = plant.servo_period_s
+    u = sysid.prbs(3000, 50e-9, seed=seed, hold=4)
+    y = sysid.run_stage(plant, u, Z0_M)
+    m = sysid.arx(u, y, dt, na=7, nb=3)
+    g = control.DiscreteFilter(m.num, m.den, dt, name="G (identified)")
+    kp, ki = control.tune_pi(g, crossover_hz)
+    pi = control.pi_filter(kp, ki, dt)
+    q = control.design_q(q_order, q_cutoff_hz, dt)
+    b = control.design_b(g, pi)
+    return StageDesign(g, kp, ki, q, b, nq, nb)
+
+
+@dataclass
+class TrackingResult:
+    """One tracking run: time (s), reference, stage position and command (m)."""
+
+    name: str
+    period: int
+    time_s: np.ndarray
+    reference_m: np.ndarray
+    position_m: np.ndarray
+    command_m: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def error_m(self) -> np.ndarray:
+        return self.reference_m - self.position_m
+
+    def _per_period(self) -> np.ndarray:
+        n = self.error_m.size // self.period
+        return self.error_m[:n * self.period].reshape(n, self.period)
+
+    @property
+    def rms_per_period_m(self) -> np.ndarray:
+        return np.sqrt(np.mean(self._per_period() ** 2, axis=1))
+
+    @property
+    def mean_abs_per_period_m(self) -> np.ndarray:
+        return np.mean(np.abs(self._per_period()), axis=1)
+
+
+def track(plant: Plant, ctrl: control.PIRC, reference_m: np.ndarray, period: int,
+          name: str, z0_m: float = Z0_M,
+          progress: Callable[[int], None] | None = None) -> TrackingResult:
+    """Run the stage in closed loop on a reference about z0_m, one command per servo tick:
+    e = r - y from the stage sensor, z command = z0_m + controller output."""
+    ctrl.reset()
+    if ctrl.rc_enabled:
+        ctrl.set_rc(False)
+        ctrl.set_rc(True)
+    m = plant.reset(z0_m)
+    n = reference_m.size
+    y = np.empty(n)
+    u = np.empty(n)
+    for k in range(n):
+        y[k] = m.stage_z_m - z0_m
+        u[k] = ctrl.update(reference_m[k] - y[k])
+        m = plant.step(z0_m + u[k])
+        if progress and k % 500 == 0:
+            progress(min(500, n - k))
+    t = np.arange(n) * plant.servo_period_s
+    return TrackingResult(name, period, t, reference_m, y, z0_m + u,
+                          {"kp": ctrl.kp, "ki": ctrl.ki, "rc": ctrl.rc_enabled,
+                           "nq": ctrl.nq, "nb": ctrl.nb})
+
+
+def tracking_experiments(plant: Plant, design: StageDesign, periods: int = 6,
+                         progress: Callable[[int], None] | None = None
+                         ) -> dict[str, TrackingResult]:
+    """The paper's stage experiments: 100 nm square waves at 1 Hz and 7 Hz, PI against
+    PI + RC; and 1 Hz square waves whose amplitude jumps 5 -> 80 nm and 80 -> 5 nm."""
+    dt = plant.servo_period_s
+    travel = plant.travel_m["stage_z"]
+    out = {}
+    cases = [(f"{f:g} Hz", f, [100e-9] * periods) for f in (1.0, 7.0)]
+    half = periods // 2
+    cases += [("5 -> 80 nm", 1.0, [5e-9] * half + [80e-9] * (periods - half)),
+              ("80 -> 5 nm", 1.0, [80e-9] * half + [5e-9] * (periods - half))]
+    for label, f, amps in cases:
+        n = int(round(1 / (f * dt)))
+        ref = square_wave(f, amps, dt)
+        for rc in (False, True):
+            name = f"{label}, {'PI+RC' if rc else 'PI'}"
+            out[name] = track(plant, design.controller(n, rc, Z0_M, travel), ref, n, name,
+                              progress=progress)
+    return out
+
+
+def total_ticks(plant: Plant, periods: int = 6) -> int:
+    dt = plant.servo_period_s
+    per = [int(round(1 / (f * dt))) * periods for f in (1.0, 7.0, 1.0, 1.0)]
+    return 2 * sum(per)
