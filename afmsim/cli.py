@@ -224,6 +224,76 @@ def cmd_track(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_scan(args: argparse.Namespace) -> int:
+    """The main job: a tapping-mode scan of the grating in closed loop."""
+    import json
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from afmsim import experiments as ex
+    from afmsim.plant import Plant
+    from afmsim.scan import ScanConfig, scan
+
+    plant = Plant(args.model)
+    cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
+                     speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint,
+                     rc=args.controller == "pirc", nq=args.nq, nb=args.nb)
+    cfg.validate(plant)
+    design = ex.design_for_stage(plant, nq=cfg.nq, nb=cfg.nb)
+    out = Path(args.out)
+    n = int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
+    recorder = None
+    if args.rrd != "none":
+        from afmsim.recording import ScanRecorder
+
+        a_free = float(plant.config["free_amplitude"])
+        recorder = ScanRecorder(args.rrd or out / "scan.rrd",
+                                {"scan": vars(args) | {"command": "scan"}},
+                                height_range_m=2.5 * cfg.step_height_m,
+                                force_range_n=(0.0, 50e-9),
+                                error_range_m=(-0.3 * a_free, 0.3 * a_free))
+    T = plant.servo_period_s
+    with tqdm(total=cfg.lines * n, unit="tick", desc="scanning",
+              disable=not sys.stderr.isatty()) as bar:
+        def on_line(line, sig, images):
+            if recorder is not None:
+                recorder.line(line, line * n * T, T,
+                              {k: sig[k] for k in ("amplitude_m", "error_m", "z_command_m",
+                                                   "stage_z_m", "mean_force_n",
+                                                   "peak_force_n")},
+                              {"height_m": images["height_sensor_m"],
+                               "mean_force_n": images["mean_force_n"],
+                               "error_m": images["error_m"]})
+
+        r = scan(plant, cfg, design=design, out=out, progress=bar.update, on_line=on_line)
+    if recorder is not None:
+        recorder.metrics(r.summary)
+        recorder.close()
+    s = r.summary
+    name = "PI+RC" if cfg.rc else "PI"
+    print(f"{name} scan of the grating: {cfg.lines} lines x {cfg.pixels} px, "
+          f"{cfg.size_m * 1e6:g} um at {cfg.speed_m_s * 1e6:g} um/s, setpoint "
+          f"{cfg.setpoint:g} of the free amplitude")
+    print(f"engage: {r.engage['time_s'] * 1e3:.1f} ms, peak force "
+          f"{r.engage['peak_force_n'] * 1e9:.1f} nN")
+    rows = [("CSE (Eq. 11)", s["cse"], ""), ("error RMS", s["error_rms_m"] * 1e9, "nm"),
+            ("error mean |e|", s["error_mean_abs_m"] * 1e9, "nm"),
+            ("profile error (last trace)", s["profile_error_m"] * 1e9, "nm"),
+            ("true mean force", s["mean_force_n"] * 1e9, "nN"),
+            ("estimated force (amplitude)", s["estimated_force_n"] * 1e9, "nN"),
+            ("nominal force", s["nominal_force_n"] * 1e9, "nN"),
+            ("force deviation RMS", s["force_deviation_rms_n"] * 1e9, "nN"),
+            ("force above nominal", s["force_above_nominal_n"] * 1e9, "nN"),
+            ("peak force", s["peak_force_n"] * 1e9, "nN")]
+    for label, v, unit in rows:
+        print(f"  {label:30s} {v:12.4g} {unit}")
+    print(f"results: {out}/" + (f", recording: {recorder.path}" if recorder else ""))
+    (out / "summary.json").write_text(json.dumps({"summary": s, "engage": r.engage},
+                                                 indent=2, default=float))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="afmsim",
@@ -254,6 +324,23 @@ def build_parser() -> argparse.ArgumentParser:
                     help="JSON with num and den (or paper_filters.json); default: the paper's")
     sf.add_argument("--servo-period", type=float, default=2e-4, help="T, s (default 2e-4)")
     sf.add_argument("--timestep", type=float, default=2e-5, help="MuJoCo timestep, s")
+    sc = sub.add_parser("scan", help="the main job: closed-loop tapping-mode scan of the "
+                                     "default grating; writes images, a recording and prints "
+                                     "a summary")
+    sc.add_argument("--speed", type=float, default=21e-6, help="scan speed, m/s (default 21e-6)")
+    sc.add_argument("--size", type=float, default=3e-6, help="trace length, m (default 3e-6)")
+    sc.add_argument("--height", type=float, default=0.0,
+                    help="extent along y, m (default 0: the same line)")
+    sc.add_argument("--lines", type=int, default=4, help="number of lines (default 4)")
+    sc.add_argument("--pixels", type=int, default=128, help="pixels per trace (default 128)")
+    sc.add_argument("--setpoint", type=float, default=0.7,
+                    help="amplitude setpoint, fraction of the free amplitude (default 0.7)")
+    sc.add_argument("--controller", choices=("pi", "pirc"), default="pirc",
+                    help="z controller (default pirc: PI + repetitive)")
+    sc.add_argument("--nq", type=int, default=7, help="q advance, samples (default 7)")
+    sc.add_argument("--nb", type=int, default=4, help="b advance, samples (default 4)")
+    sc.add_argument("--out", default="afmsim-out/scan", help="output folder")
+    sc.add_argument("--rrd", default="", help="recording path (default OUT/scan.rrd; 'none': off)")
     tr = sub.add_parser("track", help="stage tracking: 100 nm square waves at 1 and 7 Hz and "
                                       "amplitude jumps, PI against PI + RC")
     tr.add_argument("--periods", type=int, default=6, help="periods per run (default 6)")
@@ -275,6 +362,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_stagefit(args)
         if args.command == "track":
             return cmd_track(args)
+        if args.command == "scan":
+            return cmd_scan(args)
     except (ValueError, FileNotFoundError) as e:
         print(f"afmsim: error: {e}", file=sys.stderr)
         return 2

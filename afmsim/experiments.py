@@ -40,11 +40,10 @@ class StageDesign:
     nq: int = 7
     nb: int = 4
 
-    def controller(self, period: int, rc: bool, z0_m: float, travel_m: tuple[float, float]
-                   ) -> control.PIRC:
-        return control.PIRC(self.kp, self.ki, self.g.dt, u_min=travel_m[0] - z0_m,
-                            u_max=travel_m[1] - z0_m, q=self.q, b=self.b, period=period,
-                            nq=self.nq, nb=self.nb, rc_enabled=rc)
+    def controller(self, period: int, rc: bool, u_min: float, u_max: float) -> control.PIRC:
+        """PI (+ RC of the given period) with output limits u_min, u_max."""
+        return control.PIRC(self.kp, self.ki, self.g.dt, u_min=u_min, u_max=u_max, q=self.q,
+                            b=self.b, period=period, nq=self.nq, nb=self.nb, rc_enabled=rc)
 
 
 def design_for_stage(plant: Plant, crossover_hz: float = 15.0, q_order: int = 4,
@@ -135,8 +134,8 @@ def tracking_experiments(plant: Plant, design: StageDesign, periods: int = 6,
         ref = square_wave(f, amps, dt)
         for rc in (False, True):
             name = f"{label}, {'PI+RC' if rc else 'PI'}"
-            out[name] = track(plant, design.controller(n, rc, Z0_M, travel), ref, n, name,
-                              progress=progress)
+            ctrl = design.controller(n, rc, travel[0] - Z0_M, travel[1] - Z0_M)
+            out[name] = track(plant, ctrl, ref, n, name, progress=progress)
     return out
 
 

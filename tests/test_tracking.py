@@ -29,9 +29,9 @@ def test_rc_beats_pi_on_the_stage(setup, f_hz):
     plant, d = setup
     n = int(round(1 / (f_hz * plant.servo_period_s)))
     ref = ex.square_wave(f_hz, [100e-9] * 4, plant.servo_period_s)
-    travel = plant.travel_m["stage_z"]
-    pi = ex.track(plant, d.controller(n, False, ex.Z0_M, travel), ref, n, "PI")
-    rc = ex.track(plant, d.controller(n, True, ex.Z0_M, travel), ref, n, "PI+RC")
+    lo, hi = (t - ex.Z0_M for t in plant.travel_m["stage_z"])
+    pi = ex.track(plant, d.controller(n, False, lo, hi), ref, n, "PI")
+    rc = ex.track(plant, d.controller(n, True, lo, hi), ref, n, "PI+RC")
     e_pi, e_rc = pi.rms_per_period_m, rc.rms_per_period_m
     # no memory yet: identical until the advanced taps reach the first samples
     quiet = n - d.nq - d.nb
@@ -46,9 +46,9 @@ def test_amplitude_drop_transient_dies_out(setup):
     plant, d = setup
     n = int(round(1 / plant.servo_period_s))
     ref = ex.square_wave(1.0, [80e-9] * 2 + [5e-9] * 4, plant.servo_period_s)
-    travel = plant.travel_m["stage_z"]
-    pi = ex.track(plant, d.controller(n, False, ex.Z0_M, travel), ref, n, "PI")
-    rc = ex.track(plant, d.controller(n, True, ex.Z0_M, travel), ref, n, "PI+RC")
+    lo, hi = (t - ex.Z0_M for t in plant.travel_m["stage_z"])
+    pi = ex.track(plant, d.controller(n, False, lo, hi), ref, n, "PI")
+    rc = ex.track(plant, d.controller(n, True, lo, hi), ref, n, "PI+RC")
     e_pi, e_rc = pi.rms_per_period_m, rc.rms_per_period_m
     assert e_rc[2] > e_pi[2]                   # the overshoot after the drop
     assert e_rc[-1] < e_pi[-1]                 # gone within a few periods

@@ -1,0 +1,231 @@
+"""Tapping-mode raster scanning in closed loop (paper Section VI-B).
+
+The z controller (PI, or PI + RC with the line as its period) keeps the lock-in
+amplitude at the setpoint: e = A_set - A, z command = z_engage - u. Each line is a
+trace and a retrace along x at constant speed; the scanner moves the sample, so the
+tip is over sample point (x, y) when the scanner is at (-x, -y). Before the first
+line the probe starts start_gap_m above the sample and the controller closes the
+gap itself (engage). Images are written line by line to memory-mapped .npy files
+when an output folder is given, so an interrupted scan keeps its finished lines.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from afmsim import metrics
+from afmsim.experiments import StageDesign, design_for_stage
+from afmsim.plant import Plant
+
+IMAGES = ("height_command_m", "height_sensor_m", "error_m", "amplitude_m", "phase_rad",
+          "mean_force_n", "peak_force_n", "true_height_m")
+
+
+@dataclass(frozen=True)
+class ScanConfig:
+    """What to scan and how (SI units)."""
+
+    size_m: float = 3e-6            # trace length along x
+    lines: int = 4
+    pixels: int = 128               # per trace
+    speed_m_s: float = 21e-6
+    height_m: float = 0.0           # extent along y (0: the same line again and again)
+    center_m: tuple[float, float] = (0.0, 0.0)
+    setpoint: float = 0.7           # of the free amplitude
+    rc: bool = True
+    nq: int = 7
+    nb: int = 4
+    start_gap_m: float = 300e-9     # lowest tip point above the highest sample point
+    engage_timeout_s: float = 1.0
+    step_height_m: float = 82.5e-9  # for the CSE (Eq. 11)
+    step_width_m: float = 1.5e-6
+
+    def validate(self, plant: Plant) -> None:
+        if not (math.isfinite(self.speed_m_s) and self.speed_m_s > 0):
+            raise ValueError(f"scan speed {self.speed_m_s!r} m/s must be > 0")
+        if not 0 < self.setpoint < 1:
+            raise ValueError(f"setpoint {self.setpoint!r} must be in (0, 1) of the free "
+                             "amplitude")
+        if self.lines < 1 or self.pixels < 2:
+            raise ValueError(f"lines={self.lines} must be >= 1 and pixels={self.pixels} >= 2")
+        if not (self.size_m > 0 and self.height_m >= 0):
+            raise ValueError(f"scan size {self.size_m!r} x {self.height_m!r} m must be > 0")
+        for axis, half, c in (("scanner_x", self.size_m / 2, self.center_m[0]),
+                              ("scanner_y", self.height_m / 2, self.center_m[1])):
+            lo, hi = plant.travel_m[axis]
+            if not (lo <= -c - half and -c + half <= hi):
+                raise ValueError(f"scan of {2 * half!r} m about {c!r} m exceeds the {axis} "
+                                 f"travel [{lo!r}, {hi!r}] m")
+        hx, hy = (float(v) for v in plant.model.hfield("sample").size[:2])
+        if (abs(self.center_m[0]) + self.size_m / 2 > hx
+                or abs(self.center_m[1]) + self.height_m / 2 > hy):
+            raise ValueError(f"the scan leaves the sample's heightfield ({2 * hx:g} x "
+                             f"{2 * hy:g} m)")
+
+
+@dataclass
+class ScanResult:
+    """Images (lines x pixels, trace and retrace), the last line's tick signals, and
+    the scan's metrics."""
+
+    config: ScanConfig
+    trace: dict[str, np.ndarray]
+    retrace: dict[str, np.ndarray]
+    profile: dict[str, np.ndarray]
+    summary: dict[str, float]
+    engage: dict[str, float]
+    meta: dict = field(default_factory=dict)
+
+    def save(self, folder: str | Path) -> Path:
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        np.savez(folder / "profile.npz", **self.profile)
+        (folder / "summary.json").write_text(json.dumps(
+            {"config": asdict(self.config), "summary": self.summary, "engage": self.engage,
+             "meta": self.meta}, indent=2, default=float))
+        return folder
+
+
+def _line_path(cfg: ScanConfig, n: int) -> np.ndarray:
+    """x of the tip over the sample for the n ticks of one line: trace then retrace."""
+    half = n // 2
+    x0, x1 = cfg.center_m[0] - cfg.size_m / 2, cfg.center_m[0] + cfg.size_m / 2
+    trace = x0 + (x1 - x0) * (np.arange(half) + 0.5) / half
+    return np.concatenate([trace, trace[::-1], np.full(n - 2 * half, x0)])
+
+
+def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
+         out: str | Path | None = None,
+         progress: Callable[[int], None] | None = None,
+         on_line: Callable[[int, dict[str, np.ndarray], dict[str, np.ndarray]], None] | None
+         = None) -> ScanResult:
+    """Engage, then scan cfg.lines lines; returns images, the last line and metrics.
+
+    on_line(line, signals, trace_images) is called after each line with its tick
+    signals and the trace images so far (for recordings and progress displays)."""
+    cfg.validate(plant)
+    if design is None:
+        design = design_for_stage(plant, nq=cfg.nq, nb=cfg.nb)
+    T = plant.servo_period_s
+    n = int(round(2 * cfg.size_m / cfg.speed_m_s / T))
+    if n < 2 * cfg.pixels:
+        raise ValueError(f"{n} servo ticks per line are fewer than 2 per pixel: lower the "
+                         f"speed or the pixel count")
+    a_free = float(plant.config["free_amplitude"])
+    a_set = cfg.setpoint * a_free
+    k, q = float(plant.config["k"]), float(plant.config["q"])
+    # start: the sample's highest point start_gap_m below the tip's lowest point
+    top = float(plant.model.hfield("sample").size[2])
+    site_z = float(plant.model.body("cantilever_base").pos[2] + plant.model.site("tip").pos[2])
+    z0 = site_z - a_free - cfg.start_gap_m - top
+    travel = plant.travel_m["stage_z"]
+    # the controller's output u moves z the other way: z = z0 - u
+    ctrl = design.controller(n, False, z0 - travel[1], z0 - travel[0])
+    x_path = _line_path(cfg, n)
+    y_of_line = (np.linspace(-cfg.height_m / 2, cfg.height_m / 2, cfg.lines) + cfg.center_m[1]
+                 if cfg.lines > 1 else np.array([cfg.center_m[1]]))
+
+    # engage
+    m = plant.reset(z0, -x_path[0], -y_of_line[0])
+    settle, peak, t_engage = 0, 0.0, 0.0
+    max_ticks = int(cfg.engage_timeout_s / T)
+    for i in range(max_ticks):
+        e = a_set - m.lockin_amplitude_m
+        z = z0 - ctrl.update(e)
+        m = plant.step(z, -x_path[0], -y_of_line[0])
+        peak = max(peak, m.peak_force_n)
+        settle = settle + 1 if abs(e) < 0.02 * a_set else 0
+        if settle >= int(0.01 / T):
+            t_engage = (i + 1) * T
+            break
+    else:
+        raise RuntimeError(f"engage did not settle within {cfg.engage_timeout_s:g} s "
+                           f"(amplitude {m.lockin_amplitude_m:.3g} m, setpoint {a_set:.3g} m)")
+    engage = {"time_s": t_engage, "peak_force_n": peak, "z_m": z}
+    if cfg.rc:
+        ctrl.set_rc(True)
+
+    # images, written line by line
+    shape = (cfg.lines, cfg.pixels)
+    if out is not None:
+        folder = Path(out)
+        folder.mkdir(parents=True, exist_ok=True)
+        def mk(name):
+            a = np.lib.format.open_memmap(folder / f"{name}.npy", "w+", float, shape)
+            a[:] = np.nan  # lines not scanned yet
+            a.flush()
+            return a
+    else:
+        mk = lambda name: np.full(shape, np.nan)  # noqa: E731
+    trace = {k_: mk(f"trace_{k_}") for k_ in IMAGES}
+    retrace = {k_: mk(f"retrace_{k_}") for k_ in IMAGES}
+    half = n // 2
+    pix = np.minimum((np.arange(half) * cfg.pixels) // half, cfg.pixels - 1)
+
+    sig = {name: np.empty(n) for name in ("x_m", "z_command_m", "stage_z_m", "amplitude_m",
+                                          "phase_rad", "error_m", "mean_force_n",
+                                          "peak_force_n", "true_height_m")}
+    abs_err_sum, forces, peak_all = 0.0, [], 0.0
+    for line in range(cfg.lines):
+        yv = y_of_line[line]
+        for i in range(n):
+            e = a_set - m.lockin_amplitude_m
+            z = z0 - ctrl.update(e)
+            m = plant.step(z, -x_path[i], -yv)
+            sig["x_m"][i] = x_path[i]
+            sig["z_command_m"][i] = z
+            sig["stage_z_m"][i] = m.stage_z_m
+            sig["amplitude_m"][i] = m.lockin_amplitude_m
+            sig["phase_rad"][i] = m.lockin_phase_rad
+            sig["error_m"][i] = e
+            sig["mean_force_n"][i] = m.mean_force_n
+            sig["peak_force_n"][i] = m.peak_force_n
+            sig["true_height_m"][i] = m.surface_height_m - m.stage_z_m
+        if progress:
+            progress(n)
+        abs_err_sum += float(np.sum(np.abs(sig["error_m"])))
+        forces.append(sig["mean_force_n"].copy())
+        peak_all = max(peak_all, float(sig["peak_force_n"].max()))
+        vals = {"height_command_m": -sig["z_command_m"], "height_sensor_m": -sig["stage_z_m"],
+                "error_m": sig["error_m"], "amplitude_m": sig["amplitude_m"],
+                "phase_rad": sig["phase_rad"], "mean_force_n": sig["mean_force_n"],
+                "peak_force_n": sig["peak_force_n"], "true_height_m": sig["true_height_m"]}
+        counts = np.bincount(pix, minlength=cfg.pixels)
+        for name, v in vals.items():
+            trace[name][line] = np.bincount(pix, v[:half], cfg.pixels) / counts
+            retrace[name][line] = (np.bincount(pix, v[half:2 * half][::-1], cfg.pixels)
+                                   / counts)
+            if out is not None:
+                trace[name].flush()
+                retrace[name].flush()
+        if on_line:
+            on_line(line, sig, trace)
+
+    f_nom = metrics.nominal_force(a_free, a_set, k, q)
+    f_all = np.concatenate(forces)
+    h_meas = -sig["stage_z_m"][:half]
+    summary = {
+        "cse": abs_err_sum * T * cfg.speed_m_s / (cfg.step_height_m * cfg.step_width_m),
+        "error_rms_m": float(np.sqrt(np.mean(sig["error_m"] ** 2))),
+        "error_mean_abs_m": float(np.mean(np.abs(sig["error_m"]))),
+        "profile_error_m": metrics.profile_error(h_meas, sig["true_height_m"][:half]),
+        "nominal_force_n": f_nom,
+        "peak_force_n": peak_all,
+        "estimated_force_n": float(np.mean(metrics.estimated_force(sig["amplitude_m"],
+                                                                   a_free, k, q))),
+        **metrics.force_statistics(f_all, f_nom),
+    }
+    result = ScanResult(cfg, {k_: np.asarray(v) for k_, v in trace.items()},
+                        {k_: np.asarray(v) for k_, v in retrace.items()},
+                        {k_: v.copy() for k_, v in sig.items()}, summary, engage,
+                        {"ticks_per_line": n, "servo_period_s": T, "kp": ctrl.kp,
+                         "ki": ctrl.ki})
+    if out is not None:
+        result.save(out)
+    return result

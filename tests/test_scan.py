@@ -1,0 +1,115 @@
+"""Closed-loop tapping-mode scans of the grating (paper Section VI-B)."""
+
+import numpy as np
+import pytest
+
+from afmsim import experiments as ex
+from afmsim.scan import ScanConfig, scan
+
+
+@pytest.fixture(scope="module")
+def plant_design():
+    from afmsim import Plant
+
+    plant = Plant()
+    return plant, ex.design_for_stage(plant)
+
+
+def edges(x, h, level):
+    """x of the rising crossings of h through level, linearly interpolated."""
+    up = np.nonzero((h[:-1] < level) & (h[1:] >= level))[0]
+    return x[up] + (level - h[up]) * (x[up + 1] - x[up]) / (h[up + 1] - h[up])
+
+
+def test_slow_scan_images_the_grating(plant_design):
+    """3 um/s over 6.6 um (two rising edges): pitch within 1 %, step height within 2 %."""
+    plant, d = plant_design
+    r = scan(plant, ScanConfig(size_m=6.6e-6, lines=1, pixels=660, speed_m_s=3e-6, rc=False),
+             design=d)
+    half = r.meta["ticks_per_line"] // 2
+    x = r.profile["x_m"][:half]
+    h = -r.profile["stage_z_m"][:half]
+    lo, hi = np.percentile(h, 25), np.percentile(h, 75)
+    mid = 0.5 * (lo + hi)
+    step = np.median(h[h > mid]) - np.median(h[h < mid])
+    assert abs(step / 82.5e-9 - 1) < 0.02
+    e = edges(x, h, mid)
+    assert len(e) == 2
+    assert abs((e[1] - e[0]) / 3e-6 - 1) < 0.01
+
+
+def test_rc_beats_pi_at_21_um_s(plant_design):
+    plant, d = plant_design
+    res = {rc: scan(plant, ScanConfig(rc=rc, lines=4, speed_m_s=21e-6), design=d)
+           for rc in (False, True)}
+    assert res[True].summary["cse"] < res[False].summary["cse"]
+    assert (res[True].summary["force_deviation_rms_n"]
+            < res[False].summary["force_deviation_rms_n"])
+
+
+def test_engage_force_is_bounded(plant_design):
+    """The engage from 300 nm above closes the gap with a peak force no larger than
+    1.5 times the steady tapping peak at the setpoint on the same spot."""
+    plant, d = plant_design
+    r = scan(plant, ScanConfig(rc=False, lines=1, size_m=0.2e-6, pixels=8), design=d)
+    plant.reset(r.engage["z_m"], 0.1e-6, 0.0)
+    steady = max(plant.step(r.engage["z_m"], 0.1e-6, 0.0).peak_force_n for _ in range(40))
+    assert r.engage["peak_force_n"] <= 1.5 * steady
+    assert r.engage["time_s"] < 1.0
+
+
+def test_interrupted_scan_keeps_finished_lines(plant_design, tmp_path):
+    plant, d = plant_design
+
+    def stop_after_two(line, signals, images):
+        if line == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        scan(plant, ScanConfig(lines=5, size_m=0.5e-6, pixels=16, height_m=0.4e-6),
+             design=d, out=tmp_path, on_line=stop_after_two)
+    img = np.load(tmp_path / "trace_height_sensor_m.npy")
+    assert np.isfinite(img[:2]).all() and np.isnan(img[2:]).all()
+
+
+@pytest.mark.parametrize("kwargs,fragment", [
+    ({"speed_m_s": 0.0}, "speed"),
+    ({"speed_m_s": -1e-6}, "speed"),
+    ({"setpoint": 1.0}, "setpoint"),
+    ({"setpoint": 0.0}, "setpoint"),
+    ({"size_m": 200e-6}, "travel"),
+    ({"size_m": 20e-6}, "heightfield"),
+])
+def test_bad_scan_input_is_refused(plant_design, kwargs, fragment):
+    plant, d = plant_design
+    with pytest.raises(ValueError, match=fragment):
+        scan(plant, ScanConfig(**kwargs), design=d)
+
+
+def test_bad_height_maps_are_refused():
+    from afmsim.samples import HeightMap
+
+    with pytest.raises(ValueError, match="NaN"):
+        HeightMap(np.array([[0.0, np.nan], [0.0, 1e-9]]), 1e-6, 1e-6)
+    with pytest.raises(ValueError, match="2-D"):
+        HeightMap(np.zeros(5), 1e-6, 1e-6)
+
+
+def test_scan_command_writes_results_and_a_valid_recording(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = tmp_path / "scan"
+    r = subprocess.run([sys.executable, "-m", "afmsim.cli", "scan", "--lines", "2",
+                        "--out", str(out)], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "CSE" in r.stdout
+    s = json.loads((out / "summary.json").read_text())["summary"]
+    assert s["cse"] > 0
+    assert np.isfinite(np.load(out / "trace_height_sensor_m.npy")).all()
+    rerun = Path(sys.executable).with_name("rerun")
+    v = subprocess.run([str(rerun), "rrd", "verify", str(out / "scan.rrd")],
+                       capture_output=True, text=True)
+    assert v.returncode == 0, v.stderr
