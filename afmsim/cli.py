@@ -125,37 +125,24 @@ def cmd_sysid(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     png = out / "sysid_bode.png"
-    _bode_png(png, m, ref, sysid.empirical_frequency_response(u, y, T, 0.05))
+    from afmsim import figures
+
+    figures.bode(png, m, ref, sysid.empirical_frequency_response(u, y, T, 0.05))
     print(f"\nBode plot: {png}")
+    if args.rrd != "none":
+        from afmsim.recording import record_curves
+
+        f = np.logspace(0, np.log10(0.5 / T * 0.999), 400)
+        curves = {}
+        for name, mod in (("identified", m), ("published", ref)):
+            if mod is not None:
+                h = mod.frequency_response(f)
+                curves[f"{name}/magnitude_db"] = 20 * np.log10(np.abs(h))
+                curves[f"{name}/phase_deg"] = np.degrees(np.unwrap(np.angle(h)))
+        rrd = record_curves(args.rrd or out / "sysid.rrd", "bode", f, curves, {"bode": png},
+                            {"sysid": vars(args) | {"summary": s}})
+        print(f"recording: {rrd}")
     return 0
-
-
-def _bode_png(path, model, ref, empirical) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    f = np.logspace(0, np.log10(0.5 / model.dt * 0.999), 400)
-    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
-    for name, mod, style in (("identified (simulated stage)", model, "-"),
-                             ("published G(z)", ref, "--")):
-        if mod is None:
-            continue
-        h = mod.frequency_response(f)
-        ax1.semilogx(f, 20 * np.log10(np.abs(h)), style, label=name)
-        ax2.semilogx(f, np.degrees(np.unwrap(np.angle(h))), style)
-    ax1.semilogx(empirical.f_hz, empirical.magnitude_db, ".", ms=2, alpha=0.4,
-                 label="empirical (FFT)")
-    ax1.set_ylabel("magnitude (dB)")
-    ax2.set_ylabel("phase (deg)")
-    ax2.set_xlabel("frequency (Hz)")
-    ax1.legend()
-    ax1.grid(True, which="both", alpha=0.3)
-    ax2.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def cmd_stagefit(args: argparse.Namespace) -> int:
@@ -210,6 +197,24 @@ def cmd_track(args: argparse.Namespace) -> int:
     with tqdm(total=ex.total_ticks(plant, args.periods), unit="tick", desc="tracking",
               disable=not sys.stderr.isatty()) as bar:
         res = ex.tracking_experiments(plant, d, periods=args.periods, progress=bar.update)
+    from pathlib import Path
+
+    from afmsim import figures
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    png_loop = figures.loop_analysis(out / "loop_analysis.png", a)
+    png_track = figures.tracking(out / "tracking.png", res)
+    if args.rrd != "none":
+        from afmsim.recording import TrackRecorder
+
+        with TrackRecorder(args.rrd or out / "track.rrd", vars(args) | {"kp": d.kp,
+                                                                         "ki": d.ki}) as rec:
+            for r in res.values():
+                rec.run(r)
+            rec.figures({"loop_analysis": png_loop, "tracking": png_track})
+        print(f"recording: {rec.path}")
+    print(f"figures: {png_loop}, {png_track}")
     print(f"\n{'experiment':24s} {'RMS error per period (nm)':>44s}  last: RC vs PI")
     names = list(res)
     for i in range(0, len(names), 2):
@@ -318,7 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--na", type=int, default=7, help="denominator degree (default 7)")
     si.add_argument("--nb", type=int, default=3, help="numerator degree (default 3)")
     si.add_argument("--target", default=None, help="paper_filters.json with the published G")
-    si.add_argument("--out", default="afmsim-out", help="output folder (default afmsim-out)")
+    si.add_argument("--out", default="afmsim-out/sysid", help="output folder")
+    si.add_argument("--rrd", default="", help="recording path (default OUT/sysid.rrd; 'none': off)")
     sf = sub.add_parser("stagefit", help="fit the physical z-stage to a target G(z)")
     sf.add_argument("--target", default=None,
                     help="JSON with num and den (or paper_filters.json); default: the paper's")
@@ -346,6 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--periods", type=int, default=6, help="periods per run (default 6)")
     tr.add_argument("--nq", type=int, default=7, help="q advance, samples (default 7)")
     tr.add_argument("--nb", type=int, default=4, help="b advance, samples (default 4)")
+    tr.add_argument("--out", default="afmsim-out/track", help="output folder for figures")
+    tr.add_argument("--rrd", default="", help="recording path (default OUT/track.rrd; 'none': off)")
     return p
 
 

@@ -241,9 +241,13 @@ class LoopAnalysis:
 
 
 def analyze(g: DiscreteFilter, pi: DiscreteFilter, q: DiscreteFilter, b: DiscreteFilter,
-            period: int, nq: int, nb: int, npoints: int = 4000) -> LoopAnalysis:
-    """L, S, T with and without the RC (Eq. 3-4) and R(w) with the advances (Eq. 1)."""
+            period: int, nq: int, nb: int, npoints: int | None = None) -> LoopAnalysis:
+    """L, S, T with and without the RC (Eq. 3-4) and R(w) with the advances (Eq. 1), on
+    a linear grid fine enough to resolve the RC's comb (10 points per harmonic of the
+    period by default)."""
     dt = g.dt
+    if npoints is None:
+        npoints = max(4000, 10 * period)
     f = np.linspace(0.5 / dt / npoints, 0.5 / dt * (1 - 1.0 / npoints), npoints)
     z = np.exp(2j * np.pi * f * dt)
     gz, piz, qz, bz = (x.frequency_response(f) for x in (g, pi, q, b))

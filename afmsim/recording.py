@@ -74,3 +74,65 @@ class ScanRecorder:
 
     def close(self) -> None:
         self.rec.disconnect()
+
+
+def record_curves(path: str | Path, title: str, f_hz: np.ndarray,
+                  curves: dict[str, np.ndarray], images: dict[str, Path] | None = None,
+                  parameters: dict | None = None) -> Path:
+    """A recording of frequency-domain curves (Bode magnitude and phase, R(w), S, T):
+    each curve is a scalar series over a ``frequency_mHz`` sequence timeline; PNG
+    figures of the run are attached as images."""
+    import rerun as rr
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream("afmsim", make_default=False)
+    rec.save(str(path))
+    if parameters:
+        rec.log("run/parameters", rr.TextDocument(json.dumps(parameters, indent=2,
+                                                             default=str)), static=True)
+    idx = [rr.TimeColumn("frequency_mHz", sequence=np.round(np.asarray(f_hz) * 1e3)
+                         .astype(np.int64))]
+    for name, v in curves.items():
+        rec.send_columns(f"{title}/{name}", indexes=idx,
+                         columns=rr.Scalars.columns(scalars=np.asarray(v, float)))
+    for name, png in (images or {}).items():
+        rec.log(f"figures/{name}", rr.EncodedImage(path=str(png)), static=True)
+    rec.disconnect()
+    return path
+
+
+class TrackRecorder:
+    """One recording of the tracking experiments: per run, reference, position, command
+    and error on the sim_time timeline (runs under tracking/<name>/)."""
+
+    def __init__(self, path: str | Path, parameters: dict):
+        import rerun as rr
+
+        self._rr = rr
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec = rr.RecordingStream("afmsim", make_default=False)
+        self.rec.save(str(self.path))
+        self.rec.log("run/parameters", rr.TextDocument(json.dumps(parameters, indent=2,
+                                                                  default=str)), static=True)
+
+    def __enter__(self) -> TrackRecorder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.rec.disconnect()
+
+    def run(self, r) -> None:
+        rr = self._rr
+        t_ns = np.round(r.time_s * 1e9).astype(np.int64).astype("timedelta64[ns]")
+        idx = [rr.TimeColumn("sim_time", duration=t_ns)]
+        key = r.name.replace(" ", "_").replace(",", "").replace(">", "to").replace("+", "")
+        for name, v in (("reference_m", r.reference_m), ("position_m", r.position_m),
+                        ("command_m", r.command_m), ("error_m", r.error_m)):
+            self.rec.send_columns(f"tracking/{key}/{name}", indexes=idx,
+                                  columns=rr.Scalars.columns(scalars=np.asarray(v, float)))
+
+    def figures(self, pngs: dict[str, Path]) -> None:
+        for name, png in pngs.items():
+            self.rec.log(f"figures/{name}", self._rr.EncodedImage(path=str(png)), static=True)

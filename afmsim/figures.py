@@ -1,0 +1,99 @@
+"""Report figures (PNG, matplotlib): Bode plots, loop analysis, tracking runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def bode(path: str | Path, model, ref=None, empirical=None) -> Path:
+    """Bode plot of an identified model, the published one and an empirical response."""
+    plt = _plt()
+    f = np.logspace(0, np.log10(0.5 / model.dt * 0.999), 400)
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
+    for name, mod, style in (("identified (simulated stage)", model, "-"),
+                             ("published G(z)", ref, "--")):
+        if mod is None:
+            continue
+        h = mod.frequency_response(f)
+        ax1.semilogx(f, 20 * np.log10(np.abs(h)), style, label=name)
+        ax2.semilogx(f, np.degrees(np.unwrap(np.angle(h))), style)
+    if empirical is not None:
+        ax1.semilogx(empirical.f_hz, empirical.magnitude_db, ".", ms=2, alpha=0.4,
+                     label="empirical (FFT)")
+    ax1.set_ylabel("magnitude (dB)")
+    ax2.set_ylabel("phase (deg)")
+    ax2.set_xlabel("frequency (Hz)")
+    ax1.legend()
+    for ax in (ax1, ax2):
+        ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def loop_analysis(path: str | Path, a) -> Path:
+    """|L|, |S|, |T| with and without the RC, and the regeneration spectrum R(w)."""
+    plt = _plt()
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
+    db = lambda x: 20 * np.log10(np.abs(x))  # noqa: E731
+    for ax, title, pi, rc in ((axes[0, 0], "loop gain L", a.loop_pi, a.loop_rc),
+                              (axes[0, 1], "sensitivity S", a.sensitivity_pi, a.sensitivity_rc),
+                              (axes[1, 0], "complementary sensitivity T", a.complementary_pi,
+                               a.complementary_rc)):
+        ax.semilogx(a.f_hz, db(rc), lw=0.6, label="PI + RC")
+        ax.semilogx(a.f_hz, db(pi), lw=1.5, label="PI")
+        ax.set_title(title)
+        ax.set_ylabel("dB")
+        ax.legend()
+    ax = axes[1, 1]
+    ax.semilogx(a.f_hz, a.regeneration)
+    ax.axhline(1.0, color="k", lw=0.8, ls="--")
+    ax.set_title(f"regeneration spectrum R(w), max {a.max_regeneration:.3g}")
+    for ax in axes.flat:
+        ax.grid(True, which="both", alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("frequency (Hz)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def tracking(path: str | Path, runs: dict) -> Path:
+    """Reference, position and error of tracking runs (one row per experiment)."""
+    plt = _plt()
+    names = list(runs)
+    rows = len(names) // 2
+    fig, axes = plt.subplots(rows, 2, figsize=(11, 2.6 * rows), squeeze=False)
+    for i in range(rows):
+        pi, rc = runs[names[2 * i]], runs[names[2 * i + 1]]
+        ax = axes[i, 0]
+        ax.plot(pi.time_s, pi.reference_m * 1e9, "k", lw=0.8, label="reference")
+        ax.plot(pi.time_s, pi.position_m * 1e9, lw=0.8, label="PI")
+        ax.plot(rc.time_s, rc.position_m * 1e9, lw=0.8, label="PI + RC")
+        ax.set_ylabel("z (nm)")
+        ax.set_title(names[2 * i].split(",")[0])
+        ax.legend(fontsize=7)
+        ax = axes[i, 1]
+        ax.plot(pi.time_s, pi.error_m * 1e9, lw=0.6, label="PI")
+        ax.plot(rc.time_s, rc.error_m * 1e9, lw=0.6, label="PI + RC")
+        ax.set_ylabel("error (nm)")
+        ax.legend(fontsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
