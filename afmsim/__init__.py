@@ -5,8 +5,9 @@ plugin, stepped from the controller at the servo rate.
 """
 
 from afmsim.plant import Measurement, Parameter, Plant, PlantBatch
-from afmsim.samples import HeightMap, flat, grating, step
+from afmsim.samples import HeightMap, flat, grating, load_height_map, sinusoid, step
 
 __all__ = [
-    "HeightMap", "Measurement", "Parameter", "Plant", "PlantBatch", "flat", "grating", "step",
+    "HeightMap", "Measurement", "Parameter", "Plant", "PlantBatch", "flat", "grating",
+    "load_height_map", "sinusoid", "step",
 ]

@@ -229,6 +229,25 @@ def cmd_track(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sample(args: argparse.Namespace):
+    """The sample chosen on the command line (None: the model's own)."""
+    import math
+
+    from afmsim import samples
+
+    if args.sample == "grating" and args.angle == 0.0 and args.pitch is None:
+        return None
+    if args.sample == "grating":
+        pitch = args.pitch or 3e-6
+        if args.angle == 0.0:
+            return samples.grating(pitch_m=pitch)
+        return samples.grating(pitch_m=pitch, angle_rad=math.radians(args.angle),
+                               half_x_m=4e-6, half_y_m=4e-6, pixel_m=10e-9)
+    if args.sample == "flat":
+        return samples.flat()
+    return samples.load_height_map(args.sample, args.pixel_size, args.height_scale)
+
+
 def cmd_scan(args: argparse.Namespace) -> int:
     """The main job: a tapping-mode scan of the grating in closed loop."""
     import json
@@ -240,7 +259,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
     from afmsim.plant import Plant
     from afmsim.scan import ScanConfig, scan
 
-    plant = Plant(args.model)
+    plant = Plant(args.model, sample=_sample(args))
     cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
                      speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint,
                      rc=args.controller == "pirc", nq=args.nq, nb=args.nb)
@@ -277,7 +296,8 @@ def cmd_scan(args: argparse.Namespace) -> int:
         recorder.close()
     s = r.summary
     name = "PI+RC" if cfg.rc else "PI"
-    print(f"{name} scan of the grating: {cfg.lines} lines x {cfg.pixels} px, "
+    what = plant.sample.name if plant.sample is not None else "the default grating"
+    print(f"{name} scan of {what}: {cfg.lines} lines x {cfg.pixels} px, "
           f"{cfg.size_m * 1e6:g} um at {cfg.speed_m_s * 1e6:g} um/s, setpoint "
           f"{cfg.setpoint:g} of the free amplitude")
     print(f"engage: {r.engage['time_s'] * 1e3:.1f} ms, peak force "
@@ -345,6 +365,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="z controller (default pirc: PI + repetitive)")
     sc.add_argument("--nq", type=int, default=7, help="q advance, samples (default 7)")
     sc.add_argument("--nb", type=int, default=4, help="b advance, samples (default 4)")
+    sc.add_argument("--sample", default="grating",
+                    help="grating (default), flat, or a height map: .npy (m) or 16-bit PNG/TIFF")
+    sc.add_argument("--angle", type=float, default=0.0, help="grating rotation, degrees")
+    sc.add_argument("--pitch", type=float, default=None, help="grating pitch, m (default 3e-6)")
+    sc.add_argument("--pixel-size", type=float, default=10e-9,
+                    help="height map pixel size, m (default 1e-8)")
+    sc.add_argument("--height-scale", type=float, default=None,
+                    help="PNG/TIFF height map: metres per count")
     sc.add_argument("--out", default="afmsim-out/scan", help="output folder")
     sc.add_argument("--rrd", default="", help="recording path (default OUT/scan.rrd; 'none': off)")
     tr = sub.add_parser("track", help="stage tracking: 100 nm square waves at 1 and 7 Hz and "

@@ -117,6 +117,55 @@ def step(
     return HeightMap(np.vstack([h, h]), half_x_m, half_x_m, name="step")
 
 
+def sinusoid(amplitude_m: float = 20e-9, period_m: float = 1e-6, angle_rad: float = 0.0,
+             half_x_m: float = 3e-6, half_y_m: float = 3e-6, pixel_m: float = 5e-9) -> HeightMap:
+    """A sinusoidal surface a (1 + sin(2 pi u / period)), u along angle_rad."""
+    if not (period_m > 0 and amplitude_m >= 0 and pixel_m > 0):
+        raise ValueError("period_m and pixel_m must be > 0 and amplitude_m >= 0")
+    ncol = int(round(2 * half_x_m / pixel_m)) + 1
+    x = np.linspace(-half_x_m, half_x_m, ncol)
+    y = (np.array([-half_y_m, half_y_m]) if angle_rad == 0.0 else
+         np.linspace(-half_y_m, half_y_m, int(round(2 * half_y_m / pixel_m)) + 1))
+    xx, yy = np.meshgrid(x, y)
+    u = xx * np.cos(angle_rad) + yy * np.sin(angle_rad)
+    return HeightMap(amplitude_m * (1 + np.sin(2 * np.pi * u / period_m)), half_x_m, half_y_m,
+                     name="sinusoid")
+
+
+def load_height_map(path: str | Path, pixel_m: float, height_scale_m: float | None = None
+                    ) -> HeightMap:
+    """A user's height map: .npy (heights in metres), or a 16-bit grey PNG or TIFF whose
+    counts times height_scale_m (m per count) are the heights. Pixel size pixel_m (m);
+    the map is centred on the sample holder, row 0 at -y."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"height map not found: {path}")
+    if not pixel_m > 0:
+        raise ValueError(f"pixel_m={pixel_m!r} must be > 0")
+    try:
+        if path.suffix.lower() == ".npy":
+            h = np.load(path, allow_pickle=False).astype(float)
+        elif path.suffix.lower() in (".png", ".tif", ".tiff"):
+            from PIL import Image
+
+            with Image.open(path) as im:
+                if im.mode not in ("I;16", "I;16B", "I;16L", "I", "L"):
+                    raise ValueError(f"{path}: expected a grey-scale image, got mode {im.mode}")
+                h = np.asarray(im, dtype=float)
+            if height_scale_m is None:
+                raise ValueError("a PNG or TIFF height map needs height_scale_m (m per count)")
+            h = h * height_scale_m
+        else:
+            raise ValueError(f"{path}: unknown height map format (use .npy, .png or .tif)")
+    except (OSError, ValueError) as e:
+        raise ValueError(f"cannot read height map {path}: {e}") from None
+    h = np.flipud(h) if path.suffix.lower() != ".npy" else h  # images store row 0 at +y
+    if h.ndim != 2:
+        raise ValueError(f"{path}: height map must be 2-D, got shape {h.shape}")
+    ny, nx = h.shape
+    return HeightMap(h, (nx - 1) * pixel_m / 2, (ny - 1) * pixel_m / 2, name=path.stem)
+
+
 def write_mujoco_bin(hm: HeightMap, path: str | Path) -> None:
     """Write MuJoCo's binary heightfield format: int32 nrow, int32 ncol, float32 data."""
     data = hm.normalized()

@@ -113,3 +113,54 @@ def test_scan_command_writes_results_and_a_valid_recording(tmp_path):
     v = subprocess.run([str(rerun), "rrd", "verify", str(out / "scan.rrd")],
                        capture_output=True, text=True)
     assert v.returncode == 0, v.stderr
+
+
+def test_rotated_grating_is_imaged_at_its_angle():
+    """The grating rotated by 45 degrees: an edge followed from line to line lies on
+    x cos(a) + y sin(a) = const, so x(y) has slope -tan(a): within 1 degree of 45.
+    (The controller's lag shifts every trace's edges alike and cancels.)"""
+    from afmsim import Plant, grating
+
+    plant = Plant(sample=grating(angle_rad=np.pi / 4, half_x_m=4e-6, half_y_m=4e-6,
+                                 pixel_m=10e-9))
+    d = ex.design_for_stage(plant)
+    cfg = ScanConfig(size_m=6e-6, height_m=6e-6, lines=12, pixels=300, speed_m_s=21e-6)
+    r = scan(plant, cfg, design=d)
+    img = r.trace["height_sensor_m"]
+    x = -cfg.size_m / 2 + (np.arange(cfg.pixels) + 0.5) * cfg.size_m / cfg.pixels
+    y = np.linspace(-cfg.height_m / 2, cfg.height_m / 2, cfg.lines)
+    mid = 0.5 * (np.percentile(img, 10) + np.percentile(img, 90))
+    # rising edges, away from the turn-around at the start of each trace
+    rows = [e[(e > x[0] + 0.5e-6) & (e < x[-1] - 0.2e-6)] for e in (edges(x, r_, mid)
+                                                                     for r_ in img)]
+    # the same edge in consecutive lines: edges of one line are pitch / cos(a) = 4.2 um
+    # apart along x, far more than the shift from line to line
+    shifts = [b - a for r0, r1 in zip(rows[:-1], rows[1:], strict=True) for a in r0 for b in r1
+              if abs(b - a) < 1.5e-6]
+    assert len(shifts) >= 8
+    slope = np.median(shifts) / (y[1] - y[0])
+    angle = np.degrees(np.arctan(-slope))
+    assert abs(angle - 45) < 1.0
+
+
+def test_user_height_maps(tmp_path):
+    from PIL import Image
+
+    from afmsim import load_height_map
+
+    h = np.zeros((20, 30))
+    h[:, 15:] = 50e-9
+    np.save(tmp_path / "m.npy", h)
+    hm = load_height_map(tmp_path / "m.npy", 10e-9)
+    assert hm.heights_m.shape == (20, 30) and hm.elevation_m == pytest.approx(50e-9)
+    Image.fromarray((h / 1e-9).astype(np.uint16)).save(tmp_path / "m.png")
+    hp = load_height_map(tmp_path / "m.png", 10e-9, height_scale_m=1e-9)
+    assert np.allclose(hp.heights_m, np.flipud(h))
+    (tmp_path / "bad.npy").write_bytes(b"not a numpy file")
+    with pytest.raises(ValueError, match="cannot read"):
+        load_height_map(tmp_path / "bad.npy", 10e-9)
+    bad = h.copy()
+    bad[3, 4] = np.inf
+    np.save(tmp_path / "inf.npy", bad)
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        load_height_map(tmp_path / "inf.npy", 10e-9)
