@@ -319,6 +319,41 @@ def cmd_scan(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_tune(args: argparse.Namespace) -> int:
+    """The paper's search of nb and nq minimising the CSE, scans in parallel."""
+    from tqdm import tqdm
+
+    from afmsim import experiments as ex
+    from afmsim import tune as tn
+    from afmsim.plant import Plant
+    from afmsim.scan import ScanConfig
+
+    plant = Plant(args.model)
+    cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
+                     speed_m_s=args.speed, setpoint=args.setpoint)
+    cfg.validate(plant)
+    design = ex.design_for_stage(plant)
+    nq_range, nb_range = tuple(args.nq_range), tuple(args.nb_range)
+    total = tn.planned_evaluations(args.grid, nq_range, nb_range)
+    with tqdm(total=total, unit="scan", desc="tuning", disable=not sys.stderr.isatty()) as bar:
+        def progress(r):
+            if bar.n >= bar.total:
+                bar.total += total
+            bar.update(1)
+            bar.set_postfix(nq=r.nq, nb=r.nb, cse=f"{r.cse:.4g}")
+
+        best, res = tn.tune(design, cfg, nq_range=nq_range, nb_range=nb_range,
+                            start=(args.nq, args.nb), grid=args.grid, results=args.results,
+                            workers=args.workers, scheduler=args.scheduler, model=args.model,
+                            progress=progress)
+    print(f"{'nq':>4s} {'nb':>4s} {'CSE':>10s} {'force dev. RMS (nN)':>20s}")
+    for (nq, nb), r in sorted(res.items()):
+        mark = "  <- best" if (nq, nb) == best else ""
+        print(f"{nq:4d} {nb:4d} {r.cse:10.4g} {r.force_deviation_rms_n * 1e9:20.4g}{mark}")
+    print(f"best: nq = {best[0]}, nb = {best[1]} (results in {args.results})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="afmsim",
@@ -375,6 +410,24 @@ def build_parser() -> argparse.ArgumentParser:
                     help="PNG/TIFF height map: metres per count")
     sc.add_argument("--out", default="afmsim-out/scan", help="output folder")
     sc.add_argument("--rrd", default="", help="recording path (default OUT/scan.rrd; 'none': off)")
+    tu = sub.add_parser("tune", help="search the RC advances nb, nq minimising the CSE "
+                                     "(iterative as the paper, or --grid), scans in parallel")
+    tu.add_argument("--grid", action="store_true", help="scan the full grid")
+    tu.add_argument("--nq-range", type=int, nargs=2, default=(1, 20), metavar=("LO", "HI"))
+    tu.add_argument("--nb-range", type=int, nargs=2, default=(1, 10), metavar=("LO", "HI"))
+    tu.add_argument("--nq", type=int, default=7, help="starting nq (default 7)")
+    tu.add_argument("--nb", type=int, default=4, help="starting nb (default 4)")
+    tu.add_argument("--speed", type=float, default=21e-6, help="scan speed, m/s")
+    tu.add_argument("--size", type=float, default=3e-6, help="trace length, m")
+    tu.add_argument("--lines", type=int, default=3, help="lines per scan (default 3)")
+    tu.add_argument("--pixels", type=int, default=64, help="pixels per trace")
+    tu.add_argument("--setpoint", type=float, default=0.7, help="fraction of free amplitude")
+    tu.add_argument("--results", default="afmsim-out/tune.jsonl",
+                    help="results file, appended as scans finish; a rerun resumes from it")
+    tu.add_argument("--workers", type=int, default=None, help="local processes (default: cores)")
+    tu.add_argument("--scheduler", default=None,
+                    help="Dask distributed scheduler address (e.g. tcp://host:8786) instead "
+                         "of local processes")
     tr = sub.add_parser("track", help="stage tracking: 100 nm square waves at 1 and 7 Hz and "
                                       "amplitude jumps, PI against PI + RC")
     tr.add_argument("--periods", type=int, default=6, help="periods per run (default 6)")
@@ -400,6 +453,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_track(args)
         if args.command == "scan":
             return cmd_scan(args)
+        if args.command == "tune":
+            return cmd_tune(args)
     except (ValueError, FileNotFoundError) as e:
         print(f"afmsim: error: {e}", file=sys.stderr)
         return 2
