@@ -215,17 +215,19 @@ def cmd_track(args: argparse.Namespace) -> int:
             rec.figures({"loop_analysis": png_loop, "tracking": png_track})
         print(f"recording: {rec.path}")
     print(f"figures: {png_loop}, {png_track}")
-    print(f"\n{'experiment':24s} {'RMS error per period (nm)':>44s}  last: RC vs PI")
     names = list(res)
-    for i in range(0, len(names), 2):
-        pi, rc = res[names[i]], res[names[i + 1]]
-        for r in (pi, rc):
-            per = " ".join(f"{v * 1e9:6.2f}" for v in r.rms_per_period_m)
-            extra = ""
-            if r is rc:
-                gain = 1 - rc.rms_per_period_m[-1] / pi.rms_per_period_m[-1]
-                extra = f"  {100 * gain:+.1f} %"
-            print(f"{r.name:24s} {per:>44s}{extra}")
+    for label, attr in (("RMS", "rms_per_period_m"), ("mean |e|", "mean_abs_per_period_m")):
+        print(f"\n{'experiment':24s} {label + ' error per period (nm)':>44s}  "
+              "last period: RC vs PI")
+        for i in range(0, len(names), 2):
+            pi, rc = res[names[i]], res[names[i + 1]]
+            for r in (pi, rc):
+                per = " ".join(f"{v * 1e9:6.2f}" for v in getattr(r, attr))
+                extra = ""
+                if r is rc:
+                    gain = 1 - getattr(rc, attr)[-1] / getattr(pi, attr)[-1]
+                    extra = f"  {100 * gain:+.1f} %"
+                print(f"{r.name:24s} {per:>44s}{extra}")
     return 0
 
 
@@ -248,6 +250,40 @@ def _sample(args: argparse.Namespace):
     return samples.load_height_map(args.sample, args.pixel_size, args.height_scale)
 
 
+def _scan_compare(args: argparse.Namespace) -> int:
+    """PI against PI + RC on the same scan, with the RC's improvement."""
+    from tqdm import tqdm
+
+    from afmsim import experiments as ex
+    from afmsim.plant import Plant
+    from afmsim.scan import ScanConfig, scan
+
+    plant = Plant(args.model, sample=_sample(args))
+    design = ex.design_for_stage(plant, nq=args.nq, nb=args.nb)
+    results = {}
+    for rc in (False, True):
+        cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
+                         speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint,
+                         rc=rc, nq=args.nq, nb=args.nb)
+        n = int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
+        with tqdm(total=cfg.lines * n, unit="tick", desc="PI+RC" if rc else "PI",
+                  disable=not sys.stderr.isatty()) as bar:
+            results[rc] = scan(plant, cfg, design=design,
+                               out=f"{args.out}/{'pirc' if rc else 'pi'}", progress=bar.update)
+    print(f"grating scan, {args.lines} lines of {args.size * 1e6:g} um at "
+          f"{args.speed * 1e6:g} um/s: PI against PI + RC (nq = {args.nq}, nb = {args.nb})")
+    print(f"  {'metric':28s} {'PI':>12s} {'PI+RC':>12s} {'RC gain':>9s}")
+    for key, label, scale in (("cse", "CSE", 1), ("error_rms_m", "error RMS (nm)", 1e9),
+                              ("profile_error_m", "profile error (nm)", 1e9),
+                              ("mean_force_n", "true mean force (nN)", 1e9),
+                              ("force_deviation_rms_n", "force deviation RMS (nN)", 1e9),
+                              ("force_above_nominal_n", "force above nominal (nN)", 1e9),
+                              ("peak_force_n", "peak force (nN)", 1e9)):
+        a, b = results[False].summary[key], results[True].summary[key]
+        print(f"  {label:28s} {a * scale:12.4g} {b * scale:12.4g} {100 * (1 - b / a):+8.1f} %")
+    return 0
+
+
 def cmd_scan(args: argparse.Namespace) -> int:
     """The main job: a tapping-mode scan of the grating in closed loop."""
     import json
@@ -259,6 +295,8 @@ def cmd_scan(args: argparse.Namespace) -> int:
     from afmsim.plant import Plant
     from afmsim.scan import ScanConfig, scan
 
+    if args.compare:
+        return _scan_compare(args)
     plant = Plant(args.model, sample=_sample(args))
     cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
                      speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint,
@@ -408,6 +446,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="height map pixel size, m (default 1e-8)")
     sc.add_argument("--height-scale", type=float, default=None,
                     help="PNG/TIFF height map: metres per count")
+    sc.add_argument("--compare", action="store_true",
+                    help="scan with PI and with PI + RC and print the RC's improvement")
     sc.add_argument("--out", default="afmsim-out/scan", help="output folder")
     sc.add_argument("--rrd", default="", help="recording path (default OUT/scan.rrd; 'none': off)")
     tu = sub.add_parser("tune", help="search the RC advances nb, nq minimising the CSE "
