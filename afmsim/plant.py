@@ -193,8 +193,9 @@ def validate_probe_config(config: Mapping[str, Any]) -> dict[str, str]:
         if key not in PROBE_KEYS:
             known = ", ".join(sorted(PROBE_KEYS))
             raise ValueError(f"unknown probe parameter {key!r}; known: {known}")
-        msg = PROBE_KEYS[key][2](value if isinstance(value, str) else _format(value)
-                                 if not isinstance(value, (int, float)) else value)
+        # numbers are checked as numbers, lists as the config string they become
+        checked = value if isinstance(value, (str, int, float)) else _format(value)
+        msg = PROBE_KEYS[key][2](checked)
         if msg:
             raise ValueError(f"probe parameter {key}={value!r}: {msg}")
         out[key] = _format(value)

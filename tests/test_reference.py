@@ -15,6 +15,15 @@ from afmsim import flat
 REF_SPC = 200
 
 
+# the default plant's probe (models/afm.xml), for the independent integrations below
+F0, K, Q, A_FREE = 350e3, 42.0, 436.0, 52e-9
+R, H, A0 = 7e-9, 1e-19, 0.165e-9
+E_STAR = 1.0 / ((1 - 0.28**2) / 130e9 + (1 - 0.17**2) / 70e9)
+W0 = 2 * math.pi * F0
+MASS = K / W0**2
+F_DRIVE = K * A_FREE / Q
+
+
 def run(plant, z, ticks):
     plant.reset(z)
     for _ in range(ticks):
@@ -36,12 +45,7 @@ def test_fast_matches_reference(plant_cls, z):
 def _scipy_amplitude(gap0, cycles=2400, tail=200):
     """Point-mass cantilever with the DMT force, integrated by DOP853 at rtol 1e-11;
     first-harmonic amplitude over the last `tail` cycles."""
-    f0, k, q, a_free = 350e3, 42.0, 436.0, 52e-9
-    r, h, a0 = 7e-9, 1e-19, 0.165e-9
-    estar = 1.0 / ((1 - 0.28**2) / 130e9 + (1 - 0.17**2) / 70e9)
-    w = 2 * math.pi * f0
-    m = k / w**2
-    f_drive = k * a_free / q
+    f0, k, q, r, h, a0, estar, w, m, f_drive = F0, K, Q, R, H, A0, E_STAR, W0, MASS, F_DRIVE
 
     def force(d):
         if d > a0:
@@ -75,12 +79,7 @@ def test_approach_curve_matches_scipy(plant_cls, gap0):
 def _scipy_kv_dissipation(gap0, eta, cycles=2400, tail=200):
     """Energy per cycle taken by a Kelvin-Voigt DMT contact, from an independent
     DOP853 integration that carries the dissipated energy as a third state."""
-    f0, k, q, a_free = 350e3, 42.0, 436.0, 52e-9
-    r, h, a0 = 7e-9, 1e-19, 0.165e-9
-    estar = 1.0 / ((1 - 0.28**2) / 130e9 + (1 - 0.17**2) / 70e9)
-    w = 2 * math.pi * f0
-    m = k / w**2
-    f_drive = k * a_free / q
+    f0, k, q, r, h, a0, estar, w, m, f_drive = F0, K, Q, R, H, A0, E_STAR, W0, MASS, F_DRIVE
 
     def rhs(t, y):
         d, ddot = gap0 + y[0], y[1]

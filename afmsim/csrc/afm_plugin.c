@@ -472,11 +472,16 @@ static void afm_destroy(mjData* d, int inst) {
   d->plugin_data[inst] = 0;
 }
 
+/* plugin_data holds constants only: a copied mjData gets its own copy */
+static void copy_data(mjData* dest, const mjData* src, int inst, size_t size) {
+  void* a = malloc(size);
+  if (a) memcpy(a, (const void*)src->plugin_data[inst], size);
+  dest->plugin_data[inst] = (uintptr_t)a;
+}
+
 static void afm_copy(mjData* dest, const mjModel* m, const mjData* src, int inst) {
   (void)m;
-  afm_data* a = (afm_data*)malloc(sizeof(afm_data));
-  memcpy(a, (const void*)src->plugin_data[inst], sizeof(afm_data));
-  dest->plugin_data[inst] = (uintptr_t)a;
+  copy_data(dest, src, inst, sizeof(afm_data));
 }
 
 /* add a vertical force fz on `body` to qfrc_passive: for a slide-only chain the
@@ -842,9 +847,7 @@ static int servo_init(const mjModel* m, mjData* d, int inst) {
 
 static void servo_copy(mjData* dest, const mjModel* m, const mjData* src, int inst) {
   (void)m;
-  servo_data* s = (servo_data*)malloc(sizeof(servo_data));
-  memcpy(s, (const void*)src->plugin_data[inst], sizeof(servo_data));
-  dest->plugin_data[inst] = (uintptr_t)s;
+  copy_data(dest, src, inst, sizeof(servo_data));
 }
 
 static void servo_compute(const mjModel* m, mjData* d, int inst, int capability) {
