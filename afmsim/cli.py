@@ -315,6 +315,9 @@ def cmd_scan(args: argparse.Namespace) -> int:
                                 height_range_m=2.5 * cfg.step_height_m,
                                 force_range_n=(0.0, 50e-9),
                                 error_range_m=(-0.3 * a_free, 0.3 * a_free))
+        recorder.model3d(plant.model)
+        if args.spawn:
+            recorder.spawn()
     T = plant.servo_period_s
     with tqdm(total=cfg.lines * n, unit="tick", desc="scanning",
               disable=not sys.stderr.isatty()) as bar:
@@ -327,6 +330,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
                               {"height_m": images["height_sensor_m"],
                                "mean_force_n": images["mean_force_n"],
                                "error_m": images["error_m"]})
+                recorder.poses(plant.model, plant.data)
 
         r = scan(plant, cfg, design=design, out=out, progress=bar.update, on_line=on_line)
     if recorder is not None:
@@ -450,6 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="scan with PI and with PI + RC and print the RC's improvement")
     sc.add_argument("--out", default="afmsim-out/scan", help="output folder")
     sc.add_argument("--rrd", default="", help="recording path (default OUT/scan.rrd; 'none': off)")
+    sc.add_argument("--spawn", action="store_true", help="also open a live rerun viewer")
     tu = sub.add_parser("tune", help="search the RC advances nb, nq minimising the CSE "
                                      "(iterative as the paper, or --grid), scans in parallel")
     tu.add_argument("--grid", action="store_true", help="scan the full grid")

@@ -34,7 +34,20 @@ class ScanRecorder:
                                                                   default=str),
                                                        media_type="text/markdown"),
                      static=True)
+        self.rec.send_blueprint(scan_blueprint())
         self._tick = 0
+
+    def spawn(self) -> None:
+        """Also stream to a live viewer (needs a display)."""
+        self.rec.spawn(default_blueprint=scan_blueprint())
+
+    def model3d(self, model) -> None:
+        """The plant's geometry from the MjModel, in body frames (static)."""
+        log_model(self.rec, model)
+
+    def poses(self, model, data) -> None:
+        """Body poses at the current time (after a line)."""
+        log_poses(self.rec, model, data)
 
     def __enter__(self) -> ScanRecorder:
         return self
@@ -136,3 +149,86 @@ class TrackRecorder:
     def figures(self, pngs: dict[str, Path]) -> None:
         for name, png in pngs.items():
             self.rec.log(f"figures/{name}", self._rr.EncodedImage(path=str(png)), static=True)
+
+
+def scan_blueprint():
+    """The layout a scan recording opens with: signals left, images and the 3D model right."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(rrb.Horizontal(
+        rrb.Vertical(
+            rrb.TimeSeriesView(origin="/signals/amplitude_m", name="amplitude (m)"),
+            rrb.TimeSeriesView(origin="/signals/error_m", name="error (m)"),
+            rrb.TimeSeriesView(origin="/signals/z_command_m", name="z command (m)"),
+            rrb.TimeSeriesView(origin="/signals/mean_force_n", name="mean force (N)"),
+        ),
+        rrb.Vertical(
+            rrb.Horizontal(rrb.Spatial2DView(origin="/images/height_m", name="topography"),
+                           rrb.Spatial2DView(origin="/images/error_m", name="error"),
+                           rrb.Spatial2DView(origin="/images/mean_force_n", name="force")),
+            rrb.Spatial3DView(origin="/model", name="plant"),
+            rrb.TextDocumentView(origin="/run", name="run"),
+        ),
+    ), collapse_panels=True)
+
+
+def _hfield_mesh(model, h: int, max_side: int = 200):
+    nrow, ncol = int(model.hfield_nrow[h]), int(model.hfield_ncol[h])
+    sx, sy, sz = (float(v) for v in model.hfield_size[h][:3])
+    data = model.hfield_data[model.hfield_adr[h]:model.hfield_adr[h] + nrow * ncol]
+    z = np.asarray(data, dtype=np.float32).reshape(nrow, ncol) * sz
+    ri = np.unique(np.linspace(0, nrow - 1, min(nrow, max_side)).astype(int))
+    ci = np.unique(np.linspace(0, ncol - 1, min(ncol, max_side * 10)).astype(int))
+    z = z[np.ix_(ri, ci)]
+    x = -sx + 2 * sx * ci / (ncol - 1)
+    y = -sy + 2 * sy * ri / (nrow - 1)
+    xx, yy = np.meshgrid(x, y)
+    verts = np.stack([xx.ravel(), yy.ravel(), z.ravel()], axis=1)
+    nr, nc = z.shape
+    i = np.arange(nr - 1)[:, None] * nc + np.arange(nc - 1)[None, :]
+    i = i.ravel()
+    tris = np.concatenate([np.stack([i, i + 1, i + nc + 1], 1),
+                           np.stack([i, i + nc + 1, i + nc], 1)])
+    return verts, tris
+
+
+def log_model(rec, model) -> None:
+    """Geoms of the MjModel under model/<body>/<geom>, in their body's frame."""
+    import mujoco
+    import rerun as rr
+
+    for g in range(model.ngeom):
+        geom = model.geom(g)
+        body = model.body(int(model.geom_bodyid[g]))
+        path = f"model/{body.name or 'world'}/{geom.name or g}"
+        pos = [float(v) for v in model.geom_pos[g]]
+        q = [float(v) for v in model.geom_quat[g]]  # w x y z
+        rgba = (np.asarray(model.geom_rgba[g]) * 255).astype(np.uint8)
+        t = rr.Transform3D(translation=pos, quaternion=rr.Quaternion(xyzw=[q[1], q[2], q[3], q[0]]))
+        size = [float(v) for v in model.geom_size[g]]
+        kind = int(model.geom_type[g])
+        if kind == mujoco.mjtGeom.mjGEOM_BOX:
+            shape = rr.Boxes3D(half_sizes=[size], colors=[rgba])
+        elif kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+            shape = rr.Cylinders3D(lengths=[2 * size[1]], radii=[size[0]], colors=[rgba])
+        elif kind == mujoco.mjtGeom.mjGEOM_HFIELD:
+            v, f = _hfield_mesh(model, int(model.geom_dataid[g]))
+            shape = rr.Mesh3D(vertex_positions=v, triangle_indices=f, albedo_factor=rgba)
+        else:
+            continue
+        rec.log(path, t, static=True)
+        rec.log(path, shape, static=True)
+
+
+def log_poses(rec, model, data) -> None:
+    """World poses of the moving bodies (translations; the stage has no rotation)."""
+    import rerun as rr
+
+    for b in range(1, model.nbody):
+        body = model.body(b)
+        if model.body_dofnum[b] == 0 and model.body_parentid[b] == 0:
+            rec.log(f"model/{body.name}", rr.Transform3D(
+                translation=[float(v) for v in data.xpos[b]]), static=True)
+            continue
+        rec.log(f"model/{body.name}", rr.Transform3D(
+            translation=[float(v) for v in data.xpos[b]]))
