@@ -329,7 +329,8 @@ def cmd_scan(args: argparse.Namespace) -> int:
                                                    "peak_force_n")},
                               {"height_m": images["height_sensor_m"],
                                "mean_force_n": images["mean_force_n"],
-                               "error_m": images["error_m"]})
+                               "error_m": images["error_m"]},
+                              burst=plant.deflection_burst())
                 recorder.poses(plant.model, plant.data)
 
         r = scan(plant, cfg, design=design, out=out, progress=bar.update, on_line=on_line)

@@ -157,6 +157,8 @@ PROBE_KEYS: dict[str, tuple[str, str, Any]] = {
                           _list(_num())),
     "free_amplitude": ("m", "free amplitude the drive gives at resonance", _num(0)),
     "drive_frequency": ("Hz", "drive frequency (default f0)", _num(0, lo_open=True)),
+    "burst_samples": ("", "raw deflection samples kept (at the demodulator rate)",
+                      _num(0, 1e7, integer=True)),
     "lockin_order": ("", "lock-in low-pass order", _num(1, 8, integer=True)),
     "lockin_bandwidth": ("Hz", "lock-in low-pass -3 dB bandwidth", _num(0, lo_open=True)),
     "rms_order": ("", "RMS-to-DC converter low-pass order", _num(1, 8, integer=True)),
@@ -455,6 +457,24 @@ class Plant:
             if f <= 0:
                 raise ValueError(f"frequency_hz={f!r} must be > 0")
             s[self._scalar + _native.state_slot("drive_omega")] = 2 * math.pi * f
+
+    def deflection_burst(self) -> tuple[np.ndarray, np.ndarray]:
+        """The last burst_samples raw deflection samples (m) at the demodulators' sample
+        rate (20 per drive cycle by default), oldest first, with their times (s)."""
+        n = int(float(self.config.get("burst_samples", "0")))
+        if n == 0:
+            raise ValueError("the probe keeps no deflection burst (burst_samples = 0)")
+        s = self.data.plugin_state
+        count = int(s[self._scalar + _native.state_slot("burst_count")])
+        dt = float(s[self._scalar + _native.state_slot("burst_dt")])
+        adr = self._scalar + int(_native.state_slot("nscalar"))
+        adr += 2 * int(float(self.config.get("lockin_order", "3")))
+        adr += int(float(self.config.get("rms_order", "3")))
+        ring = s[adr:adr + n]
+        k = min(count, n)
+        idx = (np.arange(count - k, count)) % n
+        t = float(self.data.time) - dt * np.arange(k - 1, -1, -1)
+        return t, ring[idx].copy()
 
     def get_state(self) -> np.ndarray:
         """Full integration state (mjSTATE_INTEGRATION, including the plugin's)."""

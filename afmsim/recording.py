@@ -56,9 +56,17 @@ class ScanRecorder:
         self.close()
 
     def line(self, line: int, t0_s: float, dt_s: float, signals: dict[str, np.ndarray],
-             images: dict[str, np.ndarray]) -> None:
-        """Signals of one finished line (arrays of equal length, SI) and the images so far."""
+             images: dict[str, np.ndarray],
+             burst: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Signals of one finished line (arrays of equal length, SI), the images so far,
+        and optionally a burst of the raw deflection (times in s, values in m)."""
         rr = self._rr
+        if burst is not None:
+            bt = np.round(np.asarray(burst[0]) * 1e9).astype(np.int64)
+            self.rec.send_columns("signals/deflection_burst_m",
+                                  indexes=[rr.TimeColumn("sim_time",
+                                                         duration=bt.astype("timedelta64[ns]"))],
+                                  columns=rr.Scalars.columns(scalars=np.asarray(burst[1], float)))
         n = len(next(iter(signals.values())))
         t_ns = np.round((t0_s + dt_s * np.arange(n)) * 1e9).astype(np.int64)
         ticks = self._tick + np.arange(n)

@@ -42,6 +42,7 @@
         <config key="q" value="436"/>
         <config key="nmodes" value="1"/>
         <config key="free_amplitude" value="52e-9"/>
+        <config key="burst_samples" value="1400"/>
         <config key="lockin_order" value="3"/>
         <config key="lockin_bandwidth" value="10e3"/>
         <config key="rms_order" value="3"/>

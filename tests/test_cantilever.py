@@ -103,3 +103,18 @@ def test_thermal_noise_is_seeded(plant_cls):
     zb = [b.step(FAR_Z).deflection_m for _ in range(5)]
     zc = [c.step(FAR_Z).deflection_m for _ in range(5)]
     assert za == zb and za != zc
+
+
+def test_deflection_burst_is_the_raw_motion(plant_cls):
+    """The burst holds the deflection at 20 samples per drive cycle; in free steady state
+    it is the linear response A cos(w t + phi) with A = F Q / k (the 52 nm set)."""
+    plant = plant_cls(sample=flat())
+    plant.reset(FAR_Z)
+    for _ in range(40):
+        m = plant.step(FAR_Z)
+    t, z = plant.deflection_burst()
+    assert z[-1] == m.deflection_m and t[-1] == m.time_s
+    assert np.allclose(np.diff(t), 1 / (20 * 350e3), rtol=1e-9)
+    w = 2 * math.pi * 350e3
+    c, s = np.linalg.lstsq(np.column_stack([np.cos(w * t), np.sin(w * t)]), z, rcond=None)[0]
+    assert abs(math.hypot(c, s) / 52e-9 - 1) < 1e-6

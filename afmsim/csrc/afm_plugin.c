@@ -65,6 +65,8 @@ enum {
   S_LAT_FMEAN, S_LAT_FMAX, S_LAT_GMIN, S_LAT_EDIS,
   S_F, S_GAP, S_Z, S_ZDOT, S_SURF, S_RATE,
   S_LI_AMP, S_LI_PHASE, S_RMS_AMP,
+  S_BURST_COUNT, /* deflection samples written to the burst ring so far */
+  S_BURST_DT,    /* their spacing, s */
   S_NSCALAR
 };
 
@@ -73,7 +75,7 @@ static const char* kAttributes[] = {
   "sample_youngs_modulus", "sample_poisson_ratio", "hamaker", "a0", "viscosity",
   "work_of_adhesion", "f0", "k", "q", "nmodes", "mode_frequency_ratios",
   "mode_stiffness_ratios", "mode_q", "mode_drive_ratios", "free_amplitude", "drive_frequency",
-  "lockin_order",
+  "burst_samples", "lockin_order",
   "lockin_bandwidth", "rms_order", "rms_bandwidth", "temperature", "seed", "servo_period",
   "substeps_per_cycle", "coarse_ratio", "fine_gap", "far_gap", "sample_geom", "tip_site",
   "cantilever_joint",
@@ -100,7 +102,7 @@ typedef struct {
   double timestep, servo_period;
   int geom, hfield, sample_body, site, tip_body, cant_dof, cant_qpos;
   int sensor_adr;
-  int xadr, nscalar_adr, li_adr, rms_adr;
+  int xadr, nscalar_adr, li_adr, rms_adr, burst_adr, burst_n;
 } afm_data;
 
 /* ------------------------------------------------------------------------ */
@@ -161,7 +163,11 @@ static int layout(const mjModel* m, int inst, afm_data* a) {
   a->nscalar_adr = 2 * nm;
   a->li_adr = a->nscalar_adr + S_NSCALAR;
   a->rms_adr = a->li_adr + 2 * lo;
-  return a->rms_adr + ro;
+  double nb;
+  if (cfg_double(m, inst, "burst_samples", 0, &nb) || nb < 0 || nb > 1e7) return -1;
+  a->burst_n = (int)nb;
+  a->burst_adr = a->rms_adr + ro;
+  return a->burst_adr + a->burst_n;
 }
 
 static int afm_nstate(const mjModel* m, int inst) {
@@ -438,9 +444,10 @@ static void geometry(const mjModel* m, const mjData* d, const afm_data* a, afm_g
 static void afm_reset(const mjModel* m, mjtNum* state, void* pdata, int inst) {
   (void)m; (void)inst;
   const afm_data* a = (const afm_data*)pdata;
-  int n = a->rms_adr + a->rms_order;
+  int n = a->burst_adr + a->burst_n;
   memset(state, 0, sizeof(mjtNum) * n);
   mjtNum* s = state + a->nscalar_adr;
+  s[S_BURST_DT] = a->timestep / a->ncoarse;
   s[S_DRIVE_F] = a->k1 * a->free_amplitude / a->q1;  /* A = F Q / k at resonance */
   s[S_DRIVE_W] = 2.0 * M_PI * a->drive_frequency;
   s[S_ACC_FMAX] = -INFINITY;
@@ -546,6 +553,11 @@ static void demodulate(const afm_data* a, mjtNum* st, double z, double c, double
   afm_lowpass_step(li, a->lockin_order, a->alpha_lockin, z * c);
   afm_lowpass_step(li + a->lockin_order, a->lockin_order, a->alpha_lockin, z * sn);
   afm_lowpass_step(st + a->rms_adr, a->rms_order, a->alpha_rms, z * z);
+  if (a->burst_n) {  /* the raw deflection, at the demodulators' sample rate */
+    mjtNum* cnt = st + a->nscalar_adr + S_BURST_COUNT;
+    st[a->burst_adr + (long)(*cnt) % a->burst_n] = z;
+    *cnt += 1.0;
+  }
 }
 
 /* demodulator outputs from the last section of each cascade */
@@ -918,7 +930,7 @@ int afmsim_probe_slot(const char* name) {
     "jkr_contact", "noise_counter", "ref_t0", "ref_noise", "acc_impulse", "acc_fmax",
     "acc_gmin", "acc_dissipated", "lat_fmean", "lat_fmax", "lat_gmin", "lat_edis", "force", "gap",
     "deflection", "velocity", "surface", "surface_rate", "lockin_amplitude", "lockin_phase",
-    "rms_amplitude", "nscalar"};
+    "rms_amplitude", "burst_count", "burst_dt", "nscalar"};
   for (int i = 0; i <= S_NSCALAR; i++) if (!strcmp(names[i], name)) return i;
   return -1;
 }
