@@ -49,9 +49,13 @@ def cmd_tap(args: argparse.Namespace) -> int:
     if n < 1:
         raise SystemExit(f"--duration {args.duration!r} s is shorter than one servo period")
     rows = []
+    series = {k: [] for k in ("time_s", "lockin_amplitude_m", "lockin_phase_rad",
+                              "mean_force_n", "peak_force_n", "deflection_m")}
     for _ in tqdm(range(n), desc="tapping", unit="tick", disable=not sys.stderr.isatty()):
         m = plant.step(args.z, args.x, 0.0)
         rows.append((m.lockin_amplitude_m, m.mean_force_n, m.peak_force_n))
+        for k, v in series.items():
+            v.append(getattr(m, k))
     tail = np.array(rows[len(rows) // 2:])
     free = float(plant.config["free_amplitude"])
     print(f"stage z {args.z:g} m, x {args.x:g} m, {args.duration:g} s simulated")
@@ -63,6 +67,13 @@ def cmd_tap(args: argparse.Namespace) -> int:
     print(f"peak tip-sample force      {tail[:, 2].mean() * 1e9:10.4f} nN")
     print(f"peak indentation           {m.peak_indentation_m * 1e9:10.4f} nm")
     print(f"dissipated energy / cycle  {m.dissipated_energy_j * 1e18:10.4f} aJ")
+    if args.rrd:
+        from afmsim.recording import record_series
+
+        t = np.array(series.pop("time_s"))
+        path = record_series(args.rrd, t, {k: np.array(v) for k, v in series.items()},
+                             vars(args), burst=plant.deflection_burst())
+        print(f"recording: {path}")
     return 0
 
 
@@ -394,6 +405,20 @@ def cmd_tune(args: argparse.Namespace) -> int:
         mark = "  <- best" if (nq, nb) == best else ""
         print(f"{nq:4d} {nb:4d} {r.cse:10.4g} {r.force_deviation_rms_n * 1e9:20.4g}{mark}")
     print(f"best: nq = {best[0]}, nb = {best[1]} (results in {args.results})")
+    if args.rrd != "none":
+        from pathlib import Path
+
+        from afmsim.recording import record_series
+
+        order = sorted(res)
+        path = record_series(args.rrd or Path(args.results).with_suffix(".rrd"),
+                             np.arange(len(order)),
+                             {"nq": [p[0] for p in order], "nb": [p[1] for p in order],
+                              "cse": [res[p].cse for p in order],
+                              "force_deviation_rms_n": [res[p].force_deviation_rms_n
+                                                        for p in order]},
+                             vars(args) | {"best": best}, sequence="evaluation")
+        print(f"recording: {path}")
     return 0
 
 
@@ -412,6 +437,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--x", type=float, default=0.0, help="scanner x command, m (default 0)")
     t.add_argument("--duration", type=float, default=0.02,
                    help="simulated time, s (default 0.02)")
+    t.add_argument("--rrd", default=None, help="write a rerun recording to this path")
     si = sub.add_parser("sysid", help="identify the default z-stage (ARX, as the paper) and "
                                       "compare with the published G(z); Bode plot to PNG")
     si.add_argument("--samples", type=int, default=4000, help="PRBS length (default 4000)")
@@ -471,6 +497,8 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--results", default="afmsim-out/tune.jsonl",
                     help="results file, appended as scans finish; a rerun resumes from it")
     tu.add_argument("--workers", type=int, default=None, help="local processes (default: cores)")
+    tu.add_argument("--rrd", default="",
+                    help="recording path (default: the results file with .rrd; 'none': off)")
     tu.add_argument("--scheduler", default=None,
                     help="Dask distributed scheduler address (e.g. tcp://host:8786) instead "
                          "of local processes")

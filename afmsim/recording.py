@@ -240,3 +240,35 @@ def log_poses(rec, model, data) -> None:
             continue
         rec.log(f"model/{body.name}", rr.Transform3D(
             translation=[float(v) for v in data.xpos[b]]))
+
+
+def record_series(path: str | Path, t_s: np.ndarray, signals: dict[str, np.ndarray],
+                  parameters: dict | None = None,
+                  burst: tuple[np.ndarray, np.ndarray] | None = None,
+                  sequence: str | None = None) -> Path:
+    """A recording of scalar series on the sim_time timeline (t_s in s, as integer ns),
+    or on a sequence timeline named `sequence` (t_s then holds integers)."""
+    import rerun as rr
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream("afmsim", make_default=False)
+    rec.save(str(path))
+    if parameters:
+        rec.log("run/parameters", rr.TextDocument(json.dumps(parameters, indent=2,
+                                                             default=str)), static=True)
+    if sequence:
+        idx = [rr.TimeColumn(sequence, sequence=np.asarray(t_s, dtype=np.int64))]
+    else:
+        ns = np.round(np.asarray(t_s) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+        idx = [rr.TimeColumn("sim_time", duration=ns)]
+    for name, v in signals.items():
+        rec.send_columns(f"signals/{name}", indexes=idx,
+                         columns=rr.Scalars.columns(scalars=np.asarray(v, float)))
+    if burst is not None:
+        bt = np.round(np.asarray(burst[0]) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+        rec.send_columns("signals/deflection_burst_m",
+                         indexes=[rr.TimeColumn("sim_time", duration=bt)],
+                         columns=rr.Scalars.columns(scalars=np.asarray(burst[1], float)))
+    rec.disconnect()
+    return path
