@@ -175,7 +175,8 @@ def scan_blueprint():
                            rrb.Spatial2DView(origin="/images/error_m", name="error"),
                            rrb.Spatial2DView(origin="/images/mean_force_n", name="force")),
             rrb.Spatial3DView(origin="/model", name="plant"),
-            rrb.TextDocumentView(origin="/run", name="run"),
+            rrb.Horizontal(rrb.TextDocumentView(origin="/run/parameters", name="parameters"),
+                           rrb.TextDocumentView(origin="/run/metrics", name="metrics")),
         ),
     ), collapse_panels=True)
 
