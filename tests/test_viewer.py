@@ -3,8 +3,8 @@ with no errors; the screenshot is kept as a test artifact."""
 
 import os
 import subprocess
-import time
 import sys
+import time
 from pathlib import Path
 
 import pytest
