@@ -72,7 +72,7 @@ def cmd_tap(args: argparse.Namespace) -> int:
 
         t = np.array(series.pop("time_s"))
         path = record_series(args.rrd, t, {k: np.array(v) for k, v in series.items()},
-                             vars(args), burst=plant.deflection_burst())
+                             vars(args), burst=plant.deflection_burst(), spawn=args.spawn)
         print(f"recording: {path}")
     return 0
 
@@ -151,7 +151,7 @@ def cmd_sysid(args: argparse.Namespace) -> int:
                 curves[f"{name}/magnitude_db"] = 20 * np.log10(np.abs(h))
                 curves[f"{name}/phase_deg"] = np.degrees(np.unwrap(np.angle(h)))
         rrd = record_curves(args.rrd or out / "sysid.rrd", "bode", f, curves, {"bode": png},
-                            {"sysid": vars(args) | {"summary": s}})
+                            {"sysid": vars(args) | {"summary": s}}, spawn=args.spawn)
         print(f"recording: {rrd}")
     return 0
 
@@ -185,6 +185,23 @@ def cmd_stagefit(args: argparse.Namespace) -> int:
           f"{rep.max_phase_error_deg:.2f} deg (1 Hz - 1 kHz), step RMS error "
           f"{100 * rep.step_rms_error:.2f} %: {'within' if rep.within() else 'NOT within'} "
           "1 dB / 10 deg / 3 %")
+    if args.rrd:
+        from afmsim.recording import record_curves
+        from afmsim.sysid import IdentifiedModel
+
+        T = args.servo_period
+        g = stagefit.impulse_response(p, T, args.timestep, 400)
+        f = np.logspace(0, np.log10(0.5 / T * 0.999), 300)
+        z = np.exp(-2j * np.pi * np.outer(f * T, np.arange(g.size)))
+        fitted = z @ g
+        target = IdentifiedModel(num, den, T).frequency_response(f)
+        curves = {"fitted/magnitude_db": 20 * np.log10(np.abs(fitted)),
+                  "fitted/phase_deg": np.degrees(np.unwrap(np.angle(fitted))),
+                  "target/magnitude_db": 20 * np.log10(np.abs(target)),
+                  "target/phase_deg": np.degrees(np.unwrap(np.angle(target)))}
+        path = record_curves(args.rrd, "bode", f, curves, None,
+                             {"stagefit": stagefit.as_dict(p)}, spawn=args.spawn)
+        print(f"recording: {path}")
     return 0
 
 
@@ -219,8 +236,8 @@ def cmd_track(args: argparse.Namespace) -> int:
     if args.rrd != "none":
         from afmsim.recording import TrackRecorder
 
-        with TrackRecorder(args.rrd or out / "track.rrd", vars(args) | {"kp": d.kp,
-                                                                         "ki": d.ki}) as rec:
+        with TrackRecorder(args.rrd or out / "track.rrd", vars(args) | {"kp": d.kp, "ki": d.ki},
+                           spawn=args.spawn) as rec:
             for r in res.values():
                 rec.run(r)
             rec.figures({"loop_analysis": png_loop, "tracking": png_track})
@@ -325,10 +342,9 @@ def cmd_scan(args: argparse.Namespace) -> int:
                                 {"scan": vars(args) | {"command": "scan"}},
                                 height_range_m=2.5 * cfg.step_height_m,
                                 force_range_n=(0.0, 50e-9),
-                                error_range_m=(-0.3 * a_free, 0.3 * a_free))
+                                error_range_m=(-0.3 * a_free, 0.3 * a_free),
+                                spawn=args.spawn)
         recorder.model3d(plant.model)
-        if args.spawn:
-            recorder.spawn()
     T = plant.servo_period_s
     with tqdm(total=cfg.lines * n, unit="tick", desc="scanning",
               disable=not sys.stderr.isatty()) as bar:
@@ -417,7 +433,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
                               "cse": [res[p].cse for p in order],
                               "force_deviation_rms_n": [res[p].force_deviation_rms_n
                                                         for p in order]},
-                             vars(args) | {"best": best}, sequence="evaluation")
+                             vars(args) | {"best": best}, sequence="evaluation",
+                             spawn=args.spawn)
         print(f"recording: {path}")
     return 0
 
@@ -454,6 +471,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="JSON with num and den (or paper_filters.json); default: the paper's")
     sf.add_argument("--servo-period", type=float, default=2e-4, help="T, s (default 2e-4)")
     sf.add_argument("--timestep", type=float, default=2e-5, help="MuJoCo timestep, s")
+    sf.add_argument("--rrd", default=None, help="write the fitted and target Bode curves "
+                                                "to this rerun recording")
     sc = sub.add_parser("scan", help="the main job: closed-loop tapping-mode scan of the "
                                      "default grating; writes images, a recording and prints "
                                      "a summary")
@@ -509,6 +528,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--nb", type=int, default=4, help="b advance, samples (default 4)")
     tr.add_argument("--out", default="afmsim-out/track", help="output folder for figures")
     tr.add_argument("--rrd", default="", help="recording path (default OUT/track.rrd; 'none': off)")
+    for cmd in (t, si, sf, tu, tr):
+        cmd.add_argument("--spawn", action="store_true",
+                         help="also show the recording in a live rerun viewer (needs a display)")
     return p
 
 

@@ -14,21 +14,35 @@ from pathlib import Path
 import numpy as np
 
 
+def _open(path: Path, spawn: bool):
+    """A recording stream saved to path, and also shown in a live viewer if spawn."""
+    import rerun as rr
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream("afmsim", make_default=False)
+    if spawn:
+        rec.spawn(connect=False)  # start a viewer, then send to it and to the file
+        rec.set_sinks(rr.GrpcSink(), rr.FileSink(str(path)))
+    else:
+        rec.save(str(path))
+    return rec
+
+
 class ScanRecorder:
     """Writes one .rrd file for one scan; use as a context manager."""
 
     def __init__(self, path: str | Path, parameters: dict,
                  height_range_m: tuple[float, float] | float,
-                 force_range_n: tuple[float, float], error_range_m: tuple[float, float]):
+                 force_range_n: tuple[float, float], error_range_m: tuple[float, float],
+                 spawn: bool = False):
         """height_range_m: (lo, hi) in m, or a span in m placed at the first line's
         lowest point (the absolute height depends on where the engage ends)."""
         import rerun as rr
 
         self._rr = rr
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.rec = rr.RecordingStream("afmsim", make_default=False)
-        self.rec.save(str(self.path))
+        self.rec = _open(self.path, spawn)
         self.ranges = {"height": height_range_m, "force": force_range_n, "error": error_range_m}
         self.rec.log("run/parameters", rr.TextDocument(json.dumps(parameters, indent=2,
                                                                   default=str),
@@ -36,10 +50,6 @@ class ScanRecorder:
                      static=True)
         self.rec.send_blueprint(scan_blueprint())
         self._tick = 0
-
-    def spawn(self) -> None:
-        """Also stream to a live viewer (needs a display)."""
-        self.rec.spawn(default_blueprint=scan_blueprint())
 
     def model3d(self, model) -> None:
         """The plant's geometry from the MjModel, in body frames (static)."""
@@ -99,7 +109,7 @@ class ScanRecorder:
 
 def record_curves(path: str | Path, title: str, f_hz: np.ndarray,
                   curves: dict[str, np.ndarray], images: dict[str, Path] | None = None,
-                  parameters: dict | None = None) -> Path:
+                  parameters: dict | None = None, spawn: bool = False) -> Path:
     """A recording of frequency-domain curves (Bode magnitude and phase, R(w), S, T):
     each curve is a scalar series over a ``frequency_mHz`` sequence timeline; PNG
     figures of the run are attached as images."""
@@ -107,8 +117,7 @@ def record_curves(path: str | Path, title: str, f_hz: np.ndarray,
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream("afmsim", make_default=False)
-    rec.save(str(path))
+    rec = _open(path, spawn)
     if parameters:
         rec.log("run/parameters", rr.TextDocument(json.dumps(parameters, indent=2,
                                                              default=str)), static=True)
@@ -127,14 +136,12 @@ class TrackRecorder:
     """One recording of the tracking experiments: per run, reference, position, command
     and error on the sim_time timeline (runs under tracking/<name>/)."""
 
-    def __init__(self, path: str | Path, parameters: dict):
+    def __init__(self, path: str | Path, parameters: dict, spawn: bool = False):
         import rerun as rr
 
         self._rr = rr
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.rec = rr.RecordingStream("afmsim", make_default=False)
-        self.rec.save(str(self.path))
+        self.rec = _open(self.path, spawn)
         self.rec.log("run/parameters", rr.TextDocument(json.dumps(parameters, indent=2,
                                                                   default=str)), static=True)
 
@@ -246,15 +253,14 @@ def log_poses(rec, model, data) -> None:
 def record_series(path: str | Path, t_s: np.ndarray, signals: dict[str, np.ndarray],
                   parameters: dict | None = None,
                   burst: tuple[np.ndarray, np.ndarray] | None = None,
-                  sequence: str | None = None) -> Path:
+                  sequence: str | None = None, spawn: bool = False) -> Path:
     """A recording of scalar series on the sim_time timeline (t_s in s, as integer ns),
     or on a sequence timeline named `sequence` (t_s then holds integers)."""
     import rerun as rr
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream("afmsim", make_default=False)
-    rec.save(str(path))
+    rec = _open(path, spawn)
     if parameters:
         rec.log("run/parameters", rr.TextDocument(json.dumps(parameters, indent=2,
                                                              default=str)), static=True)
