@@ -439,6 +439,16 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    """Every experiment of the reference paper, and a report folder."""
+    from afmsim import reproduce
+
+    mode = reproduce.FULL if args.full else reproduce.QUICK
+    path = reproduce.run(args.out, mode, progress=lambda s: print(f"  {s}", file=sys.stderr))
+    print(f"report: {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="afmsim",
@@ -528,6 +538,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--nb", type=int, default=4, help="b advance, samples (default 4)")
     tr.add_argument("--out", default="afmsim-out/track", help="output folder for figures")
     tr.add_argument("--rrd", default="", help="recording path (default OUT/track.rrd; 'none': off)")
+    rp = sub.add_parser("reproduce", help="the whole reference paper in simulation, with a "
+                                          "report (quick mode by default; resumable)")
+    rp.add_argument("--full", action="store_true", help="the full mode (long)")
+    rp.add_argument("--out", default="afmsim-out/report", help="report folder")
     for cmd in (t, si, sf, tu, tr):
         cmd.add_argument("--spawn", action="store_true",
                          help="also show the recording in a live rerun viewer (needs a display)")
@@ -551,6 +565,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_scan(args)
         if args.command == "tune":
             return cmd_tune(args)
+        if args.command == "reproduce":
+            return cmd_reproduce(args)
     except (ValueError, FileNotFoundError) as e:
         print(f"afmsim: error: {e}", file=sys.stderr)
         return 2

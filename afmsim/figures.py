@@ -97,3 +97,55 @@ def tracking(path: str | Path, runs: dict) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return Path(path)
+
+
+def scan_profiles(path: str | Path, profiles: dict[str, dict[str, np.ndarray]]) -> Path:
+    """Per scan speed: the last trace's height (PI, PI + RC, true), error and force."""
+    plt = _plt()
+    speeds = sorted({k.split("_")[1] for k in profiles}, key=float)
+    fig, axes = plt.subplots(3, len(speeds), figsize=(5.5 * len(speeds), 8), squeeze=False)
+    for j, sp in enumerate(speeds):
+        for ctrl, label in (("pi", "PI"), ("pirc", "PI + RC")):
+            p = profiles.get(f"{ctrl}_{sp}")
+            if p is None:
+                continue
+            n = p["x_m"].size // 2
+            x = p["x_m"][:n] * 1e6
+            h = p["height"][:n]
+            axes[0, j].plot(x, (h - h.min()) * 1e9, lw=0.8, label=label)
+            axes[1, j].plot(x, p["error"][:n] * 1e9, lw=0.6, label=label)
+            axes[2, j].plot(x, p["force"][:n] * 1e9, lw=0.6, label=label)
+            if ctrl == "pi":
+                t = p["true"][:n]
+                axes[0, j].plot(x, (t - t.min()) * 1e9, "k--", lw=0.8, label="true (dilated)")
+        axes[0, j].set_title(f"grating at {sp} um/s (last trace)")
+        axes[0, j].set_ylabel("height (nm)")
+        axes[1, j].set_ylabel("amplitude error (nm)")
+        axes[2, j].set_ylabel("mean tip force (nN)")
+        axes[2, j].set_xlabel("x (um)")
+        for ax in axes[:, j]:
+            ax.legend(fontsize=7)
+            ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
+
+
+def images(path: str | Path, imgs: dict[str, np.ndarray], extent_um: float) -> Path:
+    """Height images side by side (PI against PI + RC per speed)."""
+    plt = _plt()
+    keys = sorted(imgs)
+    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 4), squeeze=False)
+    for ax, k in zip(axes[0], keys, strict=True):
+        im = imgs[k]
+        ax.imshow((im - np.nanmin(im)) * 1e9, origin="lower", cmap="viridis", aspect="auto",
+                  extent=[-extent_um / 2, extent_um / 2, -extent_um / 2, extent_um / 2])
+        ctrl, sp = k.split("_")
+        ax.set_title(f"{'PI + RC' if ctrl == 'pirc' else 'PI'}, {sp} um/s")
+        ax.set_xlabel("x (um)")
+    axes[0, 0].set_ylabel("y (um)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
