@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 
 
-def _open(path: Path, spawn: bool):
-    """A recording stream saved to path, and also shown in a live viewer if spawn."""
+def _open(path: Path, spawn: bool, parameters: dict | None = None):
+    """A recording stream saved to path (and shown in a live viewer if spawn), with the
+    run's parameters logged as a static text document."""
     import rerun as rr
 
     path = Path(path)
@@ -26,6 +27,9 @@ def _open(path: Path, spawn: bool):
         rec.set_sinks(rr.GrpcSink(), rr.FileSink(str(path)))
     else:
         rec.save(str(path))
+    if parameters is not None:
+        rec.log("run/parameters", rr.TextDocument(json.dumps(parameters, indent=2, default=str),
+                                                  media_type="text/markdown"), static=True)
     return rec
 
 
@@ -42,12 +46,8 @@ class ScanRecorder:
 
         self._rr = rr
         self.path = Path(path)
-        self.rec = _open(self.path, spawn)
+        self.rec = _open(self.path, spawn, parameters)
         self.ranges = {"height": height_range_m, "force": force_range_n, "error": error_range_m}
-        self.rec.log("run/parameters", rr.TextDocument(json.dumps(parameters, indent=2,
-                                                                  default=str),
-                                                       media_type="text/markdown"),
-                     static=True)
         self.rec.send_blueprint(scan_blueprint())
         self._tick = 0
 
@@ -116,11 +116,7 @@ def record_curves(path: str | Path, title: str, f_hz: np.ndarray,
     import rerun as rr
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rec = _open(path, spawn)
-    if parameters:
-        rec.log("run/parameters", rr.TextDocument(json.dumps(parameters, indent=2,
-                                                             default=str)), static=True)
+    rec = _open(path, spawn, parameters)
     idx = [rr.TimeColumn("frequency_mHz", sequence=np.round(np.asarray(f_hz) * 1e3)
                          .astype(np.int64))]
     for name, v in curves.items():
@@ -141,9 +137,7 @@ class TrackRecorder:
 
         self._rr = rr
         self.path = Path(path)
-        self.rec = _open(self.path, spawn)
-        self.rec.log("run/parameters", rr.TextDocument(json.dumps(parameters, indent=2,
-                                                                  default=str)), static=True)
+        self.rec = _open(self.path, spawn, parameters)
 
     def __enter__(self) -> TrackRecorder:
         return self
@@ -259,11 +253,7 @@ def record_series(path: str | Path, t_s: np.ndarray, signals: dict[str, np.ndarr
     import rerun as rr
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rec = _open(path, spawn)
-    if parameters:
-        rec.log("run/parameters", rr.TextDocument(json.dumps(parameters, indent=2,
-                                                             default=str)), static=True)
+    rec = _open(path, spawn, parameters)
     if sequence:
         idx = [rr.TimeColumn(sequence, sequence=np.asarray(t_s, dtype=np.int64))]
     else:

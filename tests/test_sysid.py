@@ -74,7 +74,6 @@ def test_model_figures_of_the_published_stage():
 def test_empirical_response_matches_the_model_where_excited():
     num, den = published()
     u = sysid.prbs(8192, 1e-7, seed=2)
-    y = simulate(num, den, u)
     # a periodic excitation avoids leakage: repeat the sequence and keep the last period
     u2 = np.tile(u, 2)
     y2 = simulate(num, den, u2)[u.size:]
@@ -82,7 +81,6 @@ def test_empirical_response_matches_the_model_where_excited():
     model = sysid.IdentifiedModel(num, den, T).frequency_response(fr.f_hz)
     assert len(fr.f_hz) > 1000
     assert np.max(np.abs(fr.response / model - 1)) < 1e-6
-    assert y.size == u.size
 
 
 @pytest.mark.parametrize("kwargs,fragment", [
