@@ -14,6 +14,25 @@ from pathlib import Path
 import numpy as np
 
 
+def _spawn_viewer(rec) -> bool:
+    """Start a live viewer (the rerun executable installed beside this Python); on
+    failure say why and go on with the file alone."""
+    import os
+    import shutil
+    import sys
+
+    here = str(Path(sys.executable).parent)
+    if shutil.which("rerun") is None and Path(here, "rerun").is_file():
+        os.environ["PATH"] = here + os.pathsep + os.environ.get("PATH", "")
+    try:
+        rec.spawn(connect=False)
+    except Exception as e:  # no viewer executable, or it cannot start
+        print(f"afmsim: warning: no live viewer ({e}); writing the recording only",
+              file=sys.stderr)
+        return False
+    return True
+
+
 def _open(path: Path, spawn: bool, parameters: dict | None = None):
     """A recording stream saved to path (and shown in a live viewer if spawn), with the
     run's parameters logged as a static text document."""
@@ -22,9 +41,8 @@ def _open(path: Path, spawn: bool, parameters: dict | None = None):
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream("afmsim", make_default=False)
-    if spawn:
-        rec.spawn(connect=False)  # start a viewer, then send to it and to the file
-        rec.set_sinks(rr.GrpcSink(), rr.FileSink(str(path)))
+    if spawn and _spawn_viewer(rec):
+        rec.set_sinks(rr.GrpcSink(), rr.FileSink(str(path)))  # the viewer and the file
     else:
         rec.save(str(path))
     if parameters is not None:
