@@ -29,12 +29,29 @@ def plugin_path() -> Path:
     return path
 
 
+def plugin_soname() -> str:
+    """The plugin's SONAME, shared by the package's copy and the FMUs' copy."""
+    from importlib.metadata import version
+
+    return f"{_LIB_NAME}.{version('afmsim')}"
+
+
 @functools.lru_cache(maxsize=1)
 def load_plugin() -> ctypes.CDLL:
-    """Register the plugin with MuJoCo (once per process) and return the library."""
-    path = plugin_path()
-    mujoco.mj_loadPluginLibrary(str(path))
-    lib = ctypes.CDLL(str(path))
+    """Register the plugin with MuJoCo (once per process) and return the library.
+
+    An FMU loaded into this process before (through FMPy, say) brings its own copy
+    of the plugin with the same SONAME, already registered: that copy is used, as
+    loading a second one would register the plugin twice (a MuJoCo error).
+    """
+    try:
+        lib = ctypes.CDLL(plugin_soname(), mode=os.RTLD_NOLOAD | os.RTLD_NOW)
+    except OSError:
+        lib = None
+    if lib is None:
+        path = plugin_path()
+        mujoco.mj_loadPluginLibrary(str(path))
+        lib = ctypes.CDLL(str(path))
     lib.afmsim_probe_slot.restype = ctypes.c_int
     lib.afmsim_probe_slot.argtypes = [ctypes.c_char_p]
     lib.afmsim_probe_nsensor.restype = ctypes.c_int

@@ -100,6 +100,17 @@ def _line_path(cfg: ScanConfig, n: int) -> np.ndarray:
     return np.concatenate([trace, trace[::-1], np.full(n - 2 * half, x0)])
 
 
+def operating_point(plant: Plant, cfg: ScanConfig) -> tuple[int, float, float]:
+    """Servo ticks per line (trace and retrace: the RC period), the amplitude setpoint
+    (m) and the engage height z0 (m, the z command at zero controller output: the
+    sample's highest point start_gap_m below the tip's lowest point)."""
+    n = int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
+    a_free = float(plant.config["free_amplitude"])
+    top = float(plant.model.hfield("sample").size[2])
+    site_z = float(plant.model.body("cantilever_base").pos[2] + plant.model.site("tip").pos[2])
+    return n, cfg.setpoint * a_free, site_z - a_free - cfg.start_gap_m - top
+
+
 def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
          out: str | Path | None = None,
          progress: Callable[[int], None] | None = None,
@@ -113,17 +124,11 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     if design is None:
         design = design_for_stage(plant, nq=cfg.nq, nb=cfg.nb)
     T = plant.servo_period_s
-    n = int(round(2 * cfg.size_m / cfg.speed_m_s / T))
+    n, a_set, z0 = operating_point(plant, cfg)
     if n < 2 * cfg.pixels:
         raise ValueError(f"{n} servo ticks per line are fewer than 2 per pixel: lower the "
                          f"speed or the pixel count")
-    a_free = float(plant.config["free_amplitude"])
-    a_set = cfg.setpoint * a_free
     k, q = float(plant.config["k"]), float(plant.config["q"])
-    # start: the sample's highest point start_gap_m below the tip's lowest point
-    top = float(plant.model.hfield("sample").size[2])
-    site_z = float(plant.model.body("cantilever_base").pos[2] + plant.model.site("tip").pos[2])
-    z0 = site_z - a_free - cfg.start_gap_m - top
     travel = plant.travel_m["stage_z"]
     # the controller's output u moves z the other way: z = z0 - u
     ctrl = design.controller(n, False, z0 - travel[1], z0 - travel[0])
@@ -207,6 +212,7 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
         if on_line:
             on_line(line, sig, trace)
 
+    a_free = float(plant.config["free_amplitude"])
     f_nom = metrics.nominal_force(a_free, a_set, k, q)
     f_all = np.concatenate(forces)
     h_meas = -sig["stage_z_m"][:half]

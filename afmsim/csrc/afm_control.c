@@ -137,3 +137,48 @@ double afm_pirc_step(afm_pirc* c, double e, double* rc_out) {
   if (rc_out) *rc_out = v;
   return afm_pi_step(&c->pi, e + v);
 }
+
+/* state: integral, saturation flag, RC enabled flag, sample count, memory, and the
+ * delay lines of the three RC filters */
+static int sos_nstate(const afm_sos* f) { return 2 * f->nsec; }
+
+int afm_pirc_state_size(const afm_pirc* c) {
+  int n = 4;
+  if (c->has_rc)
+    n += c->rc.n + sos_nstate(&c->rc.q_loop) + sos_nstate(&c->rc.q_out) + sos_nstate(&c->rc.b);
+  return n;
+}
+
+static double* sos_copy(double* out, afm_sos* f, int save) {
+  for (int i = 0; i < f->nsec; i++, out += 2) {
+    if (save) { out[0] = f->z[i][0]; out[1] = f->z[i][1]; }
+    else { f->z[i][0] = out[0]; f->z[i][1] = out[1]; }
+  }
+  return out;
+}
+
+void afm_pirc_get_state(afm_pirc* c, double* out) {
+  out[0] = c->pi.integ;
+  out[1] = c->pi.saturated;
+  out[2] = c->has_rc ? c->rc.enabled : 0;
+  out[3] = c->has_rc ? (double)c->rc.k : 0;
+  if (!c->has_rc) return;
+  memcpy(out + 4, c->rc.s, sizeof(double) * c->rc.n);
+  double* p = out + 4 + c->rc.n;
+  p = sos_copy(p, &c->rc.q_loop, 1);
+  p = sos_copy(p, &c->rc.q_out, 1);
+  sos_copy(p, &c->rc.b, 1);
+}
+
+void afm_pirc_set_state(afm_pirc* c, const double* in) {
+  c->pi.integ = in[0];
+  c->pi.saturated = (int)in[1];
+  if (!c->has_rc) return;
+  c->rc.enabled = (int)in[2];
+  c->rc.k = (long)in[3];
+  memcpy(c->rc.s, in + 4, sizeof(double) * c->rc.n);
+  double* p = (double*)in + 4 + c->rc.n;
+  p = sos_copy(p, &c->rc.q_loop, 0);
+  p = sos_copy(p, &c->rc.q_out, 0);
+  sos_copy(p, &c->rc.b, 0);
+}

@@ -71,6 +71,11 @@ void afm_pirc_reset(afm_pirc* c);
 void afm_pirc_enable_rc(afm_pirc* c, int enabled);
 /* u = PI(e + v); also returns v (the RC output) through rc_out if not NULL */
 double afm_pirc_step(afm_pirc* c, double e, double* rc_out);
+/* The complete internal state as afm_pirc_state_size(c) doubles (to save and
+ * restore it bit for bit). */
+int afm_pirc_state_size(const afm_pirc* c);
+void afm_pirc_get_state(afm_pirc* c, double* out);
+void afm_pirc_set_state(afm_pirc* c, const double* in);
 
 #ifdef __cplusplus
 }

@@ -1,0 +1,785 @@
+/* afmsim plant FMU: the MuJoCo model of resources/afm.xml with the afmsim.probe and
+ * afmsim.stage_servo plugins, stepped exactly as afmsim.Plant steps it.
+ *
+ * Parameters are probe plugin configuration values: their start values are read
+ * from the MJCF (the single source of truth), and at the end of initialization the
+ * MJCF text is compiled with the values set by the importer written into the probe
+ * instance's <config> elements. A communication step of h seconds is h / timestep
+ * MuJoCo steps followed by the sensor evaluation afmsim.Plant.step does, so a loop
+ * with h = servo period reproduces afmsim.Plant bit for bit.
+ *
+ * Every call into MuJoCo runs under guard(): mju_error (specified never to return)
+ * is turned into a longjmp back to the FMI entry, which reports AFM_ERROR with the
+ * message; the host process is never exited.
+ */
+#include <math.h>
+#include <setjmp.h>
+#include <stdarg.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include <mujoco/mujoco.h>
+
+#include "afm_fmu.h"
+
+int afmsim_probe_slot(const char* name);  /* exported by the plugin library */
+
+#define TOKEN "{d1b7c2e4-5f3a-4c1e-9a6b-2f0e8c4a7b31}"
+
+/* value references */
+enum {
+  VR_TIME = 0,
+  /* inputs */
+  VR_Z = 1, VR_X = 2, VR_Y = 3, VR_DRIVE = 4,
+  /* outputs: the sensors stage_z, scanner_x, scanner_y, then the probe's 13 */
+  VR_STAGE_Z = 10, VR_XPOS, VR_YPOS, VR_AMP, VR_PHASE, VR_RMS, VR_DEFL, VR_VEL, VR_GAP,
+  VR_FORCE, VR_MEAN_F, VR_PEAK_F, VR_MIN_GAP, VR_INDENT, VR_EDIS, VR_SURFACE,
+  VR_OUT_END,
+  /* Float64 parameters (probe config keys, see kKeys) */
+  VR_PAR0 = 100,
+  VR_FORCE_MODEL = 200, VR_SAMPLE = 201, VR_SEED = 202,
+};
+
+static const afm_var kVars[] = {
+  {VR_TIME, "time", AFM_FLOAT64, AFM_INDEPENDENT, "s", "simulation time"},
+  {VR_Z, "z_command_m", AFM_FLOAT64, AFM_INPUT, "m",
+   "z-stage position command (positive lifts the sample toward the tip)"},
+  {VR_X, "x_command_m", AFM_FLOAT64, AFM_INPUT, "m", "x scanner position command"},
+  {VR_Y, "y_command_m", AFM_FLOAT64, AFM_INPUT, "m", "y scanner position command"},
+  {VR_DRIVE, "drive_amplitude_m", AFM_FLOAT64, AFM_INPUT, "m",
+   "dither drive, as the free amplitude it gives at resonance (A = F Q / k)"},
+  {VR_STAGE_Z, "stage_z_m", AFM_FLOAT64, AFM_OUTPUT, "m", "z-stage position (its sensor)"},
+  {VR_XPOS, "x_m", AFM_FLOAT64, AFM_OUTPUT, "m", "x scanner position (its sensor)"},
+  {VR_YPOS, "y_m", AFM_FLOAT64, AFM_OUTPUT, "m", "y scanner position (its sensor)"},
+  {VR_AMP, "amplitude_m", AFM_FLOAT64, AFM_OUTPUT, "m", "lock-in amplitude of the deflection"},
+  {VR_PHASE, "phase_rad", AFM_FLOAT64, AFM_OUTPUT, "rad", "lock-in phase (drive to deflection)"},
+  {VR_RMS, "rms_amplitude_m", AFM_FLOAT64, AFM_OUTPUT, "m", "RMS-to-DC amplitude"},
+  {VR_DEFL, "deflection_m", AFM_FLOAT64, AFM_OUTPUT, "m", "instantaneous cantilever deflection"},
+  {VR_VEL, "tip_velocity_m_s", AFM_FLOAT64, AFM_OUTPUT, "m/s", "tip velocity"},
+  {VR_GAP, "gap_m", AFM_FLOAT64, AFM_OUTPUT, "m", "tip-sample gap"},
+  {VR_FORCE, "force_n", AFM_FLOAT64, AFM_OUTPUT, "N",
+   "instantaneous tip-sample force (positive repulsive)"},
+  {VR_MEAN_F, "mean_force_n", AFM_FLOAT64, AFM_OUTPUT, "N",
+   "mean tip-sample force over the last statistics period"},
+  {VR_PEAK_F, "peak_force_n", AFM_FLOAT64, AFM_OUTPUT, "N",
+   "peak tip-sample force over the last statistics period"},
+  {VR_MIN_GAP, "min_gap_m", AFM_FLOAT64, AFM_OUTPUT, "m",
+   "minimum gap over the last statistics period"},
+  {VR_INDENT, "peak_indentation_m", AFM_FLOAT64, AFM_OUTPUT, "m",
+   "peak indentation over the last statistics period"},
+  {VR_EDIS, "dissipated_energy_j", AFM_FLOAT64, AFM_OUTPUT, "J",
+   "tip-sample energy dissipated per drive cycle over the last statistics period"},
+  {VR_SURFACE, "surface_height_m", AFM_FLOAT64, AFM_OUTPUT, "m",
+   "height of the (tip-dilated) sample surface under the tip"},
+  {VR_PAR0 + 0, "f0_hz", AFM_FLOAT64, AFM_PARAMETER, "Hz", "cantilever first resonance"},
+  {VR_PAR0 + 1, "k_n_per_m", AFM_FLOAT64, AFM_PARAMETER, "N/m", "cantilever stiffness"},
+  {VR_PAR0 + 2, "q", AFM_FLOAT64, AFM_PARAMETER, "", "cantilever quality factor"},
+  {VR_PAR0 + 3, "tip_radius_m", AFM_FLOAT64, AFM_PARAMETER, "m", "tip radius"},
+  {VR_PAR0 + 4, "tip_youngs_modulus_pa", AFM_FLOAT64, AFM_PARAMETER, "Pa",
+   "tip Young's modulus"},
+  {VR_PAR0 + 5, "tip_poisson_ratio", AFM_FLOAT64, AFM_PARAMETER, "", "tip Poisson ratio"},
+  {VR_PAR0 + 6, "sample_youngs_modulus_pa", AFM_FLOAT64, AFM_PARAMETER, "Pa",
+   "sample Young's modulus"},
+  {VR_PAR0 + 7, "sample_poisson_ratio", AFM_FLOAT64, AFM_PARAMETER, "",
+   "sample Poisson ratio"},
+  {VR_PAR0 + 8, "hamaker_j", AFM_FLOAT64, AFM_PARAMETER, "J", "Hamaker constant"},
+  {VR_PAR0 + 9, "a0_m", AFM_FLOAT64, AFM_PARAMETER, "m", "intermolecular distance a0"},
+  {VR_PAR0 + 10, "viscosity_pa_s", AFM_FLOAT64, AFM_PARAMETER, "Pa.s",
+   "Kelvin-Voigt sample viscosity (dmt and hertz)"},
+  {VR_PAR0 + 11, "temperature_k", AFM_FLOAT64, AFM_PARAMETER, "K",
+   "thermal noise temperature (0: no noise)"},
+  {VR_PAR0 + 12, "stats_period_s", AFM_FLOAT64, AFM_PARAMETER, "s",
+   "period of the force statistics outputs (the servo period)"},
+  {VR_FORCE_MODEL, "force_model", AFM_STRING, AFM_PARAMETER, "",
+   "tip-sample force model: dmt, hertz, lj or jkr"},
+  {VR_SAMPLE, "sample", AFM_STRING, AFM_PARAMETER, "",
+   "sample: grating (the model's heightfield) or flat (its base plane, z = 0)"},
+  {VR_SEED, "seed", AFM_INT32, AFM_PARAMETER, "", "thermal noise seed"},
+};
+#define NVARS ((int)(sizeof(kVars) / sizeof(kVars[0])))
+
+/* probe config keys of the Float64 parameters, in vr order from VR_PAR0 */
+static const char* const kKeys[] = {
+  "f0", "k", "q", "tip_radius", "tip_youngs_modulus", "tip_poisson_ratio",
+  "sample_youngs_modulus", "sample_poisson_ratio", "hamaker", "a0", "viscosity",
+  "temperature", "servo_period"};
+#define NPAR ((int)(sizeof(kKeys) / sizeof(kKeys[0])))
+
+static const char* const kAxes[3] = {"stage_z", "scanner_x", "scanner_y"};
+
+typedef struct {
+  double par[NPAR];
+  char force_model[16];
+  char sample[16];
+  int seed;
+  double in[4];           /* z, x, y commands, drive amplitude */
+} settings;
+
+struct afm_model {
+  afm_log_fn log;
+  void* env;
+  char* resdir;           /* with a trailing '/' */
+  char* xml;              /* resources/afm.xml */
+  settings defaults, cur;
+  double lo[3], hi[3];    /* command ranges of z, x, y (from the MJCF) */
+  mjModel* m;
+  mjData* d;
+  int initialized;
+  long long nstep;        /* MuJoCo steps since initialization */
+  double start_time, timestep;
+  double drive_applied;   /* drive amplitude in the plugin state */
+  double k_cfg, q_cfg;    /* the compiled cantilever k and Q */
+  int act[3], qadr[3], sens[3], probe_adr, scalar_adr, nstate;
+  int servo_adr, servo_n;
+  double servo_ki, stage_k;
+  char strbuf[64];
+};
+
+const char* afm_model_identifier(void) { return "afmsim_plant"; }
+const char* afm_model_token(void) { return TOKEN; }
+const char* afm_model_description(void) {
+  return "afmsim: tapping-mode AFM plant (piezo z-stage, x-y scanner, sample, cantilever, "
+         "tip-sample forces) simulated with MuJoCo";
+}
+int afm_model_nvars(void) { return NVARS; }
+const afm_var* afm_model_vars(void) { return kVars; }
+void afm_model_default_experiment(double* start, double* stop, double* step) {
+  *start = 0.0;
+  *stop = 0.02;
+  *step = 2e-4;
+}
+
+/* ---------------------------------------------------------------- logging, guard */
+
+static void logf_(afm_model* p, int status, const char* fmt, ...) {
+  if (!p->log) return;
+  char buf[1024];
+  va_list ap;
+  va_start(ap, fmt);
+  vsnprintf(buf, sizeof(buf), fmt, ap);
+  va_end(ap);
+  p->log(p->env, status, status == AFM_ERROR ? "logStatusError" : "logStatusWarning", buf);
+}
+
+static _Thread_local jmp_buf* tl_jump;
+static _Thread_local afm_model* tl_model;
+static _Thread_local char tl_warning[512];
+static _Thread_local char tl_error[512];
+
+static void on_mj_error(const char* msg) {
+  snprintf(tl_error, sizeof(tl_error), "%s", msg);
+  if (tl_jump) longjmp(*tl_jump, 1);
+  /* not inside a guarded call (another host thread): report and stop this call the
+   * only way left, without exiting the process */
+  fprintf(stderr, "afmsim_plant: MuJoCo error outside an FMU call: %s\n", msg);
+  abort();
+}
+
+static void on_mj_warning(const char* msg) {
+  snprintf(tl_warning, sizeof(tl_warning), "%s", msg);
+  if (tl_model) logf_(tl_model, AFM_WARNING, "MuJoCo: %s", msg);
+}
+
+typedef int (*guarded_fn)(afm_model* p, void* arg);
+
+/* Run fn with MuJoCo's error and warning hooks pointed here; restores them after. */
+static int guard(afm_model* p, guarded_fn fn, void* arg) {
+  void (*old_error)(const char*) = mju_user_error;
+  void (*old_warning)(const char*) = mju_user_warning;
+  jmp_buf jb;
+  jmp_buf* prev_jump = tl_jump;
+  afm_model* prev_model = tl_model;
+  tl_jump = &jb;
+  tl_model = p;
+  tl_warning[0] = '\0';
+  mju_user_error = on_mj_error;
+  mju_user_warning = on_mj_warning;
+  volatile int rc;
+  if (setjmp(jb) == 0) {
+    rc = fn(p, arg);
+  } else {
+    rc = AFM_ERROR;
+    if (tl_warning[0])
+      logf_(p, AFM_ERROR, "MuJoCo error: %s (after: %s)", tl_error, tl_warning);
+    else
+      logf_(p, AFM_ERROR, "MuJoCo error: %s", tl_error);
+    /* the data may be mid-computation: it is not used again */
+    p->initialized = -1;
+  }
+  mju_user_error = old_error;
+  mju_user_warning = old_warning;
+  tl_jump = prev_jump;
+  tl_model = prev_model;
+  return rc;
+}
+
+/* ---------------------------------------------------------------- building */
+
+static char* read_file(const char* path, size_t* n) {
+  FILE* f = fopen(path, "rb");
+  if (!f) return NULL;
+  fseek(f, 0, SEEK_END);
+  long len = ftell(f);
+  fseek(f, 0, SEEK_SET);
+  char* buf = (char*)malloc((size_t)len + 1);
+  if (buf && fread(buf, 1, (size_t)len, f) != (size_t)len) {
+    free(buf);
+    buf = NULL;
+  }
+  fclose(f);
+  if (buf) {
+    buf[len] = '\0';
+    if (n) *n = (size_t)len;
+  }
+  return buf;
+}
+
+/* Replace the value="..." of <config key="key"> inside the probe instance of xml.
+ * Returns a new string, or NULL when the key is not there. */
+static char* xml_set_config(const char* xml, const char* key, const char* value) {
+  const char* inst = strstr(xml, "<instance name=\"probe\"");
+  if (!inst) return NULL;
+  const char* end = strstr(inst, "</instance>");
+  char pat[64];
+  snprintf(pat, sizeof(pat), "key=\"%s\"", key);
+  const char* k = strstr(inst, pat);
+  if (!k || (end && k > end)) return NULL;
+  const char* tag_end = strstr(k, "/>");
+  const char* v = strstr(k, "value=\"");
+  if (!v || !tag_end || v > tag_end) return NULL;
+  v += strlen("value=\"");
+  const char* q = strchr(v, '"');
+  if (!q) return NULL;
+  size_t head = (size_t)(v - xml), tail = strlen(q), nv = strlen(value);
+  char* out = (char*)malloc(head + nv + tail + 1);
+  if (!out) return NULL;
+  memcpy(out, xml, head);
+  memcpy(out + head, value, nv);
+  memcpy(out + head + nv, q, tail + 1);
+  return out;
+}
+
+typedef struct {
+  const char* xml;
+  mjModel* model;
+  char error[1000];
+} compile_args;
+
+static int do_compile(afm_model* p, void* arg) {
+  compile_args* c = (compile_args*)arg;
+  mjVFS vfs;
+  mj_defaultVFS(&vfs);
+  /* the heightfield file of the model, resolved from resources/ */
+  mj_addFileVFS(&vfs, p->resdir, "grating_3um.bin");
+  mjSpec* spec = mj_parseXMLString(c->xml, &vfs, c->error, sizeof(c->error));
+  if (spec) {
+    c->model = mj_compile(spec, &vfs);
+    if (!c->model) snprintf(c->error, sizeof(c->error), "%s", mjs_getError(spec));
+    mj_deleteSpec(spec);
+  }
+  mj_deleteVFS(&vfs);
+  return c->model ? AFM_OK : AFM_ERROR;
+}
+
+static int cfg_number(const mjModel* m, int inst, const char* key, double* out) {
+  const char* s = mj_getPluginConfig(m, inst, key);
+  if (!s || !*s) return -1;
+  char* end;
+  *out = strtod(s, &end);
+  return end == s ? -1 : 0;
+}
+
+/* Read the parameter start values and the command ranges from the compiled MJCF. */
+static int read_defaults(afm_model* p, const mjModel* m) {
+  int inst = mj_name2id(m, mjOBJ_PLUGIN, "probe");
+  if (inst < 0) {
+    logf_(p, AFM_ERROR, "resources/afm.xml has no afmsim.probe instance named 'probe'");
+    return AFM_ERROR;
+  }
+  settings* s = &p->defaults;
+  for (int i = 0; i < NPAR; i++) {
+    if (cfg_number(m, inst, kKeys[i], &s->par[i])) {
+      logf_(p, AFM_ERROR, "resources/afm.xml: probe config '%s' is missing", kKeys[i]);
+      return AFM_ERROR;
+    }
+  }
+  const char* fm = mj_getPluginConfig(m, inst, "force_model");
+  snprintf(s->force_model, sizeof(s->force_model), "%s", fm && *fm ? fm : "dmt");
+  snprintf(s->sample, sizeof(s->sample), "grating");
+  double seed = 0;
+  if (cfg_number(m, inst, "seed", &seed)) seed = 0;
+  s->seed = (int)seed;
+  if (cfg_number(m, inst, "free_amplitude", &s->in[3])) {
+    logf_(p, AFM_ERROR, "resources/afm.xml: probe config 'free_amplitude' is missing");
+    return AFM_ERROR;
+  }
+  for (int a = 0; a < 3; a++) {
+    int id = mj_name2id(m, mjOBJ_ACTUATOR, kAxes[a]);
+    if (id < 0) {
+      logf_(p, AFM_ERROR, "resources/afm.xml has no actuator '%s'", kAxes[a]);
+      return AFM_ERROR;
+    }
+    p->lo[a] = m->actuator_ctrlrange[2 * id];
+    p->hi[a] = m->actuator_ctrlrange[2 * id + 1];
+    s->in[a] = p->lo[a] > 0 ? p->lo[a] : (p->hi[a] < 0 ? p->hi[a] : 0.0);
+  }
+  return AFM_OK;
+}
+
+static int do_read_defaults(afm_model* p, void* arg) {
+  compile_args c = {p->xml, NULL, ""};
+  if (do_compile(p, &c) != AFM_OK) {
+    logf_(p, AFM_ERROR, "cannot compile %safm.xml: %s", p->resdir, c.error);
+    return AFM_ERROR;
+  }
+  int rc = read_defaults(p, c.model);
+  mj_deleteModel(c.model);
+  (void)arg;
+  return rc;
+}
+
+afm_model* afm_model_new(const char* resource_dir, afm_log_fn log, void* env) {
+  afm_model* p = (afm_model*)calloc(1, sizeof(afm_model));
+  if (!p) return NULL;
+  p->log = log;
+  p->env = env;
+  size_t n = strlen(resource_dir);
+  p->resdir = (char*)malloc(n + 2);
+  memcpy(p->resdir, resource_dir, n + 1);
+  if (n == 0 || p->resdir[n - 1] != '/') strcat(p->resdir, "/");
+  char path[4096];
+  snprintf(path, sizeof(path), "%safm.xml", p->resdir);
+  p->xml = read_file(path, NULL);
+  if (!p->xml) {
+    logf_(p, AFM_ERROR, "cannot read the model file %s", path);
+    afm_model_free(p);
+    return NULL;
+  }
+  if (mj_version() != mjVERSION_HEADER) {
+    logf_(p, AFM_ERROR, "libmujoco is version %d, the FMU was built against %d", mj_version(),
+          mjVERSION_HEADER);
+    afm_model_free(p);
+    return NULL;
+  }
+  if (guard(p, do_read_defaults, NULL) != AFM_OK) {
+    afm_model_free(p);
+    return NULL;
+  }
+  p->cur = p->defaults;
+  return p;
+}
+
+static void free_sim(afm_model* p) {
+  if (p->d) mj_deleteData(p->d);
+  if (p->m) mj_deleteModel(p->m);
+  p->d = NULL;
+  p->m = NULL;
+}
+
+void afm_model_free(afm_model* p) {
+  if (!p) return;
+  free_sim(p);
+  free(p->xml);
+  free(p->resdir);
+  free(p);
+}
+
+static int build(afm_model* p, void* arg) {
+  (void)arg;
+  char value[64];
+  char* xml = (char*)malloc(strlen(p->xml) + 1);
+  strcpy(xml, p->xml);
+  for (int i = 0; i < NPAR + 3; i++) {
+    const char* key;
+    if (i < NPAR) {
+      key = kKeys[i];
+      snprintf(value, sizeof(value), "%.17g", p->cur.par[i]);
+    } else if (i == NPAR) {
+      key = "force_model";
+      snprintf(value, sizeof(value), "%s", p->cur.force_model);
+    } else if (i == NPAR + 1) {
+      key = "seed";
+      snprintf(value, sizeof(value), "%d", p->cur.seed);
+    } else {
+      key = "free_amplitude";
+      snprintf(value, sizeof(value), "%.17g", p->cur.in[3]);
+    }
+    char* next = xml_set_config(xml, key, value);
+    free(xml);
+    if (!next) {
+      logf_(p, AFM_ERROR, "resources/afm.xml: probe config '%s' is missing", key);
+      return AFM_ERROR;
+    }
+    xml = next;
+  }
+  compile_args c = {xml, NULL, ""};
+  int rc = do_compile(p, &c);
+  free(xml);
+  if (rc != AFM_OK) {
+    logf_(p, AFM_ERROR, "cannot build the plant: %s", c.error);
+    return AFM_ERROR;
+  }
+  mjModel* m = c.model;
+  p->m = m;
+  if (!strcmp(p->cur.sample, "flat")) {
+    int h = mj_name2id(m, mjOBJ_HFIELD, "sample");
+    if (h < 0) {
+      logf_(p, AFM_ERROR, "resources/afm.xml has no heightfield 'sample'");
+      return AFM_ERROR;
+    }
+    memset(m->hfield_data + m->hfield_adr[h], 0,
+           sizeof(float) * (size_t)m->hfield_nrow[h] * (size_t)m->hfield_ncol[h]);
+  }
+  p->d = mj_makeData(m);
+  if (!p->d) {
+    logf_(p, AFM_ERROR, "cannot allocate the MuJoCo data");
+    return AFM_ERROR;
+  }
+  /* the indices afmsim.Plant uses */
+  for (int a = 0; a < 3; a++) {
+    p->act[a] = mj_name2id(m, mjOBJ_ACTUATOR, kAxes[a]);
+    int j = mj_name2id(m, mjOBJ_JOINT, kAxes[a]);
+    int s = mj_name2id(m, mjOBJ_SENSOR, kAxes[a]);
+    if (p->act[a] < 0 || j < 0 || s < 0) {
+      logf_(p, AFM_ERROR, "resources/afm.xml lacks the joint or sensor '%s'", kAxes[a]);
+      return AFM_ERROR;
+    }
+    p->qadr[a] = m->jnt_qposadr[j];
+    p->sens[a] = m->sensor_adr[s];
+    if (a == 0) p->stage_k = m->jnt_stiffness[j];
+  }
+  int probe = mj_name2id(m, mjOBJ_SENSOR, "probe");
+  if (probe < 0) {
+    logf_(p, AFM_ERROR, "resources/afm.xml has no sensor 'probe'");
+    return AFM_ERROR;
+  }
+  p->probe_adr = m->sensor_adr[probe];
+  int inst = m->sensor_plugin[probe];
+  double nmodes = 1;
+  cfg_number(m, inst, "nmodes", &nmodes);
+  cfg_number(m, inst, "k", &p->k_cfg);
+  cfg_number(m, inst, "q", &p->q_cfg);
+  p->scalar_adr = m->plugin_stateadr[inst] + 2 * (int)nmodes;
+  p->servo_adr = -1;
+  int sinst = m->actuator_plugin[p->act[0]];
+  if (sinst >= 0) {
+    p->servo_adr = m->plugin_stateadr[sinst];
+    p->servo_n = m->plugin_statenum[sinst];
+    p->servo_ki = 0;
+    cfg_number(m, sinst, "ki", &p->servo_ki);
+  }
+  p->timestep = m->opt.timestep;
+  p->nstate = mj_stateSize(m, mjSTATE_INTEGRATION);
+  return AFM_OK;
+}
+
+/* afmsim.Plant.reset: everything at rest, held at the commands */
+static int hold(afm_model* p, void* arg) {
+  (void)arg;
+  mjModel* m = p->m;
+  mjData* d = p->d;
+  mj_resetData(m, d);
+  for (int a = 0; a < 3; a++) {
+    d->qpos[p->qadr[a]] = p->cur.in[a];
+    d->ctrl[p->act[a]] = p->cur.in[a];
+  }
+  double z = p->cur.in[0];
+  if (p->servo_adr >= 0) {
+    /* the servo's steady state (layout: afm_plugin.c) */
+    double force = p->stage_k * z;
+    mjtNum* s = d->plugin_state + p->servo_adr;
+    s[0] = p->servo_ki > 0 ? force / p->servo_ki : 0.0;
+    s[1] = force;
+    s[2] = 0.0;
+    for (int i = 3; i < p->servo_n; i++) s[i] = z;
+  } else if (m->actuator_actadr[p->act[0]] >= 0) {
+    d->act[m->actuator_actadr[p->act[0]]] = z;
+  }
+  mj_forward(m, d);
+  p->nstep = 0;
+  p->drive_applied = p->cur.in[3];
+  return AFM_OK;
+}
+
+int afm_model_initialize(afm_model* p, double start_time) {
+  if (!isfinite(start_time)) {
+    logf_(p, AFM_ERROR, "start time %g s is not finite", start_time);
+    return AFM_ERROR;
+  }
+  free_sim(p);
+  p->initialized = 0;
+  if (guard(p, build, NULL) != AFM_OK || guard(p, hold, NULL) != AFM_OK) {
+    free_sim(p);
+    p->initialized = -1;
+    return AFM_ERROR;
+  }
+  p->start_time = start_time;
+  p->initialized = 1;
+  return AFM_OK;
+}
+
+double afm_model_time(const afm_model* p) {
+  return p->start_time + (double)p->nstep * p->timestep;
+}
+
+typedef struct {
+  long long n;
+} step_args;
+
+static int do_step(afm_model* p, void* arg) {
+  long long n = ((step_args*)arg)->n;
+  mjModel* m = p->m;
+  mjData* d = p->d;
+  if (p->cur.in[3] != p->drive_applied) {
+    d->plugin_state[p->scalar_adr + afmsim_probe_slot("drive_force")] =
+        p->k_cfg * p->cur.in[3] / p->q_cfg;
+    p->drive_applied = p->cur.in[3];
+  }
+  for (int a = 0; a < 3; a++) d->ctrl[p->act[a]] = p->cur.in[a];
+  for (long long i = 0; i < n; i++) mj_step(m, d);
+  /* sensors at the new state (mj_step leaves them one step behind), as afmsim.Plant */
+  mj_fwdPosition(m, d);
+  mj_sensorPos(m, d);
+  p->nstep += n;
+  const double* sd = d->sensordata;
+  double check = sd[p->probe_adr + 3] + sd[p->sens[0]] + sd[p->sens[1]] + sd[p->sens[2]];
+  if (!isfinite(check)) {
+    logf_(p, AFM_ERROR, "the simulation diverged at t = %.17g s", afm_model_time(p));
+    p->initialized = -1;
+    return AFM_ERROR;
+  }
+  return AFM_OK;
+}
+
+int afm_model_step(afm_model* p, double t, double h) {
+  if (p->initialized != 1) {
+    logf_(p, AFM_ERROR, "the plant is not initialized (or a previous error stopped it)");
+    return AFM_ERROR;
+  }
+  if (!(h > 0) || !isfinite(h)) {
+    logf_(p, AFM_ERROR, "communication step %g s must be > 0", h);
+    return AFM_ERROR;
+  }
+  double now = afm_model_time(p);
+  double tol = 1e-6 * p->timestep;  /* absorbs importers' rounding of t and h */
+  if (!(fabs(t - now) <= tol + 1e-12 * fabs(now))) {
+    logf_(p, AFM_ERROR, "step starts at t = %.17g s, but the plant is at t = %.17g s", t, now);
+    return AFM_ERROR;
+  }
+  double steps = h / p->timestep;
+  long long n = llround(steps);
+  if (n < 1 || fabs(steps - (double)n) * p->timestep > tol) {
+    logf_(p, AFM_ERROR,
+          "communication step %.17g s is not a whole multiple of the MuJoCo timestep %g s", h,
+          p->timestep);
+    return AFM_ERROR;
+  }
+  step_args a = {n};
+  return guard(p, do_step, &a);
+}
+
+int afm_model_reset(afm_model* p) {
+  free_sim(p);
+  p->cur = p->defaults;
+  p->initialized = 0;
+  p->nstep = 0;
+  return AFM_OK;
+}
+
+/* ---------------------------------------------------------------- variables */
+
+static int par_index(unsigned vr) {
+  return (vr >= VR_PAR0 && vr < VR_PAR0 + NPAR) ? (int)(vr - VR_PAR0) : -1;
+}
+
+int afm_model_get_float64(afm_model* p, unsigned vr, double* v) {
+  int i = par_index(vr);
+  if (vr == VR_TIME) {
+    *v = p->initialized == 1 ? afm_model_time(p) : p->start_time;
+  } else if (vr >= VR_Z && vr <= VR_DRIVE) {
+    *v = p->cur.in[vr - VR_Z];
+  } else if (i >= 0) {
+    *v = p->cur.par[i];
+  } else if (vr >= VR_STAGE_Z && vr < VR_OUT_END) {
+    if (p->initialized != 1 || !p->d) {
+      *v = 0.0;  /* outputs are defined from the end of initialization */
+      return AFM_OK;
+    }
+    const double* sd = p->d->sensordata;
+    *v = vr <= VR_YPOS ? sd[p->sens[vr - VR_STAGE_Z]] : sd[p->probe_adr + (vr - VR_AMP)];
+  } else {
+    return AFM_ERROR;
+  }
+  return AFM_OK;
+}
+
+int afm_model_range(afm_model* p, unsigned vr, double* lo, double* hi) {
+  if (vr >= VR_Z && vr <= VR_Y) {
+    *lo = p->lo[vr - VR_Z];
+    *hi = p->hi[vr - VR_Z];
+    return 0;
+  }
+  return -1;
+}
+
+int afm_model_set_float64(afm_model* p, unsigned vr, double v) {
+  const char* name = NULL;
+  for (int k = 0; k < NVARS; k++) if (kVars[k].vr == vr) name = kVars[k].name;
+  if (!isfinite(v)) {
+    logf_(p, AFM_ERROR, "%s = %g is not finite", name ? name : "?", v);
+    return AFM_ERROR;
+  }
+  if (vr >= VR_Z && vr <= VR_Y) {
+    int a = (int)(vr - VR_Z);
+    if (!(v >= p->lo[a] && v <= p->hi[a])) {
+      logf_(p, AFM_ERROR, "%s = %.17g m is beyond the %s travel [%g, %g] m", name, v, kAxes[a],
+            p->lo[a], p->hi[a]);
+      return AFM_ERROR;
+    }
+    p->cur.in[a] = v;
+    return AFM_OK;
+  }
+  if (vr == VR_DRIVE) {
+    if (v < 0) {
+      logf_(p, AFM_ERROR, "drive_amplitude_m = %g m must be >= 0", v);
+      return AFM_ERROR;
+    }
+    p->cur.in[3] = v;
+    return AFM_OK;
+  }
+  int i = par_index(vr);
+  if (i < 0) return AFM_ERROR;
+  p->cur.par[i] = v;  /* the plugin checks the physical ranges when the plant is built */
+  return AFM_OK;
+}
+
+int afm_model_get_int32(afm_model* p, unsigned vr, int* v) {
+  if (vr != VR_SEED) return AFM_ERROR;
+  *v = p->cur.seed;
+  return AFM_OK;
+}
+
+int afm_model_set_int32(afm_model* p, unsigned vr, int v) {
+  if (vr != VR_SEED) return AFM_ERROR;
+  if (v < 0) {
+    logf_(p, AFM_ERROR, "seed = %d must be >= 0", v);
+    return AFM_ERROR;
+  }
+  p->cur.seed = v;
+  return AFM_OK;
+}
+
+int afm_model_get_boolean(afm_model* p, unsigned vr, int* v) {
+  (void)p; (void)vr; (void)v;
+  return AFM_ERROR;
+}
+
+int afm_model_set_boolean(afm_model* p, unsigned vr, int v) {
+  (void)p; (void)vr; (void)v;
+  return AFM_ERROR;
+}
+
+int afm_model_get_string(afm_model* p, unsigned vr, const char** v) {
+  if (vr == VR_FORCE_MODEL) *v = p->cur.force_model;
+  else if (vr == VR_SAMPLE) *v = p->cur.sample;
+  else return AFM_ERROR;
+  return AFM_OK;
+}
+
+int afm_model_set_string(afm_model* p, unsigned vr, const char* v) {
+  if (!v) v = "";
+  if (vr == VR_FORCE_MODEL) {
+    if (strcmp(v, "dmt") && strcmp(v, "hertz") && strcmp(v, "lj") && strcmp(v, "jkr")) {
+      logf_(p, AFM_ERROR, "force_model = '%s' is not one of dmt, hertz, lj, jkr", v);
+      return AFM_ERROR;
+    }
+    snprintf(p->cur.force_model, sizeof(p->cur.force_model), "%s", v);
+  } else if (vr == VR_SAMPLE) {
+    if (strcmp(v, "grating") && strcmp(v, "flat")) {
+      logf_(p, AFM_ERROR, "sample = '%s' is not one of grating, flat", v);
+      return AFM_ERROR;
+    }
+    snprintf(p->cur.sample, sizeof(p->cur.sample), "%s", v);
+  } else {
+    return AFM_ERROR;
+  }
+  return AFM_OK;
+}
+
+/* ---------------------------------------------------------------- state */
+
+#define STATE_MAGIC 0x41464d53504c4e54ull  /* "AFMSPLNT" */
+
+typedef struct {
+  uint64_t magic;
+  uint64_t nstate;
+  long long nstep;
+  double start_time;
+  double in[4];
+  double drive_applied;
+} state_header;
+
+size_t afm_model_state_size(afm_model* p) {
+  if (p->initialized != 1) return 0;
+  return sizeof(state_header) + sizeof(double) * (size_t)p->nstate;
+}
+
+int afm_model_save(afm_model* p, void* buffer, size_t size) {
+  if (p->initialized != 1 || size != afm_model_state_size(p)) {
+    logf_(p, AFM_ERROR, "no state to save (the plant is not initialized)");
+    return AFM_ERROR;
+  }
+  state_header h = {STATE_MAGIC, (uint64_t)p->nstate, p->nstep, p->start_time,
+                    {p->cur.in[0], p->cur.in[1], p->cur.in[2], p->cur.in[3]},
+                    p->drive_applied};
+  double* st = (double*)malloc(sizeof(double) * (size_t)p->nstate);
+  if (!st) return AFM_ERROR;
+  mj_getState(p->m, p->d, st, mjSTATE_INTEGRATION);
+  memcpy(buffer, &h, sizeof(h));
+  memcpy((char*)buffer + sizeof(h), st, sizeof(double) * (size_t)p->nstate);
+  free(st);
+  return AFM_OK;
+}
+
+static int do_load(afm_model* p, void* arg) {
+  const char* buffer = (const char*)arg;
+  double* st = (double*)malloc(sizeof(double) * (size_t)p->nstate);
+  if (!st) return AFM_ERROR;
+  memcpy(st, buffer + sizeof(state_header), sizeof(double) * (size_t)p->nstate);
+  mj_setState(p->m, p->d, st, mjSTATE_INTEGRATION);
+  free(st);
+  mj_forward(p->m, p->d);
+  return AFM_OK;
+}
+
+int afm_model_load(afm_model* p, const void* buffer, size_t size) {
+  state_header h;
+  if (!p->m || !p->d || size < sizeof(h)) {
+    logf_(p, AFM_ERROR, "cannot restore a state: the plant is not initialized or the state "
+                        "is truncated (%zu bytes)", size);
+    return AFM_ERROR;
+  }
+  memcpy(&h, buffer, sizeof(h));
+  if (h.magic != STATE_MAGIC || h.nstate != (uint64_t)p->nstate ||
+      size != sizeof(h) + sizeof(double) * (size_t)p->nstate) {
+    logf_(p, AFM_ERROR, "the state (%zu bytes) is not an afmsim plant state of this model "
+                        "(%zu bytes expected)", size,
+          sizeof(h) + sizeof(double) * (size_t)p->nstate);
+    return AFM_ERROR;
+  }
+  for (int a = 0; a < 3; a++) {
+    if (!(h.in[a] >= p->lo[a] && h.in[a] <= p->hi[a])) {
+      logf_(p, AFM_ERROR, "the state's %s command %g m is beyond its travel", kAxes[a], h.in[a]);
+      return AFM_ERROR;
+    }
+  }
+  if (guard(p, do_load, (void*)buffer) != AFM_OK) return AFM_ERROR;
+  p->nstep = h.nstep;
+  p->start_time = h.start_time;
+  memcpy(p->cur.in, h.in, sizeof(h.in));
+  p->drive_applied = h.drive_applied;
+  p->initialized = 1;
+  return AFM_OK;
+}
