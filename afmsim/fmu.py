@@ -170,7 +170,8 @@ def _start(lib, inst, vr: int, typ: str) -> str:
 
 def controller_defaults(nq: int = 7, nb: int = 4) -> dict[str, str]:
     """The controller FMU's defaults: the PI + RC afmsim designs for the default plant
-    (afmsim.experiments.design_for_stage) at the default scan's operating point."""
+    (afmsim.experiments.design_for_stage) at the default scan's operating point. The
+    add-on starts off (rc_enabled false): switch it on after engage, as afmsim.scan."""
     from afmsim.experiments import design_for_stage
     from afmsim.plant import Plant
     from afmsim.scan import ScanConfig, operating_point
@@ -185,7 +186,7 @@ def controller_defaults(nq: int = 7, nb: int = 4) -> dict[str, str]:
         return "; ".join(" ".join(repr(float(x)) for x in row) for row in f.sos())
 
     return {
-        "amplitude_m": repr(a_set), "rc_enabled": "true", "setpoint_m": repr(a_set),
+        "amplitude_m": repr(a_set), "rc_enabled": "false", "setpoint_m": repr(a_set),
         "z_offset_m": repr(z0), "z_min_m": repr(lo), "z_max_m": repr(hi),
         "kp": repr(float(d.kp)), "ki_per_s": repr(float(d.ki)),
         "servo_period_s": repr(plant.servo_period_s), "rc_period": str(n),

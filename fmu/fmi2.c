@@ -391,7 +391,8 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serialized[],
   if (size != afm_model_state_size(in->model))
     return fail(in, "DeSerializeFMUstate: %zu bytes is not a state of this instance (%zu)", size,
                 afm_model_state_size(in->model));
-  State* s = new_state(in, size);
+  State* s = (State*)*FMUstate;
+  if (!s || !owned(in, s) || s->size != size) s = new_state(in, size);
   if (!s) return fail(in, "DeSerializeFMUstate: out of memory");
   memcpy(s->data, serialized, size);
   *FMUstate = s;

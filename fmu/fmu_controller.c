@@ -293,7 +293,7 @@ int afm_model_step(afm_model* p, double t, double h) {
   }
   double now = afm_model_time(p);
   if (!(fabs(t - now) <= 1e-6 * dt + 1e-12 * fabs(now))) {
-    logf_(p, AFM_ERROR, "step starts at t = %.17g s, but the controller is at t = %.17g s", t,
+    logf_(p, AFM_ERROR, "step starts at t = %.12g s, but the controller is at t = %.12g s", t,
           now);
     return AFM_ERROR;
   }

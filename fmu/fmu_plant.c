@@ -168,18 +168,26 @@ static _Thread_local afm_model* tl_model;
 static _Thread_local char tl_warning[512];
 static _Thread_local char tl_error[512];
 
+/* the host's own handler, for errors raised on a thread that is not inside an FMU
+ * call while this library's handler is installed (hosts stepping FMUs in parallel) */
+static void (*volatile g_host_error)(const char*);
+
 static void on_mj_error(const char* msg) {
   snprintf(tl_error, sizeof(tl_error), "%s", msg);
   if (tl_jump) longjmp(*tl_jump, 1);
-  /* not inside a guarded call (another host thread): report and stop this call the
-   * only way left, without exiting the process */
-  fprintf(stderr, "afmsim_plant: MuJoCo error outside an FMU call: %s\n", msg);
-  abort();
+  if (g_host_error) g_host_error(msg);
+  else fprintf(stderr, "afmsim_plant: MuJoCo error outside an FMU call: %s\n", msg);
 }
 
+static void (*volatile g_host_warning)(const char*);
+
 static void on_mj_warning(const char* msg) {
+  if (!tl_model) {
+    if (g_host_warning) g_host_warning(msg);
+    return;
+  }
   snprintf(tl_warning, sizeof(tl_warning), "%s", msg);
-  if (tl_model) logf_(tl_model, AFM_WARNING, "MuJoCo: %s", msg);
+  logf_(tl_model, AFM_WARNING, "MuJoCo: %s", msg);
 }
 
 typedef int (*guarded_fn)(afm_model* p, void* arg);
@@ -188,6 +196,8 @@ typedef int (*guarded_fn)(afm_model* p, void* arg);
 static int guard(afm_model* p, guarded_fn fn, void* arg) {
   void (*old_error)(const char*) = mju_user_error;
   void (*old_warning)(const char*) = mju_user_warning;
+  if (old_error != on_mj_error) g_host_error = old_error;
+  if (old_warning != on_mj_warning) g_host_warning = old_warning;
   jmp_buf jb;
   jmp_buf* prev_jump = tl_jump;
   afm_model* prev_model = tl_model;
@@ -565,7 +575,7 @@ int afm_model_step(afm_model* p, double t, double h) {
   double now = afm_model_time(p);
   double tol = 1e-6 * p->timestep;  /* absorbs importers' rounding of t and h */
   if (!(fabs(t - now) <= tol + 1e-12 * fabs(now))) {
-    logf_(p, AFM_ERROR, "step starts at t = %.17g s, but the plant is at t = %.17g s", t, now);
+    logf_(p, AFM_ERROR, "step starts at t = %.12g s, but the plant is at t = %.12g s", t, now);
     return AFM_ERROR;
   }
   double steps = h / p->timestep;

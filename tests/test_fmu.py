@@ -1,0 +1,455 @@
+"""The co-simulation FMUs: standard checks, self-containment, the same trajectory as
+the Python plant, FMU states, several instances, and errors that return a status.
+
+The FMUs are built once per session by `afmsim fmu build`. Runs that must prove the
+FMUs self-contained go through tests/fmu_runner.py in a process of their own that
+imports neither mujoco nor afmsim.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+from fmpy.fmi3 import FMU3Slave
+from fmpy.validation import validate_fmu
+
+from afmsim import fmu as afmfmu
+from afmsim.experiments import design_for_stage
+from afmsim.plant import Plant
+from afmsim.scan import ScanConfig, operating_point
+
+HERE = Path(__file__).parent
+RUNNER = HERE / "fmu_runner.py"
+sys.path.insert(0, str(HERE))
+import fmu_runner  # noqa: E402
+
+STEPS = 2000          # closed loops: engage, then tapping with the RC on from tick 1500
+Z_TAP = 9.8815e-6     # about 0.7 of the free amplitude on the grating line
+# the libraries of glibc itself
+GLIBC = {"libc.so.6", "libm.so.6", "libdl.so.2", "libpthread.so.0", "librt.so.1",
+         "ld-linux-x86-64.so.2"}
+
+
+def run_isolated(*args) -> np.ndarray:
+    """fmu_runner.py in a fresh process (no mujoco, no afmsim imported)."""
+    out = Path(args[-1])
+    env = {k: v for k, v in os.environ.items() if k not in ("LD_LIBRARY_PATH", "LD_PRELOAD")}
+    # ecos needs libtbb.so.12 (the tbb wheel installs it under the environment's lib/)
+    env["LD_LIBRARY_PATH"] = str(Path(sys.prefix) / "lib")
+    r = subprocess.run([sys.executable, str(RUNNER), *map(str, args)], capture_output=True,
+                       text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return np.load(out)
+
+
+def _signals(m) -> list[float]:
+    return [m.stage_z_m, m.lockin_amplitude_m, m.lockin_phase_rad, m.mean_force_n,
+            m.peak_force_n]
+
+
+def python_closed_loop(steps: int, jacobi: bool = False) -> np.ndarray:
+    """The loop of afmsim.scan on the Python plant, with the controller FMU's default
+    design: rows of the command computed at each tick and the plant's signals.
+
+    jacobi: plant step k runs on the command of tick k-1 (ecos' master algorithm)."""
+    plant = Plant()
+    cfg = ScanConfig()
+    n, a_set, z0 = operating_point(plant, cfg)
+    design = design_for_stage(plant, nq=cfg.nq, nb=cfg.nb)
+    lo, hi = plant.travel_m["stage_z"]
+    ctrl = design.controller(n, False, z0 - hi, z0 - lo)
+    m = plant.reset(z0)
+    rows = [[z0, *_signals(m)]]
+    z_prev = z0
+    for k in range(steps):
+        if k == fmu_runner.RC_ON_TICK:
+            ctrl.set_rc(True)
+        z = z0 - ctrl.update(a_set - m.lockin_amplitude_m)
+        m = plant.step(z_prev if jacobi else z)
+        rows.append([z, *_signals(m)])
+        z_prev = z
+    return np.array(rows)
+
+
+@pytest.fixture(scope="session")
+def reference_loop() -> np.ndarray:
+    return python_closed_loop(STEPS)
+
+
+# ---------------------------------------------------------------- checkers
+
+@pytest.mark.parametrize("model", afmfmu.MODELS)
+@pytest.mark.parametrize("fmi", afmfmu.FMI_VERSIONS)
+def test_fmpy_validate(fmus, model, fmi):
+    assert validate_fmu(str(fmus[model, fmi])) == []
+
+
+@pytest.mark.parametrize("model", afmfmu.MODELS)
+@pytest.mark.parametrize("fmi", afmfmu.FMI_VERSIONS)
+def test_fmutool_check(fmus, model, fmi):
+    tool = Path(sys.executable).with_name("fmutool")
+    r = subprocess.run([str(tool), "-input", str(fmus[model, fmi]), "-check"],
+                       capture_output=True, text=True, timeout=300)
+    text = r.stdout + r.stderr
+    assert r.returncode == 0, text
+    assert f"compliant with FMI-{fmi}" in text, text
+    assert f"No semantic error against the FMI-{fmi[0]} standard" in text, text
+
+
+def _dynamic(path: Path) -> tuple[list[str], list[str]]:
+    out = subprocess.run(["readelf", "-d", str(path)], capture_output=True, text=True,
+                         check=True).stdout
+    needed = [ln.split("[")[1].rstrip("]") for ln in out.splitlines() if "(NEEDED)" in ln]
+    runpath = [ln.split("[")[1].rstrip("]") for ln in out.splitlines()
+               if "(RUNPATH)" in ln or "(RPATH)" in ln]
+    return needed, runpath
+
+
+@pytest.mark.parametrize("model", afmfmu.MODELS)
+@pytest.mark.parametrize("fmi", afmfmu.FMI_VERSIONS)
+def test_binaries_self_contained(fmus, model, fmi, tmp_path):
+    """RUNPATH exactly $ORIGIN; every library needed is glibc or bundled beside it."""
+    shutil.unpack_archive(fmus[model, fmi], tmp_path, "zip")
+    bins = tmp_path / "binaries" / afmfmu.PLATFORM[fmi]
+    files = sorted(bins.iterdir())
+    assert (bins / f"afmsim_{model}.so") in files
+    for f in files:
+        needed, runpath = _dynamic(f)
+        if f.name.startswith("libmujoco"):
+            assert set(needed) <= GLIBC, (f.name, needed)
+            continue
+        assert runpath == ["$ORIGIN"], (f.name, runpath)
+        for lib in needed:
+            assert lib in GLIBC or (bins / lib).is_file(), (f.name, lib)
+    if model == "plant":
+        assert {"libmujoco.so.4.0.1", "libafmsim_probe.so." + _version()} <= {
+            f.name for f in files}
+    assert (tmp_path / "resources").is_dir()
+
+
+def _version() -> str:
+    from importlib.metadata import version
+
+    return version("afmsim")
+
+
+def test_build_is_deterministic(fmus, tmp_path):
+    """Same inputs, same archive (fixed member order and times, reproducible binaries)."""
+    again = afmfmu.build_fmu("plant", "3.0", tmp_path)
+    assert again.read_bytes() == fmus["plant", "3.0"].read_bytes()
+
+
+def test_start_values_are_the_models(fmus):
+    """modelDescription start values come from the MJCF and the default design."""
+    md = read_model_description(str(fmus["plant", "3.0"]))
+    start = {v.name: v.start for v in md.modelVariables}
+    plant = Plant()
+    assert float(start["f0_hz"]) == float(plant.config["f0"])
+    assert float(start["q"]) == float(plant.config["q"])
+    assert float(start["drive_amplitude_m"]) == float(plant.config["free_amplitude"])
+    assert start["force_model"] == plant.config["force_model"]
+    z = next(v for v in md.modelVariables if v.name == "z_command_m")
+    assert (float(z.min), float(z.max)) == plant.travel_m["stage_z"]
+    cmd = read_model_description(str(fmus["controller", "2.0"]))
+    cstart = {v.name: v.start for v in cmd.modelVariables}
+    n, a_set, z0 = operating_point(plant, ScanConfig())
+    assert int(cstart["rc_period"]) == n
+    assert float(cstart["setpoint_m"]) == a_set and float(cstart["z_offset_m"]) == z0
+
+
+# ---------------------------------------------------------------- trajectories
+
+@pytest.mark.parametrize("fmi", afmfmu.FMI_VERSIONS)
+def test_closed_loop_in_fmpy_matches_python(fmus, fmi, reference_loop, tmp_path):
+    """Controller FMU and plant FMU in FMPy, in a process without mujoco or afmsim,
+    against afmsim.scan's loop on the Python plant: bit-identical (same C code, same
+    MuJoCo, same operations in the same order)."""
+    got = run_isolated("fmpy", fmus["plant", fmi], fmus["controller", fmi], STEPS,
+                       tmp_path / "fmpy.npy")
+    assert got.shape == reference_loop.shape
+    np.testing.assert_array_equal(got, reference_loop)
+    # the loop engaged and taps: amplitude at the setpoint, repulsive mean force
+    a_set = operating_point(Plant(), ScanConfig())[1]
+    assert abs(got[fmu_runner.RC_ON_TICK, 2] / a_set - 1) < 1e-3
+    assert got[fmu_runner.RC_ON_TICK, 4] > 1e-9
+
+
+def test_fmu_loaded_before_the_python_plant(fmus, tmp_path):
+    """An FMU loaded first brings its plugin copy; afmsim.Plant then uses that copy
+    (one registration) and both give the same trajectory."""
+    rows = run_isolated("fmu-then-plant", fmus["plant", "3.0"], 300, Z_TAP,
+                        tmp_path / "ftp.npy")
+    np.testing.assert_array_equal(rows[:, :5], rows[:, 5:])
+
+
+# ---------------------------------------------------------------- in-process FMI calls
+
+class Instance:
+    """A plant FMU instance in this process (FMI 2.0 or 3.0 through FMPy)."""
+
+    def __init__(self, path: Path, name: str = "plant", log=None) -> None:
+        md = read_model_description(str(path))
+        self.fmi3 = md.fmiVersion.startswith("3")
+        self.vr = {v.name: v.valueReference for v in md.modelVariables}
+        cls = FMU3Slave if self.fmi3 else FMU2Slave
+        self.fmu = cls(guid=md.guid, unzipDirectory=extract(str(path)),
+                       modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
+        if self.fmi3:
+            self.fmu.instantiate(logMessage=log)
+        else:
+            self.fmu.instantiate()
+        self.k = 0
+
+    def init(self, **values) -> None:
+        if self.fmi3:
+            self.fmu.enterInitializationMode(startTime=0.0)
+        else:
+            self.fmu.setupExperiment(startTime=0.0)
+            self.fmu.enterInitializationMode()
+        for name, v in values.items():
+            if isinstance(v, str):
+                self.fmu.setString([self.vr[name]], [v])
+            else:
+                self.set(name, v)
+        self.fmu.exitInitializationMode()
+        self.k = 0
+
+    def set(self, name, v):
+        (self.fmu.setFloat64 if self.fmi3 else self.fmu.setReal)([self.vr[name]], [v])
+
+    def get(self, *names):
+        return (self.fmu.getFloat64 if self.fmi3 else self.fmu.getReal)(
+            [self.vr[n] for n in names])
+
+    def step(self, z: float, h: float = fmu_runner.STEP_S) -> list[float]:
+        self.set("z_command_m", z)
+        self.fmu.doStep(self.k * fmu_runner.STEP_S, h)
+        self.k += int(round(h / fmu_runner.STEP_S))
+        return self.get(*fmu_runner.SIGNALS)
+
+    def run(self, start: int, n: int) -> np.ndarray:
+        return np.array([self.step(fmu_runner.open_loop_command(k, Z_TAP))
+                         for k in range(start, start + n)])
+
+    def get_state(self):
+        return self.fmu.getFMUState() if self.fmi3 else self.fmu.getFMUstate()
+
+    def set_state(self, state) -> None:
+        (self.fmu.setFMUState if self.fmi3 else self.fmu.setFMUstate)(state)
+
+    def serialize(self, state) -> bytes:
+        return (self.fmu.serializeFMUState if self.fmi3 else self.fmu.serializeFMUstate)(state)
+
+    def deserialize(self, blob: bytes):
+        return (self.fmu.deserializeFMUState if self.fmi3
+                else self.fmu.deSerializeFMUstate)(blob)
+
+    def free(self) -> None:
+        self.fmu.terminate()
+        self.fmu.freeInstance()
+
+
+def python_open_loop(n: int) -> np.ndarray:
+    plant = Plant()
+    plant.reset(Z_TAP)
+    rows = []
+    for k in range(n):
+        m = plant.step(fmu_runner.open_loop_command(k, Z_TAP))
+        rows.append(_signals(m))
+    return np.array(rows)
+
+
+@pytest.mark.parametrize("fmi", afmfmu.FMI_VERSIONS)
+def test_state_save_serialize_and_reset_replay(fmus, fmi):
+    a = Instance(fmus["plant", fmi])
+    a.init(z_command_m=Z_TAP)
+    first = a.run(0, 150)
+    np.testing.assert_array_equal(first, python_open_loop(150))
+    state = a.get_state()
+    blob = a.serialize(state)
+    cont = a.run(150, 100)
+    # restore and replay
+    a.set_state(state)
+    a.k = 150
+    np.testing.assert_array_equal(a.run(150, 100), cont)
+    # the serialized state restored into a second instance
+    b = Instance(fmus["plant", fmi], name="second")
+    b.init(z_command_m=Z_TAP)
+    b.set_state(b.deserialize(blob))
+    b.k = 150
+    np.testing.assert_array_equal(b.run(150, 100), cont)
+    # truncated or corrupt states are refused with an error, and the instance goes on
+    with pytest.raises(Exception, match="status 3"):
+        b.deserialize(blob[:-8])
+    with pytest.raises(Exception, match="status 3"):
+        b.set_state(b.deserialize(bytes(len(blob))))
+    b.k = 250
+    b.run(250, 5)
+    # reset: the run from the start is the first run again
+    a.fmu.reset()
+    a.init(z_command_m=Z_TAP)
+    np.testing.assert_array_equal(a.run(0, 150), first)
+    a.free()
+    b.free()
+
+
+def test_instances_are_independent(fmus):
+    """Two instances (one FMI 3.0, one FMI 2.0 copy) stepped interleaved with different
+    commands each give what they give alone."""
+    a = Instance(fmus["plant", "3.0"], "a")
+    b = Instance(fmus["plant", "2.0"], "b")
+    a.init(z_command_m=Z_TAP)
+    b.init(z_command_m=5e-6)
+    ra, rb = [], []
+    for k in range(120):
+        ra.append(a.step(fmu_runner.open_loop_command(k, Z_TAP)))
+        rb.append(b.step(5e-6 + 1e-9 * k))
+    np.testing.assert_array_equal(np.array(ra), python_open_loop(120))
+    alone = Instance(fmus["plant", "3.0"], "alone")
+    alone.init(z_command_m=5e-6)
+    np.testing.assert_array_equal(np.array(rb),
+                                  np.array([alone.step(5e-6 + 1e-9 * k) for k in range(120)]))
+    for x in (a, b, alone):
+        x.free()
+
+
+def test_variable_steps_and_rounding_jitter(fmus):
+    """A 0.4 ms step is two 0.2 ms steps bit for bit; a step of 0.009999999999999998 s
+    (an importer's 0.01) is accepted as 500 MuJoCo steps."""
+    a = Instance(fmus["plant", "3.0"], "a")
+    b = Instance(fmus["plant", "3.0"], "b")
+    a.init(z_command_m=Z_TAP)
+    b.init(z_command_m=Z_TAP)
+    for _ in range(20):
+        b.step(Z_TAP)
+        rb = b.step(Z_TAP)
+        ra = a.step(Z_TAP, 2 * fmu_runner.STEP_S)
+        assert ra == rb
+    t0 = a.k * fmu_runner.STEP_S
+    a.set("z_command_m", Z_TAP)
+    a.fmu.doStep(t0, 0.009999999999999998)
+    assert a.get("time")[0] == pytest.approx(t0 + 0.01, abs=1e-15)
+    a.free()
+    b.free()
+
+
+def test_errors_return_a_status_and_a_message(fmus):
+    """NaN and out-of-travel inputs, a wrong start time, steps <= 0 or not a multiple of
+    the timestep, parameters after initialization: Error with a logged message, and
+    the instance goes on stepping."""
+    messages = []
+
+    def log(env, status, category, message):
+        messages.append(message.decode())
+
+    a = Instance(fmus["plant", "3.0"], log=log)
+    a.init(z_command_m=Z_TAP)
+    good = a.step(Z_TAP)
+    cases = [
+        (lambda: a.set("z_command_m", math.nan), "z_command_m = nan is not finite"),
+        (lambda: a.set("z_command_m", 1.0), "beyond the stage_z travel [0, 2e-05] m"),
+        (lambda: a.set("x_command_m", -1e-3), "beyond the scanner_x travel"),
+        (lambda: a.fmu.doStep(1.0, 2e-4), "but the plant is at t = 0.0002 s"),
+        (lambda: a.fmu.doStep(2e-4, 0.0), "communication step 0 s must be > 0"),
+        (lambda: a.fmu.doStep(2e-4, -1e-4), "must be > 0"),
+        (lambda: a.fmu.doStep(2e-4, 3e-5), "not a whole multiple of the MuJoCo timestep"),
+        (lambda: a.set("q", 10.0), "q is a fixed parameter"),
+        (lambda: a.fmu.setString([a.vr["force_model"]], ["soft"]), "force_model"),
+    ]
+    for call, text in cases:
+        messages.clear()
+        with pytest.raises(Exception, match="status 3"):
+            call()
+        assert any(text in m for m in messages), (text, messages)
+    # nothing was applied: the next step continues the trajectory
+    assert good == python_open_loop(1)[0].tolist()
+    assert a.step(fmu_runner.open_loop_command(1, Z_TAP)) == python_open_loop(2)[1].tolist()
+    a.free()
+
+
+def test_invalid_parameter_is_reported_by_the_plugin(fmus):
+    messages = []
+
+    def log(env, status, category, message):
+        messages.append(message.decode())
+
+    a = Instance(fmus["plant", "3.0"], log=log)
+    with pytest.raises(Exception, match="status 3"):
+        a.init(q=0.2)
+    assert any("q=0.2 must be > 0.5" in m for m in messages), messages
+    # after reset the instance builds with valid parameters
+    a.fmu.reset()
+    a.init(z_command_m=Z_TAP)
+    assert a.step(Z_TAP)[1] > 0
+    a.fmu.freeInstance()
+
+
+def test_parameters_take_effect(fmus):
+    """sample = flat removes the grating's 82.5 nm line under the tip; a stiffer
+    cantilever changes the trajectory."""
+    grating = Instance(fmus["plant", "3.0"], "g")
+    grating.init(z_command_m=5e-6)
+    flat = Instance(fmus["plant", "3.0"], "f")
+    flat.init(z_command_m=5e-6, sample="flat")
+    grating.step(5e-6)
+    flat.step(5e-6)
+    h_g = grating.get("surface_height_m")[0] - grating.get("stage_z_m")[0]
+    h_f = flat.get("surface_height_m")[0] - flat.get("stage_z_m")[0]
+    assert h_g - h_f == pytest.approx(82.5e-9, rel=1e-6)
+    stiff = Instance(fmus["plant", "2.0"], "s")
+    stiff.init(z_command_m=Z_TAP, k_n_per_m=84.0)
+    assert stiff.run(0, 20)[-1, 1] != python_open_loop(20)[-1, 1]
+    for x in (grating, flat, stiff):
+        x.free()
+
+
+def test_controller_refuses_an_unstable_filter(fmus):
+    md = read_model_description(str(fmus["controller", "3.0"]))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    messages = []
+
+    def log(env, status, category, message):
+        messages.append(message.decode())
+
+    f = FMU3Slave(guid=md.guid, unzipDirectory=extract(str(fmus["controller", "3.0"])),
+                  modelIdentifier="afmsim_controller", instanceName="c")
+    f.instantiate(logMessage=log)
+    f.enterInitializationMode()
+    f.setString([vr["q_sos"]], ["1 0 0 1 -2.1 1.2"])
+    with pytest.raises(Exception, match="status 3"):
+        f.exitInitializationMode()
+    assert any("q_sos section 0 is unstable" in m for m in messages), messages
+    f.freeInstance()
+
+
+def test_mujoco_error_becomes_a_status(tmp_path):
+    """The guard around every MuJoCo call: a mju_error inside it returns AFM_ERROR with
+    the message, restores the host's handlers, and the process goes on to build and
+    step a plant (tests/c/guard_test.c, compiled against the package's FMU binaries)."""
+    import mujoco
+
+    cc = shutil.which("cc") or shutil.which("gcc")
+    assert cc, "a C compiler is needed (the package build needs one too)"
+    mj = Path(mujoco.__file__).parent
+    libmujoco = sorted(mj.glob("libmujoco.so.*"))[-1]
+    bins = afmfmu.binaries_dir()
+    exe = tmp_path / "guard_test"
+    root = HERE.parent
+    subprocess.run([cc, "-std=c11", "-D_GNU_SOURCE", "-O1", f"-I{root / 'fmu'}",
+                    f"-I{mj / 'include'}", str(HERE / "c" / "guard_test.c"), "-o", str(exe),
+                    str(bins / f"libafmsim_probe.so.{_version()}"), str(libmujoco), "-lm",
+                    f"-Wl,-rpath,{bins}:{mj}"], check=True)
+    res = tmp_path / "resources"
+    afmfmu._write_resources("plant", res)
+    r = subprocess.run([str(exe), str(res)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "guard ok" in r.stdout and "plant ok" in r.stdout, r.stdout
