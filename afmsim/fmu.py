@@ -63,6 +63,7 @@ class ModelInfo:
     description: str
     variables: tuple[Variable, ...]
     default_experiment: tuple[float, float, float]  # start, stop, step (s)
+    variable_step: bool = True  # False: every communication step is the default step
 
 
 class _CVar(ctypes.Structure):
@@ -96,6 +97,7 @@ def _library(model: str) -> ctypes.CDLL:
     for name in ("afm_model_identifier", "afm_model_token", "afm_model_description"):
         getattr(lib, name).restype = ctypes.c_char_p
     lib.afm_model_nvars.restype = ctypes.c_int
+    lib.afm_model_variable_step.restype = ctypes.c_int
     lib.afm_model_vars.restype = ctypes.POINTER(_CVar)
     lib.afm_model_new.restype = ctypes.c_void_p
     lib.afm_model_new.argtypes = [ctypes.c_char_p, _LOG, ctypes.c_void_p]
@@ -145,7 +147,7 @@ def model_info(model: str, resources: Path) -> ModelInfo:
     lib.afm_model_default_experiment(*(ctypes.byref(x) for x in exp))
     return ModelInfo(lib.afm_model_identifier().decode(), lib.afm_model_token().decode(),
                      lib.afm_model_description().decode(), tuple(out),
-                     tuple(x.value for x in exp))
+                     tuple(x.value for x in exp), bool(lib.afm_model_variable_step()))
 
 
 def _start(lib, inst, vr: int, typ: str) -> str:
@@ -239,7 +241,7 @@ def _head(info: ModelInfo, fmi: str) -> list[str]:
         f' generationTool={quoteattr("afmsim " + version("afmsim"))}'
         f' {token}={quoteattr(info.token)} variableNamingConvention="flat"{extra}>',
         f'  <CoSimulation modelIdentifier={quoteattr(info.identifier)}'
-        ' canHandleVariableCommunicationStepSize="true"'
+        f' canHandleVariableCommunicationStepSize="{str(info.variable_step).lower()}"'
         f' canGetAndSet{state}="true" canSerialize{state}="true"{cs_extra}/>',
         *_units_xml(info),
         "  <LogCategories>",

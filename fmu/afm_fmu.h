@@ -47,6 +47,9 @@ const char* afm_model_token(void);        /* instantiation token / GUID */
 const char* afm_model_description(void);
 int afm_model_nvars(void);
 const afm_var* afm_model_vars(void);
+/* 1 if communication steps may vary (the plant: any whole number of MuJoCo steps),
+ * 0 if every step must be the DefaultExperiment's (the controller: one sample) */
+int afm_model_variable_step(void);
 /* start time, stop time and communication step of the DefaultExperiment */
 void afm_model_default_experiment(double* start, double* stop, double* step);
 

@@ -86,6 +86,7 @@ const char* afm_model_description(void) {
 }
 int afm_model_nvars(void) { return NVARS; }
 const afm_var* afm_model_vars(void) { return kVars; }
+int afm_model_variable_step(void) { return 0; }
 void afm_model_default_experiment(double* start, double* stop, double* step) {
   *start = 0.0;
   *stop = 0.02;

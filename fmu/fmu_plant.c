@@ -13,6 +13,7 @@
  * message; the host process is never exited.
  */
 #include <math.h>
+#include <pthread.h>
 #include <setjmp.h>
 #include <stdarg.h>
 #include <stdint.h>
@@ -145,6 +146,7 @@ const char* afm_model_description(void) {
 }
 int afm_model_nvars(void) { return NVARS; }
 const afm_var* afm_model_vars(void) { return kVars; }
+int afm_model_variable_step(void) { return 1; }
 void afm_model_default_experiment(double* start, double* stop, double* step) {
   *start = 0.0;
   *stop = 0.02;
@@ -168,9 +170,14 @@ static _Thread_local afm_model* tl_model;
 static _Thread_local char tl_warning[512];
 static _Thread_local char tl_error[512];
 
-/* the host's own handler, for errors raised on a thread that is not inside an FMU
- * call while this library's handler is installed (hosts stepping FMUs in parallel) */
-static void (*volatile g_host_error)(const char*);
+/* MuJoCo's hooks are process globals: they point here while any thread is inside an
+ * FMU call (a count under a lock, so parallel masters cannot restore them under each
+ * other), and back at the host's when the last call leaves. An error raised by a
+ * thread that is not inside an FMU call meanwhile goes to the host's handler. */
+static pthread_mutex_t g_lock = PTHREAD_MUTEX_INITIALIZER;
+static int g_active;
+static void (*g_host_error)(const char*);
+static void (*g_host_warning)(const char*);
 
 static void on_mj_error(const char* msg) {
   snprintf(tl_error, sizeof(tl_error), "%s", msg);
@@ -178,8 +185,6 @@ static void on_mj_error(const char* msg) {
   if (g_host_error) g_host_error(msg);
   else fprintf(stderr, "afmsim_plant: MuJoCo error outside an FMU call: %s\n", msg);
 }
-
-static void (*volatile g_host_warning)(const char*);
 
 static void on_mj_warning(const char* msg) {
   if (!tl_model) {
@@ -190,22 +195,37 @@ static void on_mj_warning(const char* msg) {
   logf_(tl_model, AFM_WARNING, "MuJoCo: %s", msg);
 }
 
+static void hooks_enter(void) {
+  pthread_mutex_lock(&g_lock);
+  if (g_active++ == 0) {
+    g_host_error = mju_user_error;
+    g_host_warning = mju_user_warning;
+    mju_user_error = on_mj_error;
+    mju_user_warning = on_mj_warning;
+  }
+  pthread_mutex_unlock(&g_lock);
+}
+
+static void hooks_leave(void) {
+  pthread_mutex_lock(&g_lock);
+  if (--g_active == 0) {
+    mju_user_error = g_host_error;
+    mju_user_warning = g_host_warning;
+  }
+  pthread_mutex_unlock(&g_lock);
+}
+
 typedef int (*guarded_fn)(afm_model* p, void* arg);
 
-/* Run fn with MuJoCo's error and warning hooks pointed here; restores them after. */
+/* Run fn with MuJoCo's error and warning hooks pointed here. */
 static int guard(afm_model* p, guarded_fn fn, void* arg) {
-  void (*old_error)(const char*) = mju_user_error;
-  void (*old_warning)(const char*) = mju_user_warning;
-  if (old_error != on_mj_error) g_host_error = old_error;
-  if (old_warning != on_mj_warning) g_host_warning = old_warning;
   jmp_buf jb;
   jmp_buf* prev_jump = tl_jump;
   afm_model* prev_model = tl_model;
+  hooks_enter();
   tl_jump = &jb;
   tl_model = p;
   tl_warning[0] = '\0';
-  mju_user_error = on_mj_error;
-  mju_user_warning = on_mj_warning;
   volatile int rc;
   if (setjmp(jb) == 0) {
     rc = fn(p, arg);
@@ -218,10 +238,9 @@ static int guard(afm_model* p, guarded_fn fn, void* arg) {
     /* the data may be mid-computation: it is not used again */
     p->initialized = -1;
   }
-  mju_user_error = old_error;
-  mju_user_warning = old_warning;
   tl_jump = prev_jump;
   tl_model = prev_model;
+  hooks_leave();
   return rc;
 }
 

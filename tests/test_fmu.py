@@ -453,3 +453,50 @@ def test_mujoco_error_becomes_a_status(tmp_path):
     r = subprocess.run([str(exe), str(res)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "guard ok" in r.stdout and "plant ok" in r.stdout, r.stdout
+
+
+@pytest.mark.parametrize("form", ["encoded", "trailing-slash", "localhost", "single-slash"])
+def test_fmi2_resource_uri_forms(fmus, tmp_path, form):
+    """FMI 2.0 importers pass the resources as a file URI in several spellings; a
+    folder name with a space and a percent sign must survive all of them."""
+    from ctypes import byref
+
+    from fmpy.fmi2 import defaultCallbacks, fmi2CoSimulation
+
+    folder = tmp_path / "unpacked 100% here"
+    shutil.unpack_archive(fmus["plant", "2.0"], folder, "zip")
+    res = folder / "resources"
+    uri = {"encoded": res.as_uri(), "trailing-slash": res.as_uri() + "/",
+           "localhost": "file://localhost" + res.as_uri()[len("file://"):],
+           "single-slash": "file:" + str(res)}[form]
+    md = read_model_description(str(fmus["plant", "2.0"]))
+    f = FMU2Slave(guid=md.guid, unzipDirectory=str(folder), modelIdentifier="afmsim_plant",
+                  instanceName="uri")
+    f.callbacks = defaultCallbacks
+    f.component = f.fmi2Instantiate(b"uri", fmi2CoSimulation, md.guid.encode(), uri.encode(),
+                                    byref(f.callbacks), False, False)
+    assert f.component, uri
+    f.setupExperiment(startTime=0.0)
+    f.enterInitializationMode()
+    f.exitInitializationMode()
+    f.doStep(0.0, 2e-4)
+    f.terminate()
+    f.freeInstance()
+
+
+def test_fmi2_get_state_into_a_foreign_pointer(fmus):
+    """FMI4j passes an uninitialised non-NULL pointer to fmi2GetFMUstate: a pointer the
+    instance did not hand out is treated as NULL (a new state), never written through."""
+    from ctypes import byref, c_void_p
+
+    a = Instance(fmus["plant", "2.0"])
+    a.init(z_command_m=Z_TAP)
+    a.run(0, 20)
+    junk = c_void_p(0x1234)
+    assert a.fmu.fmi2GetFMUstate(a.fmu.component, byref(junk)) == 0
+    assert junk.value not in (None, 0x1234)
+    cont = a.run(20, 30)
+    a.set_state(junk)
+    a.k = 20
+    np.testing.assert_array_equal(a.run(20, 30), cont)
+    a.free()
