@@ -456,8 +456,12 @@ def cmd_fmu(args: argparse.Namespace) -> int:
     if args.model is not None:
         raise ValueError("afmsim fmu build packs the built-in model; --model is not supported")
     versions = [v if "." in v else f"{v}.0" for v in args.fmi]
-    paths = fmu.build_all(args.out, models=args.which, fmi_versions=versions,
-                          progress=lambda p: print(f"  {p}", file=sys.stderr))
+    try:
+        paths = fmu.build_all(args.out, models=args.which, fmi_versions=versions,
+                              progress=lambda p: print(f"  {p}", file=sys.stderr))
+    except fmu.FMUBuildError as e:
+        print(f"afmsim: error: {e}", file=sys.stderr)
+        return 2
     print(f"{len(paths)} FMUs in {args.out}")
     return 0
 
