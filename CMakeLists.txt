@@ -35,15 +35,18 @@ set(PROBE_SONAME "libafmsim_probe.so.${AFMSIM_VERSION}")
 # only lets sqrt be inlined; it changes no result)
 set(AFM_C_FLAGS -O3 -fno-math-errno -Wall -Wextra -Wno-unused-parameter -std=c11)
 
-add_library(afmsim_probe SHARED afmsim/csrc/afm_physics.c afmsim/csrc/afm_plugin.c)
-target_include_directories(afmsim_probe PRIVATE "${MUJOCO_DIR}/include" afmsim/csrc)
-target_link_libraries(afmsim_probe PRIVATE "${MUJOCO_LIBRARY}" m)
-target_compile_options(afmsim_probe PRIVATE ${AFM_C_FLAGS})
-target_link_options(afmsim_probe PRIVATE "-Wl,-soname,${PROBE_SONAME}")
+function(afmsim_probe_library target)
+  add_library(${target} SHARED afmsim/csrc/afm_physics.c afmsim/csrc/afm_plugin.c)
+  target_include_directories(${target} PRIVATE "${MUJOCO_DIR}/include" afmsim/csrc)
+  target_link_libraries(${target} PRIVATE "${MUJOCO_LIBRARY}" m)
+  target_compile_options(${target} PRIVATE ${AFM_C_FLAGS})
+  target_link_options(${target} PRIVATE "-Wl,-soname,${PROBE_SONAME}")
+  set_target_properties(${target} PROPERTIES NO_SONAME TRUE C_VISIBILITY_PRESET default
+                        INTERPROCEDURAL_OPTIMIZATION TRUE)
+endfunction()
+
+afmsim_probe_library(afmsim_probe)
 set_target_properties(afmsim_probe PROPERTIES
-  NO_SONAME TRUE
-  C_VISIBILITY_PRESET default
-  INTERPROCEDURAL_OPTIMIZATION TRUE
   # libmujoco is found next to the installed afmsim package (site-packages/mujoco)
   INSTALL_RPATH "$ORIGIN/../mujoco"
   BUILD_RPATH "${MUJOCO_DIR}")
@@ -58,21 +61,17 @@ if(NOT _fmi_rc EQUAL 0 OR NOT EXISTS "${FMI_HEADERS}/fmi3Functions.h")
   message(FATAL_ERROR "afmsim: the FMI headers (fmpy/c-code) were not found; install fmpy")
 endif()
 
-add_library(afmsim_probe_fmu SHARED afmsim/csrc/afm_physics.c afmsim/csrc/afm_plugin.c)
-target_include_directories(afmsim_probe_fmu PRIVATE "${MUJOCO_DIR}/include" afmsim/csrc)
-target_link_libraries(afmsim_probe_fmu PRIVATE "${MUJOCO_LIBRARY}" m)
-target_compile_options(afmsim_probe_fmu PRIVATE ${AFM_C_FLAGS})
-target_link_options(afmsim_probe_fmu PRIVATE "-Wl,-soname,${PROBE_SONAME}")
+afmsim_probe_library(afmsim_probe_fmu)
 set_target_properties(afmsim_probe_fmu PROPERTIES
-  NO_SONAME TRUE OUTPUT_NAME afmsim_probe SUFFIX ".so.${AFMSIM_VERSION}"
+  OUTPUT_NAME afmsim_probe SUFFIX ".so.${AFMSIM_VERSION}"
   LIBRARY_OUTPUT_DIRECTORY "${CMAKE_BINARY_DIR}/fmu"
-  INTERPROCEDURAL_OPTIMIZATION TRUE
   BUILD_WITH_INSTALL_RPATH TRUE INSTALL_RPATH "$ORIGIN")
 
 # one library per model, exporting both the fmi2* and the fmi3* functions;
 # -Bsymbolic: two FMUs in one process never bind to each other's afm_model_*
 foreach(model plant controller)
-  add_library(afmsim_${model} SHARED fmu/fmu_${model}.c fmu/fmi2.c fmu/fmi3.c)
+  add_library(afmsim_${model} SHARED fmu/fmu_${model}.c fmu/afm_fmu_common.c fmu/fmi2.c
+                                     fmu/fmi3.c)
   target_include_directories(afmsim_${model} PRIVATE fmu afmsim/csrc "${FMI_HEADERS}")
   target_compile_options(afmsim_${model} PRIVATE ${AFM_C_FLAGS} -D_GNU_SOURCE)
   target_link_options(afmsim_${model} PRIVATE -Wl,-Bsymbolic -Wl,--no-undefined)

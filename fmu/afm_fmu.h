@@ -87,6 +87,17 @@ size_t afm_model_state_size(afm_model* m);
 int afm_model_save(afm_model* m, void* buffer, size_t size);
 int afm_model_load(afm_model* m, const void* buffer, size_t size);
 
+/* shared helpers (afm_fmu_common.c) */
+const afm_var* afm_find_var(unsigned vr);
+const char* afm_var_name(unsigned vr);  /* "?" when there is none */
+/* 0 if a get (set = 0) or a set of vr as type is allowed in the current state
+ * (initialized: initialization has ended; stopped: terminated or failed), else -1 with
+ * the reason in why */
+int afm_check_access(unsigned vr, afm_type type, int set, int initialized, int stopped,
+                     const char* const type_names[4], char* why, size_t n);
+void afm_logf(afm_log_fn log, void* env, int status, const char* fmt, ...)
+    __attribute__((format(printf, 4, 5)));
+
 #ifdef __cplusplus
 }
 #endif

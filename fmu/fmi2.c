@@ -46,28 +46,15 @@ static fmi2Status fail(Instance* in, const char* fmt, ...) {
   return fmi2Error;
 }
 
-static const afm_var* find_var(unsigned vr) {
-  const afm_var* v = afm_model_vars();
-  for (int i = 0; i < afm_model_nvars(); i++) if (v[i].vr == vr) return &v[i];
-  return NULL;
-}
+static const char* const kTypeNames[4] = {"Real", "Integer", "Boolean", "String"};
 
-static const char* kTypeNames[] = {"Real", "Integer", "Boolean", "String"};
-
+/* checks a get (set = 0) or set (set = 1) of vr as type t in the current mode */
 static fmi2Status check(Instance* in, unsigned vr, afm_type t, int set) {
-  const afm_var* v = find_var(vr);
-  if (!v) return fail(in, "no variable has value reference %u", vr);
-  if (v->type != t)
-    return fail(in, "%s (vr %u) is a %s, not a %s", v->name, vr, kTypeNames[v->type],
-                kTypeNames[t]);
-  if (set) {
-    if (v->causality == AFM_OUTPUT || v->causality == AFM_INDEPENDENT)
-      return fail(in, "%s cannot be set", v->name);
-    if (v->causality == AFM_PARAMETER && in->mode != M_INSTANTIATED && in->mode != M_INIT)
-      return fail(in, "%s is a fixed parameter: set it before initialization ends", v->name);
-    if (in->mode == M_TERMINATED || in->mode == M_ERROR)
-      return fail(in, "cannot set %s after termination or an error", v->name);
-  }
+  char why[256];
+  if (afm_check_access(vr, t, set, in->mode != M_INSTANTIATED && in->mode != M_INIT,
+                       in->mode == M_TERMINATED || in->mode == M_ERROR, kTypeNames, why,
+                       sizeof(why)))
+    return fail(in, "%s", why);
   return fmi2OK;
 }
 

@@ -42,31 +42,15 @@ static fmi3Status fail(Instance* in, const char* fmt, ...) {
   return fmi3Error;
 }
 
-static const afm_var* find_var(unsigned vr) {
-  const afm_var* v = afm_model_vars();
-  for (int i = 0; i < afm_model_nvars(); i++) if (v[i].vr == vr) return &v[i];
-  return NULL;
-}
-
-static const char* kTypeNames[] = {"Float64", "Int32", "Boolean", "String"};
+static const char* const kTypeNames[4] = {"Float64", "Int32", "Boolean", "String"};
 
 /* checks a get (set = 0) or set (set = 1) of vr as type t in the current mode */
-static fmi3Status check(Instance* in, unsigned vr, afm_type t, int set, const afm_var** out) {
-  const afm_var* v = find_var(vr);
-  if (!v) return fail(in, "no variable has value reference %u", vr);
-  if (v->type != t)
-    return fail(in, "%s (vr %u) is a %s, not a %s", v->name, vr, kTypeNames[v->type],
-                kTypeNames[t]);
-  if (set) {
-    if (v->causality == AFM_OUTPUT || v->causality == AFM_INDEPENDENT)
-      return fail(in, "%s is an %s and cannot be set", v->name,
-                  v->causality == AFM_OUTPUT ? "output" : "independent variable");
-    if (v->causality == AFM_PARAMETER && in->mode != M_INSTANTIATED && in->mode != M_INIT)
-      return fail(in, "%s is a fixed parameter: set it before initialization ends", v->name);
-    if (in->mode == M_TERMINATED || in->mode == M_ERROR)
-      return fail(in, "cannot set %s after termination or an error", v->name);
-  }
-  *out = v;
+static fmi3Status check(Instance* in, unsigned vr, afm_type t, int set) {
+  char why[256];
+  if (afm_check_access(vr, t, set, in->mode != M_INSTANTIATED && in->mode != M_INIT,
+                       in->mode == M_TERMINATED || in->mode == M_ERROR, kTypeNames, why,
+                       sizeof(why)))
+    return fail(in, "%s", why);
   return fmi3OK;
 }
 
@@ -198,8 +182,7 @@ fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference vr[], 
   INSTANCE(instance);
   if (nValues != nvr) return fail(in, "GetFloat64: %zu values for %zu variables", nValues, nvr);
   for (size_t i = 0; i < nvr; i++) {
-    const afm_var* v;
-    if (check(in, vr[i], AFM_FLOAT64, 0, &v) != fmi3OK) return fmi3Error;
+    if (check(in, vr[i], AFM_FLOAT64, 0) != fmi3OK) return fmi3Error;
     if (afm_model_get_float64(in->model, vr[i], &values[i]) != AFM_OK) return fmi3Error;
   }
   return fmi3OK;
@@ -210,8 +193,7 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference vr[], 
   INSTANCE(instance);
   if (nValues != nvr) return fail(in, "SetFloat64: %zu values for %zu variables", nValues, nvr);
   for (size_t i = 0; i < nvr; i++) {
-    const afm_var* v;
-    if (check(in, vr[i], AFM_FLOAT64, 1, &v) != fmi3OK) return fmi3Error;
+    if (check(in, vr[i], AFM_FLOAT64, 1) != fmi3OK) return fmi3Error;
     if (afm_model_set_float64(in->model, vr[i], values[i]) != AFM_OK) return fmi3Error;
   }
   return fmi3OK;
@@ -222,9 +204,8 @@ fmi3Status fmi3GetInt32(fmi3Instance instance, const fmi3ValueReference vr[], si
   INSTANCE(instance);
   if (nValues != nvr) return fail(in, "GetInt32: %zu values for %zu variables", nValues, nvr);
   for (size_t i = 0; i < nvr; i++) {
-    const afm_var* v;
     int x;
-    if (check(in, vr[i], AFM_INT32, 0, &v) != fmi3OK) return fmi3Error;
+    if (check(in, vr[i], AFM_INT32, 0) != fmi3OK) return fmi3Error;
     if (afm_model_get_int32(in->model, vr[i], &x) != AFM_OK) return fmi3Error;
     values[i] = x;
   }
@@ -236,8 +217,7 @@ fmi3Status fmi3SetInt32(fmi3Instance instance, const fmi3ValueReference vr[], si
   INSTANCE(instance);
   if (nValues != nvr) return fail(in, "SetInt32: %zu values for %zu variables", nValues, nvr);
   for (size_t i = 0; i < nvr; i++) {
-    const afm_var* v;
-    if (check(in, vr[i], AFM_INT32, 1, &v) != fmi3OK) return fmi3Error;
+    if (check(in, vr[i], AFM_INT32, 1) != fmi3OK) return fmi3Error;
     if (afm_model_set_int32(in->model, vr[i], values[i]) != AFM_OK) return fmi3Error;
   }
   return fmi3OK;
@@ -248,9 +228,8 @@ fmi3Status fmi3GetBoolean(fmi3Instance instance, const fmi3ValueReference vr[], 
   INSTANCE(instance);
   if (nValues != nvr) return fail(in, "GetBoolean: %zu values for %zu variables", nValues, nvr);
   for (size_t i = 0; i < nvr; i++) {
-    const afm_var* v;
     int x;
-    if (check(in, vr[i], AFM_BOOLEAN, 0, &v) != fmi3OK) return fmi3Error;
+    if (check(in, vr[i], AFM_BOOLEAN, 0) != fmi3OK) return fmi3Error;
     if (afm_model_get_boolean(in->model, vr[i], &x) != AFM_OK) return fmi3Error;
     values[i] = x ? fmi3True : fmi3False;
   }
@@ -262,8 +241,7 @@ fmi3Status fmi3SetBoolean(fmi3Instance instance, const fmi3ValueReference vr[], 
   INSTANCE(instance);
   if (nValues != nvr) return fail(in, "SetBoolean: %zu values for %zu variables", nValues, nvr);
   for (size_t i = 0; i < nvr; i++) {
-    const afm_var* v;
-    if (check(in, vr[i], AFM_BOOLEAN, 1, &v) != fmi3OK) return fmi3Error;
+    if (check(in, vr[i], AFM_BOOLEAN, 1) != fmi3OK) return fmi3Error;
     if (afm_model_set_boolean(in->model, vr[i], values[i] ? 1 : 0) != AFM_OK) return fmi3Error;
   }
   return fmi3OK;
@@ -274,8 +252,7 @@ fmi3Status fmi3GetString(fmi3Instance instance, const fmi3ValueReference vr[], s
   INSTANCE(instance);
   if (nValues != nvr) return fail(in, "GetString: %zu values for %zu variables", nValues, nvr);
   for (size_t i = 0; i < nvr; i++) {
-    const afm_var* v;
-    if (check(in, vr[i], AFM_STRING, 0, &v) != fmi3OK) return fmi3Error;
+    if (check(in, vr[i], AFM_STRING, 0) != fmi3OK) return fmi3Error;
     if (afm_model_get_string(in->model, vr[i], &values[i]) != AFM_OK) return fmi3Error;
   }
   return fmi3OK;
@@ -286,8 +263,7 @@ fmi3Status fmi3SetString(fmi3Instance instance, const fmi3ValueReference vr[], s
   INSTANCE(instance);
   if (nValues != nvr) return fail(in, "SetString: %zu values for %zu variables", nValues, nvr);
   for (size_t i = 0; i < nvr; i++) {
-    const afm_var* v;
-    if (check(in, vr[i], AFM_STRING, 1, &v) != fmi3OK) return fmi3Error;
+    if (check(in, vr[i], AFM_STRING, 1) != fmi3OK) return fmi3Error;
     if (afm_model_set_string(in->model, vr[i], values[i]) != AFM_OK) return fmi3Error;
   }
   return fmi3OK;

@@ -93,20 +93,8 @@ void afm_model_default_experiment(double* start, double* stop, double* step) {
   *step = 2e-4;
 }
 
-static void logf_(afm_model* p, int status, const char* fmt, ...) {
-  if (!p->log) return;
-  char buf[1024];
-  va_list ap;
-  va_start(ap, fmt);
-  vsnprintf(buf, sizeof(buf), fmt, ap);
-  va_end(ap);
-  p->log(p->env, status, status == AFM_ERROR ? "logStatusError" : "logStatusWarning", buf);
-}
+#define logf_(p, status, ...) afm_logf((p)->log, (p)->env, status, __VA_ARGS__)
 
-static const char* var_name(unsigned vr) {
-  for (int k = 0; k < NVARS; k++) if (kVars[k].vr == vr) return kVars[k].name;
-  return "?";
-}
 
 /* Parse rows of 6 numbers; returns the number of sections, or -1 (logged). */
 static int parse_sos(afm_model* p, const char* name, const char* text, double* out, int max) {
@@ -330,7 +318,7 @@ int afm_model_get_float64(afm_model* p, unsigned vr, double* v) {
 
 int afm_model_set_float64(afm_model* p, unsigned vr, double v) {
   if (!isfinite(v)) {
-    logf_(p, AFM_ERROR, "%s = %g is not finite", var_name(vr), v);
+    logf_(p, AFM_ERROR, "%s = %g is not finite", afm_var_name(vr), v);
     return AFM_ERROR;
   }
   if (vr == VR_AMP) p->cur.amplitude = v;
@@ -354,7 +342,7 @@ int afm_model_get_int32(afm_model* p, unsigned vr, int* v) {
 
 int afm_model_set_int32(afm_model* p, unsigned vr, int v) {
   if (v < 0) {
-    logf_(p, AFM_ERROR, "%s = %d must be >= 0", var_name(vr), v);
+    logf_(p, AFM_ERROR, "%s = %d must be >= 0", afm_var_name(vr), v);
     return AFM_ERROR;
   }
   if (vr == VR_N) p->cur.n = v;
@@ -390,7 +378,7 @@ int afm_model_get_string(afm_model* p, unsigned vr, const char** v) {
 int afm_model_set_string(afm_model* p, unsigned vr, const char* v) {
   if (!v) v = "";
   if (strlen(v) >= MAX_SOS_TEXT) {
-    logf_(p, AFM_ERROR, "%s is longer than %d characters", var_name(vr), MAX_SOS_TEXT - 1);
+    logf_(p, AFM_ERROR, "%s is longer than %d characters", afm_var_name(vr), MAX_SOS_TEXT - 1);
     return AFM_ERROR;
   }
   if (vr == VR_QSOS) strcpy(p->cur.q, v);

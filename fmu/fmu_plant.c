@@ -155,15 +155,7 @@ void afm_model_default_experiment(double* start, double* stop, double* step) {
 
 /* ---------------------------------------------------------------- logging, guard */
 
-static void logf_(afm_model* p, int status, const char* fmt, ...) {
-  if (!p->log) return;
-  char buf[1024];
-  va_list ap;
-  va_start(ap, fmt);
-  vsnprintf(buf, sizeof(buf), fmt, ap);
-  va_end(ap);
-  p->log(p->env, status, status == AFM_ERROR ? "logStatusError" : "logStatusWarning", buf);
-}
+#define logf_(p, status, ...) afm_logf((p)->log, (p)->env, status, __VA_ARGS__)
 
 static _Thread_local jmp_buf* tl_jump;
 static _Thread_local afm_model* tl_model;
@@ -654,10 +646,9 @@ int afm_model_range(afm_model* p, unsigned vr, double* lo, double* hi) {
 }
 
 int afm_model_set_float64(afm_model* p, unsigned vr, double v) {
-  const char* name = NULL;
-  for (int k = 0; k < NVARS; k++) if (kVars[k].vr == vr) name = kVars[k].name;
+  const char* name = afm_var_name(vr);
   if (!isfinite(v)) {
-    logf_(p, AFM_ERROR, "%s = %g is not finite", name ? name : "?", v);
+    logf_(p, AFM_ERROR, "%s = %g is not finite", name, v);
     return AFM_ERROR;
   }
   if (vr >= VR_Z && vr <= VR_Y) {

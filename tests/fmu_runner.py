@@ -30,30 +30,37 @@ def open_loop_command(k: int, z0: float) -> float:
 
 
 class FmpyFMU:
-    """An FMU run through FMPy's low-level classes (FMI 2.0 or 3.0)."""
+    """An FMU run through FMPy's low-level classes (FMI 2.0 or 3.0). log: FMI 3.0's
+    logMessage callback (FMPy's default logger for FMI 2.0)."""
 
-    def __init__(self, path: str, name: str) -> None:
+    def __init__(self, path: str, name: str, log=None) -> None:
         from fmpy import extract, read_model_description
         from fmpy.fmi2 import FMU2Slave
         from fmpy.fmi3 import FMU3Slave
 
-        md = read_model_description(path)
+        md = read_model_description(str(path))
         self.fmi3 = md.fmiVersion.startswith("3")
         self.vr = {v.name: v.valueReference for v in md.modelVariables}
         cls = FMU3Slave if self.fmi3 else FMU2Slave
-        self.fmu = cls(guid=md.guid, unzipDirectory=extract(path),
+        self.fmu = cls(guid=md.guid, unzipDirectory=extract(str(path)),
                        modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
-        self.fmu.instantiate()
-        self.t = 0.0
+        if self.fmi3:
+            self.fmu.instantiate(logMessage=log)
+        else:
+            self.fmu.instantiate()
 
-    def init(self, **values: float) -> None:
+    def init(self, **values: float | str) -> None:
+        """Initialization at t = 0 with the given parameters and inputs."""
         if self.fmi3:
             self.fmu.enterInitializationMode(startTime=0.0)
         else:
             self.fmu.setupExperiment(startTime=0.0)
             self.fmu.enterInitializationMode()
         for k, v in values.items():
-            self.set(k, v)
+            if isinstance(v, str):
+                self.fmu.setString([self.vr[k]], [v])
+            else:
+                self.set(k, v)
         self.fmu.exitInitializationMode()
 
     def set(self, name: str, value: float) -> None:
@@ -66,9 +73,10 @@ class FmpyFMU:
         return (self.fmu.getFloat64 if self.fmi3 else self.fmu.getReal)(
             [self.vr[n] for n in names])
 
-    def step(self, k: int) -> None:
-        # the communication point from a step counter, as a master would
-        self.fmu.doStep(k * STEP_S, STEP_S)
+    def step(self, k: int, ticks: int = 1) -> None:
+        """doStep from tick k over ticks servo periods (the communication point from a
+        step counter, as a master would)."""
+        self.fmu.doStep(k * STEP_S, ticks * STEP_S)
 
 
 def run_fmpy(plant_path: str, ctrl_path: str, steps: int) -> np.ndarray:

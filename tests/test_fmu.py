@@ -193,51 +193,26 @@ def test_fmu_loaded_before_the_python_plant(fmus, tmp_path):
 
 # ---------------------------------------------------------------- in-process FMI calls
 
-class Instance:
-    """A plant FMU instance in this process (FMI 2.0 or 3.0 through FMPy)."""
+class Instance(fmu_runner.FmpyFMU):
+    """A plant FMU instance in this process, with its own tick counter."""
 
     def __init__(self, path: Path, name: str = "plant", log=None) -> None:
-        md = read_model_description(str(path))
-        self.fmi3 = md.fmiVersion.startswith("3")
-        self.vr = {v.name: v.valueReference for v in md.modelVariables}
-        cls = FMU3Slave if self.fmi3 else FMU2Slave
-        self.fmu = cls(guid=md.guid, unzipDirectory=extract(str(path)),
-                       modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
-        if self.fmi3:
-            self.fmu.instantiate(logMessage=log)
-        else:
-            self.fmu.instantiate()
+        super().__init__(path, name, log)
         self.k = 0
 
     def init(self, **values) -> None:
-        if self.fmi3:
-            self.fmu.enterInitializationMode(startTime=0.0)
-        else:
-            self.fmu.setupExperiment(startTime=0.0)
-            self.fmu.enterInitializationMode()
-        for name, v in values.items():
-            if isinstance(v, str):
-                self.fmu.setString([self.vr[name]], [v])
-            else:
-                self.set(name, v)
-        self.fmu.exitInitializationMode()
+        super().init(**values)
         self.k = 0
 
-    def set(self, name, v):
-        (self.fmu.setFloat64 if self.fmi3 else self.fmu.setReal)([self.vr[name]], [v])
-
-    def get(self, *names):
-        return (self.fmu.getFloat64 if self.fmi3 else self.fmu.getReal)(
-            [self.vr[n] for n in names])
-
-    def step(self, z: float, h: float = fmu_runner.STEP_S) -> list[float]:
+    def advance(self, z: float, ticks: int = 1) -> list[float]:
+        """Command z, one step of ticks servo periods; the signals after it."""
         self.set("z_command_m", z)
-        self.fmu.doStep(self.k * fmu_runner.STEP_S, h)
-        self.k += int(round(h / fmu_runner.STEP_S))
+        self.step(self.k, ticks)
+        self.k += ticks
         return self.get(*fmu_runner.SIGNALS)
 
     def run(self, start: int, n: int) -> np.ndarray:
-        return np.array([self.step(fmu_runner.open_loop_command(k, Z_TAP))
+        return np.array([self.advance(fmu_runner.open_loop_command(k, Z_TAP))
                          for k in range(start, start + n)])
 
     def get_state(self):
@@ -311,13 +286,13 @@ def test_instances_are_independent(fmus):
     b.init(z_command_m=5e-6)
     ra, rb = [], []
     for k in range(120):
-        ra.append(a.step(fmu_runner.open_loop_command(k, Z_TAP)))
-        rb.append(b.step(5e-6 + 1e-9 * k))
+        ra.append(a.advance(fmu_runner.open_loop_command(k, Z_TAP)))
+        rb.append(b.advance(5e-6 + 1e-9 * k))
     np.testing.assert_array_equal(np.array(ra), python_open_loop(120))
     alone = Instance(fmus["plant", "3.0"], "alone")
     alone.init(z_command_m=5e-6)
     np.testing.assert_array_equal(np.array(rb),
-                                  np.array([alone.step(5e-6 + 1e-9 * k) for k in range(120)]))
+                                  np.array([alone.advance(5e-6 + 1e-9 * k) for k in range(120)]))
     for x in (a, b, alone):
         x.free()
 
@@ -330,9 +305,9 @@ def test_variable_steps_and_rounding_jitter(fmus):
     a.init(z_command_m=Z_TAP)
     b.init(z_command_m=Z_TAP)
     for _ in range(20):
-        b.step(Z_TAP)
-        rb = b.step(Z_TAP)
-        ra = a.step(Z_TAP, 2 * fmu_runner.STEP_S)
+        b.advance(Z_TAP)
+        rb = b.advance(Z_TAP)
+        ra = a.advance(Z_TAP, 2)
         assert ra == rb
     t0 = a.k * fmu_runner.STEP_S
     a.set("z_command_m", Z_TAP)
@@ -353,7 +328,7 @@ def test_errors_return_a_status_and_a_message(fmus):
 
     a = Instance(fmus["plant", "3.0"], log=log)
     a.init(z_command_m=Z_TAP)
-    good = a.step(Z_TAP)
+    good = a.advance(Z_TAP)
     cases = [
         (lambda: a.set("z_command_m", math.nan), "z_command_m = nan is not finite"),
         (lambda: a.set("z_command_m", 1.0), "beyond the stage_z travel [0, 2e-05] m"),
@@ -372,7 +347,7 @@ def test_errors_return_a_status_and_a_message(fmus):
         assert any(text in m for m in messages), (text, messages)
     # nothing was applied: the next step continues the trajectory
     assert good == python_open_loop(1)[0].tolist()
-    assert a.step(fmu_runner.open_loop_command(1, Z_TAP)) == python_open_loop(2)[1].tolist()
+    assert a.advance(fmu_runner.open_loop_command(1, Z_TAP)) == python_open_loop(2)[1].tolist()
     a.free()
 
 
@@ -389,7 +364,7 @@ def test_invalid_parameter_is_reported_by_the_plugin(fmus):
     # after reset the instance builds with valid parameters
     a.fmu.reset()
     a.init(z_command_m=Z_TAP)
-    assert a.step(Z_TAP)[1] > 0
+    assert a.advance(Z_TAP)[1] > 0
     a.fmu.freeInstance()
 
 
@@ -400,8 +375,8 @@ def test_parameters_take_effect(fmus):
     grating.init(z_command_m=5e-6)
     flat = Instance(fmus["plant", "3.0"], "f")
     flat.init(z_command_m=5e-6, sample="flat")
-    grating.step(5e-6)
-    flat.step(5e-6)
+    grating.advance(5e-6)
+    flat.advance(5e-6)
     h_g = grating.get("surface_height_m")[0] - grating.get("stage_z_m")[0]
     h_f = flat.get("surface_height_m")[0] - flat.get("stage_z_m")[0]
     assert h_g - h_f == pytest.approx(82.5e-9, rel=1e-6)

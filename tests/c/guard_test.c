@@ -2,6 +2,7 @@
  * its static guard() can be called): a mju_error raised inside a guarded call comes
  * back as AFM_ERROR with the message logged and the host's handlers restored, and
  * the process goes on to build and step a plant. argv[1]: a resources folder. */
+#include "../../fmu/afm_fmu_common.c"
 #include "../../fmu/fmu_plant.c"
 
 static char logged[2048];
