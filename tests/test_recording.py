@@ -65,8 +65,15 @@ def test_signals_read_back_as_logged(recorded):
 
 def test_final_image_equals_the_scan_result(recorded):
     path, r, n, T, lo = recorded
-    rb = batches(path, "/images/height_m")[-1]
-    raw = rb.column(rb.schema.get_field_index("DepthImage:buffer")).to_pylist()[0]
+    # the image logged after the last line (the store does not keep chunks in order)
+    rows = []
+    for b in batches(path, "/images/height_m"):
+        lines = b.column(b.schema.get_field_index("line")).cast("int64").to_pylist()
+        bufs = b.column(b.schema.get_field_index("DepthImage:buffer")).to_pylist()
+        rows += [(ln, buf) for ln, buf in zip(lines, bufs, strict=True) if buf is not None]
+    assert sorted(ln for ln, _ in rows) == list(range(r.config.lines))  # one per line
+    last_line, raw = max(rows, key=lambda x: x[0])
+    assert last_line == r.config.lines - 1
     while isinstance(raw, list) and raw and isinstance(raw[0], list):
         raw = raw[0]
     buf = np.frombuffer(bytes(raw), dtype=np.float32)
