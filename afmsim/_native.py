@@ -44,9 +44,11 @@ def load_plugin() -> ctypes.CDLL:
     of the plugin with the same SONAME, already registered: that copy is used, as
     loading a second one would register the plugin twice (a MuJoCo error).
     """
+    from importlib.metadata import PackageNotFoundError
+
     try:
         lib = ctypes.CDLL(plugin_soname(), mode=os.RTLD_NOLOAD | os.RTLD_NOW)
-    except OSError:
+    except (OSError, PackageNotFoundError):  # not loaded yet; or run from a source tree
         lib = None
     if lib is None:
         path = plugin_path()

@@ -11,7 +11,7 @@ import numpy as np
 
 def _versions() -> list[tuple[str, str]]:
     out = []
-    for pkg in ("afmsim", "mujoco", "numpy", "scipy"):
+    for pkg in ("afmsim", "mujoco", "numpy", "scipy", "fmpy", "rerun-sdk"):
         try:
             out.append((pkg, importlib.metadata.version(pkg)))
         except importlib.metadata.PackageNotFoundError:

@@ -135,7 +135,6 @@ struct afm_model {
   int act[3], qadr[3], sens[3], probe_adr, scalar_adr, nstate;
   int servo_adr, servo_n;
   double servo_ki, stage_k;
-  char strbuf[64];
 };
 
 const char* afm_model_identifier(void) { return "afmsim_plant"; }
