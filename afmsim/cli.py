@@ -456,12 +456,8 @@ def cmd_fmu(args: argparse.Namespace) -> int:
     if args.model is not None:
         raise ValueError("afmsim fmu build packs the built-in model; --model is not supported")
     versions = [v if "." in v else f"{v}.0" for v in args.fmi]
-    try:
-        paths = fmu.build_all(args.out, models=args.which, fmi_versions=versions,
-                              progress=lambda p: print(f"  {p}", file=sys.stderr))
-    except fmu.FMUBuildError as e:
-        print(f"afmsim: error: {e}", file=sys.stderr)
-        return 2
+    paths = fmu.build_all(args.out, models=args.which, fmi_versions=versions,
+                          progress=lambda p: print(f"  {p}", file=sys.stderr))
     print(f"{len(paths)} FMUs in {args.out}")
     return 0
 
@@ -574,31 +570,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+COMMANDS = {"info": cmd_info, "tap": cmd_tap, "sysid": cmd_sysid, "stagefit": cmd_stagefit,
+            "track": cmd_track, "scan": cmd_scan, "tune": cmd_tune,
+            "reproduce": cmd_reproduce, "fmu": cmd_fmu}
+
+
 def main(argv: list[str] | None = None) -> int:
+    from afmsim.fmu import FMUBuildError
+
     args = build_parser().parse_args(argv)
     try:
-        if args.command == "info":
-            return cmd_info(args)
-        if args.command == "tap":
-            return cmd_tap(args)
-        if args.command == "sysid":
-            return cmd_sysid(args)
-        if args.command == "stagefit":
-            return cmd_stagefit(args)
-        if args.command == "track":
-            return cmd_track(args)
-        if args.command == "scan":
-            return cmd_scan(args)
-        if args.command == "tune":
-            return cmd_tune(args)
-        if args.command == "reproduce":
-            return cmd_reproduce(args)
-        if args.command == "fmu":
-            return cmd_fmu(args)
-    except (ValueError, FileNotFoundError) as e:
+        return COMMANDS[args.command](args)
+    except (ValueError, FileNotFoundError, FMUBuildError) as e:
         print(f"afmsim: error: {e}", file=sys.stderr)
         return 2
-    return 1
 
 
 if __name__ == "__main__":
