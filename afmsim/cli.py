@@ -19,6 +19,38 @@ def _versions() -> list[tuple[str, str]]:
     return out
 
 
+def _add_design_args(p: argparse.ArgumentParser) -> None:
+    """The controller design options shared by track, scan and tune."""
+    g = p.add_argument_group("controller design")
+    g.add_argument("--pi", choices=("performance", "conservative"), default="performance",
+                   help="PI rule: performance (least mean |e| on a 1 Hz square wave with "
+                        "gain margin >= 2, phase margin >= 45 deg; default) or conservative "
+                        "(integral crossover 15 Hz)")
+    g.add_argument("--q", dest="q_kind", choices=("fir", "allpole", "butterworth"),
+                   default="fir", help="q filter: fir (linear phase, delay exactly nq; "
+                   "default), allpole (the paper's form) or butterworth")
+    g.add_argument("--q-order", type=int, default=4, help="poles of an allpole/butterworth q "
+                   "(default 4)")
+    g.add_argument("--q-cutoff", type=float, default=None,
+                   help="q cut-off, Hz (default 80, or chosen from --nq)")
+    g.add_argument("--nq", type=int, default=None,
+                   help="q advance, samples (default: q's group delay)")
+    g.add_argument("--nb", type=int, default=None,
+                   help="b advance, samples (default: read off the phase of b T)")
+
+
+def _design_kwargs(args: argparse.Namespace) -> dict:
+    cutoff = args.q_cutoff if args.q_cutoff is not None else (80.0 if args.nq is None else None)
+    return {"pi_rule": args.pi, "q_kind": args.q_kind, "q_order": args.q_order,
+            "q_cutoff_hz": cutoff, "nq": args.nq, "nb": args.nb}
+
+
+def _print_design(d) -> None:
+    print("controller design:")
+    for line in d.describe():
+        print(f"  {line}")
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     from afmsim.plant import Plant
 
@@ -78,21 +110,29 @@ def cmd_tap(args: argparse.Namespace) -> int:
 
 
 def _published(path: str | None):
-    """num, den of the paper's G(z) from paper_filters.json (given, or shared/ beside)."""
+    """num, den of a target G(z): from a JSON file (num, den, or a G_stage entry), or the
+    paper's (afmsim/data/paper.json)."""
     import json
     from pathlib import Path
 
-    candidates = [Path(path)] if path else [
-        Path.cwd() / ".." / "shared" / "data" / "paper_filters.json",
-        Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "paper_filters.json",
-    ]
-    for c in candidates:
-        if c.is_file():
-            g = json.loads(c.read_text())["G_stage"]
-            return np.array(g["num"]), np.array(g["den"]), c
-    if path:
+    if path is None:
+        g = _paper_g()
+        return g.num, g.den, "the paper's G(z) (Eq. 8)"
+    p = Path(path)
+    if not p.is_file():
         raise FileNotFoundError(f"target model file not found: {path}")
-    return None
+    try:
+        data = json.loads(p.read_text())
+        g = data.get("G_stage", data)
+        return np.array(g["num"], dtype=float), np.array(g["den"], dtype=float), str(p)
+    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: not a JSON file with num and den ({e})") from None
+
+
+def _paper_g():
+    from afmsim import control
+
+    return control.paper_filters()["G_stage"]
 
 
 def cmd_sysid(args: argparse.Namespace) -> int:
@@ -110,7 +150,7 @@ def cmd_sysid(args: argparse.Namespace) -> int:
     pub = _published(args.target)
     print(f"ARX {args.nb}/{args.na} of the simulated stage from a {args.samples}-sample PRBS "
           f"({args.amplitude:g} m about z = {args.z:g} m), T = {T:g} s")
-    ref = sysid.IdentifiedModel(pub[0], pub[1], T) if pub else None
+    ref = sysid.IdentifiedModel(pub[0], pub[1], T)
     print(f"{'coefficient':12s} {'simulated':>12s} {'published':>12s}")
     for i, a in enumerate(m.den[1:]):
         name = f"a{args.na - 1 - i}"
@@ -124,7 +164,7 @@ def cmd_sysid(args: argparse.Namespace) -> int:
         print(f"{name:12s} {b:12.4f} {other}")
     print()
     s = m.summary()
-    r = ref.summary() if ref is not None else {}
+    r = ref.summary()
     labels = [("dc_gain", "DC gain", ""), ("bandwidth_hz", "-3 dB bandwidth", "Hz"),
               ("resonance_hz", "resonance", "Hz"), ("gain_margin", "gain margin", ""),
               ("zeros_outside_unit_circle", "zeros outside |z| = 1", ""),
@@ -158,19 +198,9 @@ def cmd_sysid(args: argparse.Namespace) -> int:
 
 def cmd_stagefit(args: argparse.Namespace) -> int:
     """Fit the physical stage to a target G(z) and print the MJCF values."""
-    import json
-
     from afmsim import stagefit
 
-    if args.target:
-        data = json.loads(open(args.target).read())
-        g = data.get("G_stage", data)
-        num, den = np.array(g["num"]), np.array(g["den"])
-    else:
-        pub = _published(None)
-        if pub is None:
-            raise FileNotFoundError("no target: pass --target FILE (JSON with num, den)")
-        num, den, _ = pub
+    num, den, _ = _published(args.target)
     p, rep = stagefit.fit(num, den, servo_period_s=args.servo_period, timestep_s=args.timestep,
                           progress=lambda d, c: print(f"  latency {d * 1e6:7.1f} us: cost {c:.4g}",
                                                       file=sys.stderr))
@@ -214,11 +244,14 @@ def cmd_track(args: argparse.Namespace) -> int:
     from afmsim.plant import Plant
 
     plant = Plant(args.model)
-    d = ex.design_for_stage(plant, nq=args.nq, nb=args.nb)
+    if args.periods < 1:
+        raise ValueError(f"--periods {args.periods} must be >= 1")
+    d = ex.design_for_stage(plant, **_design_kwargs(args))
+    if args.filters != "designed":
+        d = _paper_design(d, args)
+    _print_design(d)
     a = control.analyze(d.g, control.pi_filter(d.kp, d.ki, d.g.dt), d.q, d.b,
                         int(round(1 / plant.servo_period_s)), d.nq, d.nb)
-    print(f"stage identified (ARX 3/7); PI kp = {d.kp:.4g}, ki = {d.ki:.4g} /s (crossover "
-          f"15 Hz); q: order 4, 80 Hz; b: order {d.b.den.size - 1}; nq = {d.nq}, nb = {d.nb}")
     print(f"PI loop: gain margin {a.gain_margin_pi:.3g}, phase margin "
           f"{a.phase_margin_pi_deg:.1f} deg; max R(w) = {a.max_regeneration:.3g} "
           f"({'stable' if a.rc_stable else 'NOT guaranteed stable'})")
@@ -259,6 +292,34 @@ def cmd_track(args: argparse.Namespace) -> int:
     return 0
 
 
+def _paper_design(d, args: argparse.Namespace):
+    """The design d with the paper's printed q and b (--filters paper), or with the
+    smallest change that makes them runnable (--filters paper-stabilised); the advances
+    are the paper's initial ones unless given. The printed b inverts the paper's own PI
+    closed loop, not this plant's."""
+    from dataclasses import replace
+
+    from afmsim import control
+
+    pf = control.paper_filters()
+    q, b = pf["q_filter"], pf["b_filter"]
+    adv = control.paper_data()["initial_advances"]
+    nq = args.nq if args.nq is not None else adv["nq"]
+    nb = args.nb if args.nb is not None else adv["nb"]
+    notes = [f"filters: the paper's printed q (Eq. 10) and b (Eq. 9), nq = {nq}, nb = {nb}; "
+             "the printed b inverts the paper's PI loop, not this one"]
+    if args.filters == "paper":
+        control.check_rc_filters(q, b)  # refuses the printed q: its pole at 1.022
+    else:
+        q, q_change = control.stabilise(q)
+        b, b_change = control.stabilise(b)
+        notes += [f"stabilised q: {q_change}", f"stabilised b: {b_change}" if b_change
+                  else "b: unchanged", f"stabilised q: group delay "
+                  f"{control.group_delay_samples(q, 1.0):.1f} samples at 1 Hz against nq = {nq}"]
+    return replace(d, q=q, b=b, nq=nq, nb=nb, q_design=None, nb_reading=None,
+                   notes=d.notes + notes)
+
+
 def _sample(args: argparse.Namespace):
     """The sample chosen on the command line (None: the model's own)."""
     import math
@@ -280,26 +341,30 @@ def _sample(args: argparse.Namespace):
 
 def _scan_compare(args: argparse.Namespace) -> int:
     """PI against PI + RC on the same scan, with the RC's improvement."""
+    from dataclasses import replace
+
     from tqdm import tqdm
 
-    from afmsim import experiments as ex
     from afmsim.plant import Plant
-    from afmsim.scan import ScanConfig, scan
+    from afmsim.scan import ScanConfig, design_for_scan, scan
 
     plant = Plant(args.model, sample=_sample(args))
-    design = ex.design_for_stage(plant, nq=args.nq, nb=args.nb)
+    cfg0 = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
+                      speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint)
+    cfg0.validate(plant)
+    design = design_for_scan(plant, cfg0, **_design_kwargs(args))
+    _print_design(design)
     results = {}
     for rc in (False, True):
-        cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
-                         speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint,
-                         rc=rc, nq=args.nq, nb=args.nb)
+        cfg = replace(cfg0, rc=rc)
         n = int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
         with tqdm(total=cfg.lines * n, unit="tick", desc="PI+RC" if rc else "PI",
                   disable=not sys.stderr.isatty()) as bar:
             results[rc] = scan(plant, cfg, design=design,
                                out=f"{args.out}/{'pirc' if rc else 'pi'}", progress=bar.update)
     print(f"grating scan, {args.lines} lines of {args.size * 1e6:g} um at "
-          f"{args.speed * 1e6:g} um/s: PI against PI + RC (nq = {args.nq}, nb = {args.nb})")
+          f"{args.speed * 1e6:g} um/s: PI against PI + RC (nq = {design.nq}, "
+          f"nb = {design.nb})")
     print(f"  {'metric':28s} {'PI':>12s} {'PI+RC':>12s} {'RC gain':>9s}")
     for key, label, scale in (("cse", "CSE", 1), ("error_rms_m", "error RMS (nm)", 1e9),
                               ("profile_error_m", "profile error (nm)", 1e9),
@@ -319,18 +384,18 @@ def cmd_scan(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from afmsim import experiments as ex
     from afmsim.plant import Plant
-    from afmsim.scan import ScanConfig, scan
+    from afmsim.scan import ScanConfig, design_for_scan, scan
 
     if args.compare:
         return _scan_compare(args)
     plant = Plant(args.model, sample=_sample(args))
     cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
                      speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint,
-                     rc=args.controller == "pirc", nq=args.nq, nb=args.nb)
+                     rc=args.controller == "pirc")
     cfg.validate(plant)
-    design = ex.design_for_stage(plant, nq=cfg.nq, nb=cfg.nb)
+    design = design_for_scan(plant, cfg, **_design_kwargs(args))
+    _print_design(design)
     out = Path(args.out)
     n = int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
     recorder = None
@@ -509,8 +574,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="amplitude setpoint, fraction of the free amplitude (default 0.7)")
     sc.add_argument("--controller", choices=("pi", "pirc"), default="pirc",
                     help="z controller (default pirc: PI + repetitive)")
-    sc.add_argument("--nq", type=int, default=7, help="q advance, samples (default 7)")
-    sc.add_argument("--nb", type=int, default=4, help="b advance, samples (default 4)")
+    _add_design_args(sc)
     sc.add_argument("--sample", default="grating",
                     help="grating (default), flat, or a height map: .npy (m) or 16-bit PNG/TIFF")
     sc.add_argument("--angle", type=float, default=0.0, help="grating rotation, degrees")
@@ -547,8 +611,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("track", help="stage tracking: 100 nm square waves at 1 and 7 Hz and "
                                       "amplitude jumps, PI against PI + RC")
     tr.add_argument("--periods", type=int, default=6, help="periods per run (default 6)")
-    tr.add_argument("--nq", type=int, default=7, help="q advance, samples (default 7)")
-    tr.add_argument("--nb", type=int, default=4, help="b advance, samples (default 4)")
+    tr.add_argument("--filters", choices=("designed", "paper", "paper-stabilised"),
+                    default="designed",
+                    help="q and b: designed for this stage (default), the paper's printed "
+                         "ones (refused: the printed q is unstable), or those with the "
+                         "smallest change that makes them runnable")
+    _add_design_args(tr)
     tr.add_argument("--out", default="afmsim-out/track", help="output folder for figures")
     tr.add_argument("--rrd", default="", help="recording path (default OUT/track.rrd; 'none': off)")
     rp = sub.add_parser("reproduce", help="the whole reference paper in simulation, with a "

@@ -16,13 +16,16 @@ from __future__ import annotations
 import ctypes
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
+from importlib import resources
 
 import numpy as np
 from scipy import signal
 
 from afmsim import _native
+
+MAX_SECTIONS = 64  # AFM_MAX_SECTIONS in csrc/afm_control.h
 
 
 class FilterError(ValueError):
@@ -119,15 +122,49 @@ class DiscreteFilter:
         return signal.sosfilt(self.sos(), np.asarray(x, dtype=float))
 
 
-def paper_filters(path: str | Path | None = None) -> dict[str, DiscreteFilter]:
-    """The filters printed in the reference paper (shared/data/paper_filters.json),
-    unvalidated: check each before use."""
-    if path is None:
-        path = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "paper_filters.json"
-    data = json.loads(Path(path).read_text())
+def paper_data() -> dict:
+    """The reference paper's printed data (afmsim/data/paper.json, installed with the
+    package): G(z), b(z), q(z) as printed, the stage figures, the initial advances and
+    the search ranges of the advances."""
+    return json.loads(resources.files("afmsim").joinpath("data/paper.json").read_text())
+
+
+def paper_filters() -> dict[str, DiscreteFilter]:
+    """The filters printed in the reference paper (G_stage, b_filter, q_filter),
+    unvalidated: check each before use (the printed q has a pole at 1.022)."""
+    data = paper_data()
     dt = float(data["sample_time_s"])
-    return {k: DiscreteFilter(data[k]["num"], data[k]["den"], dt, name=k)
+    return {k: DiscreteFilter(data[k]["num"], data[k]["den"], dt, name=f"printed {k}")
             for k in ("G_stage", "b_filter", "q_filter")}
+
+
+def stabilise(f: DiscreteFilter) -> tuple[DiscreteFilter, str]:
+    """The smallest change that makes f runnable: each pole p on or outside the unit
+    circle is reflected to 1/p* (which leaves the shape of the magnitude response
+    unchanged up to a constant and changes only the phase), and the numerator is
+    rescaled for a DC gain of 1. Returns the filter and a one-line account of what
+    changed (empty if nothing had to)."""
+    p = f.poles
+    moved = np.abs(p) >= 1
+    if not moved.any() and abs(f.dc_gain - 1) <= 1e-12:
+        return f, ""
+    changes = [f"pole {x:.6g} -> {1 / np.conj(x):.6g}" for x in p[moved]]
+    p = np.where(moved, 1 / np.conj(np.where(moved, p, 1)), p)
+    den = np.real(np.poly(p)) if p.size else np.array([1.0])
+    num = f.num * np.sum(den) / np.sum(f.num)
+    changes.append(f"numerator x {np.sum(den) / np.sum(f.num):.6g} for a DC gain of 1 "
+                   f"(it was {f.dc_gain:.6g})")
+    out = DiscreteFilter(num, den, f.dt, name=f"{f.name.removeprefix('printed ')} (stabilised)")
+    return out.validate(unit_dc_gain=True), "; ".join(changes)
+
+
+def group_delay_samples(f: DiscreteFilter, f_hz: float | np.ndarray = 1.0) -> np.ndarray | float:
+    """Group delay of f in samples at f_hz (scipy.signal.group_delay)."""
+    w = np.atleast_1d(np.asarray(f_hz, dtype=float))
+    with warnings.catch_warnings():  # its warning about poles near z = 1 is expected here
+        warnings.simplefilter("ignore", UserWarning)
+        _, gd = signal.group_delay((f.num, f.den), w=w, fs=1 / f.dt)
+    return float(gd[0]) if np.ndim(f_hz) == 0 else gd
 
 
 # ---------------------------------------------------------------------- design
@@ -144,15 +181,105 @@ def closed_loop(g: DiscreteFilter, pi: DiscreteFilter) -> DiscreteFilter:
     return DiscreteFilter(n, d, g.dt, name="PI G / (1 + PI G)")
 
 
-def design_q(order: int = 4, cutoff_hz: float = 80.0, dt: float = 2e-4) -> DiscreteFilter:
-    """Memory-loop low-pass: Butterworth of the given order, DC gain exactly 1."""
-    if order < 1:
-        raise ValueError(f"q order {order} must be >= 1")
-    if not 0 < cutoff_hz < 0.5 / dt:
-        raise ValueError(f"q cut-off {cutoff_hz!r} Hz must be in (0, {0.5 / dt:g}) Hz")
+Q_KINDS = ("allpole", "fir", "butterworth")
+FIR_WIDTH = 0.416  # nq * cut-off * dt of the FIR q when only one of nq, cut-off is given
+
+
+@dataclass(frozen=True)
+class QDesign:
+    """The memory-loop low-pass q and its advance nq, designed as one: nq is q's
+    low-frequency group delay (samples), so that q' = z^nq q is close to zero phase
+    over the band where the RC acts."""
+
+    q: DiscreteFilter
+    kind: str
+    order: int              # poles (allpole, butterworth) or taps - 1 (fir)
+    cutoff_hz: float        # -3 dB (allpole, butterworth) or -6 dB (fir) frequency
+    delay_samples: float    # group delay at 1 Hz
+    nq: int
+
+    def describe(self) -> str:
+        return (f"q: {self.kind}, order {self.order}, cut-off {self.cutoff_hz:.4g} Hz, "
+                f"group delay {self.delay_samples:.2f} samples at 1 Hz -> nq = {self.nq}")
+
+
+def _allpole(order: int, cutoff_hz: float, dt: float) -> DiscreteFilter:
+    """The paper's form: all poles, no zeros, unit DC gain; the poles are those of the
+    analog Butterworth prototype mapped by z = exp(s dt) (matched z-transform)."""
+    _, p, _ = signal.buttap(order)
+    pz = np.exp(p * 2 * np.pi * cutoff_hz * dt)
+    den = np.real(np.poly(pz))
+    return DiscreteFilter([np.sum(den)], den, dt, name="q")
+
+
+def _fir(nq: int, cutoff_hz: float, dt: float) -> DiscreteFilter:
+    """Linear-phase low-pass of 2 nq + 1 taps (Hamming window, scipy.signal.firwin,
+    unit DC gain): its group delay is exactly nq samples at every frequency."""
+    h = signal.firwin(2 * nq + 1, cutoff_hz, fs=1 / dt)
+    q = DiscreteFilter(h / np.sum(h), np.r_[1.0, np.zeros(2 * nq)], dt, name="q")
+    # the controller runs second-order sections made from the roots: check that they
+    # realise the taps (root finding loses accuracy as the taps grow)
+    impulse = signal.sosfilt(q.sos(), np.r_[1.0, np.zeros(2 * nq)])
+    err = float(np.max(np.abs(impulse - q.num)) / np.max(np.abs(q.num)))
+    if err > 1e-9:
+        raise FilterError(f"a FIR q of {2 * nq + 1} taps is not realised accurately by "
+                          f"second-order sections (error {err:.2g} > 1e-9): use fewer taps")
+    return q
+
+
+def _butterworth(order: int, cutoff_hz: float, dt: float) -> DiscreteFilter:
     b, a = signal.butter(order, cutoff_hz, fs=1 / dt)
-    b = b * np.sum(a) / np.sum(b)
-    return DiscreteFilter(b, a, dt, name="q").validate(unit_dc_gain=True, dc_tolerance=1e-12)
+    return DiscreteFilter(b * np.sum(a) / np.sum(b), a, dt, name="q")
+
+
+def design_q(kind: str = "allpole", order: int = 4, cutoff_hz: float | None = None,
+             nq: int | None = None, dt: float = 2e-4) -> QDesign:
+    """Design q and nq together. Give the cut-off (nq follows from q's delay) or nq (the
+    cut-off is chosen so that q's delay is nq samples), or both for the FIR.
+
+    kinds: "allpole" (the paper's form, order poles), "butterworth" (bilinear, zeros at
+    z = -1) and "fir" (linear phase, 2 nq + 1 taps, delay exactly nq; without nq the
+    taps follow from the cut-off, nq = FIR_WIDTH / (cut-off * dt): a smooth roll-off with
+    no ripple to speak of, 26 samples at 80 Hz).
+    """
+    if kind not in Q_KINDS:
+        raise ValueError(f"q kind {kind!r} must be one of {', '.join(Q_KINDS)}")
+    nyq = 0.5 / dt
+    if cutoff_hz is None and nq is None:
+        cutoff_hz = 80.0
+    if cutoff_hz is not None and not (math.isfinite(cutoff_hz) and 0 < cutoff_hz < nyq):
+        raise ValueError(f"q cut-off {cutoff_hz!r} Hz must be in (0, {nyq:g}) Hz")
+    if nq is not None and not 1 <= nq <= 64:
+        raise ValueError(f"nq = {nq!r} must be a whole number of samples in [1, 64]")
+    if kind == "fir":
+        if nq is None:
+            nq = max(1, math.ceil(FIR_WIDTH / (cutoff_hz * dt)))
+            if nq > 64:
+                raise ValueError(f"a FIR q with a cut-off of {cutoff_hz:g} Hz needs "
+                                 f"{2 * nq + 1} taps (nq = {nq} > 64): raise the cut-off")
+        if cutoff_hz is None:
+            cutoff_hz = min(FIR_WIDTH / (nq * dt), 0.9 * nyq)
+        q, order = _fir(nq, cutoff_hz, dt), 2 * nq
+    else:
+        if order < 1:
+            raise ValueError(f"q order {order} must be >= 1")
+        make = _allpole if kind == "allpole" else _butterworth
+
+        def delay(fc: float) -> float:
+            return group_delay_samples(make(order, fc, dt), 1.0)
+
+        if cutoff_hz is None:
+            lo, hi = 1e-3 * nyq, 0.95 * nyq
+            if not delay(hi) <= nq <= delay(lo):
+                raise ValueError(f"no {kind} q of order {order} has a delay of {nq} "
+                                 f"samples (between {delay(hi):.2f} and {delay(lo):.1f})")
+            from scipy.optimize import brentq
+
+            cutoff_hz = brentq(lambda fc: delay(fc) - nq, lo, hi, xtol=1e-9)
+        q = make(order, cutoff_hz, dt)
+    q = q.validate(unit_dc_gain=True, dc_tolerance=1e-12)
+    d = group_delay_samples(q, 1.0)
+    return QDesign(q, kind, order, float(cutoff_hz), d, nq if nq is not None else round(d))
 
 
 def design_b(g: DiscreteFilter, pi: DiscreteFilter,
@@ -201,7 +328,118 @@ def tune_pi(g: DiscreteFilter, crossover_hz: float, kp_fraction: float = 0.25
     return float(kp), float(ki)
 
 
+@dataclass(frozen=True)
+class PITuning:
+    """PI gains (u = kp e + ki * integral of e) with the loop figures they give on G."""
+
+    kp: float
+    ki: float               # 1/s
+    crossover_hz: float     # gain crossover of PI G
+    gain_margin: float
+    phase_margin_deg: float
+    rule: str
+
+    def describe(self) -> str:
+        return (f"PI ({self.rule}): kp = {self.kp:.4g}, ki = {self.ki:.4g} /s, crossover "
+                f"{self.crossover_hz:.3g} Hz, gain margin {self.gain_margin:.3g}, phase "
+                f"margin {self.phase_margin_deg:.1f} deg")
+
+
+PI_RULES = ("performance", "conservative")
+
+
+def crossover_hz(g: DiscreteFilter, pi: DiscreteFilter, npoints: int = 20000) -> float:
+    """The first frequency where |PI G| falls through 1 (nan if it never does)."""
+    f = np.geomspace(1e-4 / g.dt, 0.5 / g.dt * (1 - 1e-9), npoints)
+    mag = np.abs(g.frequency_response(f) * pi.frequency_response(f))
+    c = np.nonzero((mag[:-1] >= 1) & (mag[1:] < 1))[0]
+    if not c.size:
+        return math.nan
+    i = c[0]  # interpolate log|L| in log f
+    t = np.log(mag[i]) / (np.log(mag[i]) - np.log(mag[i + 1]))
+    return float(np.exp(np.log(f[i]) + t * (np.log(f[i + 1]) - np.log(f[i]))))
+
+
+def tune_pi_conservative(g: DiscreteFilter, crossover: float = 15.0) -> PITuning:
+    """tune_pi's rule at a fixed integral crossover (15 Hz by default): large margins."""
+    kp, ki = tune_pi(g, crossover)
+    pi = pi_filter(kp, ki, g.dt)
+    gm, pm = margins(g, pi)
+    return PITuning(kp, ki, crossover_hz(g, pi), gm, pm, f"conservative, {crossover:g} Hz")
+
+
+def tune_pi_performance(g: DiscreteFilter, gain_margin_min: float = 2.0,
+                        phase_margin_min_deg: float = 45.0, square_wave_hz: float = 1.0
+                        ) -> PITuning:
+    """The PI for performance, as the paper tuned its PI on a 1 Hz square wave before
+    adding the RC: the gains that minimise the mean |e| of G's closed loop over a half
+    period of the square wave (a unit step from rest), among those that keep the gain
+    margin >= gain_margin_min and the phase margin >= phase_margin_min_deg. A log grid
+    over kp and ki, refined once about its best point."""
+    if not (gain_margin_min > 1 and 0 < phase_margin_min_deg < 90):
+        raise ValueError(f"margins gm >= {gain_margin_min!r} (> 1) and pm >= "
+                         f"{phase_margin_min_deg!r} deg (0 .. 90) are not a tuning goal")
+    dt = g.dt
+    half = int(round(0.5 / (square_wave_hz * dt)))
+    if half < 10:
+        raise ValueError(f"a {square_wave_hz:g} Hz square wave has under 10 samples per half "
+                         f"period at dt = {dt:g} s")
+    f = np.geomspace(1e-4 / dt, 0.5 / dt * (1 - 1e-9), 3000)
+    gz = g.frequency_response(f)
+    z = np.exp(2j * np.pi * f * dt)
+    step = np.ones(half)
+
+    def admissible(kp: float, ki: float) -> bool:
+        gm, pm = margins_of_response(f, gz * ((kp + ki * dt) - kp / z) / (1 - 1 / z))
+        return gm >= gain_margin_min and math.isfinite(pm) and pm >= phase_margin_min_deg
+
+    def cost(kp: float, ki: float) -> float:
+        t = closed_loop(g, pi_filter(kp, ki, dt))
+        y = signal.lfilter(np.r_[np.zeros(t.den.size - t.num.size), t.num], t.den, step)
+        return float(np.mean(np.abs(1 - y)))
+
+    def search(kps: np.ndarray, kis: np.ndarray, best):
+        for kp in kps:
+            for ki in kis:
+                if admissible(kp, ki):
+                    j = cost(kp, ki)
+                    if best is None or j < best[0]:
+                        best = (j, kp, ki)
+        return best
+
+    scale = 1 / abs(g.dc_gain) if g.dc_gain else 1.0
+    best = search(scale * np.geomspace(1e-3, 10, 40), scale * np.geomspace(1e-1, 1e5, 40) * dt
+                  / 2e-4, None)
+    if best is None:
+        raise ValueError(f"no PI reaches gain margin {gain_margin_min:g} and phase margin "
+                         f"{phase_margin_min_deg:g} deg on {g.name}")
+    _, kp0, ki0 = best
+    best = search(kp0 * np.geomspace(0.8, 1.25, 15), ki0 * np.geomspace(0.8, 1.25, 15), best)
+    _, kp, ki = best
+    pi = pi_filter(kp, ki, dt)
+    gm, pm = margins(g, pi)
+    return PITuning(float(kp), float(ki), crossover_hz(g, pi), gm, pm,
+                    f"performance: least mean |e| on a {square_wave_hz:g} Hz square wave "
+                    f"with gm >= {gain_margin_min:g}, pm >= {phase_margin_min_deg:g} deg")
+
+
 # ---------------------------------------------------------------------- analysis
+
+B_DC_TOLERANCE = 1e-6  # b inverts a closed loop whose DC gain is 1 (integral action)
+
+
+def check_rc_filters(q: DiscreteFilter, b: DiscreteFilter,
+                     b_dc_tolerance: float | None = B_DC_TOLERANCE) -> None:
+    """Refuse (FilterError) a q that is unstable, non-causal or without unit DC gain,
+    and a b that is unstable, non-causal or (b_dc_tolerance not None) whose DC gain is
+    off 1 by more than b_dc_tolerance."""
+    q.validate(unit_dc_gain=True)
+    if b_dc_tolerance is None:
+        b.validate()
+    else:
+        b.validate(unit_dc_gain=True, dc_tolerance=b_dc_tolerance)
+
+
 
 @dataclass(frozen=True)
 class LoopAnalysis:
@@ -241,10 +479,15 @@ class LoopAnalysis:
 
 
 def analyze(g: DiscreteFilter, pi: DiscreteFilter, q: DiscreteFilter, b: DiscreteFilter,
-            period: int, nq: int, nb: int, npoints: int | None = None) -> LoopAnalysis:
+            period: int, nq: int, nb: int, npoints: int | None = None,
+            b_dc_tolerance: float | None = B_DC_TOLERANCE) -> LoopAnalysis:
     """L, S, T with and without the RC (Eq. 3-4) and R(w) with the advances (Eq. 1), on
     a linear grid fine enough to resolve the RC's comb (10 points per harmonic of the
-    period by default)."""
+    period by default). q and b are checked as PIRC checks them (FilterError for an
+    unstable or non-causal filter, a q without unit DC gain, a b whose DC gain is off
+    by more than b_dc_tolerance): the analysis of a filter that cannot run is refused,
+    not reported."""
+    check_rc_filters(q, b, b_dc_tolerance)
     dt = g.dt
     if npoints is None:
         npoints = max(4000, 10 * period)
@@ -260,13 +503,9 @@ def analyze(g: DiscreteFilter, pi: DiscreteFilter, q: DiscreteFilter, b: Discret
     return LoopAnalysis(f, loop_pi, loop_rc, regeneration, gm, pm)
 
 
-def margins(g: DiscreteFilter, pi: DiscreteFilter, npoints: int = 200000
-            ) -> tuple[float, float]:
-    """Gain margin (ratio) and phase margin (deg) of the loop PI G, read off its
-    frequency response on a dense grid up to Nyquist (inf where there is no
-    crossing)."""
-    f = np.geomspace(1e-3 / g.dt, 0.5 / g.dt * (1 - 1e-9), npoints)
-    loop = g.frequency_response(f) * pi.frequency_response(f)
+def margins_of_response(f_hz: np.ndarray, loop: np.ndarray) -> tuple[float, float]:
+    """Gain margin (ratio) and phase margin (deg) of a loop given by its frequency
+    response on an increasing grid f_hz (inf where there is no crossing)."""
     mag = np.abs(loop)
     phase = np.unwrap(np.angle(loop))
     gm = math.inf
@@ -282,12 +521,22 @@ def margins(g: DiscreteFilter, pi: DiscreteFilter, npoints: int = 200000
     return gm, pm
 
 
+def margins(g: DiscreteFilter, pi: DiscreteFilter, npoints: int = 200000
+            ) -> tuple[float, float]:
+    """Gain margin (ratio) and phase margin (deg) of the loop PI G, read off its
+    frequency response on a dense grid up to Nyquist (inf where there is no
+    crossing)."""
+    f = np.geomspace(1e-3 / g.dt, 0.5 / g.dt * (1 - 1e-9), npoints)
+    return margins_of_response(f, g.frequency_response(f) * pi.frequency_response(f))
+
+
 # ---------------------------------------------------------------------- controllers
 
 @dataclass
 class PIRC:
     """PI controller with output limits and anti-windup, optionally with the
-    repetitive add-on (period n samples, advances nq and nb), run in C.
+    repetitive add-on (period n samples, advances nq and nb), run in C. q and b are
+    checked by check_rc_filters (b_dc_tolerance=None skips b's DC gain check).
 
     update(e) returns the command for the error e; rc_enabled switches the add-on
     (on switch-on its memory starts empty; while off the loop is exactly the PI).
@@ -304,6 +553,7 @@ class PIRC:
     nq: int = 0
     nb: int = 0
     rc_enabled: bool = False
+    b_dc_tolerance: float | None = B_DC_TOLERANCE
     _handle: int | None = field(default=None, init=False, repr=False)
     _v: ctypes.c_double = field(default_factory=ctypes.c_double, init=False, repr=False)
 
@@ -321,16 +571,17 @@ class PIRC:
         if self.period:
             if self.q is None or self.b is None:
                 raise ValueError("the repetitive controller needs both q and b filters")
-            self.q.validate(unit_dc_gain=True)
-            self.b.validate()
+            check_rc_filters(self.q, self.b, self.b_dc_tolerance)
             if not (self.period > 0 and self.nq >= 0 and self.nb >= 0
                     and self.nq + self.nb < self.period):
                 raise ValueError(f"advances nq={self.nq}, nb={self.nb} must be >= 0 with "
                                  f"nq + nb < period={self.period}")
             qs = np.ascontiguousarray(self.q.sos(), dtype=float)
             bs = np.ascontiguousarray(self.b.sos(), dtype=float)
-            if len(qs) > 16 or len(bs) > 16:
-                raise ValueError("filters are limited to 16 second-order sections")
+            for f, sos in ((self.q, qs), (self.b, bs)):
+                if len(sos) > MAX_SECTIONS:
+                    raise ValueError(f"{f.name} has {len(sos)} second-order sections; the "
+                                     f"controller runs at most {MAX_SECTIONS}")
             h = lib.afm_pirc_new(self.kp, self.ki * self.dt, self.u_min, self.u_max,
                                  int(self.period), int(self.nq), int(self.nb), len(qs),
                                  qs.ctypes.data_as(dp), len(bs), bs.ctypes.data_as(dp))

@@ -14,13 +14,13 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from afmsim import metrics
-from afmsim.experiments import StageDesign, design_for_stage
+from afmsim import control, metrics, sysid
+from afmsim.experiments import StageDesign, design_for_stage, read_nb
 from afmsim.plant import Plant
 
 IMAGES = ("height_command_m", "height_sensor_m", "error_m", "amplitude_m", "phase_rad",
@@ -39,8 +39,8 @@ class ScanConfig:
     center_m: tuple[float, float] = (0.0, 0.0)
     setpoint: float = 0.7           # of the free amplitude
     rc: bool = True
-    nq: int = 7
-    nb: int = 4
+    nq: int | None = None           # RC advances (samples); None: the design's
+    nb: int | None = None
     start_gap_m: float = 300e-9     # lowest tip point above the highest sample point
     engage_timeout_s: float = 1.0
     step_height_m: float = 82.5e-9  # for the CSE (Eq. 11)
@@ -111,6 +111,68 @@ def operating_point(plant: Plant, cfg: ScanConfig) -> tuple[int, float, float]:
     return n, cfg.setpoint * a_free, site_z - a_free - cfg.start_gap_m - top
 
 
+def _engage(plant: Plant, ctrl: control.PIRC, cfg: ScanConfig, a_set: float, z0: float,
+            x: float, y: float):
+    """Reset the plant start_gap_m above the sample at scanner position (x, y) and let
+    the controller close the gap until the amplitude stays within 2 % of a_set for
+    10 ms. Returns the last measurement and the engage figures."""
+    T = plant.servo_period_s
+    m = plant.reset(z0, x, y)
+    settle, peak = 0, 0.0
+    for i in range(int(cfg.engage_timeout_s / T)):
+        e = a_set - m.lockin_amplitude_m
+        z = z0 - ctrl.update(e)
+        m = plant.step(z, x, y)
+        peak = max(peak, m.peak_force_n)
+        settle = settle + 1 if abs(e) < 0.02 * a_set else 0
+        if settle >= int(0.01 / T):
+            return m, {"time_s": (i + 1) * T, "peak_force_n": peak, "z_m": z}
+    raise RuntimeError(f"engage did not settle within {cfg.engage_timeout_s:g} s "
+                       f"(amplitude {m.lockin_amplitude_m:.3g} m, setpoint {a_set:.3g} m)")
+
+
+def identify_scan_loop(plant: Plant, cfg: ScanConfig, design: StageDesign,
+                       samples: int = 4096, amplitude_m: float = 1e-9, seed: int = 0
+                       ) -> sysid.FrequencyResponse:
+    """The loop the RC sees during a scan, from a simulated run: the response from the
+    controller output u (z = z0 - u) to the lock-in amplitude, tapping at the setpoint
+    at the scan's first point. The probe engages with the design's PI, then u is held
+    at its engaged value plus a PRBS of +-amplitude_m (two-sample levels) and the
+    response is read off the FFT (stage, probe amplitude response and demodulator)."""
+    n, a_set, z0 = operating_point(plant, cfg)
+    x, y = -_line_path(cfg, max(n, 2))[0], -cfg.center_m[1]
+    travel = plant.travel_m["stage_z"]
+    ctrl = design.controller(0, False, z0 - travel[1], z0 - travel[0])
+    m, engage = _engage(plant, ctrl, cfg, a_set, z0, x, y)
+    u0 = z0 - engage["z_m"]
+    w = sysid.prbs(samples, amplitude_m, seed=seed, hold=2)
+    amp = np.empty(samples)
+    for k in range(samples):
+        amp[k] = m.lockin_amplitude_m
+        m = plant.step(z0 - (u0 + w[k]), x, y)
+    return sysid.empirical_frequency_response(w, amp - np.mean(amp), plant.servo_period_s,
+                                              0.05)
+
+
+def design_for_scan(plant: Plant, cfg: ScanConfig, **kwargs) -> StageDesign:
+    """design_for_stage (kwargs go to it), with nb read off the phase of b times the
+    closed loop of the scan (identify_scan_loop: the stage, the probe's amplitude
+    response and the demodulator) unless nb is given; the PI's margins on that loop are
+    added to the design's notes."""
+    d = design_for_stage(plant, **kwargs)
+    fr = identify_scan_loop(plant, cfg, d)
+    pi = control.pi_filter(d.kp, d.ki, d.g.dt).frequency_response(fr.f_hz)
+    loop = pi * fr.response
+    gm, pm = control.margins_of_response(fr.f_hz, loop)
+    reading = read_nb(d.b, fr.f_hz, loop / (1 + loop), d.q_design.cutoff_hz,
+                      "scan: stage, probe and lock-in, identified")
+    notes = [f"PI on the scan loop (identified): gain margin {gm:.3g}, phase margin "
+             f"{pm:.1f} deg", f"stage-only reading: {d.nb_reading.describe()}"]
+    nb = kwargs.get("nb")
+    return replace(d, nb=reading.nb if nb is None else nb, nb_reading=reading,
+                   notes=d.notes + notes)
+
+
 def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
          out: str | Path | None = None,
          progress: Callable[[int], None] | None = None,
@@ -122,7 +184,10 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     signals and the trace images so far (for recordings and progress displays)."""
     cfg.validate(plant)
     if design is None:
-        design = design_for_stage(plant, nq=cfg.nq, nb=cfg.nb)
+        design = design_for_scan(plant, cfg)
+    if cfg.nq is not None or cfg.nb is not None:
+        design = design.with_advances(design.nq if cfg.nq is None else cfg.nq,
+                                      design.nb if cfg.nb is None else cfg.nb)
     T = plant.servo_period_s
     n, a_set, z0 = operating_point(plant, cfg)
     if n < 2 * cfg.pixels:
@@ -136,23 +201,7 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     y_of_line = (np.linspace(-cfg.height_m / 2, cfg.height_m / 2, cfg.lines) + cfg.center_m[1]
                  if cfg.lines > 1 else np.array([cfg.center_m[1]]))
 
-    # engage
-    m = plant.reset(z0, -x_path[0], -y_of_line[0])
-    settle, peak, t_engage = 0, 0.0, 0.0
-    max_ticks = int(cfg.engage_timeout_s / T)
-    for i in range(max_ticks):
-        e = a_set - m.lockin_amplitude_m
-        z = z0 - ctrl.update(e)
-        m = plant.step(z, -x_path[0], -y_of_line[0])
-        peak = max(peak, m.peak_force_n)
-        settle = settle + 1 if abs(e) < 0.02 * a_set else 0
-        if settle >= int(0.01 / T):
-            t_engage = (i + 1) * T
-            break
-    else:
-        raise RuntimeError(f"engage did not settle within {cfg.engage_timeout_s:g} s "
-                           f"(amplitude {m.lockin_amplitude_m:.3g} m, setpoint {a_set:.3g} m)")
-    engage = {"time_s": t_engage, "peak_force_n": peak, "z_m": z}
+    m, engage = _engage(plant, ctrl, cfg, a_set, z0, -x_path[0], -y_of_line[0])
     if cfg.rc:
         ctrl.set_rc(True)
 
@@ -231,7 +280,7 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
                         {k_: np.asarray(v) for k_, v in retrace.items()},
                         {k_: v.copy() for k_, v in sig.items()}, summary, engage,
                         {"ticks_per_line": n, "servo_period_s": T, "kp": ctrl.kp,
-                         "ki": ctrl.ki})
+                         "ki": ctrl.ki, "nq": design.nq, "nb": design.nb})
     if out is not None:
         result.save(out)
     return result

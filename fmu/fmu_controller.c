@@ -18,7 +18,7 @@
 #include "afm_fmu.h"
 
 #define TOKEN "{3f9a1c6e-8b2d-4e7f-a5c0-6d4b9e2f1a87}"
-#define MAX_SOS_TEXT 4096
+#define MAX_SOS_TEXT 16384
 
 enum {
   VR_TIME = 0,

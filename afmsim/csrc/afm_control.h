@@ -16,7 +16,7 @@
 extern "C" {
 #endif
 
-#define AFM_MAX_SECTIONS 16
+#define AFM_MAX_SECTIONS 64
 
 /* cascade of biquads, each [b0 b1 b2 1 a1 a2], transposed direct form II */
 typedef struct {
