@@ -456,39 +456,46 @@ def cmd_scan(args: argparse.Namespace) -> int:
 
 def cmd_tune(args: argparse.Namespace) -> int:
     """The paper's search of nb and nq minimising the CSE, scans in parallel."""
+    from pathlib import Path
+
     from tqdm import tqdm
 
-    from afmsim import experiments as ex
+    from afmsim import figures
     from afmsim import tune as tn
     from afmsim.plant import Plant
-    from afmsim.scan import ScanConfig
+    from afmsim.scan import ScanConfig, design_for_scan
 
     plant = Plant(args.model)
     cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
                      speed_m_s=args.speed, setpoint=args.setpoint)
     cfg.validate(plant)
-    design = ex.design_for_stage(plant)
-    nq_range, nb_range = tuple(args.nq_range), tuple(args.nb_range)
-    total = tn.planned_evaluations(args.grid, nq_range, nb_range)
-    with tqdm(total=total, unit="scan", desc="tuning", disable=not sys.stderr.isatty()) as bar:
-        def progress(r):
-            if bar.n >= bar.total:
-                bar.total += total
-            bar.update(1)
+    design = design_for_scan(plant, cfg, **_design_kwargs(args))
+    _print_design(design)
+    nq_range = tuple(args.nq_range) if args.nq_range else None
+    nb_range = tuple(args.nb_range) if args.nb_range else None
+    start = (args.nq if args.nq is not None else design.nq,
+             args.nb if args.nb is not None else design.nb)
+    with tqdm(total=0, unit="scan", desc="tuning", disable=not sys.stderr.isatty()) as bar:
+        def progress(r, done, planned):
+            bar.total = planned
+            bar.update(done - bar.n)
             bar.set_postfix(nq=r.nq, nb=r.nb, cse=f"{r.cse:.4g}")
 
-        best, res = tn.tune(design, cfg, nq_range=nq_range, nb_range=nb_range,
-                            start=(args.nq, args.nb), grid=args.grid, results=args.results,
-                            workers=args.workers, scheduler=args.scheduler, model=args.model,
-                            progress=progress)
+        o = tn.tune(design, cfg, nq_range=nq_range, nb_range=nb_range, start=start,
+                    grid=args.grid, results=args.results, workers=args.workers,
+                    scheduler=args.scheduler, model=args.model, progress=progress)
+    best, res = o.best, o.results
     print(f"{'nq':>4s} {'nb':>4s} {'CSE':>10s} {'force dev. RMS (nN)':>20s}")
     for (nq, nb), r in sorted(res.items()):
         mark = "  <- best" if (nq, nb) == best else ""
         print(f"{nq:4d} {nb:4d} {r.cse:10.4g} {r.force_deviation_rms_n * 1e9:20.4g}{mark}")
-    print(f"best: nq = {best[0]}, nb = {best[1]} (results in {args.results})")
+    print(f"searched nq {o.nq_range[0]} .. {o.nq_range[1]}, nb {o.nb_range[0]} .. "
+          f"{o.nb_range[1]} ({len(res)} scans)")
+    for note in o.edge_notes:
+        print(note)
+    png = figures.tune_map(Path(args.results).with_suffix(".png"), res, best, o.path)
+    print(f"best: nq = {best[0]}, nb = {best[1]} (results in {args.results}; map {png})")
     if args.rrd != "none":
-        from pathlib import Path
-
         from afmsim.recording import record_series
 
         order = sorted(res)
@@ -591,10 +598,12 @@ def build_parser() -> argparse.ArgumentParser:
     tu = sub.add_parser("tune", help="search the RC advances nb, nq minimising the CSE "
                                      "(iterative as the paper, or --grid), scans in parallel")
     tu.add_argument("--grid", action="store_true", help="scan the full grid")
-    tu.add_argument("--nq-range", type=int, nargs=2, default=(1, 20), metavar=("LO", "HI"))
-    tu.add_argument("--nb-range", type=int, nargs=2, default=(1, 10), metavar=("LO", "HI"))
-    tu.add_argument("--nq", type=int, default=7, help="starting nq (default 7)")
-    tu.add_argument("--nb", type=int, default=4, help="starting nb (default 4)")
+    tu.add_argument("--nq-range", type=int, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="nq range (default: the designed nq +-10; widened when the best "
+                         "lies on an edge)")
+    tu.add_argument("--nb-range", type=int, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="nb range (default 1 .. max(10, 2 nb); widened likewise)")
+    _add_design_args(tu)
     tu.add_argument("--speed", type=float, default=21e-6, help="scan speed, m/s")
     tu.add_argument("--size", type=float, default=3e-6, help="trace length, m")
     tu.add_argument("--lines", type=int, default=3, help="lines per scan (default 3)")

@@ -149,3 +149,31 @@ def images(path: str | Path, imgs: dict[str, np.ndarray], extent_um: float) -> P
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return Path(path)
+
+
+def tune_map(path: str | Path, results: dict, best: tuple[int, int],
+             search_path: list[tuple[int, int]] | None = None) -> Path:
+    """The CSE over (nq, nb) as the paper's Fig. 12: evaluated pairs coloured, the
+    search path and the optimum marked."""
+    plt = _plt()
+    nqs = sorted({p[0] for p in results})
+    nbs = sorted({p[1] for p in results})
+    grid = np.full((len(nbs), len(nqs)), np.nan)
+    for (nq, nb), r in results.items():
+        grid[nbs.index(nb), nqs.index(nq)] = r.cse
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis",
+                   extent=[nqs[0] - 0.5, nqs[-1] + 0.5, nbs[0] - 0.5, nbs[-1] + 0.5])
+    fig.colorbar(im, ax=ax, label="CSE (Eq. 11)")
+    if search_path:
+        ax.plot([p[0] for p in search_path], [p[1] for p in search_path], "w.--", lw=1,
+                label="search (best after each round)")
+    ax.plot([best[0]], [best[1]], "r*", ms=14, label=f"optimum nq = {best[0]}, nb = {best[1]}")
+    ax.set_xlabel("nq (samples)")
+    ax.set_ylabel("nb (samples)")
+    ax.set_title("CSE over the RC advances (blank: not evaluated)")
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)

@@ -170,18 +170,17 @@ def _start(lib, inst, vr: int, typ: str) -> str:
 
 # ---------------------------------------------------------------- resources
 
-def controller_defaults(nq: int = 7, nb: int = 4) -> dict[str, str]:
+def controller_defaults() -> dict[str, str]:
     """The controller FMU's defaults: the PI + RC afmsim designs for the default plant
-    (afmsim.experiments.design_for_stage) at the default scan's operating point. The
+    and scan (afmsim.scan.design_for_scan) at the default scan's operating point. The
     add-on starts off (rc_enabled false): switch it on after engage, as afmsim.scan."""
-    from afmsim.experiments import design_for_stage
     from afmsim.plant import Plant
-    from afmsim.scan import ScanConfig, operating_point
+    from afmsim.scan import ScanConfig, design_for_scan, operating_point
 
     plant = Plant()
-    cfg = ScanConfig(nq=nq, nb=nb)
+    cfg = ScanConfig()
     n, a_set, z0 = operating_point(plant, cfg)
-    d = design_for_stage(plant, nq=nq, nb=nb)
+    d = design_for_scan(plant, cfg)
     lo, hi = plant.travel_m["stage_z"]
 
     def sos(f) -> str:

@@ -20,7 +20,7 @@ import numpy as np
 
 from afmsim import control, experiments, figures, metrics, sysid
 from afmsim.plant import Plant
-from afmsim.scan import ScanConfig, scan
+from afmsim.scan import ScanConfig, design_for_scan, scan
 
 
 @dataclass(frozen=True)
@@ -30,24 +30,38 @@ class Mode:
     scan_lines: int            # grating profile scans
     image_lines: int           # rotated grating images
     image_speeds: tuple[float, ...]
-    tune_nq: tuple[int, int]
-    tune_nb: tuple[int, int]
+    tune_span: int | None      # nq, nb searched within +-span of the design; None: tune's
     tune_lines: int
 
 
 QUICK = Mode("quick", periods=3, scan_lines=2, image_lines=4, image_speeds=(21e-6,),
-             tune_nq=(6, 8), tune_nb=(3, 5), tune_lines=1)
+             tune_span=1, tune_lines=2)
 FULL = Mode("full", periods=8, scan_lines=8, image_lines=64, image_speeds=(3e-6, 21e-6),
-            tune_nq=(1, 20), tune_nb=(1, 10), tune_lines=3)
+            tune_span=None, tune_lines=3)
 
 
-def _save(data_dir: Path, name: str, arrays: dict, info: dict) -> None:
+# the mode's settings each experiment reads (its saved results depend on these alone)
+READS = {"sysid": (), "design": (), "tracking": ("periods",),
+         "tune": ("tune_span", "tune_lines"), "scans": ("scan_lines",),
+         "images": ("image_lines", "image_speeds")}
+
+
+def _save(data_dir: Path, name: str, arrays: dict, info: dict, config: dict) -> None:
+    """Arrays and info of one experiment, with the configuration that produced it (the
+    .json is written last: its presence marks the experiment done)."""
     np.savez(data_dir / f"{name}.npz", **arrays)
-    (data_dir / f"{name}.json").write_text(json.dumps(info, indent=2, default=float))
+    (data_dir / f"{name}.json").write_text(json.dumps(
+        {"config": config, **info}, indent=2, default=float))
 
 
-def _done(data_dir: Path, name: str) -> bool:
-    return (data_dir / f"{name}.json").is_file()
+def _saved_config(data_dir: Path, name: str) -> dict | None:
+    p = data_dir / f"{name}.json"
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text()).get("config")
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
 
 
 def run(out: str | Path, mode: Mode = QUICK,
@@ -58,51 +72,75 @@ def run(out: str | Path, mode: Mode = QUICK,
     data.mkdir(parents=True, exist_ok=True)
     say = progress or (lambda s: None)
     timing_path = data / "timing.json"
-    timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {}
-
-    def step(name: str, fn: Callable[[], float]) -> None:
-        if _done(data, name):
-            say(f"{name}: saved, skipped")
-            return
-        say(f"{name}: running")
-        t0 = time.perf_counter()
-        sim_s = fn()
-        timing[name] = {"wall_s": time.perf_counter() - t0, "sim_s": sim_s}
-        timing_path.write_text(json.dumps(timing, indent=2))
-
+    timing = json.loads(timing_path.read_text()) if timing_path.is_file() else []
+    if not isinstance(timing, list):  # the one-entry-per-experiment form of older runs
+        timing = []
     plant = Plant()
     T = plant.servo_period_s
     state: dict = {}
 
-    def design() -> experiments.StageDesign:
-        if "design" not in state:
-            state["design"] = experiments.design_for_stage(plant)
-        return state["design"]
+    def config(name: str) -> dict:
+        """What an experiment's results depend on: the mode's settings that it reads and
+        the designs (so results of one mode or design are never reused for another)."""
+        m = asdict(mode)
+        c = {"experiment": name, "settings": {k: m[k] for k in READS[name]}}
+        if name not in ("sysid",):
+            c["stage_design"] = stage_design().as_dict()
+        if name in ("tune", "scans", "images"):
+            c["scan_design"] = scan_design().as_dict()
+        return json.loads(json.dumps(c, default=float))
 
-    def do_sysid() -> float:
+    def step(name: str, fn: Callable[[dict], float]) -> None:
+        cfg = config(name)
+        if _saved_config(data, name) == cfg:
+            say(f"{name}: saved, skipped")
+            return
+        say(f"{name}: running" + (" (saved results of another configuration are "
+                                  "recomputed)" if (data / f"{name}.json").is_file() else ""))
+        t0 = time.perf_counter()
+        sim_s = fn(cfg)
+        timing.append({"experiment": name, "mode": mode.name,
+                       "wall_s": time.perf_counter() - t0, "sim_s": sim_s})
+        timing_path.write_text(json.dumps(timing, indent=2))
+
+    def stage_design() -> experiments.StageDesign:
+        if "stage" not in state:
+            state["stage"] = experiments.design_for_stage(plant)
+        return state["stage"]
+
+    def scan_design() -> experiments.StageDesign:
+        if "scan" not in state:
+            state["scan"] = design_for_scan(plant, ScanConfig())
+        return state["scan"]
+
+    def do_sysid(cfg: dict) -> float:
         u = sysid.prbs(3000, 50e-9, seed=0, hold=4)
         y = sysid.run_stage(plant, u, experiments.Z0_M)
         m = sysid.arx(u, y, T)
         figures.bode(out / "fig_bode.png", m, _published(),
                      sysid.empirical_frequency_response(u, y, T, 0.05))
-        _save(data, "sysid", {"u": u, "y": y}, {"num": m.num.tolist(), "den": m.den.tolist()})
+        _save(data, "sysid", {"u": u, "y": y}, {"num": m.num.tolist(), "den": m.den.tolist()},
+              cfg)
         return u.size * T
 
-    def do_design() -> float:
-        d = design()
-        a = control.analyze(d.g, control.pi_filter(d.kp, d.ki, T), d.q, d.b,
-                            int(round(1 / T)), d.nq, d.nb)
-        figures.loop_analysis(out / "fig_loop.png", a)
-        _save(data, "design", {"f_hz": a.f_hz, "regeneration": a.regeneration},
-              {"kp": d.kp, "ki": d.ki, "q_num": d.q.num.tolist(), "q_den": d.q.den.tolist(),
-               "b_num": d.b.num.tolist(), "b_den": d.b.den.tolist(), "nq": d.nq, "nb": d.nb,
-               "gain_margin_pi": a.gain_margin_pi, "phase_margin_pi_deg": a.phase_margin_pi_deg})
+    def do_design(cfg: dict) -> float:
+        info = {}
+        for key, d in (("stage", stage_design()), ("scan", scan_design())):
+            a = control.analyze(d.g, control.pi_filter(d.kp, d.ki, T), d.q, d.b,
+                                int(round(1 / T)), d.nq, d.nb)
+            info[key] = d.as_dict() | {"describe": d.describe(),
+                                       "gain_margin_pi": a.gain_margin_pi,
+                                       "phase_margin_pi_deg": a.phase_margin_pi_deg,
+                                       "max_regeneration": a.max_regeneration}
+            if key == "stage":
+                figures.loop_analysis(out / "fig_loop.png", a)
+        _save(data, "design", {"f_hz": a.f_hz, "regeneration": a.regeneration}, info, cfg)
         return 0.0
 
-    def do_tracking() -> float:
+    def do_tracking(cfg: dict) -> float:
         from afmsim.recording import TrackRecorder
 
-        res = experiments.tracking_experiments(plant, design(), periods=mode.periods)
+        res = experiments.tracking_experiments(plant, stage_design(), periods=mode.periods)
         figures.tracking(out / "fig_tracking.png", res)
         with TrackRecorder(out / "recordings" / "tracking.rrd", {"mode": asdict(mode)}) as rec:
             for r in res.values():
@@ -112,32 +150,34 @@ def run(out: str | Path, mode: Mode = QUICK,
             arrays[f"r{i}_ref"] = r.reference_m
             arrays[f"r{i}_pos"] = r.position_m
             info[f"r{i}"] = {"name": name, "period": r.period}
-        _save(data, "tracking", arrays, info)
+        _save(data, "tracking", arrays, info, cfg)
         return sum(r.time_s.size for r in res.values()) * T
 
-    def do_scans() -> float:
+    def do_scans(cfg: dict) -> float:
         sim = 0.0
         arrays, info = {}, {}
         for speed in (3e-6, 21e-6):
             for rc in (False, True):
-                cfg = ScanConfig(size_m=3e-6, lines=mode.scan_lines, pixels=128,
-                                 speed_m_s=speed, rc=rc)
+                sc = ScanConfig(size_m=3e-6, lines=mode.scan_lines, pixels=128,
+                                speed_m_s=speed, rc=rc)
                 key = f"{'pirc' if rc else 'pi'}_{speed * 1e6:g}"
-                r = _recorded_scan(plant, cfg, design(), out / "recordings" / f"scan_{key}.rrd")
+                say(f"  scans: {key}")
+                r = _recorded_scan(plant, sc, scan_design(),
+                                   out / "recordings" / f"scan_{key}.rrd")
                 arrays[f"{key}_error"] = r.profile["error_m"]
                 arrays[f"{key}_force"] = r.profile["mean_force_n"]
                 arrays[f"{key}_height"] = -r.profile["stage_z_m"]
                 arrays[f"{key}_true"] = r.profile["true_height_m"]
                 arrays[f"{key}_x"] = r.profile["x_m"]
-                info[key] = {"summary": r.summary, "config": asdict(cfg)}
-                sim += cfg.lines * r.meta["ticks_per_line"] * T
+                info[key] = {"summary": r.summary, "config": asdict(sc)}
+                sim += sc.lines * r.meta["ticks_per_line"] * T
         figures.scan_profiles(out / "fig_scans.png", {
             k: {f: arrays[f"{k}_{f}"] for f in ("height", "error", "force", "true")}
             | {"x_m": arrays[f"{k}_x"]} for k in info})
-        _save(data, "scans", arrays, info)
+        _save(data, "scans", arrays, {"runs": info}, cfg)
         return sim
 
-    def do_images() -> float:
+    def do_images(cfg: dict) -> float:
         from afmsim import grating
 
         rot = Plant(sample=grating(angle_rad=np.pi / 4, half_x_m=4e-6, half_y_m=4e-6,
@@ -146,30 +186,45 @@ def run(out: str | Path, mode: Mode = QUICK,
         arrays, info = {}, {}
         for speed in mode.image_speeds:
             for rc in (False, True):
-                cfg = ScanConfig(size_m=6e-6, height_m=6e-6, lines=mode.image_lines,
-                                 pixels=128, speed_m_s=speed, rc=rc)
+                sc = ScanConfig(size_m=6e-6, height_m=6e-6, lines=mode.image_lines,
+                                pixels=128, speed_m_s=speed, rc=rc)
                 key = f"{'pirc' if rc else 'pi'}_{speed * 1e6:g}"
-                r = _recorded_scan(rot, cfg, design(), out / "recordings" / f"image_{key}.rrd")
+                say(f"  images: {key} ({sc.lines} lines)")
+                r = _recorded_scan(rot, sc, scan_design(),
+                                   out / "recordings" / f"image_{key}.rrd")
                 arrays[f"{key}_height"] = r.trace["height_sensor_m"]
                 info[key] = {"summary": r.summary}
-                sim += cfg.lines * r.meta["ticks_per_line"] * T
+                sim += sc.lines * r.meta["ticks_per_line"] * T
         figures.images(out / "fig_images.png",
                        {k: arrays[f"{k}_height"] for k in info}, 6.0)
-        _save(data, "images", arrays, info)
+        _save(data, "images", arrays, {"runs": info}, cfg)
         return sim
 
-    def do_tune() -> float:
+    def do_tune(cfg: dict) -> float:
         from afmsim import tune
 
-        cfg = ScanConfig(size_m=3e-6, lines=mode.tune_lines, pixels=32, speed_m_s=21e-6)
-        best, res = tune.tune(design(), cfg, nq_range=mode.tune_nq, nb_range=mode.tune_nb,
-                              results=data / "tune.jsonl")
-        n = int(round(2 * cfg.size_m / cfg.speed_m_s / T))
-        _save(data, "tune", {"nq": np.array([p[0] for p in res]),
-                             "nb": np.array([p[1] for p in res]),
-                             "cse": np.array([r.cse for r in res.values()])},
-              {"best": list(best)})
-        return len(res) * cfg.lines * n * T
+        sc = ScanConfig(size_m=3e-6, lines=mode.tune_lines, pixels=32, speed_m_s=21e-6)
+        d = scan_design()
+        ranges = {}
+        if mode.tune_span is not None:
+            w = mode.tune_span
+            ranges = {"nq_range": (max(1, d.nq - w), d.nq + w),
+                      "nb_range": (max(0, d.nb - w), d.nb + w)}
+        results = data / "tune.jsonl"
+        results.unlink(missing_ok=True)  # its results belong to the configuration saved
+        o = tune.tune(d, sc, results=results, widen=mode.tune_span is None, **ranges,
+                      progress=lambda r, done, planned: say(
+                          f"  tune: {done}/{planned} scans (nq = {r.nq}, nb = {r.nb}, "
+                          f"CSE {r.cse:.4g})"))
+        figures.tune_map(out / "fig_tune.png", o.results, o.best, o.path)
+        n = int(round(2 * sc.size_m / sc.speed_m_s / T))
+        _save(data, "tune", {"nq": np.array([p[0] for p in o.results]),
+                             "nb": np.array([p[1] for p in o.results]),
+                             "cse": np.array([r.cse for r in o.results.values()])},
+              {"best": list(o.best), "nq_range": list(o.nq_range),
+               "nb_range": list(o.nb_range), "edge_notes": o.edge_notes,
+               "path": [list(p) for p in o.path]}, cfg)
+        return len(o.results) * sc.lines * n * T
 
     for name, fn in (("sysid", do_sysid), ("design", do_design), ("tracking", do_tracking),
                      ("tune", do_tune), ("scans", do_scans), ("images", do_images)):
@@ -199,12 +254,10 @@ def _recorded_scan(plant: Plant, cfg: ScanConfig, design, path: Path):
     return r
 
 
-def _published():
-    p = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "paper_filters.json"
-    if not p.is_file():
-        return None
-    g = json.loads(p.read_text())["G_stage"]
-    return sysid.IdentifiedModel(np.array(g["num"]), np.array(g["den"]), 2e-4)
+def _published() -> sysid.IdentifiedModel:
+    """The paper's G(z) (Eq. 8), from the package data."""
+    g = control.paper_filters()["G_stage"]
+    return sysid.IdentifiedModel(g.num, g.den, g.dt)
 
 
 def report_numbers(out: str | Path) -> dict[str, float]:
@@ -214,6 +267,8 @@ def report_numbers(out: str | Path) -> dict[str, float]:
     tr = np.load(data / "tracking.npz")
     info = json.loads((data / "tracking.json").read_text())
     for key, v in info.items():
+        if key == "config":
+            continue
         e = tr[f"{key}_ref"] - tr[f"{key}_pos"]
         n = v["period"]
         last = e[(e.size // n - 1) * n:(e.size // n) * n]
@@ -221,7 +276,7 @@ def report_numbers(out: str | Path) -> dict[str, float]:
         nums[f"tracking {label}: last-period RMS error (nm) [{ctrl}]"] = float(
             np.sqrt(np.mean(last**2)) * 1e9)
     sc = np.load(data / "scans.npz")
-    sinfo = json.loads((data / "scans.json").read_text())
+    sinfo = json.loads((data / "scans.json").read_text())["runs"]
     for key, v in sinfo.items():
         cfg = v["config"]
         ctrl = "PI+RC" if key.startswith("pirc") else "PI"
@@ -237,20 +292,27 @@ def report_numbers(out: str | Path) -> dict[str, float]:
     return nums
 
 
-def write_report(out: Path, mode: Mode, timing: dict) -> None:
+def write_report(out: Path, mode: Mode, timing: list[dict]) -> None:
     data = out / "data"
     nums = report_numbers(out)
     des = json.loads((data / "design.json").read_text())
-    tune_best = json.loads((data / "tune.json").read_text())["best"]
+    tune_info = json.loads((data / "tune.json").read_text())
+    tune_best = tune_info["best"]
+    design_lines = []
+    for key, title in (("stage", "stage tracking (the stage's closed loop)"),
+                       ("scan", "scans (the loop with the probe, identified)")):
+        d = des[key]
+        design_lines += [f"Design for {title}:", ""]
+        design_lines += [f"- {line}" for line in d["describe"]]
+        design_lines += [f"- PI loop: gain margin {d['gain_margin_pi']:.3g}, phase margin "
+                         f"{d['phase_margin_pi_deg']:.1f} deg; max R(w) = "
+                         f"{d['max_regeneration']:.3g} (Eq. 1: stable below 1)", ""]
     lines = [f"# afmsim: the reference paper reproduced ({mode.name} mode)", "",
              "Necipoglu et al., *A Robust Repetitive Controller for Fast AFM Imaging*: every "
              "experiment run on the simulated plant. Numbers below are recomputed from "
              "`data/` by `afmsim.reproduce.report_numbers`.", "",
              "## Stage identification (ARX 3/7)", "", "![Bode](fig_bode.png)", "",
-             "## Filters and loop analysis", "",
-             f"PI kp = {des['kp']:.4g}, ki = {des['ki']:.4g} /s; gain margin "
-             f"{des['gain_margin_pi']:.3g}, phase margin {des['phase_margin_pi_deg']:.1f} deg; "
-             f"nq = {des['nq']}, nb = {des['nb']}.", "", "![loop](fig_loop.png)", "",
+             "## Filters and loop analysis", "", *design_lines, "![loop](fig_loop.png)", "",
              "## Tracking", "", "![tracking](fig_tracking.png)", "",
              "## Grating scans (profiles, error, tapping forces)", "",
              "![scans](fig_scans.png)", "",
@@ -268,14 +330,19 @@ def write_report(out: Path, mode: Mode, timing: dict) -> None:
     recs = sorted((out / "recordings").glob("*.rrd")) if (out / "recordings").is_dir() else []
     lines += ["", "## Recordings", "", "Open with `rerun FILE`:", ""]
     lines += [f"- [`{p.relative_to(out)}`]({p.relative_to(out)})" for p in recs]
+    nq_r, nb_r = tune_info["nq_range"], tune_info["nb_range"]
     lines += ["", "## Tuning of the advances", "",
-              f"Best advances over nq in {list(mode.tune_nq)}, nb in {list(mode.tune_nb)}: "
-              f"nq = {tune_best[0]}, nb = {tune_best[1]} (all results: `data/tune.jsonl`).", "",
-              "## Benchmark", "", "| experiment | wall s | simulated s | sim s / wall s |",
-              "|---|---|---|---|"]
-    for name, t in timing.items():
+              f"Best advances over nq in {nq_r[0]} .. {nq_r[1]}, nb in {nb_r[0]} .. {nb_r[1]}: "
+              f"nq = {tune_best[0]}, nb = {tune_best[1]} (all results: `data/tune.jsonl`).", ""]
+    lines += [f"- {note}" for note in tune_info["edge_notes"]]
+    lines += ["", "![tune](fig_tune.png)", "",
+              "## Benchmark", "", "Every run of an experiment into this folder, in order:", "",
+              "| experiment | mode | wall s | simulated s | sim s / wall s |",
+              "|---|---|---|---|---|"]
+    for t in timing:
         rate = t["sim_s"] / t["wall_s"] if t["wall_s"] > 0 and t["sim_s"] else float("nan")
-        lines.append(f"| {name} | {t['wall_s']:.1f} | {t['sim_s']:.2f} | {rate:.3g} |")
+        lines.append(f"| {t['experiment']} | {t['mode']} | {t['wall_s']:.1f} | "
+                     f"{t['sim_s']:.2f} | {rate:.3g} |")
     lines += ["", "## Parameters", "", "```json",
               json.dumps({"mode": asdict(mode)}, indent=2), "```", ""]
     (out / "report.md").write_text("\n".join(lines))

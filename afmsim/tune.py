@@ -37,8 +37,7 @@ def evaluate(payload: tuple) -> TuneResult:
     plant = Plant(model)
     cfg = ScanConfig(**{**cfg_dict, "nq": nq, "nb": nb, "rc": True,
                         "center_m": tuple(cfg_dict["center_m"])})
-    d = StageDesign(design.g, design.kp, design.ki, design.q, design.b, nq=nq, nb=nb)
-    r = scan(plant, cfg, design=d)
+    r = scan(plant, cfg, design=design.with_advances(nq, nb))
     return TuneResult(nq, nb, r.summary["cse"], r.summary["force_deviation_rms_n"])
 
 
@@ -108,52 +107,135 @@ class _Runner:
                 yield fut.result()
 
 
-def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] = (1, 20),
-         nb_range: tuple[int, int] = (1, 10), start: tuple[int, int] = (7, 4),
+@dataclass(frozen=True)
+class TuneOutcome:
+    """The search's answer: the best pair, every result, the path of the search (the
+    best pair after each sweep), the ranges searched in the end, and one line for each
+    edge of the range on which the best pair lies (empty if inside)."""
+
+    best: tuple[int, int]
+    results: dict[tuple[int, int], TuneResult]
+    path: list[tuple[int, int]]
+    nq_range: tuple[int, int]
+    nb_range: tuple[int, int]
+    edge_notes: list[str]
+
+
+def advance_limits(design: StageDesign, ticks_per_line: int) -> tuple[int, int]:
+    """How far the search may widen: nq up to twice q's delay plus 10 samples (beyond,
+    the advanced q lags or leads by more than its own delay), nb up to 30, and both
+    within the line: nq + nb < ticks_per_line."""
+    delay = design.q_design.delay_samples if design.q_design is not None else 20.0
+    nq_max = min(int(2 * delay) + 10, ticks_per_line // 2)
+    nb_max = min(30, ticks_per_line - nq_max - 1)
+    return nq_max, nb_max
+
+
+def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None = None,
+         nb_range: tuple[int, int] | None = None, start: tuple[int, int] | None = None,
          grid: bool = False, results: str | Path | None = None, workers: int | None = None,
          scheduler: str | None = None, model: str | None = None,
-         progress: Callable[[TuneResult], None] | None = None, max_rounds: int = 5
-         ) -> tuple[tuple[int, int], dict[tuple[int, int], TuneResult]]:
-    """Search (nq, nb) minimising the CSE; returns the best pair and every result."""
-    if not (1 <= nq_range[0] <= nq_range[1] and 1 <= nb_range[0] <= nb_range[1]):
-        raise ValueError(f"ranges nq={nq_range}, nb={nb_range} must be of whole numbers >= 1")
+         progress: Callable[[TuneResult, int, int], None] | None = None, max_rounds: int = 5,
+         widen: bool = True, ticks_per_line: int | None = None) -> TuneOutcome:
+    """Search (nq, nb) minimising the CSE. Ranges default to the design's advances +-10
+    (nq) and 1 .. max(10, 2 nb) (nb); start defaults to the design's pair. When the best
+    pair lies on an edge of a range, the iterative search widens that edge (by the
+    range's width, up to advance_limits) and goes on; what stays on an edge is said in
+    edge_notes. progress(result, done, planned) after each scan, planned the number of
+    scans known to be needed so far (it grows when a sweep or a widening is planned)."""
+    if cfg.lines < 2:
+        raise ValueError(f"tuning needs scans of at least 2 lines (got {cfg.lines}): the RC "
+                         "acts from the second line on, so one line cannot tell advances apart")
+    if ticks_per_line is None:
+        ticks_per_line = int(round(2 * cfg.size_m / cfg.speed_m_s / design.g.dt))
+    nq_max, nb_max = advance_limits(design, ticks_per_line)
+    if nq_range is None:
+        nq_range = (max(1, design.nq - 10), min(nq_max, design.nq + 10))
+    if nb_range is None:
+        nb_range = (1, min(nb_max, max(10, 2 * design.nb)))
+    nq_range, nb_range = tuple(nq_range), tuple(nb_range)
+    check_ranges(nq_range, nb_range, ticks_per_line, grid)
+    if start is None:
+        start = (min(max(design.nq, nq_range[0]), nq_range[1]),
+                 min(max(design.nb, nb_range[0]), nb_range[1]))
     cfg_dict = asdict(cfg)
-    store = Store(results, {"scan": cfg_dict, "kp": design.kp, "ki": design.ki})
-    nqs = list(range(nq_range[0], nq_range[1] + 1))
-    nbs = list(range(nb_range[0], nb_range[1] + 1))
+    store = Store(results, {"scan": cfg_dict, "design": design.as_dict()})
+    planned: set[tuple[int, int]] = set(store.results)
+    done = [len(store.results)]
 
     def run(pairs: list[tuple[int, int]], runner: _Runner) -> None:
-        todo = [p for p in pairs if p not in store.results]
+        planned.update(pairs)
+        todo = [p for p in dict.fromkeys(pairs) if p not in store.results]
         for r in runner.map([(nq, nb, cfg_dict, design, model) for nq, nb in todo]):
             store.add(r)
+            done[0] += 1
             if progress:
-                progress(r)
+                progress(r, done[0], len(planned))
 
     def best(pairs) -> tuple[int, int]:
         return min(pairs, key=lambda p: store.results[p].cse)
 
+    lo_q, hi_q = nq_range
+    lo_b, hi_b = nb_range
+    path: list[tuple[int, int]] = []
     with _Runner(workers, scheduler) as runner:
         if grid:
-            pairs = [(q, b) for q in nqs for b in nbs]
+            pairs = [(q, b) for q in range(lo_q, hi_q + 1) for b in range(lo_b, hi_b + 1)]
             run(pairs, runner)
-            return best(pairs), store.results
-        nq, nb = start
-        for _ in range(max_rounds):
-            sweep_q = [(q, nb) for q in nqs]
-            run(sweep_q, runner)
-            nq_new = best(sweep_q)[0]
-            sweep_b = [(nq_new, b) for b in nbs]
-            run(sweep_b, runner)
-            nb_new = best(sweep_b)[1]
-            if (nq_new, nb_new) == (nq, nb):
-                break
-            nq, nb = nq_new, nb_new
-        return (nq, nb), store.results
+            found = best(pairs)
+            path.append(found)
+        else:
+            nq, nb = start
+            for _ in range(max_rounds * 4):
+                sweep_q = [(q, nb) for q in range(lo_q, hi_q + 1)]
+                run(sweep_q, runner)
+                nq_new = best(sweep_q)[0]
+                sweep_b = [(nq_new, b) for b in range(lo_b, hi_b + 1)]
+                run(sweep_b, runner)
+                nb_new = best(sweep_b)[1]
+                path.append((nq_new, nb_new))
+                widened = False
+                if widen:
+                    w_q, w_b = hi_q - lo_q + 1, hi_b - lo_b + 1
+                    if nq_new == hi_q < nq_max:
+                        hi_q, widened = min(nq_max, hi_q + w_q), True
+                    elif nq_new == lo_q > 1:
+                        lo_q, widened = max(1, lo_q - w_q), True
+                    if nb_new == hi_b < nb_max:
+                        hi_b, widened = min(nb_max, hi_b + w_b), True
+                    elif nb_new == lo_b > 0:
+                        lo_b, widened = max(0, lo_b - w_b), True
+                if (nq_new, nb_new) == (nq, nb) and not widened:
+                    break
+                nq, nb = nq_new, nb_new
+                if len(path) >= max_rounds and not widened:
+                    break
+            found = (nq, nb)
+    notes = []
+    for name, v, lo, hi, lim_lo, lim_hi in (("nq", found[0], lo_q, hi_q, 1, nq_max),
+                                            ("nb", found[1], lo_b, hi_b, 0, nb_max)):
+        if v in (lo, hi) and lo != hi:
+            at = "lower" if v == lo else "upper"
+            limit = (v == lo and v <= lim_lo) or (v == hi and v >= lim_hi)
+            notes.append(f"the best {name} = {v} lies on the {at} edge of the range "
+                         f"{lo} .. {hi}" + (" (the widening limit)" if limit else
+                                            "; a wider range may find a better one"))
+    return TuneOutcome(found, dict(store.results), path, (lo_q, hi_q), (lo_b, hi_b), notes)
 
 
-def planned_evaluations(grid: bool, nq_range: tuple[int, int], nb_range: tuple[int, int]
-                        ) -> int:
-    """An upper bound for the progress bar: the grid, or one round of the search."""
-    nq = nq_range[1] - nq_range[0] + 1
-    nb = nb_range[1] - nb_range[0] + 1
-    return nq * nb if grid else nq + nb
+def check_ranges(nq_range: tuple[int, int], nb_range: tuple[int, int], ticks_per_line: int,
+                 grid: bool, max_grid: int = 2000) -> None:
+    """Refuse ranges that are not whole numbers in order, advances that do not fit the
+    line (nq + nb < ticks_per_line) and grids of more than max_grid scans."""
+    if not (1 <= nq_range[0] <= nq_range[1] and 0 <= nb_range[0] <= nb_range[1]):
+        raise ValueError(f"ranges nq = {nq_range[0]} .. {nq_range[1]} (from 1) and nb = "
+                         f"{nb_range[0]} .. {nb_range[1]} (from 0) must be whole numbers, "
+                         "low to high")
+    if nq_range[1] + nb_range[1] >= ticks_per_line:
+        raise ValueError(f"advances nq up to {nq_range[1]} and nb up to {nb_range[1]} do not "
+                         f"fit a line of {ticks_per_line} servo ticks (nq + nb must be < "
+                         f"{ticks_per_line})")
+    if grid:
+        n = (nq_range[1] - nq_range[0] + 1) * (nb_range[1] - nb_range[0] + 1)
+        if n > max_grid:
+            raise ValueError(f"a grid of {n} scans is more than {max_grid}: narrow the ranges")

@@ -30,18 +30,19 @@ def per_tick(ctrl, n: int = 200000) -> float:
 
 
 def main() -> None:
-    den = np.poly([0.9, 0.6 + 0.4j, 0.6 - 0.4j, 0.3 + 0.7j, 0.3 - 0.7j, -0.4, 0.2])
-    num = np.poly([-0.7 + 0.5j, -0.7 - 0.5j, -0.4]) * 0.05
-    g = c.DiscreteFilter(num * np.sum(den) / np.sum(num), den, T)
-    kp, ki = c.tune_pi(g, 15.0)
-    q = c.design_q(4, 80.0, T)
+    g = c.paper_filters()["G_stage"]
+    pt = c.tune_pi_performance(g)
+    kp, ki = pt.kp, pt.ki
+    qd = c.design_q("fir", cutoff_hz=80.0, dt=T)
+    q = qd.q
     b = c.design_b(g, c.pi_filter(kp, ki, T))
     pi = c.PIRC(kp, ki, T)
-    rc = c.PIRC(kp, ki, T, q=q, b=b, period=5000, nq=7, nb=4, rc_enabled=True)
+    rc = c.PIRC(kp, ki, T, q=q, b=b, period=5000, nq=qd.nq, nb=4, rc_enabled=True)
     t_pi, t_rc = per_tick(pi), per_tick(rc)
     print(f"{'controller':36s} {'us / tick':>10s} {'of T':>8s}")
     print(f"{'PI':36s} {t_pi * 1e6:10.3f} {t_pi / T:8.4f}")
-    print(f"{'PI + RC (q order 4, b order ' + str(b.den.size - 1) + ')':36s} "
+    label = f"PI + RC (FIR q: {len(q.sos())} sections; b order {b.den.size - 1})"
+    print(f"{label:36s} "
           f"{t_rc * 1e6:10.3f} {t_rc / T:8.4f}")
     print(f"{'ratio PI+RC / PI':36s} {t_rc / t_pi:10.2f}")
 

@@ -8,17 +8,14 @@ from scipy import signal
 
 from afmsim import control as c
 
-FILTERS = (__import__("pathlib").Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
-           / "paper_filters.json")
 T = 2e-4
+QD = c.design_q("fir", cutoff_hz=80.0, dt=T)  # q and its advance, designed together
+NQ, NB = QD.nq, 4                               # nb: the stage's relative degree
 
 
 def stage():
-    if FILTERS.is_file():
-        return c.paper_filters(FILTERS)["G_stage"]
-    den = np.poly([0.9, 0.6 + 0.4j, 0.6 - 0.4j, 0.3 + 0.7j, 0.3 - 0.7j, -0.4, 0.2])
-    num = np.poly([-0.7 + 0.5j, -0.7 - 0.5j, -0.4]) * 0.05
-    return c.DiscreteFilter(num * np.sum(den) / np.sum(num), den, T, name="G")
+    """The paper's printed G(z) (Eq. 8), from the package data."""
+    return c.paper_filters()["G_stage"]
 
 
 @pytest.fixture(scope="module")
@@ -26,12 +23,12 @@ def design():
     g = stage()
     kp, ki = c.tune_pi(g, 15.0)
     pi = c.pi_filter(kp, ki, T)
-    return g, kp, ki, pi, c.design_q(4, 80.0, T), c.design_b(g, pi)
+    return g, kp, ki, pi, QD.q, c.design_b(g, pi)
 
 
 def test_designed_filters_satisfy_the_regeneration_condition(design):
     g, kp, ki, pi, q, b = design
-    a = c.analyze(g, pi, q, b, period=5000, nq=7, nb=4)
+    a = c.analyze(g, pi, q, b, period=5000, nq=NQ, nb=NB)
     assert a.rc_stable and a.max_regeneration < 1
     assert abs(q.dc_gain - 1) < 1e-12 and abs(b.dc_gain - 1) < 1e-6
     assert a.gain_margin_pi > 2 and 30 < a.phase_margin_pi_deg < 180
@@ -64,7 +61,7 @@ def test_rc_error_falls_period_after_period_and_beats_pi(design, f_hz):
     n = int(round(1 / (f_hz * T)))
     ref = square(8, n, 100e-9)
     pi_only = c.PIRC(kp, ki, T)
-    rc = c.PIRC(kp, ki, T, q=q, b=b, period=n, nq=7, nb=4, rc_enabled=True)
+    rc = c.PIRC(kp, ki, T, q=q, b=b, period=n, nq=NQ, nb=NB, rc_enabled=True)
     e_pi = (ref - run_loop(g, pi_only, ref)).reshape(8, n)
     e_rc = (ref - run_loop(g, rc, ref)).reshape(8, n)
     rms_pi = np.sqrt(np.mean(e_pi**2, axis=1))
@@ -81,7 +78,7 @@ def test_rc_off_is_exactly_pi(design):
     n = 714
     ref = square(3, n, 100e-9)
     a = run_loop(g, c.PIRC(kp, ki, T), ref)
-    bb = run_loop(g, c.PIRC(kp, ki, T, q=q, b=b, period=n, nq=7, nb=4), ref)
+    bb = run_loop(g, c.PIRC(kp, ki, T, q=q, b=b, period=n, nq=NQ, nb=NB), ref)
     assert np.array_equal(a, bb)
 
 
@@ -89,7 +86,7 @@ def test_rc_switched_on_mid_run(design):
     g, kp, ki, pi, q, b = design
     n = 714
     ref = square(8, n, 100e-9)
-    ctrl = c.PIRC(kp, ki, T, q=q, b=b, period=n, nq=7, nb=4)
+    ctrl = c.PIRC(kp, ki, T, q=q, b=b, period=n, nq=NQ, nb=NB)
     y = run_loop(g, ctrl, ref, rc_from=2 * n)
     y_pi = run_loop(g, c.PIRC(kp, ki, T), ref)
     assert np.array_equal(y[:2 * n], y_pi[:2 * n])  # exactly the PI before switch-on
@@ -106,7 +103,7 @@ def test_amplitude_drop_transient_dies_out(design):
     g, kp, ki, pi, q, b = design
     n = 5000
     ref = np.concatenate([square(4, n, 80e-9), square(6, n, 5e-9)])
-    ctrl = c.PIRC(kp, ki, T, q=q, b=b, period=n, nq=7, nb=4, rc_enabled=True)
+    ctrl = c.PIRC(kp, ki, T, q=q, b=b, period=n, nq=NQ, nb=NB, rc_enabled=True)
     e = (ref - run_loop(g, ctrl, ref)).reshape(10, n)
     peak = np.max(np.abs(e), axis=1)
     assert peak[4] > peak[-1]                      # the transient after the drop
@@ -133,18 +130,72 @@ def test_unstable_or_wrong_gain_q_is_refused():
     with pytest.raises(c.FilterError, match="not causal"):
         c.DiscreteFilter([1.0, 0.0, 0.0], [1.0, 0.5], T).validate()
     with pytest.raises(c.FilterError):
-        c.PIRC(0.1, 10.0, T, q=unstable, b=c.design_q(2, 50.0, T), period=100)
+        c.PIRC(0.1, 10.0, T, q=unstable, b=c.design_q("allpole", 2, 50.0, dt=T).q, period=100)
 
 
-def test_printed_paper_filters_are_checked():
-    if not FILTERS.is_file():
-        pytest.skip("shared/data/paper_filters.json not beside the checkout")
-    pf = c.paper_filters(FILTERS)
-    # the printed q, rounded to 4 digits, has a pole at 1.022: it must be refused
-    with pytest.raises(c.FilterError, match="unstable"):
-        pf["q_filter"].validate(unit_dc_gain=True)
-    b = pf["b_filter"].validate()
-    assert abs(b.dc_gain - 1) < 0.01
+def test_printed_paper_filters_are_refused_and_the_stabilised_ones_run():
+    pf = c.paper_filters()
+    g, q, b = pf["G_stage"], pf["q_filter"], pf["b_filter"]
+    pi = c.pi_filter(0.25, 100.0, T)
+    # the printed q, rounded to 4 digits, has a pole at 1.022: the analysis refuses it
+    # (it does not report R(w) of a filter that cannot run), and so does the controller
+    for run in (lambda: c.analyze(g, pi, q, b, 5000, 7, 4),
+                lambda: c.PIRC(0.25, 100.0, T, q=q, b=b, period=5000, nq=7, nb=4)):
+        with pytest.raises(c.FilterError, match=r"unstable, pole 1\.0224"):
+            run()
+    # the printed b's DC gain is 0.991: refused, unless the check is waived
+    qs, change = c.stabilise(q)
+    with pytest.raises(c.FilterError, match="DC gain 0.991"):
+        c.PIRC(0.25, 100.0, T, q=qs, b=b, period=5000, nq=7, nb=4)
+    c.PIRC(0.25, 100.0, T, q=qs, b=b, period=5000, nq=7, nb=4, b_dc_tolerance=None)
+    # the stabilised q: the pole reflected to 1/1.0224, unit DC gain, and it validates
+    assert "1.02241" in change and "0.978077" in change
+    qs.validate(unit_dc_gain=True, dc_tolerance=1e-12)
+    assert np.max(np.abs(qs.poles)) == pytest.approx(1 / 1.02241, abs=1e-5)
+    bs, _ = c.stabilise(b)
+    bs.validate(unit_dc_gain=True, dc_tolerance=1e-12)
+    c.analyze(g, pi, qs, bs, 5000, 7, 4)
+
+
+def test_paper_data_are_the_printed_coefficients():
+    pf = c.paper_filters()
+    assert pf["G_stage"].num.tolist() == [0.0395, 0.0707, 0.0525, 0.0121]
+    assert pf["q_filter"].num.tolist() == [8.853e-5]
+    assert pf["q_filter"].den.tolist() == [1.0, -3.612, 4.892, -2.945, 0.6649]
+    d = c.paper_data()
+    assert d["initial_advances"] == {"nb": 4, "nq": 7}
+    assert d["advance_search_ranges"] == {"nb": [1, 10], "nq": [1, 20]}
+    assert d["published_stage_figures"]["gain_margin"] == 3.55
+
+
+@pytest.mark.parametrize("kind", ["allpole", "butterworth", "fir"])
+def test_q_design_delay_agrees_with_scipy_and_fixes_nq(kind):
+    for kw in ({"cutoff_hz": 80.0}, {"nq": 7}, {"cutoff_hz": 150.0}):
+        qd = c.design_q(kind, 4, dt=T, **kw)
+        _, gd = signal.group_delay((qd.q.num, qd.q.den), w=[1.0, 5.0, 10.0], fs=1 / T)
+        assert np.all(np.abs(gd - qd.delay_samples) < 0.5)   # the printed delay
+        assert abs(qd.nq - gd[0]) <= 0.5                      # nq is that delay
+        assert qd.q.dc_gain == pytest.approx(1, abs=1e-12)
+        if "nq" in kw:
+            assert qd.nq == kw["nq"]
+    fir = c.design_q("fir", nq=26, cutoff_hz=80.0, dt=T)
+    _, gd = signal.group_delay((fir.q.num, fir.q.den), w=np.linspace(1, 200, 20), fs=1 / T)
+    assert np.allclose(gd, 26, atol=1e-6)                     # linear phase: exactly nq
+
+
+def test_performance_pi_keeps_its_margins_and_beats_the_conservative_rule():
+    g = stage()
+    perf, cons = c.tune_pi_performance(g), c.tune_pi_conservative(g)
+    assert perf.gain_margin >= 2 - 1e-3 and perf.phase_margin_deg >= 45 - 0.1
+    assert perf.crossover_hz > 3 * cons.crossover_hz
+
+    def mean_abs_step_error(t):
+        t = c.closed_loop(g, c.pi_filter(t.kp, t.ki, T))
+        y = signal.lfilter(np.r_[np.zeros(t.den.size - t.num.size), t.num], t.den,
+                           np.ones(2500))
+        return np.mean(np.abs(1 - y))
+
+    assert mean_abs_step_error(perf) < 0.5 * mean_abs_step_error(cons)
 
 
 def test_controller_sos_matches_the_transfer_function(design):

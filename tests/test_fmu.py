@@ -23,9 +23,8 @@ from fmpy.fmi3 import FMU3Slave
 from fmpy.validation import validate_fmu
 
 from afmsim import fmu as afmfmu
-from afmsim.experiments import design_for_stage
 from afmsim.plant import Plant
-from afmsim.scan import ScanConfig, operating_point
+from afmsim.scan import ScanConfig, design_for_scan, operating_point
 
 HERE = Path(__file__).parent
 RUNNER = HERE / "fmu_runner.py"
@@ -64,7 +63,7 @@ def python_closed_loop(steps: int, jacobi: bool = False) -> np.ndarray:
     plant = Plant()
     cfg = ScanConfig()
     n, a_set, z0 = operating_point(plant, cfg)
-    design = design_for_stage(plant, nq=cfg.nq, nb=cfg.nb)
+    design = design_for_scan(plant, cfg)
     lo, hi = plant.travel_m["stage_z"]
     ctrl = design.controller(n, False, z0 - hi, z0 - lo)
     m = plant.reset(z0)

@@ -1,5 +1,6 @@
 """`afmsim reproduce` in quick mode: the report's numbers recomputed from saved data."""
 
+import dataclasses
 import json
 import re
 
@@ -48,6 +49,8 @@ def test_report_numbers_agree_with_the_saved_data(report):
     tr = np.load(out / "data" / "tracking.npz")
     info = json.loads((out / "data" / "tracking.json").read_text())
     for key, v in info.items():
+        if key == "config":
+            continue
         if v["name"] == "1 Hz, PI+RC":
             e = (tr[f"{key}_ref"] - tr[f"{key}_pos"])[-v["period"]:]
             rms_nm = np.sqrt(np.mean(e**2)) * 1e9
@@ -60,3 +63,21 @@ def test_rerun_resumes_without_running_anything(report):
     said = []
     reproduce.run(out, reproduce.QUICK, progress=said.append)
     assert said and all(s.endswith("saved, skipped") for s in said)
+
+
+def test_another_mode_recomputes_what_it_changes_and_nothing_else(report):
+    """Saved experiments carry the configuration that made them: a run in another mode
+    into the same folder recomputes exactly those whose settings differ (here the
+    tracking periods), and the timing table keeps every attempt."""
+    out, _ = report
+    variant = dataclasses.replace(reproduce.QUICK, name="variant", periods=2)
+    said = []
+    md = reproduce.run(out, variant, progress=said.append).read_text()
+    reran = {s.split(":")[0] for s in said if s.endswith("running") or "recomputed" in s}
+    assert reran == {"tracking"}
+    assert "(variant mode)" in md
+    timing = json.loads((out / "data" / "timing.json").read_text())
+    assert [t["experiment"] for t in timing].count("tracking") == 2
+    info = json.loads((out / "data" / "tracking.json").read_text())
+    assert info["config"]["settings"] == {"periods": 2}
+    assert info["r0"]["period"] * 2 == np.load(out / "data" / "tracking.npz")["r0_ref"].size

@@ -1,26 +1,19 @@
 """The physical z-stage against the paper's identified model, and its identification."""
 
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy import signal
 
-from afmsim import stagefit, sysid
+from afmsim import control, stagefit, sysid
 
-FILTERS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "paper_filters.json"
 T = 2e-4
 Z0 = 5e-6  # mid-travel, the probe 5 um from the sample: the stage alone
 
-pytestmark = pytest.mark.skipif(not FILTERS.is_file(),
-                                reason="shared/data/paper_filters.json not beside the checkout")
-
-
 @pytest.fixture(scope="module")
 def target():
-    g = json.loads(FILTERS.read_text())["G_stage"]
-    return np.array(g["num"]), np.array(g["den"])
+    g = control.paper_filters()["G_stage"]
+    return g.num, g.den
 
 
 @pytest.fixture(scope="module")

@@ -1,27 +1,19 @@
 """ARX identification and the empirical frequency response (paper Section IV)."""
 
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy import signal
 
-from afmsim import sysid
+from afmsim import control, sysid
 
-FILTERS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "paper_filters.json"
 T = 2e-4
 
 
 def published():
-    """The paper's G(z) if shared/ is beside the checkout, else a stand-in of the
-    same structure (a stable 3/7 model with a 4-sample delay)."""
-    if FILTERS.is_file():
-        g = json.loads(FILTERS.read_text())["G_stage"]
-        return np.array(g["num"]), np.array(g["den"])
-    den = np.poly([0.9, 0.6 + 0.4j, 0.6 - 0.4j, 0.3 + 0.7j, 0.3 - 0.7j, -0.4, 0.2])
-    num = np.poly([-0.7 + 0.5j, -0.7 - 0.5j, -0.4]) * 0.05
-    return num, den
+    """The paper's printed G(z) (Eq. 8), from the package data."""
+    g = control.paper_filters()["G_stage"]
+    return g.num, g.den
 
 
 def simulate(num, den, u):
@@ -59,8 +51,6 @@ def test_arx_is_unbiased_with_equation_noise():
 def test_model_figures_of_the_published_stage():
     num, den = published()
     m = sysid.IdentifiedModel(num, den, T)
-    if not FILTERS.is_file():
-        pytest.skip("shared/data/paper_filters.json not beside the checkout")
     s = m.summary()
     assert abs(s["dc_gain"] - 0.990) < 0.001           # num(1) / den(1)
     assert 75 < s["bandwidth_hz"] < 85                  # the paper: about 80 Hz

@@ -21,8 +21,9 @@ def design():
 def test_search_saves_results_as_they_come_and_resumes(design, tmp_path):
     path = tmp_path / "tune.jsonl"
     seen = []
-    best, res = tune(design, CFG, nq_range=(6, 7), nb_range=(3, 4), start=(7, 4),
-                     results=path, workers=2, progress=seen.append)
+    o = tune(design, CFG, nq_range=(6, 7), nb_range=(3, 4), start=(7, 4),
+             results=path, workers=2, widen=False, progress=lambda r, d, p: seen.append(r))
+    best, res = o.best, o.results
     assert len(seen) == len(res) >= 3
     assert best == min(res, key=lambda p: res[p].cse)
     lines = path.read_text().splitlines()
@@ -30,8 +31,9 @@ def test_search_saves_results_as_they_come_and_resumes(design, tmp_path):
     assert len(lines) == 1 + len(res)
     # a second run finds every scan it needs in the file and runs none
     again = []
-    best2, res2 = tune(design, CFG, nq_range=(6, 7), nb_range=(3, 4), start=(7, 4),
-                       results=path, workers=2, progress=again.append)
+    o2 = tune(design, CFG, nq_range=(6, 7), nb_range=(3, 4), start=(7, 4),
+              results=path, workers=2, widen=False, progress=lambda r, d, p: again.append(r))
+    best2, res2 = o2.best, o2.results
     assert again == [] and best2 == best and res2 == res
 
 
@@ -46,7 +48,29 @@ def test_grid_on_a_local_dask_cluster_matches_local_processes(design):
     distributed = pytest.importorskip("dask.distributed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster:
-        best_d, res_d = tune(design, CFG, nq_range=(6, 7), nb_range=(4, 4), grid=True,
-                             scheduler=cluster.scheduler_address)
-    best_l, res_l = tune(design, CFG, nq_range=(6, 7), nb_range=(4, 4), grid=True, workers=2)
+        od = tune(design, CFG, nq_range=(6, 7), nb_range=(4, 4), grid=True,
+                  scheduler=cluster.scheduler_address)
+    ol = tune(design, CFG, nq_range=(6, 7), nb_range=(4, 4), grid=True, workers=2)
+    best_d, res_d, best_l, res_l = od.best, od.results, ol.best, ol.results
     assert res_d == res_l and best_d == best_l
+
+
+def test_ranges_that_do_not_fit_are_refused_before_any_scan(design):
+    n = int(round(2 * CFG.size_m / CFG.speed_m_s / design.g.dt))
+    with pytest.raises(ValueError, match=f"do not fit a line of {n} servo ticks"):
+        tune(design, CFG, nq_range=(1, 100), nb_range=(1, 100000), workers=1)
+    with pytest.raises(ValueError, match="a grid of 3600 scans is more than 2000"):
+        tune(design, CFG, nq_range=(1, 60), nb_range=(1, 60), grid=True, workers=1)
+    with pytest.raises(ValueError, match="at least 2 lines"):
+        tune(design, ScanConfig(lines=1), workers=1)
+
+
+def test_best_on_an_edge_widens_the_range_or_says_so(design):
+    """The search starts in a range far below q's delay (nq 2 .. 3): the best nq lies on
+    its upper edge, so the search widens it; when widening is off it says so."""
+    o = tune(design, CFG, nq_range=(2, 3), nb_range=(4, 4), start=(3, 4), workers=2,
+             widen=False)
+    assert o.best[0] == 3 and any("upper edge" in n and "nq" in n for n in o.edge_notes)
+    w = tune(design, CFG, nq_range=(2, 3), nb_range=(4, 4), start=(3, 4), workers=2,
+             max_rounds=2)
+    assert w.nq_range[1] > 3 and w.best[0] > 3
