@@ -266,6 +266,8 @@ def cmd_track(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     png_loop = figures.loop_analysis(out / "loop_analysis.png", a)
     png_track = figures.tracking(out / "tracking.png", res)
+    if d.nb_reading is not None:
+        print(f"nb phase plot: {figures.nb_phase(out / 'nb_phase.png', d.nb_reading, d.g.dt)}")
     if args.rrd != "none":
         from afmsim.recording import TrackRecorder
 
@@ -397,6 +399,12 @@ def cmd_scan(args: argparse.Namespace) -> int:
     design = design_for_scan(plant, cfg, **_design_kwargs(args))
     _print_design(design)
     out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if design.nb_reading is not None:
+        from afmsim import figures
+
+        png = figures.nb_phase(out / "nb_phase.png", design.nb_reading, design.g.dt)
+        print(f"  nb phase plot: {png}")
     n = int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
     recorder = None
     if args.rrd != "none":

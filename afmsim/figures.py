@@ -177,3 +177,29 @@ def tune_map(path: str | Path, results: dict, best: tuple[int, int],
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return Path(path)
+
+
+def nb_phase(path: str | Path, reading, dt: float) -> Path:
+    """The phase of b T that nb is read from (paper: the advances read off phase plots),
+    with the fitted delay and the phase left after the advance z^nb."""
+    plt = _plt()
+    f, ph = reading.f_hz, reading.phase_deg
+    sel = f <= 3 * reading.band_hz
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(f[sel], ph[sel], lw=1, label=f"b T ({reading.loop})")
+    ax.plot(f[sel], -360 * f[sel] * dt * reading.delay_samples, "k--", lw=0.8,
+            label=f"fit: {reading.delay_samples:.2f} samples of delay")
+    ax.plot(f[sel], ph[sel] + 360 * f[sel] * dt * reading.nb, lw=1,
+            label=f"z^nb b T, nb = {reading.nb}")
+    ax.axvline(reading.band_hz, color="grey", lw=0.8, ls=":")
+    ax.text(reading.band_hz, ax.get_ylim()[1], " fit band (q's cut-off)", fontsize=7,
+            va="top")
+    ax.set_xlabel("frequency (Hz)")
+    ax.set_ylabel("phase (deg)")
+    ax.set_title("nb read off the phase of b T")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)

@@ -134,6 +134,7 @@ def run(out: str | Path, mode: Mode = QUICK,
                                        "max_regeneration": a.max_regeneration}
             if key == "stage":
                 figures.loop_analysis(out / "fig_loop.png", a)
+            figures.nb_phase(out / f"fig_nb_{key}.png", d.nb_reading, T)
         _save(data, "design", {"f_hz": a.f_hz, "regeneration": a.regeneration}, info, cfg)
         return 0.0
 
@@ -313,6 +314,8 @@ def write_report(out: Path, mode: Mode, timing: list[dict]) -> None:
              "`data/` by `afmsim.reproduce.report_numbers`.", "",
              "## Stage identification (ARX 3/7)", "", "![Bode](fig_bode.png)", "",
              "## Filters and loop analysis", "", *design_lines, "![loop](fig_loop.png)", "",
+             "nb read off the phase of b T, for tracking and for scans:", "",
+             "![nb stage](fig_nb_stage.png) ![nb scan](fig_nb_scan.png)", "",
              "## Tracking", "", "![tracking](fig_tracking.png)", "",
              "## Grating scans (profiles, error, tapping forces)", "",
              "![scans](fig_scans.png)", "",

@@ -158,6 +158,14 @@ def test_printed_paper_filters_are_refused_and_the_stabilised_ones_run():
 
 
 def test_paper_data_are_the_printed_coefficients():
+    """Read from the installed package (pytest imports it, not the source tree), so a
+    wheel without its data would fail here."""
+    from importlib import resources
+    from pathlib import Path
+
+    tree = Path(__file__).resolve().parents[1] / "afmsim"
+    assert Path(c.__file__).resolve().parent != tree
+    assert resources.files("afmsim").joinpath("data/paper.json").is_file()
     pf = c.paper_filters()
     assert pf["G_stage"].num.tolist() == [0.0395, 0.0707, 0.0525, 0.0121]
     assert pf["q_filter"].num.tolist() == [8.853e-5]
