@@ -40,9 +40,8 @@ def _add_design_args(p: argparse.ArgumentParser) -> None:
 
 
 def _design_kwargs(args: argparse.Namespace) -> dict:
-    cutoff = args.q_cutoff if args.q_cutoff is not None else (80.0 if args.nq is None else None)
     return {"pi_rule": args.pi, "q_kind": args.q_kind, "q_order": args.q_order,
-            "q_cutoff_hz": cutoff, "nq": args.nq, "nb": args.nb}
+            "q_cutoff_hz": args.q_cutoff, "nq": args.nq, "nb": args.nb}
 
 
 def _print_design(d) -> None:

@@ -232,10 +232,10 @@ def _butterworth(order: int, cutoff_hz: float, dt: float) -> DiscreteFilter:
     return DiscreteFilter(b * np.sum(a) / np.sum(b), a, dt, name="q")
 
 
-def design_q(kind: str = "allpole", order: int = 4, cutoff_hz: float | None = None,
+def design_q(kind: str = "fir", order: int = 4, cutoff_hz: float | None = None,
              nq: int | None = None, dt: float = 2e-4) -> QDesign:
     """Design q and nq together. Give the cut-off (nq follows from q's delay) or nq (the
-    cut-off is chosen so that q's delay is nq samples), or both for the FIR.
+    cut-off is chosen so that q's delay is nq samples); given both, both are kept.
 
     kinds: "allpole" (the paper's form, order poles), "butterworth" (bilinear, zeros at
     z = -1) and "fir" (linear phase, 2 nq + 1 taps, delay exactly nq; without nq the

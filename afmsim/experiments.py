@@ -127,13 +127,14 @@ def identify_stage(plant: Plant, seed: int = 0) -> control.DiscreteFilter:
 
 
 def design_for_stage(plant: Plant, pi_rule: str = "performance", q_kind: str = "fir",
-                     q_order: int = 4, q_cutoff_hz: float | None = 80.0,
+                     q_order: int = 4, q_cutoff_hz: float | None = None,
                      nq: int | None = None, nb: int | None = None, seed: int = 0,
                      g: control.DiscreteFilter | None = None) -> StageDesign:
     """Identify the plant's stage (ARX 3/7 on a PRBS, as the paper; or take g) and
     design the PI (pi_rule: "performance", the largest crossover with gain margin >= 2
     and phase margin >= 45 deg; "conservative", tune_pi at 15 Hz), q with its advance nq
-    (nq given: the cut-off follows; else nq follows from the cut-off) and b with its
+    (control.design_q: the cut-off, 80 Hz by default, sets nq; or nq sets the cut-off;
+    both given, both are kept) and b with its
     advance nb (given, or read off the phase of b times the stage's closed loop)."""
     if g is None:
         g = identify_stage(plant, seed)
@@ -145,8 +146,7 @@ def design_for_stage(plant: Plant, pi_rule: str = "performance", q_kind: str = "
     else:
         raise ValueError(f"PI rule {pi_rule!r} must be one of {', '.join(control.PI_RULES)}")
     pi = control.pi_filter(pt.kp, pt.ki, dt)
-    qd = control.design_q(q_kind, q_order, q_cutoff_hz if nq is None or q_kind == "fir"
-                          else None, nq, dt)
+    qd = control.design_q(q_kind, q_order, q_cutoff_hz, nq, dt)
     b = control.design_b(g, pi)
     f = np.linspace(0.5, 0.5 / dt * 0.99, 4000)
     t = control.closed_loop(g, pi).frequency_response(f)
