@@ -408,8 +408,7 @@ def tune_pi_performance(g: DiscreteFilter, gain_margin_min: float = 2.0,
         return best
 
     scale = 1 / abs(g.dc_gain) if g.dc_gain else 1.0
-    best = search(scale * np.geomspace(1e-3, 10, 40), scale * np.geomspace(1e-1, 1e5, 40) * dt
-                  / 2e-4, None)
+    best = search(scale * np.geomspace(1e-3, 10, 40), scale * np.geomspace(1e-1, 1e5, 40), None)
     if best is None:
         raise ValueError(f"no PI reaches gain margin {gain_margin_min:g} and phase margin "
                          f"{phase_margin_min_deg:g} deg on {g.name}")
