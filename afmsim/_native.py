@@ -8,6 +8,7 @@ import os
 from pathlib import Path
 
 import mujoco
+import numpy as np
 
 PLUGIN_NAME = "afmsim.probe"
 _LIB_NAME = "libafmsim_probe.so"
@@ -106,3 +107,46 @@ def control_lib() -> ctypes.CDLL:
     lib.afm_pirc_step.restype = ctypes.c_double
     lib.afm_pirc_step.argtypes = [ctypes.c_void_p, ctypes.c_double, dp]
     return lib
+
+
+class _HField(ctypes.Structure):
+    """afm_hfield (afm_physics.h)."""
+
+    _fields_ = [("data", ctypes.POINTER(ctypes.c_float)), ("nrow", ctypes.c_int),
+                ("ncol", ctypes.c_int), ("half_x", ctypes.c_double),
+                ("half_y", ctypes.c_double), ("scale_z", ctypes.c_double),
+                ("block_max", ctypes.POINTER(ctypes.c_float)), ("block", ctypes.c_int)]
+
+
+def dilated_heights(data: np.ndarray, half_x_m: float, half_y_m: float, scale_z_m: float,
+                    x_m: np.ndarray, y_m: np.ndarray, radius_m: float,
+                    cone_half_angle_rad: float | None, block: int = 16) -> np.ndarray:
+    """The plugin's own tip-dilated heights (m) of a heightfield (float32 data in [0, 1]
+    times scale_z_m) at the points (x_m, y_m): the sphere of radius_m, or the
+    sphere-capped cone of that half-angle (with the block maxima the plugin uses)."""
+    lib = load_plugin()
+    fp = ctypes.POINTER(ctypes.c_float)
+    hf_p = ctypes.POINTER(_HField)
+    lib.afm_dilated_height.restype = ctypes.c_double
+    lib.afm_dilated_height.argtypes = [hf_p] + [ctypes.c_double] * 3
+    lib.afm_dilated_height_cone.restype = ctypes.c_double
+    lib.afm_dilated_height_cone.argtypes = [hf_p] + [ctypes.c_double] * 4
+    lib.afm_hfield_block_max.restype = ctypes.c_int
+    lib.afm_hfield_block_max.argtypes = [hf_p, ctypes.c_int, fp]
+    d = np.ascontiguousarray(data, dtype=np.float32)
+    hf = _HField(d.ctypes.data_as(fp), d.shape[0], d.shape[1], half_x_m, half_y_m, scale_z_m,
+                 None, 0)
+    bmax = None
+    if cone_half_angle_rad is not None and block > 0:
+        nbr, nbc = -(-(d.shape[0] - 1) // block), -(-(d.shape[1] - 1) // block)
+        bmax = np.empty(nbr * nbc, dtype=np.float32)
+        lib.afm_hfield_block_max(ctypes.byref(hf), block, bmax.ctypes.data_as(fp))
+        hf.block_max, hf.block = bmax.ctypes.data_as(fp), block
+    xs, ys = np.broadcast_arrays(np.asarray(x_m, dtype=float), np.asarray(y_m, dtype=float))
+    out = np.empty(xs.shape)
+    for i, (x, y) in enumerate(zip(xs.ravel(), ys.ravel(), strict=True)):
+        out.flat[i] = (lib.afm_dilated_height(ctypes.byref(hf), x, y, radius_m)
+                       if cone_half_angle_rad is None else
+                       lib.afm_dilated_height_cone(ctypes.byref(hf), x, y, radius_m,
+                                                   cone_half_angle_rad))
+    return out

@@ -6,6 +6,7 @@ the sample holder; row 0 is at -y, column 0 at -x (MuJoCo's heightfield order).
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,6 +67,34 @@ class HeightMap:
         return (self.heights_m / e).astype(np.float32)
 
 
+def line_profile(v_m: np.ndarray, height_m: float, half_width_m: float, sidewall_rad: float,
+                 edge_radius_m: float) -> np.ndarray:
+    """Height (m) of a raised line at distance v_m (>= 0) from its centre: a trapezoid
+    whose half-width at mid-height is half_width_m, walls sidewall_rad from the
+    vertical, and every corner (convex at the top, concave at the foot) rounded by an
+    arc of radius edge_radius_m tangent to both sides."""
+    v = np.abs(np.asarray(v_m, dtype=float))
+    h, t = height_m, math.tan(sidewall_rad)
+    top, foot = half_width_m - 0.5 * h * t, half_width_m + 0.5 * h * t  # the corners
+    # the wall, as a height: h at top, 0 at foot (vertical walls: a step at half_width_m)
+    if sidewall_rad > 0:
+        z = np.clip((foot - v) / t, 0.0, h)
+    else:
+        z = np.where(v < half_width_m, h, 0.0)
+    r = edge_radius_m
+    if r > 0:
+        turn = 0.5 * math.pi - sidewall_rad         # the wall's angle from the horizontal
+        d = r * math.tan(0.5 * turn)                # corner to tangent point, along each side
+        s = math.sin(sidewall_rad)
+        # top: centre (top - d, h - r), from the flat's tangent point to the wall's
+        a = (v >= top - d) & (v <= top + d * s)
+        z = np.where(a, h - r + np.sqrt(np.clip(r * r - (v - (top - d)) ** 2, 0, None)), z)
+        # foot: centre (foot + d, r), from the wall's tangent point to the floor's
+        b = (v >= foot - d * s) & (v <= foot + d)
+        z = np.where(b, r - np.sqrt(np.clip(r * r - (v - (foot + d)) ** 2, 0, None)), z)
+    return z
+
+
 def grating(
     pitch_m: float = 3.0e-6,
     step_height_m: float = 82.5e-9,
@@ -74,11 +103,16 @@ def grating(
     half_x_m: float = 6e-6,
     half_y_m: float = 6e-6,
     pixel_m: float = 2e-9,
+    sidewall_rad: float = 0.0,
+    edge_radius_m: float = 0.0,
 ) -> HeightMap:
-    """Calibration grating: lines of a rectangular profile, `duty` of each pitch raised.
+    """Calibration grating: raised lines, `duty` of each pitch wide at mid-height.
 
-    A raised line is centred on x = 0 (for angle 0), its edges at +-duty * pitch / 2.
-    With angle 0 the profile does not depend on y and the grid has only two rows.
+    A raised line is centred on x = 0 (for angle 0). With sidewall_rad = 0 and
+    edge_radius_m = 0 the profile is rectangular, its edges at +-duty * pitch / 2;
+    otherwise it is a trapezoid with walls sidewall_rad from the vertical and corners
+    rounded by edge_radius_m (:func:`line_profile`). With angle 0 the profile does not
+    depend on y and the grid has only two rows.
     """
     if not pitch_m > 0:
         raise ValueError(f"pitch_m must be > 0, got {pitch_m!r}")
@@ -88,6 +122,24 @@ def grating(
         raise ValueError(f"duty must be in (0, 1), got {duty!r}")
     if not pixel_m > 0:
         raise ValueError(f"pixel_m must be > 0, got {pixel_m!r}")
+    if not 0 <= sidewall_rad < 0.5 * math.pi:
+        raise ValueError(f"sidewall_rad={sidewall_rad!r} must be in [0, pi/2) (from the "
+                         "vertical)")
+    run = step_height_m * math.tan(sidewall_rad)  # the wall's horizontal extent
+    narrow = min(duty, 1 - duty) * pitch_m
+    if run >= narrow:
+        raise ValueError(f"walls {math.degrees(sidewall_rad):g} deg from the vertical run "
+                         f"{run!r} m, more than the narrower of line and gap ({narrow!r} m)")
+    if not edge_radius_m >= 0:
+        raise ValueError(f"edge_radius_m must be >= 0, got {edge_radius_m!r}")
+    if edge_radius_m > 0:
+        turn = 0.5 * math.pi - sidewall_rad
+        d = edge_radius_m * math.tan(0.5 * turn)
+        wall = step_height_m / math.cos(sidewall_rad)
+        if 2 * d > wall or 2 * d > narrow - run:
+            raise ValueError(f"edge_radius_m={edge_radius_m!r} does not fit: its arcs need "
+                             f"{2 * d!r} m of each wall ({wall!r} m) and of each flat "
+                             f"({narrow - run!r} m)")
     ncol = int(round(2 * half_x_m / pixel_m)) + 1
     x = np.linspace(-half_x_m, half_x_m, ncol)
     if angle_rad == 0.0:
@@ -97,9 +149,18 @@ def grating(
         y = np.linspace(-half_y_m, half_y_m, nrow)
     xx, yy = np.meshgrid(x, y)
     u = xx * np.cos(angle_rad) + yy * np.sin(angle_rad)
-    phase = np.mod(u / pitch_m + duty / 2, 1.0)
-    h = np.where(phase < duty, step_height_m, 0.0)
-    return HeightMap(h, half_x_m, half_y_m, name=f"grating {pitch_m * 1e6:g} um")
+    name = f"grating {pitch_m * 1e6:g} um"
+    if sidewall_rad == 0.0 and edge_radius_m == 0.0:
+        phase = np.mod(u / pitch_m + duty / 2, 1.0)
+        h = np.where(phase < duty, step_height_m, 0.0)
+        return HeightMap(h, half_x_m, half_y_m, name=name)
+    v = np.abs(np.mod(u / pitch_m + 0.5, 1.0) - 0.5) * pitch_m  # from the nearest line centre
+    h = line_profile(v, step_height_m, 0.5 * duty * pitch_m, sidewall_rad, edge_radius_m)
+    if sidewall_rad > 0:
+        name += f", walls {math.degrees(sidewall_rad):g} deg"
+    if edge_radius_m > 0:
+        name += f", edges r {edge_radius_m * 1e9:g} nm"
+    return HeightMap(h, half_x_m, half_y_m, name=name)
 
 
 def flat(half_x_m: float = 6e-6, half_y_m: float = 6e-6) -> HeightMap:
@@ -189,3 +250,21 @@ def dilate(hm: HeightMap, tip_radius_m: float, x_m: np.ndarray, y_m: float = 0.0
         mask = rho2 <= r2
         out[i] = np.max(hm.heights_m[mask] + np.sqrt(r2 - rho2[mask])) - tip_radius_m
     return out
+
+
+def tip_image(hm: HeightMap, x_m: np.ndarray, y_m: np.ndarray | float = 0.0,
+              tip_radius_m: float = 7e-9, tip_shape: str = "cone",
+              cone_half_angle_rad: float = math.radians(20.0)) -> np.ndarray:
+    """The sample as the tip images it (m), by the probe plugin's exact computation:
+    image(x) = max_u [s(x + u) - tip(u)] for the apex sphere (tip_shape 'sphere') or the
+    sphere-capped cone ('cone'), over the map's triangulated surface (float32 heights,
+    as MuJoCo stores them)."""
+    from afmsim import _native
+
+    if tip_shape not in ("sphere", "cone"):
+        raise ValueError(f"tip_shape={tip_shape!r} is not one of sphere, cone")
+    if tip_shape == "cone" and not 0 < cone_half_angle_rad < 0.5 * math.pi:
+        raise ValueError(f"cone_half_angle_rad={cone_half_angle_rad!r} must be in (0, pi/2)")
+    return _native.dilated_heights(hm.normalized(), hm.half_x_m, hm.half_y_m,
+                                   max(hm.elevation_m, 1e-12), x_m, y_m, tip_radius_m,
+                                   cone_half_angle_rad if tip_shape == "cone" else None)

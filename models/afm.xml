@@ -30,6 +30,11 @@
         <config key="mode" value="fast"/>
         <config key="force_model" value="dmt"/>
         <config key="tip_radius" value="7e-9"/>
+        <!-- a cone of 20 deg half-angle capped by the apex sphere, tangent to it: typical
+             of etched silicon tapping-mode probes (half-cone angles of about 10 to 30 deg
+             near the apex in manufacturers' data sheets); tip_shape "sphere" drops it -->
+        <config key="tip_shape" value="cone"/>
+        <config key="cone_half_angle" value="0.3490658503988659"/>
         <config key="tip_youngs_modulus" value="130e9"/>
         <config key="tip_poisson_ratio" value="0.28"/>
         <config key="sample_youngs_modulus" value="70e9"/>

@@ -1,4 +1,4 @@
-"""The imaged surface is the tip-dilated one."""
+"""The imaged surface is the tip-dilated one (the apex sphere; the cone: test_tip)."""
 
 import math
 
@@ -22,7 +22,8 @@ def surface_at(plant, x):
 def edge_plant():
     from afmsim import Plant
 
-    return Plant(sample=step(H, edge_x_m=0.0, half_x_m=100e-9, pixel_m=1e-9))
+    return Plant(sample=step(H, edge_x_m=0.0, half_x_m=100e-9, pixel_m=1e-9),
+                 probe={"tip_shape": "sphere"})
 
 
 def test_step_edge_is_dilated_by_the_sphere(edge_plant):
@@ -47,7 +48,7 @@ def test_dilation_matches_brute_force_on_a_rough_surface():
     n = 81
     heights = np.cumsum(rng.normal(0, 0.4e-9, (n, n)), axis=1)
     hm = samples.HeightMap(heights, 40e-9, 40e-9)
-    plant = Plant(sample=hm)
+    plant = Plant(sample=hm, probe={"tip_shape": "sphere"})
     xs = np.linspace(-20e-9, 20e-9, 17)
     brute = samples.dilate(hm, R, xs)
     exact = np.array([surface_at(plant, x) for x in xs])

@@ -82,7 +82,21 @@ typedef struct {
   int nrow, ncol;
   double half_x, half_y;  /* half extents, m */
   double scale_z;         /* elevation of data == 1, m */
+  /* optional (NULL: bounded by scale_z): the largest data value over each block of
+   * block x block cells, vertices on the block's far edges included, row-major over
+   * afm_hfield_nblocks; filled by afm_hfield_block_max. Lets the cone search skip
+   * blocks that cannot reach the tip. */
+  const float* block_max;
+  int block;
 } afm_hfield;
+
+/* Tip shapes. Both have the apex sphere of radius R; the cone (half-angle theta from
+ * the axis) continues it along the tangent, so its flank meets the sphere at the
+ * lateral distance R cos(theta) and height R (1 - sin(theta)) above the apex. */
+typedef enum {
+  AFM_TIP_SPHERE = 0,
+  AFM_TIP_CONE = 1,
+} afm_tip_shape;
 
 /* Apex height (m, in the heightfield frame) of a sphere of radius R lowered
  * vertically at (x, y) until it touches the triangulated heightfield surface
@@ -91,6 +105,27 @@ typedef struct {
  * exactly against every vertex, edge and face within R. R = 0 gives the surface.
  * Points outside the grid are clamped to its edge. */
 double afm_dilated_height(const afm_hfield* hf, double x, double y, double radius);
+
+/* Height (m) of the tip's lower surface above its apex at lateral distance rho (m):
+ * R - sqrt(R^2 - rho^2) on the sphere, rho cot(theta) + R (1 - 1/sin(theta)) on the
+ * flank (rho > R cos(theta)). half_angle in (0, pi/2). */
+double afm_cone_profile(double rho, double radius, double half_angle);
+
+/* The same as afm_dilated_height for the sphere-capped cone of half-angle half_angle
+ * (rad, in (0, pi/2)): the sphere's exact result, raised where the cone's flank meets a
+ * vertex or an edge first (the flank meets a face only along a line when the face is
+ * exactly as steep as the flank, where that face's edges meet it too). Exact; never
+ * below the sphere's value. The search reaches as far as the flank can meet heights up
+ * to scale_z (or the blocks' maxima). */
+double afm_dilated_height_cone(const afm_hfield* hf, double x, double y, double radius,
+                               double half_angle);
+
+/* Number of blocks (rows, columns) of block x block cells. */
+void afm_hfield_nblocks(const afm_hfield* hf, int block, int* nbrow, int* nbcol);
+
+/* Fills out (nbrow x nbcol) with the block maxima of hf->data; returns 0, or -1 if
+ * block < 1. */
+int afm_hfield_block_max(const afm_hfield* hf, int block, float* out);
 
 /* ------------------------------------------------------------------------ */
 /* low-pass cascades (lock-in and RMS-to-DC converter)                       */

@@ -71,7 +71,7 @@ enum {
 };
 
 static const char* kAttributes[] = {
-  "mode", "force_model", "tip_radius", "tip_youngs_modulus", "tip_poisson_ratio",
+  "mode", "force_model", "tip_radius", "tip_shape", "cone_half_angle", "tip_youngs_modulus", "tip_poisson_ratio",
   "sample_youngs_modulus", "sample_poisson_ratio", "hamaker", "a0", "viscosity",
   "work_of_adhesion", "f0", "k", "q", "nmodes", "mode_frequency_ratios",
   "mode_stiffness_ratios", "mode_q", "mode_drive_ratios", "free_amplitude", "drive_frequency",
@@ -85,6 +85,10 @@ static const char* kAttributes[] = {
 typedef struct {
   int reference;
   afm_force_params force;
+  int tip_shape;           /* afm_tip_shape */
+  double cone_half_angle;  /* rad */
+  float* block_max;        /* the heightfield's block maxima (afm_hfield.block_max) */
+  int block, nblock;
   afm_cantilever cant;    /* fast mode propagators at the fine sub-step */
   afm_cantilever cant_c;  /* ... and at the coarse sub-step (free flight) */
   afm_cantilever cant_2c; /* ... and at two coarse sub-steps (far from the sample) */
@@ -212,9 +216,15 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   else if (!strcmp(fm, "jkr")) a->force.model = AFM_FORCE_JKR;
   else FAIL("afmsim.probe: force_model='%s' is not one of dmt, hertz, lj, jkr", fm);
 
+  const char* ts = cfg_string(m, inst, "tip_shape", "sphere");
+  if (!strcmp(ts, "sphere")) a->tip_shape = AFM_TIP_SPHERE;
+  else if (!strcmp(ts, "cone")) a->tip_shape = AFM_TIP_CONE;
+  else FAIL("afmsim.probe: tip_shape='%s' is not one of sphere, cone", ts);
+
   double et, nt, es, ns, seed, nmodes, lo, ro, spc;
   int err = 0;
   err |= cfg_double(m, inst, "tip_radius", 7e-9, &a->force.radius);
+  err |= cfg_double(m, inst, "cone_half_angle", 0.3490658503988659, &a->cone_half_angle);
   err |= cfg_double(m, inst, "tip_youngs_modulus", 130e9, &et);
   err |= cfg_double(m, inst, "tip_poisson_ratio", 0.28, &nt);
   err |= cfg_double(m, inst, "sample_youngs_modulus", 70e9, &es);
@@ -253,6 +263,8 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
                  a->force.adhesion > 0.0) ? afm_jkr_loop_energy(&a->force) : 0.0;
 
   if (!(a->force.radius >= 0.0)) FAIL("afmsim.probe: tip_radius=%g must be >= 0", a->force.radius);
+  if (a->tip_shape == AFM_TIP_CONE && !(a->cone_half_angle > 0.0 && a->cone_half_angle < 0.5 * M_PI))
+    FAIL("afmsim.probe: cone_half_angle=%g rad must be in (0, pi/2)", a->cone_half_angle);
   if (!(et > 0.0) || !(es > 0.0)) FAIL("afmsim.probe: Young's moduli must be > 0");
   if (!(nt > -1.0 && nt < 0.5) || !(ns > -1.0 && ns < 0.5))
     FAIL("afmsim.probe: Poisson ratios must be in (-1, 0.5)");
@@ -429,8 +441,12 @@ static void geometry(const mjModel* m, const mjData* d, const afm_data* a, afm_g
   mju_rotVecQuat(local, rel, inv);
   const int h = a->hfield;
   afm_hfield hf = {m->hfield_data + m->hfield_adr[h], m->hfield_nrow[h], m->hfield_ncol[h],
-                   m->hfield_size[4 * h], m->hfield_size[4 * h + 1], m->hfield_size[4 * h + 2]};
-  double hz = afm_dilated_height(&hf, local[0], local[1], a->force.radius);
+                   m->hfield_size[4 * h], m->hfield_size[4 * h + 1], m->hfield_size[4 * h + 2],
+                   a->block_max, a->block};
+  double hz = a->tip_shape == AFM_TIP_CONE
+                  ? afm_dilated_height_cone(&hf, local[0], local[1], a->force.radius,
+                                            a->cone_half_angle)
+                  : afm_dilated_height(&hf, local[0], local[1], a->force.radius);
   /* the heightfield frame's z axis is vertical (checked at init) */
   g->surface = gpos[2] + hz;
   g->sample_point[0] = g->tip[0];
@@ -469,13 +485,37 @@ static int afm_init(const mjModel* m, mjData* d, int inst) {
     free(a);
     return -1;
   }
+  if (a->tip_shape == AFM_TIP_CONE) {
+    /* block maxima of the heightfield as it is now (the sample is fixed for the run) */
+    const int h = a->hfield;
+    afm_hfield hf = {m->hfield_data + m->hfield_adr[h], m->hfield_nrow[h], m->hfield_ncol[h],
+                     m->hfield_size[4 * h], m->hfield_size[4 * h + 1], m->hfield_size[4 * h + 2],
+                     NULL, 0};
+    int nbr, nbc;
+    a->block = 16;
+    afm_hfield_nblocks(&hf, a->block, &nbr, &nbc);
+    a->nblock = nbr * nbc;
+    a->block_max = (float*)malloc(sizeof(float) * (size_t)a->nblock);
+    if (!a->block_max) { free(a); return -1; }
+    afm_hfield_block_max(&hf, a->block, a->block_max);
+    for (int i = 0; i < a->nblock; i++) {
+      if (!(a->block_max[i] <= 1.0f)) {
+        mju_warning("afmsim.probe: heightfield data must lie in [0, 1] (MuJoCo's normalisation)");
+        free(a->block_max);
+        free(a);
+        return -1;
+      }
+    }
+  }
   d->plugin_data[inst] = (uintptr_t)a;
   afm_reset(m, d->plugin_state + m->plugin_stateadr[inst], a, inst);
   return 0;
 }
 
 static void afm_destroy(mjData* d, int inst) {
-  free((void*)d->plugin_data[inst]);
+  afm_data* a = (afm_data*)d->plugin_data[inst];
+  if (a) free(a->block_max);
+  free(a);
   d->plugin_data[inst] = 0;
 }
 
@@ -489,6 +529,13 @@ static void copy_data(mjData* dest, const mjData* src, int inst, size_t size) {
 static void afm_copy(mjData* dest, const mjModel* m, const mjData* src, int inst) {
   (void)m;
   copy_data(dest, src, inst, sizeof(afm_data));
+  afm_data* a = (afm_data*)dest->plugin_data[inst];
+  if (a && a->block_max) {  /* its own copy of the block maxima */
+    float* b = (float*)malloc(sizeof(float) * (size_t)a->nblock);
+    if (b) memcpy(b, a->block_max, sizeof(float) * (size_t)a->nblock);
+    a->block_max = b;
+    if (!b) a->block = 0;  /* falls back to the global bound */
+  }
 }
 
 /* add a vertical force fz on `body` to qfrc_passive: for a slide-only chain the
@@ -857,6 +904,11 @@ static int servo_init(const mjModel* m, mjData* d, int inst) {
   return 0;
 }
 
+static void servo_destroy(mjData* d, int inst) {
+  free((void*)d->plugin_data[inst]);
+  d->plugin_data[inst] = 0;
+}
+
 static void servo_copy(mjData* dest, const mjModel* m, const mjData* src, int inst) {
   (void)m;
   copy_data(dest, src, inst, sizeof(servo_data));
@@ -913,7 +965,7 @@ mjPLUGIN_LIB_INIT(afmsim_probe) {
   q.attributes = kServoAttributes;
   q.nstate = servo_nstate;
   q.init = servo_init;
-  q.destroy = afm_destroy;
+  q.destroy = servo_destroy;
   q.copy = servo_copy;
   q.reset = servo_reset;
   q.compute = servo_compute;
