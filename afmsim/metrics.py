@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 
@@ -26,15 +28,75 @@ def estimated_force(amplitude_m: np.ndarray, free_amplitude_m: float, k_n_m: flo
     return np.sqrt(np.clip(free_amplitude_m**2 - a**2, 0.0, None)) * k_n_m / q
 
 
-def force_statistics(mean_force_n: np.ndarray, nominal_n: float) -> dict[str, float]:
-    """Deviation of the true mean force from the nominal one, and the average of the
-    force above nominal (N)."""
-    f = np.asarray(mean_force_n, dtype=float)
+def force_statistics(force_n: np.ndarray, nominal_n: float, prefix: str) -> dict[str, float]:
+    """The paper's force metrics (Section VI-B) of a force trace, one value per servo
+    period: its mean, its deviation from the nominal force (RMS of F - F_nom) and its
+    average above nominal (the mean over all periods of max(F - F_nom, 0)), N, keyed
+    '{prefix}_mean_force_n', '{prefix}_force_deviation_rms_n' and
+    '{prefix}_force_above_nominal_n'. The prefix says which force it is: 'true' for the
+    simulated tip-sample force, 'estimator' for estimated_force of the amplitude."""
+    f = np.asarray(force_n, dtype=float)
     return {
-        "mean_force_n": float(np.mean(f)),
-        "force_deviation_rms_n": float(np.sqrt(np.mean((f - nominal_n) ** 2))),
-        "force_above_nominal_n": float(np.mean(np.clip(f - nominal_n, 0.0, None))),
+        f"{prefix}_mean_force_n": float(np.mean(f)),
+        f"{prefix}_force_deviation_rms_n": float(np.sqrt(np.mean((f - nominal_n) ** 2))),
+        f"{prefix}_force_above_nominal_n": float(np.mean(np.clip(f - nominal_n, 0.0, None))),
     }
+
+
+class ContactLawWarning(UserWarning):
+    """The contact was deeper than the force law's range of validity."""
+
+
+@dataclass(frozen=True)
+class ContactGuard:
+    """Servo periods whose peak indentation exceeded limit_m (limit_ratio times the tip
+    radius): Hertz and DMT assume an indentation small against R (contact radius
+    a = sqrt(R delta) well below R); beyond, the force is an extrapolation."""
+
+    limit_ratio: float
+    limit_m: float
+    periods: int
+    total_periods: int
+    worst_indentation_m: float
+
+    def describe(self) -> str:
+        return (f"the indentation exceeded {self.limit_ratio:g} R = {self.limit_m * 1e9:.3g} nm "
+                f"in {self.periods} of {self.total_periods} servo periods (worst "
+                f"{self.worst_indentation_m * 1e9:.3g} nm): the contact law is extrapolated "
+                "there")
+
+
+def contact_guard(peak_indentation_m: np.ndarray, tip_radius_m: float,
+                  limit_ratio: float = 0.5) -> ContactGuard:
+    """Count the servo periods whose peak indentation (m) exceeds limit_ratio * R."""
+    if not (np.isfinite(limit_ratio) and limit_ratio > 0):
+        raise ValueError(f"indentation limit ratio {limit_ratio!r} must be > 0 (of R)")
+    d = np.asarray(peak_indentation_m, dtype=float)
+    limit = limit_ratio * tip_radius_m
+    return ContactGuard(limit_ratio, limit, int(np.count_nonzero(d > limit)), int(d.size),
+                        float(d.max()) if d.size else 0.0)
+
+
+def force_summary(mean_force_n: np.ndarray, peak_force_n: np.ndarray,
+                  amplitude_m: np.ndarray, peak_indentation_m: np.ndarray,
+                  free_amplitude_m: float, setpoint_m: float, k_n_m: float, q: float,
+                  tip_radius_m: float, indentation_limit_ratio: float = 0.5
+                  ) -> tuple[dict[str, float], ContactGuard]:
+    """The force figures of a scan, from per-servo-period traces: the nominal force; the
+    true force's statistics (true_*, from the simulated tip-sample force) with its peak;
+    the paper's estimator's (estimator_*, from the measured amplitude); and the
+    contact-law guard (contact_guard_*). Returns them and the guard."""
+    f_nom = nominal_force(free_amplitude_m, setpoint_m, k_n_m, q)
+    f_est = estimated_force(amplitude_m, free_amplitude_m, k_n_m, q)
+    guard = contact_guard(peak_indentation_m, tip_radius_m, indentation_limit_ratio)
+    out = {"nominal_force_n": f_nom,
+           **force_statistics(mean_force_n, f_nom, "true"),
+           "true_peak_force_n": float(np.max(peak_force_n)),
+           **force_statistics(f_est, f_nom, "estimator"),
+           "contact_guard_periods": guard.periods,
+           "contact_guard_worst_indentation_m": guard.worst_indentation_m,
+           "contact_guard_limit_m": guard.limit_m}
+    return out, guard
 
 
 def profile_error(measured_m: np.ndarray, true_m: np.ndarray) -> float:

@@ -181,6 +181,15 @@ PROBE_KEYS: dict[str, tuple[str, str, Any]] = {
 }
 
 
+def describe_tip(config: Mapping[str, str]) -> str:
+    """One line on the tip of a probe configuration (Plant.config)."""
+    r = float(config.get("tip_radius", "7e-9")) * 1e9
+    if config.get("tip_shape", "sphere") == "cone":
+        deg = math.degrees(float(config.get("cone_half_angle", "0.3490658503988659")))
+        return f"tip: cone of {deg:.4g} deg half-angle on an apex sphere of R = {r:g} nm"
+    return f"tip: sphere of R = {r:g} nm"
+
+
 def _format(v: Any) -> str:
     if isinstance(v, str):
         return v

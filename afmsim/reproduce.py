@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from afmsim import control, experiments, figures, metrics, sysid
-from afmsim.plant import Plant
+from afmsim.plant import Plant, describe_tip
 from afmsim.scan import ScanConfig, design_for_scan, scan
 
 
@@ -64,9 +64,14 @@ def _saved_config(data_dir: Path, name: str) -> dict | None:
         return None
 
 
+# the layout of the saved data; results saved in another layout are recomputed
+DATA_VERSION = 2
+
+
 def run(out: str | Path, mode: Mode = QUICK,
-        progress: Callable[[str], None] | None = None) -> Path:
-    """Run every experiment (skipping those already saved) and write out/report.md."""
+        progress: Callable[[str], None] | None = None, probe: dict | None = None) -> Path:
+    """Run every experiment (skipping those already saved) and write out/report.md.
+    probe: overrides of the plant's probe configuration (the tip's, say)."""
     out = Path(out)
     data = out / "data"
     data.mkdir(parents=True, exist_ok=True)
@@ -75,7 +80,8 @@ def run(out: str | Path, mode: Mode = QUICK,
     timing = json.loads(timing_path.read_text()) if timing_path.is_file() else []
     if not isinstance(timing, list):  # the one-entry-per-experiment form of older runs
         timing = []
-    plant = Plant()
+    probe = dict(probe or {})
+    plant = Plant(probe=probe)
     T = plant.servo_period_s
     state: dict = {}
 
@@ -83,7 +89,10 @@ def run(out: str | Path, mode: Mode = QUICK,
         """What an experiment's results depend on: the mode's settings that it reads and
         the designs (so results of one mode or design are never reused for another)."""
         m = asdict(mode)
-        c = {"experiment": name, "settings": {k: m[k] for k in READS[name]}}
+        c = {"experiment": name, "settings": {k: m[k] for k in READS[name]},
+             "data_version": DATA_VERSION}
+        if name in ("tune", "scans", "images"):
+            c["probe"] = dict(plant.config)  # the tip and the probe as simulated
         if name not in ("sysid",):
             c["stage_design"] = stage_design().as_dict()
         if name in ("tune", "scans", "images"):
@@ -167,10 +176,14 @@ def run(out: str | Path, mode: Mode = QUICK,
                                    out / "recordings" / f"scan_{key}.rrd")
                 arrays[f"{key}_error"] = r.profile["error_m"]
                 arrays[f"{key}_force"] = r.profile["mean_force_n"]
+                arrays[f"{key}_peak_force"] = r.profile["peak_force_n"]
+                arrays[f"{key}_amplitude"] = r.profile["amplitude_m"]
+                arrays[f"{key}_indentation"] = r.profile["peak_indentation_m"]
                 arrays[f"{key}_height"] = -r.profile["stage_z_m"]
                 arrays[f"{key}_true"] = r.profile["true_height_m"]
                 arrays[f"{key}_x"] = r.profile["x_m"]
-                info[key] = {"summary": r.summary, "config": asdict(sc)}
+                info[key] = {"summary": r.summary, "config": asdict(sc),
+                             "force_model": _force_constants(plant, sc)}
                 sim += sc.lines * r.meta["ticks_per_line"] * T
         figures.scan_profiles(out / "fig_scans.png", {
             k: {f: arrays[f"{k}_{f}"] for f in ("height", "error", "force", "true")}
@@ -182,7 +195,7 @@ def run(out: str | Path, mode: Mode = QUICK,
         from afmsim import grating
 
         rot = Plant(sample=grating(angle_rad=np.pi / 4, half_x_m=4e-6, half_y_m=4e-6,
-                                   pixel_m=10e-9))
+                                   pixel_m=10e-9), probe=probe)
         sim = 0.0
         arrays, info = {}, {}
         for speed in mode.image_speeds:
@@ -239,7 +252,9 @@ def _recorded_scan(plant: Plant, cfg: ScanConfig, design, path: Path):
 
     T = plant.servo_period_s
     n = int(round(2 * cfg.size_m / cfg.speed_m_s / T))
-    with ScanRecorder(path, {"scan": asdict(cfg)}, 2.5 * cfg.step_height_m, (0.0, 5e-8),
+    with ScanRecorder(path, {"scan": asdict(cfg), "probe": dict(plant.config),
+                             "tip": describe_tip(plant.config)},
+                      2.5 * cfg.step_height_m, (0.0, 5e-8),
                       (-2e-8, 2e-8)) as rec:
         rec.model3d(plant.model)
 
@@ -259,6 +274,15 @@ def _published() -> sysid.IdentifiedModel:
     """The paper's G(z) (Eq. 8), from the package data."""
     g = control.paper_filters()["G_stage"]
     return sysid.IdentifiedModel(g.num, g.den, g.dt)
+
+
+def _force_constants(plant: Plant, sc: ScanConfig) -> dict[str, float]:
+    """What the force figures of a scan need besides its traces."""
+    a_free = float(plant.config["free_amplitude"])
+    return {"free_amplitude_m": a_free, "setpoint_m": sc.setpoint * a_free,
+            "k_n_m": float(plant.config["k"]), "q": float(plant.config["q"]),
+            "tip_radius_m": float(plant.config["tip_radius"]),
+            "indentation_limit_ratio": sc.indentation_limit_ratio}
 
 
 def report_numbers(out: str | Path) -> dict[str, float]:
@@ -285,8 +309,20 @@ def report_numbers(out: str | Path) -> dict[str, float]:
         nums[f"{where}: CSE of the last line [{ctrl}]"] = metrics.cse(
             sc[f"{key}_error"], 2e-4, cfg["speed_m_s"], cfg["step_height_m"],
             cfg["step_width_m"])
-        nums[f"{where}: true mean force, last line (nN) [{ctrl}]"] = float(
-            np.mean(sc[f"{key}_force"]) * 1e9)
+        forces, _ = metrics.force_summary(sc[f"{key}_force"], sc[f"{key}_peak_force"],
+                                          sc[f"{key}_amplitude"], sc[f"{key}_indentation"],
+                                          **v["force_model"])
+        for fkey, flabel in (("true_mean_force_n", "true mean force"),
+                             ("true_force_deviation_rms_n", "true force deviation RMS"),
+                             ("true_force_above_nominal_n", "true force above nominal"),
+                             ("true_peak_force_n", "true peak force"),
+                             ("estimator_mean_force_n", "estimator mean force"),
+                             ("estimator_force_deviation_rms_n", "estimator force deviation RMS"),
+                             ("estimator_force_above_nominal_n",
+                              "estimator force above nominal")):
+            nums[f"{where}: {flabel}, last line (nN) [{ctrl}]"] = forces[fkey] * 1e9
+        nums[f"{where}: servo periods beyond the contact law, last line [{ctrl}]"] = float(
+            forces["contact_guard_periods"])
         nums[f"{where}: profile error, last trace (nm) [{ctrl}]"] = metrics.profile_error(
             sc[f"{key}_height"][:sc[f"{key}_height"].size // 2],
             sc[f"{key}_true"][:sc[f"{key}_true"].size // 2]) * 1e9
@@ -346,6 +382,8 @@ def write_report(out: Path, mode: Mode, timing: list[dict]) -> None:
         rate = t["sim_s"] / t["wall_s"] if t["wall_s"] > 0 and t["sim_s"] else float("nan")
         lines.append(f"| {t['experiment']} | {t['mode']} | {t['wall_s']:.1f} | "
                      f"{t['sim_s']:.2f} | {rate:.3g} |")
-    lines += ["", "## Parameters", "", "```json",
-              json.dumps({"mode": asdict(mode)}, indent=2), "```", ""]
+    probe = json.loads((data / "scans.json").read_text())["config"].get("probe", {})
+    lines += ["", "## Parameters", "", describe_tip(probe) + " (the scans' and the images')",
+              "", "```json", json.dumps({"mode": asdict(mode), "probe": probe}, indent=2),
+              "```", ""]
     (out / "report.md").write_text("\n".join(lines))

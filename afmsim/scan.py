@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -24,7 +25,7 @@ from afmsim.experiments import StageDesign, design_for_stage, read_nb
 from afmsim.plant import Plant
 
 IMAGES = ("height_command_m", "height_sensor_m", "error_m", "amplitude_m", "phase_rad",
-          "mean_force_n", "peak_force_n", "true_height_m")
+          "mean_force_n", "peak_force_n", "peak_indentation_m", "true_height_m")
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,7 @@ class ScanConfig:
     engage_timeout_s: float = 1.0
     step_height_m: float = 82.5e-9  # for the CSE (Eq. 11)
     step_width_m: float = 1.5e-6
+    indentation_limit_ratio: float = 0.5  # the contact-law guard: peak indentation / R
 
     def validate(self, plant: Plant) -> None:
         if not (math.isfinite(self.speed_m_s) and self.speed_m_s > 0):
@@ -52,6 +54,9 @@ class ScanConfig:
         if not 0 < self.setpoint < 1:
             raise ValueError(f"setpoint {self.setpoint!r} must be in (0, 1) of the free "
                              "amplitude")
+        if not (math.isfinite(self.indentation_limit_ratio) and self.indentation_limit_ratio > 0):
+            raise ValueError(f"indentation_limit_ratio {self.indentation_limit_ratio!r} must be "
+                             "> 0 (of the tip radius)")
         if self.lines < 1 or self.pixels < 2:
             raise ValueError(f"lines={self.lines} must be >= 1 and pixels={self.pixels} >= 2")
         if not (self.size_m > 0 and self.height_m >= 0):
@@ -224,8 +229,12 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
 
     sig = {name: np.empty(n) for name in ("x_m", "z_command_m", "stage_z_m", "amplitude_m",
                                           "phase_rad", "error_m", "mean_force_n",
-                                          "peak_force_n", "true_height_m")}
-    abs_err_sum, forces, peak_all = 0.0, [], 0.0
+                                          "peak_force_n", "peak_indentation_m",
+                                          "true_height_m")}
+    abs_err_sum = 0.0
+    traces: dict[str, list[np.ndarray]] = {k_: [] for k_ in ("mean_force_n", "peak_force_n",
+                                                             "amplitude_m",
+                                                             "peak_indentation_m")}
     for line in range(cfg.lines):
         yv = y_of_line[line]
         for i in range(n):
@@ -240,16 +249,19 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
             sig["error_m"][i] = e
             sig["mean_force_n"][i] = m.mean_force_n
             sig["peak_force_n"][i] = m.peak_force_n
+            sig["peak_indentation_m"][i] = m.peak_indentation_m
             sig["true_height_m"][i] = m.surface_height_m - m.stage_z_m
         if progress:
             progress(n)
         abs_err_sum += float(np.sum(np.abs(sig["error_m"])))
-        forces.append(sig["mean_force_n"].copy())
-        peak_all = max(peak_all, float(sig["peak_force_n"].max()))
+        for k_, v in traces.items():
+            v.append(sig[k_].copy())
         vals = {"height_command_m": -sig["z_command_m"], "height_sensor_m": -sig["stage_z_m"],
                 "error_m": sig["error_m"], "amplitude_m": sig["amplitude_m"],
                 "phase_rad": sig["phase_rad"], "mean_force_n": sig["mean_force_n"],
-                "peak_force_n": sig["peak_force_n"], "true_height_m": sig["true_height_m"]}
+                "peak_force_n": sig["peak_force_n"],
+                "peak_indentation_m": sig["peak_indentation_m"],
+                "true_height_m": sig["true_height_m"]}
         counts = np.bincount(pix, minlength=cfg.pixels)
         for name, v in vals.items():
             trace[name][line] = np.bincount(pix, v[:half], cfg.pixels) / counts
@@ -262,20 +274,20 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
             on_line(line, sig, trace)
 
     a_free = float(plant.config["free_amplitude"])
-    f_nom = metrics.nominal_force(a_free, a_set, k, q)
-    f_all = np.concatenate(forces)
+    cat = lambda name: np.concatenate(traces[name])  # noqa: E731
+    forces, guard = metrics.force_summary(
+        cat("mean_force_n"), cat("peak_force_n"), cat("amplitude_m"), cat("peak_indentation_m"),
+        a_free, a_set, k, q, float(plant.config["tip_radius"]), cfg.indentation_limit_ratio)
     h_meas = -sig["stage_z_m"][:half]
     summary = {
         "cse": abs_err_sum * T * cfg.speed_m_s / (cfg.step_height_m * cfg.step_width_m),
         "error_rms_m": float(np.sqrt(np.mean(sig["error_m"] ** 2))),
         "error_mean_abs_m": float(np.mean(np.abs(sig["error_m"]))),
         "profile_error_m": metrics.profile_error(h_meas, sig["true_height_m"][:half]),
-        "nominal_force_n": f_nom,
-        "peak_force_n": peak_all,
-        "estimated_force_n": float(np.mean(metrics.estimated_force(sig["amplitude_m"],
-                                                                   a_free, k, q))),
-        **metrics.force_statistics(f_all, f_nom),
+        **forces,
     }
+    if guard.periods:
+        warnings.warn(guard.describe(), metrics.ContactLawWarning, stacklevel=2)
     result = ScanResult(cfg, {k_: np.asarray(v) for k_, v in trace.items()},
                         {k_: np.asarray(v) for k_, v in retrace.items()},
                         {k_: v.copy() for k_, v in sig.items()}, summary, engage,

@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from afmsim.experiments import StageDesign
+from afmsim.metrics import ContactLawWarning
 from afmsim.scan import ScanConfig
 
 
@@ -25,7 +27,8 @@ class TuneResult:
     nq: int
     nb: int
     cse: float
-    force_deviation_rms_n: float
+    true_force_deviation_rms_n: float
+    contact_guard_periods: int = 0  # servo periods beyond the contact law's range
 
 
 def evaluate(payload: tuple) -> TuneResult:
@@ -33,12 +36,15 @@ def evaluate(payload: tuple) -> TuneResult:
     from afmsim.plant import Plant
     from afmsim.scan import scan
 
-    nq, nb, cfg_dict, design, model = payload
-    plant = Plant(model)
+    nq, nb, cfg_dict, design, model, probe = payload
+    plant = Plant(model, probe=probe)
     cfg = ScanConfig(**{**cfg_dict, "nq": nq, "nb": nb, "rc": True,
                         "center_m": tuple(cfg_dict["center_m"])})
-    r = scan(plant, cfg, design=design.with_advances(nq, nb))
-    return TuneResult(nq, nb, r.summary["cse"], r.summary["force_deviation_rms_n"])
+    with warnings.catch_warnings():  # the guard's count is in the result
+        warnings.simplefilter("ignore", ContactLawWarning)
+        r = scan(plant, cfg, design=design.with_advances(nq, nb))
+    return TuneResult(nq, nb, r.summary["cse"], r.summary["true_force_deviation_rms_n"],
+                      r.summary["contact_guard_periods"])
 
 
 class Store:
@@ -136,13 +142,16 @@ def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None 
          grid: bool = False, results: str | Path | None = None, workers: int | None = None,
          scheduler: str | None = None, model: str | None = None,
          progress: Callable[[TuneResult, int, int], None] | None = None, max_rounds: int = 5,
-         widen: bool = True, ticks_per_line: int | None = None) -> TuneOutcome:
+         widen: bool = True, ticks_per_line: int | None = None,
+         probe: dict | None = None) -> TuneOutcome:
     """Search (nq, nb) minimising the CSE. Ranges default to the design's advances +-10
     (nq) and 1 .. max(10, 2 nb) (nb); start defaults to the design's pair. When the best
     pair lies on an edge of a range, the iterative search widens that edge (by the
     range's width, up to advance_limits) and goes on; what stays on an edge is said in
     edge_notes. progress(result, done, planned) after each scan, planned the number of
-    scans known to be needed so far (it grows when a sweep or a widening is planned)."""
+    scans known to be needed so far (it grows when a sweep or a widening is planned).
+    probe: overrides of the plant's probe configuration (afmsim.Plant's probe=), such as
+    the tip's; the results file records them, and refuses results of another."""
     if cfg.lines < 2:
         raise ValueError(f"tuning needs scans of at least 2 lines (got {cfg.lines}): the RC "
                          "acts from the second line on, so one line cannot tell advances apart")
@@ -159,14 +168,15 @@ def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None 
         start = (min(max(design.nq, nq_range[0]), nq_range[1]),
                  min(max(design.nb, nb_range[0]), nb_range[1]))
     cfg_dict = asdict(cfg)
-    store = Store(results, {"scan": cfg_dict, "design": design.as_dict()})
+    probe = dict(probe or {})
+    store = Store(results, {"scan": cfg_dict, "design": design.as_dict(), "probe": probe})
     planned: set[tuple[int, int]] = set(store.results)
     done = [len(store.results)]
 
     def run(pairs: list[tuple[int, int]], runner: _Runner) -> None:
         planned.update(pairs)
         todo = [p for p in dict.fromkeys(pairs) if p not in store.results]
-        for r in runner.map([(nq, nb, cfg_dict, design, model) for nq, nb in todo]):
+        for r in runner.map([(nq, nb, cfg_dict, design, model, probe) for nq, nb in todo]):
             store.add(r)
             done[0] += 1
             if progress:

@@ -40,7 +40,7 @@ enum {
   VR_OUT_END,
   /* Float64 parameters (probe config keys, see kKeys) */
   VR_PAR0 = 100,
-  VR_FORCE_MODEL = 200, VR_SAMPLE = 201, VR_SEED = 202,
+  VR_FORCE_MODEL = 200, VR_SAMPLE = 201, VR_SEED = 202, VR_TIP_SHAPE = 203,
 };
 
 static const afm_var kVars[] = {
@@ -77,7 +77,8 @@ static const afm_var kVars[] = {
   {VR_PAR0 + 0, "f0_hz", AFM_FLOAT64, AFM_PARAMETER, "Hz", "cantilever first resonance"},
   {VR_PAR0 + 1, "k_n_per_m", AFM_FLOAT64, AFM_PARAMETER, "N/m", "cantilever stiffness"},
   {VR_PAR0 + 2, "q", AFM_FLOAT64, AFM_PARAMETER, "", "cantilever quality factor"},
-  {VR_PAR0 + 3, "tip_radius_m", AFM_FLOAT64, AFM_PARAMETER, "m", "tip radius"},
+  {VR_PAR0 + 3, "tip_radius_m", AFM_FLOAT64, AFM_PARAMETER, "m",
+   "tip radius R (the apex sphere)"},
   {VR_PAR0 + 4, "tip_youngs_modulus_pa", AFM_FLOAT64, AFM_PARAMETER, "Pa",
    "tip Young's modulus"},
   {VR_PAR0 + 5, "tip_poisson_ratio", AFM_FLOAT64, AFM_PARAMETER, "", "tip Poisson ratio"},
@@ -93,6 +94,10 @@ static const afm_var kVars[] = {
    "thermal noise temperature (0: no noise)"},
   {VR_PAR0 + 12, "stats_period_s", AFM_FLOAT64, AFM_PARAMETER, "s",
    "period of the force statistics outputs (the servo period)"},
+  {VR_PAR0 + 13, "cone_half_angle_rad", AFM_FLOAT64, AFM_PARAMETER, "rad",
+   "half-angle of the tip's cone from its axis (tip_shape cone), in (0, pi/2)"},
+  {VR_TIP_SHAPE, "tip_shape", AFM_STRING, AFM_PARAMETER, "",
+   "tip: cone (capped by the apex sphere, tangent to it) or sphere (the apex sphere)"},
   {VR_FORCE_MODEL, "force_model", AFM_STRING, AFM_PARAMETER, "",
    "tip-sample force model: dmt, hertz, lj or jkr"},
   {VR_SAMPLE, "sample", AFM_STRING, AFM_PARAMETER, "",
@@ -105,7 +110,7 @@ static const afm_var kVars[] = {
 static const char* const kKeys[] = {
   "f0", "k", "q", "tip_radius", "tip_youngs_modulus", "tip_poisson_ratio",
   "sample_youngs_modulus", "sample_poisson_ratio", "hamaker", "a0", "viscosity",
-  "temperature", "servo_period"};
+  "temperature", "servo_period", "cone_half_angle"};
 #define NPAR ((int)(sizeof(kKeys) / sizeof(kKeys[0])))
 
 static const char* const kAxes[3] = {"stage_z", "scanner_x", "scanner_y"};
@@ -114,6 +119,7 @@ typedef struct {
   double par[NPAR];
   char force_model[16];
   char sample[16];
+  char tip_shape[16];
   int seed;
   double in[4];           /* z, x, y commands, drive amplitude */
 } settings;
@@ -328,6 +334,8 @@ static int read_defaults(afm_model* p, const mjModel* m) {
   const char* fm = mj_getPluginConfig(m, inst, "force_model");
   snprintf(s->force_model, sizeof(s->force_model), "%s", fm && *fm ? fm : "dmt");
   snprintf(s->sample, sizeof(s->sample), "grating");
+  const char* ts = mj_getPluginConfig(m, inst, "tip_shape");
+  snprintf(s->tip_shape, sizeof(s->tip_shape), "%s", ts && *ts ? ts : "sphere");
   double seed = 0;
   if (cfg_number(m, inst, "seed", &seed)) seed = 0;
   s->seed = (int)seed;
@@ -411,7 +419,7 @@ static int build(afm_model* p, void* arg) {
   char value[64];
   char* xml = (char*)malloc(strlen(p->xml) + 1);
   strcpy(xml, p->xml);
-  for (int i = 0; i < NPAR + 3; i++) {
+  for (int i = 0; i < NPAR + 4; i++) {
     const char* key;
     if (i < NPAR) {
       key = kKeys[i];
@@ -422,6 +430,9 @@ static int build(afm_model* p, void* arg) {
     } else if (i == NPAR + 1) {
       key = "seed";
       snprintf(value, sizeof(value), "%d", p->cur.seed);
+    } else if (i == NPAR + 2) {
+      key = "tip_shape";
+      snprintf(value, sizeof(value), "%s", p->cur.tip_shape);
     } else {
       key = "free_amplitude";
       snprintf(value, sizeof(value), "%.17g", p->cur.in[3]);
@@ -703,6 +714,7 @@ int afm_model_set_boolean(afm_model* p, unsigned vr, int v) {
 int afm_model_get_string(afm_model* p, unsigned vr, const char** v) {
   if (vr == VR_FORCE_MODEL) *v = p->cur.force_model;
   else if (vr == VR_SAMPLE) *v = p->cur.sample;
+  else if (vr == VR_TIP_SHAPE) *v = p->cur.tip_shape;
   else return AFM_ERROR;
   return AFM_OK;
 }
@@ -721,6 +733,12 @@ int afm_model_set_string(afm_model* p, unsigned vr, const char* v) {
       return AFM_ERROR;
     }
     snprintf(p->cur.sample, sizeof(p->cur.sample), "%s", v);
+  } else if (vr == VR_TIP_SHAPE) {
+    if (strcmp(v, "sphere") && strcmp(v, "cone")) {
+      logf_(p, AFM_ERROR, "tip_shape = '%s' is not one of sphere, cone", v);
+      return AFM_ERROR;
+    }
+    snprintf(p->cur.tip_shape, sizeof(p->cur.tip_shape), "%s", v);
   } else {
     return AFM_ERROR;
   }

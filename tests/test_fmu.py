@@ -156,6 +156,8 @@ def test_start_values_are_the_models(fmus):
     assert float(start["q"]) == float(plant.config["q"])
     assert float(start["drive_amplitude_m"]) == float(plant.config["free_amplitude"])
     assert start["force_model"] == plant.config["force_model"]
+    assert start["tip_shape"] == plant.config["tip_shape"] == "cone"
+    assert float(start["cone_half_angle_rad"]) == float(plant.config["cone_half_angle"])
     z = next(v for v in md.modelVariables if v.name == "z_command_m")
     assert (float(z.min), float(z.max)) == plant.travel_m["stage_z"]
     cmd = read_model_description(str(fmus["controller", "2.0"]))
@@ -384,6 +386,27 @@ def test_parameters_take_effect(fmus):
     assert stiff.run(0, 20)[-1, 1] != python_open_loop(20)[-1, 1]
     for x in (grating, flat, stiff):
         x.free()
+
+
+@pytest.mark.parametrize("tip", [{"tip_shape": "sphere"}, {"cone_half_angle_rad": 0.2},
+                                 {"tip_shape": "cone", "cone_half_angle_rad": 0.6}])
+def test_tip_parameters_match_the_python_plant(fmus, tip):
+    """10 nm off a line's edge the cone's flank raises the surface under the apex: the
+    FMU's tip parameters give the Python plant's surface there, bit for bit."""
+    x = -(0.75e-6 + 10e-9)  # the scanner moves the sample: the tip is over x = 0.76 um
+    f = Instance(fmus["plant", "3.0"], "tip")
+    f.init(z_command_m=5e-6, x_command_m=x, **tip)
+    f.advance(5e-6)
+    got = f.get("surface_height_m")[0] - f.get("stage_z_m")[0]
+    f.free()
+    probe = {"tip_shape": tip.get("tip_shape", "cone")}
+    if "cone_half_angle_rad" in tip:
+        probe["cone_half_angle"] = tip["cone_half_angle_rad"]
+    plant = Plant(probe=probe)
+    plant.reset(5e-6, x, 0.0)
+    m = plant.step(5e-6, x, 0.0)
+    assert got == m.surface_height_m - m.stage_z_m
+    assert (got > 1e-9) == (probe["tip_shape"] == "cone")  # the sphere stays on the floor
 
 
 def test_controller_refuses_an_unstable_filter(fmus):

@@ -43,8 +43,8 @@ def test_rc_beats_pi_at_21_um_s(plant_design):
     res = {rc: scan(plant, ScanConfig(rc=rc, lines=4, speed_m_s=21e-6), design=d)
            for rc in (False, True)}
     assert res[True].summary["cse"] < res[False].summary["cse"]
-    assert (res[True].summary["force_deviation_rms_n"]
-            < res[False].summary["force_deviation_rms_n"])
+    assert (res[True].summary["true_force_deviation_rms_n"]
+            < res[False].summary["true_force_deviation_rms_n"])
 
 
 def test_engage_force_is_bounded(plant_design):

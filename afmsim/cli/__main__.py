@@ -1,0 +1,5 @@
+import sys
+
+from afmsim.cli import main
+
+sys.exit(main())

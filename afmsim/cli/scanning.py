@@ -1,0 +1,298 @@
+"""The scanning commands: scan (the main job), tune and reproduce."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+import numpy as np
+
+from afmsim.cli import common
+
+
+def _sample(args: argparse.Namespace):
+    """The sample chosen on the command line (None: the model's own)."""
+    from afmsim import samples
+
+    walls = math.radians(args.sidewall_angle)
+    if not math.isfinite(walls) or not 0 <= args.sidewall_angle < 90:
+        raise ValueError(f"--sidewall-angle {args.sidewall_angle!r} deg must be in [0, 90) "
+                         "(from the vertical)")
+    shaped = args.sidewall_angle != 0.0 or args.edge_radius != 0.0
+    if args.sample != "grating" and shaped:
+        raise ValueError("--sidewall-angle and --edge-radius shape the grating; the sample "
+                         f"is {args.sample!r}")
+    if args.sample == "grating" and args.angle == 0.0 and args.pitch is None and not shaped:
+        return None
+    if args.sample == "grating":
+        pitch = args.pitch or 3e-6
+        kw = {"pitch_m": pitch, "sidewall_rad": walls, "edge_radius_m": args.edge_radius}
+        if args.angle == 0.0:
+            return samples.grating(**kw)
+        return samples.grating(angle_rad=math.radians(args.angle), half_x_m=4e-6,
+                               half_y_m=4e-6, pixel_m=10e-9, **kw)
+    if args.sample == "flat":
+        return samples.flat()
+    return samples.load_height_map(args.sample, args.pixel_size, args.height_scale)
+
+
+def _scan_compare(args: argparse.Namespace) -> int:
+    """PI against PI + RC on the same scan, with the RC's improvement."""
+    from dataclasses import replace
+
+    from tqdm import tqdm
+
+    from afmsim.plant import Plant
+    from afmsim.scan import ScanConfig, design_for_scan, scan
+
+    plant = Plant(args.model, sample=_sample(args), probe=common.probe_overrides(args))
+    cfg0 = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
+                      speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint,
+                      indentation_limit_ratio=args.indentation_limit)
+    cfg0.validate(plant)
+    design = design_for_scan(plant, cfg0, **common.design_kwargs(args))
+    common.print_design(design)
+    results = {}
+    for rc in (False, True):
+        cfg = replace(cfg0, rc=rc)
+        n = int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
+        with tqdm(total=cfg.lines * n, unit="tick", desc="PI+RC" if rc else "PI",
+                  disable=not sys.stderr.isatty()) as bar:
+            results[rc] = scan(plant, cfg, design=design,
+                               out=f"{args.out}/{'pirc' if rc else 'pi'}", progress=bar.update)
+    print(f"grating scan, {args.lines} lines of {args.size * 1e6:g} um at "
+          f"{args.speed * 1e6:g} um/s: PI against PI + RC (nq = {design.nq}, "
+          f"nb = {design.nb})")
+    print(f"  {'metric':28s} {'PI':>12s} {'PI+RC':>12s} {'RC gain':>9s}")
+    for key, label, scale in (("cse", "CSE", 1), ("error_rms_m", "error RMS (nm)", 1e9),
+                              ("profile_error_m", "profile error (nm)", 1e9),
+                              *common.FORCE_ROWS):
+        a, b = results[False].summary[key], results[True].summary[key]
+        print(f"  {label:28s} {a * scale:12.4g} {b * scale:12.4g} {100 * (1 - b / a):+8.1f} %")
+    return 0
+
+
+def cmd_scan(args: argparse.Namespace) -> int:
+    """The main job: a tapping-mode scan of the grating in closed loop."""
+    import json
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from afmsim.plant import Plant
+    from afmsim.scan import ScanConfig, design_for_scan, scan
+
+    if args.compare:
+        return _scan_compare(args)
+    plant = Plant(args.model, sample=_sample(args), probe=common.probe_overrides(args))
+    cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
+                     speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint,
+                     rc=args.controller == "pirc",
+                     indentation_limit_ratio=args.indentation_limit)
+    cfg.validate(plant)
+    design = design_for_scan(plant, cfg, **common.design_kwargs(args))
+    common.print_design(design)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if design.nb_reading is not None:
+        from afmsim import figures
+
+        png = figures.nb_phase(out / "nb_phase.png", design.nb_reading, design.g.dt)
+        print(f"  nb phase plot: {png}")
+    n = int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
+    recorder = None
+    if args.rrd != "none":
+        from afmsim.recording import ScanRecorder
+
+        a_free = float(plant.config["free_amplitude"])
+        recorder = ScanRecorder(args.rrd or out / "scan.rrd",
+                                {"scan": vars(args) | {"command": "scan"},
+                                 "probe": dict(plant.config),
+                                 "tip": common.describe_tip(plant.config)},
+                                height_range_m=2.5 * cfg.step_height_m,
+                                force_range_n=(0.0, 50e-9),
+                                error_range_m=(-0.3 * a_free, 0.3 * a_free),
+                                spawn=args.spawn)
+        recorder.model3d(plant.model)
+    T = plant.servo_period_s
+    with tqdm(total=cfg.lines * n, unit="tick", desc="scanning",
+              disable=not sys.stderr.isatty()) as bar:
+        def on_line(line, sig, images):
+            if recorder is not None:
+                recorder.line(line, line * n * T, T,
+                              {k: sig[k] for k in ("amplitude_m", "error_m", "z_command_m",
+                                                   "stage_z_m", "mean_force_n",
+                                                   "peak_force_n")},
+                              {"height_m": images["height_sensor_m"],
+                               "mean_force_n": images["mean_force_n"],
+                               "error_m": images["error_m"]},
+                              burst=plant.deflection_burst())
+                recorder.poses(plant.model, plant.data)
+
+        r = scan(plant, cfg, design=design, out=out, progress=bar.update, on_line=on_line)
+    if recorder is not None:
+        recorder.metrics(r.summary)
+        recorder.close()
+    s = r.summary
+    name = "PI+RC" if cfg.rc else "PI"
+    what = plant.sample.name if plant.sample is not None else "the default grating"
+    print(common.describe_tip(plant.config))
+    print(f"{name} scan of {what}: {cfg.lines} lines x {cfg.pixels} px, "
+          f"{cfg.size_m * 1e6:g} um at {cfg.speed_m_s * 1e6:g} um/s, setpoint "
+          f"{cfg.setpoint:g} of the free amplitude")
+    print(f"engage: {r.engage['time_s'] * 1e3:.1f} ms, peak force "
+          f"{r.engage['peak_force_n'] * 1e9:.1f} nN")
+    rows = [("CSE (Eq. 11)", s["cse"], ""), ("error RMS", s["error_rms_m"] * 1e9, "nm"),
+            ("error mean |e|", s["error_mean_abs_m"] * 1e9, "nm"),
+            ("profile error (last trace)", s["profile_error_m"] * 1e9, "nm")]
+    for label, v, unit in rows:
+        print(f"  {label:36s} {v:12.4g} {unit}")
+    common.print_forces(s)
+    print(f"results: {out}/" + (f", recording: {recorder.path}" if recorder else ""))
+    (out / "summary.json").write_text(json.dumps({"summary": s, "engage": r.engage},
+                                                 indent=2, default=float))
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    """The paper's search of nb and nq minimising the CSE, scans in parallel."""
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from afmsim import figures
+    from afmsim import tune as tn
+    from afmsim.plant import Plant
+    from afmsim.scan import ScanConfig, design_for_scan
+
+    plant = Plant(args.model, probe=common.probe_overrides(args))
+    cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
+                     speed_m_s=args.speed, setpoint=args.setpoint)
+    cfg.validate(plant)
+    design = design_for_scan(plant, cfg, **common.design_kwargs(args))
+    common.print_design(design)
+    nq_range = tuple(args.nq_range) if args.nq_range else None
+    nb_range = tuple(args.nb_range) if args.nb_range else None
+    start = (args.nq if args.nq is not None else design.nq,
+             args.nb if args.nb is not None else design.nb)
+    with tqdm(total=0, unit="scan", desc="tuning", disable=not sys.stderr.isatty()) as bar:
+        def progress(r, done, planned):
+            bar.total = planned
+            bar.update(done - bar.n)
+            bar.set_postfix(nq=r.nq, nb=r.nb, cse=f"{r.cse:.4g}")
+
+        o = tn.tune(design, cfg, nq_range=nq_range, nb_range=nb_range, start=start,
+                    grid=args.grid, results=args.results, workers=args.workers,
+                    scheduler=args.scheduler, model=args.model, progress=progress,
+                    probe=common.probe_overrides(args))
+    best, res = o.best, o.results
+    print(f"{'nq':>4s} {'nb':>4s} {'CSE':>10s} {'true force dev. RMS (nN)':>25s}")
+    for (nq, nb), r in sorted(res.items()):
+        mark = "  <- best" if (nq, nb) == best else ""
+        print(f"{nq:4d} {nb:4d} {r.cse:10.4g} {r.true_force_deviation_rms_n * 1e9:25.4g}{mark}")
+    print(f"searched nq {o.nq_range[0]} .. {o.nq_range[1]}, nb {o.nb_range[0]} .. "
+          f"{o.nb_range[1]} ({len(res)} scans)")
+    for note in o.edge_notes:
+        print(note)
+    png = figures.tune_map(Path(args.results).with_suffix(".png"), res, best, o.path)
+    print(f"best: nq = {best[0]}, nb = {best[1]} (results in {args.results}; map {png})")
+    if args.rrd != "none":
+        from afmsim.recording import record_series
+
+        order = sorted(res)
+        path = record_series(args.rrd or Path(args.results).with_suffix(".rrd"),
+                             np.arange(len(order)),
+                             {"nq": [p[0] for p in order], "nb": [p[1] for p in order],
+                              "cse": [res[p].cse for p in order],
+                              "true_force_deviation_rms_n":
+                                  [res[p].true_force_deviation_rms_n for p in order]},
+                             vars(args) | {"best": best}, sequence="evaluation",
+                             spawn=args.spawn)
+        print(f"recording: {path}")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    """Every experiment of the reference paper, and a report folder."""
+    from afmsim import reproduce
+
+    mode = reproduce.FULL if args.full else reproduce.QUICK
+    path = reproduce.run(args.out, mode, progress=lambda s: print(f"  {s}", file=sys.stderr),
+                         probe=common.probe_overrides(args))
+    print(f"report: {path}")
+    return 0
+
+
+def _add_sample_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("sample")
+    g.add_argument("--sample", default="grating",
+                   help="grating (default), flat, or a height map: .npy (m) or 16-bit PNG/TIFF")
+    g.add_argument("--angle", type=float, default=0.0, help="grating rotation, degrees")
+    g.add_argument("--pitch", type=float, default=None, help="grating pitch, m (default 3e-6)")
+    g.add_argument("--sidewall-angle", type=float, default=0.0, metavar="DEG",
+                   help="grating walls, degrees from the vertical (default 0: vertical, as "
+                        "the model's grating)")
+    g.add_argument("--edge-radius", type=float, default=0.0, metavar="M",
+                   help="radius of the grating's rounded edges, m (default 0: sharp)")
+    g.add_argument("--pixel-size", type=float, default=10e-9,
+                   help="height map pixel size, m (default 1e-8)")
+    g.add_argument("--height-scale", type=float, default=None,
+                   help="PNG/TIFF height map: metres per count")
+
+
+def add_parsers(sub) -> None:
+    sc = sub.add_parser("scan", help="the main job: closed-loop tapping-mode scan of the "
+                                     "default grating; writes images, a recording and prints "
+                                     "a summary")
+    sc.add_argument("--speed", type=float, default=21e-6, help="scan speed, m/s (default 21e-6)")
+    sc.add_argument("--size", type=float, default=3e-6, help="trace length, m (default 3e-6)")
+    sc.add_argument("--height", type=float, default=0.0,
+                    help="extent along y, m (default 0: the same line)")
+    sc.add_argument("--lines", type=int, default=4, help="number of lines (default 4)")
+    sc.add_argument("--pixels", type=int, default=128, help="pixels per trace (default 128)")
+    sc.add_argument("--setpoint", type=float, default=0.7,
+                    help="amplitude setpoint, fraction of the free amplitude (default 0.7)")
+    sc.add_argument("--controller", choices=("pi", "pirc"), default="pirc",
+                    help="z controller (default pirc: PI + repetitive)")
+    sc.add_argument("--indentation-limit", type=float, default=0.5, metavar="RATIO",
+                    help="the contact-law guard: count servo periods whose peak indentation "
+                         "exceeds RATIO times the tip radius (default 0.5)")
+    common.add_design_args(sc)
+    _add_sample_args(sc)
+    common.add_tip_args(sc)
+    sc.add_argument("--compare", action="store_true",
+                    help="scan with PI and with PI + RC and print the RC's improvement")
+    sc.add_argument("--out", default="afmsim-out/scan", help="output folder")
+    sc.add_argument("--rrd", default="", help="recording path (default OUT/scan.rrd; 'none': off)")
+    sc.add_argument("--spawn", action="store_true", help="also open a live rerun viewer")
+    tu = sub.add_parser("tune", help="search the RC advances nb, nq minimising the CSE "
+                                     "(iterative as the paper, or --grid), scans in parallel")
+    tu.add_argument("--grid", action="store_true", help="scan the full grid")
+    tu.add_argument("--nq-range", type=int, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="nq range (default: the designed nq +-10; widened when the best "
+                         "lies on an edge)")
+    tu.add_argument("--nb-range", type=int, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="nb range (default 1 .. max(10, 2 nb); widened likewise)")
+    common.add_design_args(tu)
+    common.add_tip_args(tu)
+    tu.add_argument("--speed", type=float, default=21e-6, help="scan speed, m/s")
+    tu.add_argument("--size", type=float, default=3e-6, help="trace length, m")
+    tu.add_argument("--lines", type=int, default=3, help="lines per scan (default 3)")
+    tu.add_argument("--pixels", type=int, default=64, help="pixels per trace")
+    tu.add_argument("--setpoint", type=float, default=0.7, help="fraction of free amplitude")
+    tu.add_argument("--results", default="afmsim-out/tune.jsonl",
+                    help="results file, appended as scans finish; a rerun resumes from it")
+    tu.add_argument("--workers", type=int, default=None, help="local processes (default: cores)")
+    tu.add_argument("--rrd", default="",
+                    help="recording path (default: the results file with .rrd; 'none': off)")
+    tu.add_argument("--scheduler", default=None,
+                    help="Dask distributed scheduler address (e.g. tcp://host:8786) instead "
+                         "of local processes")
+    tu.add_argument("--spawn", action="store_true",
+                    help="also show the recording in a live rerun viewer (needs a display)")
+    rp = sub.add_parser("reproduce", help="the whole reference paper in simulation, with a "
+                                          "report (quick mode by default; resumable)")
+    rp.add_argument("--full", action="store_true", help="the full mode (long)")
+    rp.add_argument("--out", default="afmsim-out/report", help="report folder")
+    common.add_tip_args(rp)
