@@ -58,7 +58,18 @@ def load_plugin() -> ctypes.CDLL:
     lib.afmsim_probe_slot.restype = ctypes.c_int
     lib.afmsim_probe_slot.argtypes = [ctypes.c_char_p]
     lib.afmsim_probe_nsensor.restype = ctypes.c_int
+    lib.afmsim_check_state.restype = ctypes.c_int
+    lib.afmsim_check_state.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_char_p,
+                                       ctypes.c_int]
     return lib
+
+
+def check_state(model: mujoco.MjModel, data: mujoco.MjData) -> str | None:
+    """Why the afmsim plugins cannot run from data's state (a restored one), or None."""
+    buf = ctypes.create_string_buffer(256)
+    if load_plugin().afmsim_check_state(model._address, data._address, buf, len(buf)) == 0:
+        return None
+    return buf.value.decode()
 
 
 def state_slot(name: str) -> int:

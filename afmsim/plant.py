@@ -496,11 +496,19 @@ class Plant:
         return out
 
     def set_state(self, state: np.ndarray) -> None:
-        """Restore a state from get_state; the continuation is bit-identical."""
+        """Restore a state from get_state; the continuation is bit-identical. A state the
+        plugins cannot run from (a counter or index out of range, a value not finite) is
+        refused with a ValueError, and the plant keeps its state."""
         state = np.asarray(state, dtype=float)
         if state.shape != (self._nstate,):
             raise ValueError(f"state must have shape ({self._nstate},), got {state.shape}")
+        before = self.get_state()
         mujoco.mj_setState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        why = _native.check_state(self.model, self.data)
+        if why is not None:
+            mujoco.mj_setState(self.model, self.data, before,
+                               mujoco.mjtState.mjSTATE_INTEGRATION)
+            raise ValueError(f"refused state: {why}")
         mujoco.mj_forward(self.model, self.data)
 
     # ------------------------------------------------------------------ parameters

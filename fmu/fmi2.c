@@ -24,6 +24,7 @@ typedef struct {
   int logging_on;
   mode_t_ mode;
   double start_time;
+  int preset;  /* a state was set before initialization */
   State* states;
 } Instance;
 
@@ -164,14 +165,17 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined,
                                fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
   INSTANCE(c);
   (void)toleranceDefined; (void)tolerance; (void)stopTimeDefined; (void)stopTime;
-  if (in->mode != M_INSTANTIATED) return fail(in, "SetupExperiment: not instantiated");
+  if (in->mode != M_INSTANTIATED && !(in->mode == M_STEP && in->preset))
+    return fail(in, "SetupExperiment: not instantiated");
   in->start_time = startTime;
   return fmi2OK;
 }
 
 fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
   INSTANCE(c);
-  if (in->mode != M_INSTANTIATED) return fail(in, "EnterInitializationMode: not instantiated");
+  /* after a state set right after instantiation, initialization keeps that state */
+  if (in->mode != M_INSTANTIATED && !(in->mode == M_STEP && in->preset))
+    return fail(in, "EnterInitializationMode: not instantiated");
   in->mode = M_INIT;
   return fmi2OK;
 }
@@ -184,6 +188,7 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
     return fmi2Error;
   }
   in->mode = M_STEP;
+  in->preset = 0;
   return fmi2OK;
 }
 
@@ -197,6 +202,7 @@ fmi2Status fmi2Reset(fmi2Component c) {
   INSTANCE(c);
   afm_model_reset(in->model);
   in->mode = M_INSTANTIATED;
+  in->preset = 0;
   in->start_time = 0.0;
   return fmi2OK;
 }
@@ -337,7 +343,9 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
   INSTANCE(c);
   State* s = (State*)FMUstate;
   if (!s || !owned(in, s)) return fail(in, "SetFMUstate: not a state of this instance");
+  const int before = in->mode == M_INSTANTIATED || in->mode == M_INIT;
   if (afm_model_load(in->model, s->data, s->size) != AFM_OK) return fmi2Error;
+  if (before) in->preset = 1;
   in->mode = M_STEP;
   return fmi2OK;
 }
@@ -375,9 +383,10 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serialized[],
                                    fmi2FMUstate* FMUstate) {
   INSTANCE(c);
   if (!FMUstate || !serialized) return fail(in, "DeSerializeFMUstate: NULL pointer");
-  if (size != afm_model_state_size(in->model))
+  size_t n = afm_model_state_size(in->model);
+  if (size != n)
     return fail(in, "DeSerializeFMUstate: %zu bytes is not a state of this instance (%zu)", size,
-                afm_model_state_size(in->model));
+                n);
   State* s = (State*)*FMUstate;
   if (!s || !owned(in, s) || s->size != size) s = new_state(in, size);
   if (!s) return fail(in, "DeSerializeFMUstate: out of memory");

@@ -10,6 +10,13 @@
 
 typedef enum { M_INSTANTIATED, M_INIT, M_STEP, M_TERMINATED, M_ERROR } mode_t_;
 
+typedef struct State State;
+struct State {
+  State* next;  /* the instance's states, to tell its own from any other pointer */
+  size_t size;
+  unsigned char data[];
+};
+
 typedef struct {
   afm_model* model;
   char* name;
@@ -18,12 +25,9 @@ typedef struct {
   int logging_on;
   mode_t_ mode;
   double start_time;
+  int preset;  /* a state was set before initialization */
+  State* states;
 } Instance;
-
-typedef struct {
-  size_t size;
-  unsigned char data[];
-} State;
 
 static void model_log(void* env, int status, const char* category, const char* message) {
   Instance* in = (Instance*)env;
@@ -130,6 +134,11 @@ void fmi3FreeInstance(fmi3Instance instance) {
   Instance* in = (Instance*)instance;
   if (!in) return;
   afm_model_free(in->model);
+  while (in->states) {
+    State* next = in->states->next;
+    free(in->states);
+    in->states = next;
+  }
   free(in->name);
   free(in);
 }
@@ -139,7 +148,9 @@ fmi3Status fmi3EnterInitializationMode(fmi3Instance instance, fmi3Boolean tolera
                                        fmi3Boolean stopTimeDefined, fmi3Float64 stopTime) {
   INSTANCE(instance);
   (void)toleranceDefined; (void)tolerance; (void)stopTimeDefined; (void)stopTime;
-  if (in->mode != M_INSTANTIATED) return fail(in, "EnterInitializationMode: not instantiated");
+  /* after a state set right after instantiation, initialization keeps that state */
+  if (in->mode != M_INSTANTIATED && !(in->mode == M_STEP && in->preset))
+    return fail(in, "EnterInitializationMode: not instantiated");
   in->start_time = startTime;
   in->mode = M_INIT;
   return fmi3OK;
@@ -153,6 +164,7 @@ fmi3Status fmi3ExitInitializationMode(fmi3Instance instance) {
     return fmi3Error;
   }
   in->mode = M_STEP;
+  in->preset = 0;
   return fmi3OK;
 }
 
@@ -171,6 +183,7 @@ fmi3Status fmi3Reset(fmi3Instance instance) {
   INSTANCE(instance);
   afm_model_reset(in->model);
   in->mode = M_INSTANTIATED;
+  in->preset = 0;
   in->start_time = 0.0;
   return fmi3OK;
 }
@@ -343,18 +356,45 @@ fmi3Status fmi3GetVariableDependencies(fmi3Instance instance, fmi3ValueReference
 
 /* ---------------------------------------------------------------- FMU state */
 
+static int owned(Instance* in, const State* s) {
+  for (State* p = in->states; p; p = p->next) if (p == s) return 1;
+  return 0;
+}
+
+static void unlink_state(Instance* in, State* s) {
+  for (State** p = &in->states; *p; p = &(*p)->next) {
+    if (*p == s) {
+      *p = s->next;
+      return;
+    }
+  }
+}
+
+static State* new_state(Instance* in, size_t n) {
+  State* s = (State*)malloc(sizeof(State) + n);
+  if (!s) return NULL;
+  s->size = n;
+  s->next = in->states;
+  in->states = s;
+  return s;
+}
+
 fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
   INSTANCE(instance);
   if (!FMUState) return fail(in, "GetFMUState: NULL pointer");
   size_t n = afm_model_state_size(in->model);
-  if (n == 0) return fail(in, "GetFMUState: no state before initialization ends");
+  if (n == 0) return fail(in, "GetFMUState: the plant cannot be built with these parameters");
+  /* a pointer this instance did not hand out is treated as NULL (never written to) */
   State* s = (State*)*FMUState;
-  if (!s || s->size != n) {
-    free(s);
-    s = (State*)malloc(sizeof(State) + n);
-    if (!s) return fail(in, "GetFMUState: out of memory");
-    s->size = n;
+  if (s && (!owned(in, s) || s->size != n)) {
+    if (owned(in, s)) {
+      unlink_state(in, s);
+      free(s);
+    }
+    s = NULL;
   }
+  if (!s) s = new_state(in, n);
+  if (!s) return fail(in, "GetFMUState: out of memory");
   *FMUState = s;
   return afm_model_save(in->model, s->data, n) == AFM_OK ? fmi3OK : fmi3Error;
 }
@@ -362,26 +402,32 @@ fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
 fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
   INSTANCE(instance);
   State* s = (State*)FMUState;
-  if (!s) return fail(in, "SetFMUState: NULL state");
+  if (!s || !owned(in, s)) return fail(in, "SetFMUState: not a state of this instance");
+  const int before = in->mode == M_INSTANTIATED || in->mode == M_INIT;
   if (afm_model_load(in->model, s->data, s->size) != AFM_OK) return fmi3Error;
+  if (before) in->preset = 1;
   in->mode = M_STEP;
   return fmi3OK;
 }
 
 fmi3Status fmi3FreeFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
   INSTANCE(instance);
-  if (FMUState) {
-    free(*FMUState);
-    *FMUState = NULL;
-  }
+  if (!FMUState || !*FMUState) return fmi3OK;
+  State* s = (State*)*FMUState;
+  if (!owned(in, s)) return fail(in, "FreeFMUState: not a state of this instance");
+  unlink_state(in, s);
+  free(s);
+  *FMUState = NULL;
   return fmi3OK;
 }
 
 fmi3Status fmi3SerializedFMUStateSize(fmi3Instance instance, fmi3FMUState FMUState,
                                       size_t* size) {
   INSTANCE(instance);
-  if (!FMUState) return fail(in, "SerializedFMUStateSize: NULL state");
-  *size = ((State*)FMUState)->size;
+  State* s = (State*)FMUState;
+  if (!s || !owned(in, s) || !size)
+    return fail(in, "SerializedFMUStateSize: not a state of this instance");
+  *size = s->size;
   return fmi3OK;
 }
 
@@ -389,7 +435,8 @@ fmi3Status fmi3SerializeFMUState(fmi3Instance instance, fmi3FMUState FMUState,
                                  fmi3Byte serializedState[], size_t size) {
   INSTANCE(instance);
   State* s = (State*)FMUState;
-  if (!s) return fail(in, "SerializeFMUState: NULL state");
+  if (!s || !owned(in, s)) return fail(in, "SerializeFMUState: not a state of this instance");
+  if (!serializedState) return fail(in, "SerializeFMUState: NULL buffer");
   if (size < s->size) return fail(in, "SerializeFMUState: %zu bytes, %zu needed", size, s->size);
   memcpy(serializedState, s->data, s->size);
   return fmi3OK;
@@ -399,13 +446,13 @@ fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte seriali
                                    size_t size, fmi3FMUState* FMUState) {
   INSTANCE(instance);
   if (!FMUState || !serializedState) return fail(in, "DeserializeFMUState: NULL pointer");
-  /* checked against this instance's layout (afm_model_load checks it again on use) */
-  if (size != afm_model_state_size(in->model))
+  /* checked against this instance's layout here, and in full by afm_model_load on use */
+  size_t n = afm_model_state_size(in->model);
+  if (size != n)
     return fail(in, "DeserializeFMUState: %zu bytes is not a state of this instance (%zu)",
-                size, afm_model_state_size(in->model));
-  State* s = (State*)malloc(sizeof(State) + size);
+                size, n);
+  State* s = new_state(in, size);
   if (!s) return fail(in, "DeserializeFMUState: out of memory");
-  s->size = size;
   memcpy(s->data, serializedState, size);
   *FMUState = s;
   return fmi3OK;

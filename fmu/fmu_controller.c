@@ -73,6 +73,7 @@ struct afm_model {
   settings defaults, cur;
   afm_pirc* c;
   int initialized;
+  int preloaded;  /* a state was set before initialization: initialization keeps it */
   int rc_applied;
   long long nstep;
   double start_time;
@@ -217,6 +218,10 @@ void afm_model_free(afm_model* p) {
 
 int afm_model_initialize(afm_model* p, double start_time) {
   settings* s = &p->cur;
+  if (p->preloaded == 2 && p->initialized == 1) {  /* given a state before: it goes on */
+    p->preloaded = 0;
+    return AFM_OK;
+  }
   afm_pirc_free(p->c);
   p->c = NULL;
   p->initialized = -1;
@@ -301,6 +306,7 @@ int afm_model_reset(afm_model* p) {
   p->c = NULL;
   p->cur = p->defaults;
   p->initialized = 0;
+  p->preloaded = 0;
   p->nstep = 0;
   return AFM_OK;
 }
@@ -316,13 +322,23 @@ int afm_model_get_float64(afm_model* p, unsigned vr, double* v) {
   return AFM_OK;
 }
 
+/* a parameter changes: a controller built before initialization only to size a state
+ * is built again at initialization, with it */
+static void unsize(afm_model* p) {
+  if (p->preloaded != 1) return;
+  afm_pirc_free(p->c);
+  p->c = NULL;
+  p->initialized = 0;
+  p->preloaded = 0;
+}
+
 int afm_model_set_float64(afm_model* p, unsigned vr, double v) {
   if (!isfinite(v)) {
     logf_(p, AFM_ERROR, "%s = %g is not finite", afm_var_name(vr), v);
     return AFM_ERROR;
   }
   if (vr == VR_AMP) p->cur.amplitude = v;
-  else if (vr >= VR_SETPOINT && vr <= VR_PERIOD) p->cur.real[vr - VR_SETPOINT] = v;
+  else if (vr >= VR_SETPOINT && vr <= VR_PERIOD) unsize(p), p->cur.real[vr - VR_SETPOINT] = v;
   else return AFM_ERROR;
   return AFM_OK;
 }
@@ -345,6 +361,7 @@ int afm_model_set_int32(afm_model* p, unsigned vr, int v) {
     logf_(p, AFM_ERROR, "%s = %d must be >= 0", afm_var_name(vr), v);
     return AFM_ERROR;
   }
+  unsize(p);
   if (vr == VR_N) p->cur.n = v;
   else if (vr == VR_NQ) p->cur.nq = v;
   else if (vr == VR_NB) p->cur.nb = v;
@@ -381,6 +398,7 @@ int afm_model_set_string(afm_model* p, unsigned vr, const char* v) {
     logf_(p, AFM_ERROR, "%s is longer than %d characters", afm_var_name(vr), MAX_SOS_TEXT - 1);
     return AFM_ERROR;
   }
+  unsize(p);
   if (vr == VR_QSOS) strcpy(p->cur.q, v);
   else if (vr == VR_BSOS) strcpy(p->cur.b, v);
   else return AFM_ERROR;
@@ -398,6 +416,9 @@ typedef struct {
 } state_header;
 
 size_t afm_model_state_size(afm_model* p) {
+  /* before initialization, the state of the controller the parameters set so far make */
+  if (p->initialized == 0 && afm_model_initialize(p, p->start_time) == AFM_OK)
+    p->preloaded = 1;
   if (p->initialized != 1) return 0;
   return sizeof(state_header) + sizeof(double) * (size_t)afm_pirc_state_size(p->c);
 }
@@ -421,8 +442,10 @@ int afm_model_save(afm_model* p, void* buffer, size_t size) {
 
 int afm_model_load(afm_model* p, const void* buffer, size_t size) {
   state_header h;
+  const int before_init = p->initialized == 0;
+  if (before_init) afm_model_state_size(p);  /* builds the controller of these parameters */
   if (p->initialized != 1 || size < sizeof(h)) {
-    logf_(p, AFM_ERROR, "cannot restore a state: the controller is not initialized or the "
+    logf_(p, AFM_ERROR, "cannot restore a state: the controller cannot be built or the "
           "state is truncated (%zu bytes)", size);
     return AFM_ERROR;
   }
@@ -434,11 +457,24 @@ int afm_model_load(afm_model* p, const void* buffer, size_t size) {
           "configuration", size);
     return AFM_ERROR;
   }
+  if (!(isfinite(h.start_time) && isfinite(h.amplitude) && isfinite(h.z) && isfinite(h.e) &&
+        isfinite(h.v)) || h.nstep < 0 || (h.rc_on != 0 && h.rc_on != 1) ||
+      (h.rc_applied != 0 && h.rc_applied != 1)) {
+    logf_(p, AFM_ERROR, "the state is not one this controller can run from: a value is not "
+          "finite, the step count negative or a flag not 0 or 1");
+    return AFM_ERROR;
+  }
   double* st = (double*)malloc(sizeof(double) * (size_t)n);
   if (!st) return AFM_ERROR;
   memcpy(st, (const char*)buffer + sizeof(h), sizeof(double) * (size_t)n);
-  afm_pirc_set_state(p->c, st);
+  int rc = afm_pirc_set_state(p->c, st);
   free(st);
+  if (rc != 0) {
+    logf_(p, AFM_ERROR, "the state is not one this controller can run from: a value is not "
+          "finite, a flag not one of its values or the RC's tick count not a whole number "
+          ">= 0");
+    return AFM_ERROR;
+  }
   p->nstep = h.nstep;
   p->start_time = h.start_time;
   p->cur.amplitude = h.amplitude;
@@ -447,5 +483,6 @@ int afm_model_load(afm_model* p, const void* buffer, size_t size) {
   p->v = h.v;
   p->cur.rc_on = h.rc_on;
   p->rc_applied = h.rc_applied;
+  if (before_init || p->preloaded) p->preloaded = 2;  /* initialization keeps it */
   return AFM_OK;
 }

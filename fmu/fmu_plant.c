@@ -26,6 +26,7 @@
 #include "afm_fmu.h"
 
 int afmsim_probe_slot(const char* name);  /* exported by the plugin library */
+int afmsim_check_state(const mjModel* m, const mjData* d, char* msg, int n);  /* likewise */
 
 #define TOKEN "{d1b7c2e4-5f3a-4c1e-9a6b-2f0e8c4a7b31}"
 
@@ -134,6 +135,7 @@ struct afm_model {
   mjModel* m;
   mjData* d;
   int initialized;
+  int preloaded;  /* 1: built before initialization to size a state; 2: given one there */
   long long nstep;        /* MuJoCo steps since initialization */
   double start_time, timestep;
   double drive_applied;   /* drive amplitude in the plugin state */
@@ -539,6 +541,11 @@ int afm_model_initialize(afm_model* p, double start_time) {
     logf_(p, AFM_ERROR, "start time %g s is not finite", start_time);
     return AFM_ERROR;
   }
+  if (p->preloaded == 2 && p->initialized == 1) {  /* given a state before: it goes on */
+    p->preloaded = 0;
+    return AFM_OK;
+  }
+  p->preloaded = 0;
   free_sim(p);
   p->initialized = 0;
   if (guard(p, build, NULL) != AFM_OK || guard(p, hold, NULL) != AFM_OK) {
@@ -615,6 +622,7 @@ int afm_model_reset(afm_model* p) {
   free_sim(p);
   p->cur = p->defaults;
   p->initialized = 0;
+  p->preloaded = 0;
   p->nstep = 0;
   return AFM_OK;
 }
@@ -759,6 +767,16 @@ typedef struct {
 } state_header;
 
 size_t afm_model_state_size(afm_model* p) {
+  if (p->initialized == 0) {
+    /* before initialization: the plant the parameters set so far make, at rest */
+    free_sim(p);
+    if (guard(p, build, NULL) == AFM_OK && guard(p, hold, NULL) == AFM_OK) {
+      p->initialized = 1;
+      p->preloaded = 1;
+    } else {
+      free_sim(p);
+    }
+  }
   if (p->initialized != 1) return 0;
   return sizeof(state_header) + sizeof(double) * (size_t)p->nstate;
 }
@@ -782,10 +800,20 @@ int afm_model_save(afm_model* p, void* buffer, size_t size) {
 
 static int do_load(afm_model* p, void* arg) {
   const char* buffer = (const char*)arg;
-  double* st = (double*)malloc(sizeof(double) * (size_t)p->nstate);
+  const size_t n = sizeof(double) * (size_t)p->nstate;
+  double* st = (double*)malloc(2 * n);
   if (!st) return AFM_ERROR;
-  memcpy(st, buffer + sizeof(state_header), sizeof(double) * (size_t)p->nstate);
+  double* before = st + p->nstate;
+  memcpy(st, buffer + sizeof(state_header), n);
+  mj_getState(p->m, p->d, before, mjSTATE_INTEGRATION);
   mj_setState(p->m, p->d, st, mjSTATE_INTEGRATION);
+  char why[256];
+  if (afmsim_check_state(p->m, p->d, why, (int)sizeof(why))) {
+    mj_setState(p->m, p->d, before, mjSTATE_INTEGRATION);  /* the plant keeps its state */
+    free(st);
+    logf_(p, AFM_ERROR, "the state is not one this plant can run from: %s", why);
+    return AFM_ERROR;
+  }
   free(st);
   mj_forward(p->m, p->d);
   return AFM_OK;
@@ -793,7 +821,9 @@ static int do_load(afm_model* p, void* arg) {
 
 int afm_model_load(afm_model* p, const void* buffer, size_t size) {
   state_header h;
-  if (!p->m || !p->d || size < sizeof(h)) {
+  const int before_init = p->initialized == 0;
+  if (before_init) afm_model_state_size(p);  /* builds the plant of these parameters */
+  if (!p->m || !p->d || p->initialized != 1 || size < sizeof(h)) {
     logf_(p, AFM_ERROR, "cannot restore a state: the plant is not initialized or the state "
                         "is truncated (%zu bytes)", size);
     return AFM_ERROR;
@@ -812,7 +842,14 @@ int afm_model_load(afm_model* p, const void* buffer, size_t size) {
       return AFM_ERROR;
     }
   }
+  if (!(isfinite(h.start_time) && isfinite(h.drive_applied) && h.drive_applied >= 0 &&
+        isfinite(h.in[3]) && h.in[3] >= 0 && h.nstep >= 0)) {
+    logf_(p, AFM_ERROR, "the state is not one this plant can run from: its start time, step "
+          "count or drive is not finite and >= 0");
+    return AFM_ERROR;
+  }
   if (guard(p, do_load, (void*)buffer) != AFM_OK) return AFM_ERROR;
+  if (before_init || p->preloaded) p->preloaded = 2;  /* initialization keeps it */
   p->nstep = h.nstep;
   p->start_time = h.start_time;
   memcpy(p->cur.in, h.in, sizeof(h.in));

@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 from fmpy import extract, read_model_description
@@ -22,6 +23,7 @@ from fmpy.fmi2 import FMU2Slave
 from fmpy.fmi3 import FMU3Slave
 from fmpy.validation import validate_fmu
 
+from afmsim import _native
 from afmsim import fmu as afmfmu
 from afmsim.plant import Plant
 from afmsim.scan import ScanConfig, design_for_scan, operating_point
@@ -497,3 +499,90 @@ def test_fmi2_get_state_into_a_foreign_pointer(fmus):
     a.k = 20
     np.testing.assert_array_equal(a.run(20, 30), cont)
     a.free()
+
+
+# ---------------------------------------------------------------- tampered states
+
+def _tamper(fmu_path: Path, *case: str) -> str:
+    """fmu_tamper.py's verdict on one case, run in a process of its own: a crash of the
+    host (a signal) fails the test with its return code."""
+    r = subprocess.run([sys.executable, str(Path(__file__).with_name("fmu_tamper.py")),
+                        str(fmu_path), *case], capture_output=True, text=True, timeout=120,
+                       cwd=Path(__file__).parent)
+    assert r.returncode == 0, (case, r.returncode, r.stderr[-2000:])
+    return r.stdout.strip().splitlines()[-1]
+
+
+def _plant_offsets() -> dict[str, int]:
+    """Byte offsets in a serialized plant state (a 72-byte header, then
+    mjSTATE_INTEGRATION, whose plugin states come last) of slots a tampered state
+    would use to write out of bounds."""
+    plant = Plant()
+    m = plant.model
+    n = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)
+    plugins = 72 + 8 * (n - mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_PLUGIN))
+    servo = int(m.actuator_plugin[m.actuator("stage_z").id])
+    probe = int(m.sensor_plugin[m.sensor("probe").id])
+    scalars = plugins + 8 * (int(m.plugin_stateadr[probe]) + 2 * plant.nmodes)
+    return {"servo ring index": plugins + 8 * (int(m.plugin_stateadr[servo]) + 2),
+            "burst counter": scalars + 8 * _native.state_slot("burst_count"),
+            "step in the servo period": scalars + 8 * _native.state_slot("step"),
+            "modal coordinate": plugins + 8 * int(m.plugin_stateadr[probe])}
+
+
+@pytest.mark.parametrize("fmi", afmfmu.FMI_VERSIONS)
+def test_tampered_plant_states_are_refused(fmus, fmi):
+    """A well-formed state (right header and size) with a slot out of its range or not
+    finite is refused with an Error, never run (it used to crash the host)."""
+    invalid = {"servo ring index": ("2e9", "-1", "nan", "0.5"),
+               "burst counter": ("-1e6", "nan", "0.5", "1e300"),  # 2e9 is a valid count
+               "step in the servo period": ("10", "-1", "nan"),
+               "modal coordinate": ("nan", "inf")}  # any finite displacement can run
+    for name, off in _plant_offsets().items():
+        for value in invalid[name]:
+            assert _tamper(fmus["plant", fmi], "slot", str(off), value) == "refused", (name,
+                                                                                     value)
+        assert _tamper(fmus["plant", fmi], "slot", str(off), "0") == "ok", name
+
+
+@pytest.mark.parametrize("fmi", afmfmu.FMI_VERSIONS)
+def test_tampered_controller_states_are_refused(fmus, fmi):
+    """The RC's tick count (the fourth double after the 72-byte header) negative,
+    fractional or NaN, or the PI's integral NaN: refused."""
+    for off, value in ((72 + 24, "-1e12"), (72 + 24, "0.5"), (72 + 24, "nan"),
+                       (72, "nan"), (72 + 8, "3")):
+        assert _tamper(fmus["controller", fmi], "slot", str(off), value) == "refused"
+
+
+@pytest.mark.parametrize("model", afmfmu.MODELS)
+@pytest.mark.parametrize("fmi", afmfmu.FMI_VERSIONS)
+def test_foreign_state_pointers_and_states_before_initialization(fmus, model, fmi):
+    """A state pointer the instance never handed out: GetFMUState takes it for NULL and
+    hands out a new state, FreeFMUState and SetFMUState refuse it. A state set right
+    after instantiation (fmusim's --initial-fmu-state-file) is accepted, and
+    initialization keeps it."""
+    path = fmus[model, fmi]
+    assert _tamper(path, "foreign-get") == "ok"
+    assert _tamper(path, "foreign-free") == "refused"
+    assert _tamper(path, "foreign-set") == "refused"
+    assert _tamper(path, "preinit") == "ok"
+
+
+def test_plant_set_state_refuses_a_tampered_state():
+    plant = Plant()
+    plant.reset(Z_TAP)
+    plant.step(Z_TAP)
+    good = plant.get_state()
+    m = plant.model
+    n = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)
+    base = n - mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_PLUGIN)
+    servo = int(m.actuator_plugin[m.actuator("stage_z").id])
+    bad = good.copy()
+    bad[base + int(m.plugin_stateadr[servo]) + 2] = 2e9
+    with pytest.raises(ValueError, match="ring index"):
+        plant.set_state(bad)
+    np.testing.assert_array_equal(plant.get_state(), good)  # kept its state
+    bad = good.copy()
+    bad[1] = np.nan
+    with pytest.raises(ValueError, match="not finite"):
+        plant.set_state(bad)

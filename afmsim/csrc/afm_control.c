@@ -1,6 +1,7 @@
 /* afmsim: discrete-time controllers (see afm_control.h). */
 #include "afm_control.h"
 
+#include <math.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -170,10 +171,18 @@ void afm_pirc_get_state(afm_pirc* c, double* out) {
   sos_copy(p, &c->rc.b, 1);
 }
 
-void afm_pirc_set_state(afm_pirc* c, const double* in) {
+int afm_pirc_set_state(afm_pirc* c, const double* in) {
+  /* refuse what the controller cannot run from, before changing anything */
+  const int n = afm_pirc_state_size(c);
+  for (int i = 0; i < n; i++)
+    if (!isfinite(in[i])) return -1;
+  if (!(in[1] == -1.0 || in[1] == 0.0 || in[1] == 1.0)) return -1;
+  if (c->has_rc && !(in[2] == 0.0 || in[2] == 1.0)) return -1;
+  if (c->has_rc && !(in[3] >= 0.0 && in[3] <= 9007199254740992.0 && in[3] == floor(in[3])))
+    return -1;
   c->pi.integ = in[0];
   c->pi.saturated = (int)in[1];
-  if (!c->has_rc) return;
+  if (!c->has_rc) return 0;
   c->rc.enabled = (int)in[2];
   c->rc.k = (long)in[3];
   memcpy(c->rc.s, in + 4, sizeof(double) * c->rc.n);
@@ -181,4 +190,5 @@ void afm_pirc_set_state(afm_pirc* c, const double* in) {
   p = sos_copy(p, &c->rc.q_loop, 0);
   p = sos_copy(p, &c->rc.q_out, 0);
   sos_copy(p, &c->rc.b, 0);
+  return 0;
 }

@@ -75,7 +75,9 @@ double afm_pirc_step(afm_pirc* c, double e, double* rc_out);
  * restore it bit for bit). */
 int afm_pirc_state_size(const afm_pirc* c);
 void afm_pirc_get_state(afm_pirc* c, double* out);
-void afm_pirc_set_state(afm_pirc* c, const double* in);
+/* Returns 0, or -1 (and changes nothing) if a value is not finite, a flag not one of its
+ * values or the RC's tick count not a whole number in [0, 2^53]. */
+int afm_pirc_set_state(afm_pirc* c, const double* in);
 
 #ifdef __cplusplus
 }

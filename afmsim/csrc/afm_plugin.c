@@ -15,6 +15,7 @@
  * and any number of mj_forward calls give the same trajectory.
  */
 #include <math.h>
+#include <stdarg.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -988,3 +989,102 @@ int afmsim_probe_slot(const char* name) {
 }
 
 int afmsim_probe_nsensor(void) { return AFM_NSENSOR; }
+
+/* ------------------------------------------------------------------------ */
+/* restored states                                                           */
+
+static int bad(char* msg, int n, const char* fmt, ...) {
+  if (msg && n > 0) {
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(msg, (size_t)n, fmt, ap);
+    va_end(ap);
+  }
+  return -1;
+}
+
+/* a whole number in [lo, hi] */
+static int whole_in(double v, double lo, double hi) {
+  return isfinite(v) && v == floor(v) && v >= lo && v <= hi;
+}
+
+static int check_probe(const afm_data* a, const mjtNum* st, char* msg, int n) {
+  const mjtNum* s = st + a->nscalar_adr;
+  for (int i = 0; i < a->nscalar_adr; i++)
+    if (!isfinite(st[i])) return bad(msg, n, "modal coordinate %d = %g is not finite", i, st[i]);
+  for (int i = 0; i < S_NSCALAR; i++) {
+    const int may_be_infinite = i == S_ACC_FMAX || i == S_ACC_GMIN || i == S_LAT_FMAX ||
+                                i == S_LAT_GMIN || i == S_GAP;
+    if (isnan(s[i]) || (!may_be_infinite && !isfinite(s[i])))
+      return bad(msg, n, "probe state slot %d = %g is not finite", i, s[i]);
+  }
+  const double max_count = 9007199254740992.0;  /* 2^53: counters stay exact */
+  if (!whole_in(s[S_STEP], 0, a->steps_per_servo - 1))
+    return bad(msg, n, "probe state: step = %g is not a whole number in [0, %d]", s[S_STEP],
+               a->steps_per_servo - 1);
+  if (!whole_in(s[S_VALID], 0, 1) || !whole_in(s[S_JKR], 0, 1))
+    return bad(msg, n, "probe state: the flags valid = %g, jkr_contact = %g must be 0 or 1",
+               s[S_VALID], s[S_JKR]);
+  if (!whole_in(s[S_NOISE_CTR], 0, max_count))
+    return bad(msg, n, "probe state: noise_counter = %g is not a whole number in [0, 2^53]",
+               s[S_NOISE_CTR]);
+  if (!whole_in(s[S_BURST_COUNT], 0, max_count))
+    return bad(msg, n, "probe state: burst_count = %g is not a whole number in [0, 2^53]",
+               s[S_BURST_COUNT]);
+  if (!(s[S_BURST_DT] > 0.0) || !(s[S_DRIVE_W] > 0.0) || !(s[S_THETA] >= 0.0) ||
+      !(s[S_THETA] < 2.0 * M_PI + 1e-9))
+    return bad(msg, n, "probe state: burst_dt = %g s and drive_omega = %g rad/s must be > 0, "
+               "theta = %g rad in [0, 2 pi)", s[S_BURST_DT], s[S_DRIVE_W], s[S_THETA]);
+  const int rest = a->burst_adr + a->burst_n;
+  for (int i = a->li_adr; i < rest; i++)
+    if (!isfinite(st[i])) return bad(msg, n, "probe state: filter or burst value %d = %g is not "
+                                     "finite", i, st[i]);
+  return 0;
+}
+
+static int check_servo(const servo_data* sv, const mjtNum* st, int nstate, char* msg, int n) {
+  for (int i = 0; i < nstate; i++)
+    if (!isfinite(st[i])) return bad(msg, n, "stage servo state %d = %g is not finite", i, st[i]);
+  if (!whole_in(st[2], 0, sv->ndelay))
+    return bad(msg, n, "stage servo state: the ring index %g is not a whole number in [0, %d]",
+               st[2], sv->ndelay);
+  return 0;
+}
+
+/* 0 if every afmsim plugin state in d is one its instance can run from (finite where it
+ * must be, counters and indices whole numbers within their ranges), else -1 with a
+ * message in msg. Hosts call it after restoring a state, before stepping. */
+int afmsim_check_state(const mjModel* m, const mjData* d, char* msg, int n) {
+  int probe_slot = -1, servo_slot = -1;
+  mjp_getPlugin("afmsim.probe", &probe_slot);
+  mjp_getPlugin("afmsim.stage_servo", &servo_slot);
+  for (int i = 0; i < m->nplugin; i++) {
+    const mjtNum* st = d->plugin_state + m->plugin_stateadr[i];
+    if (!d->plugin_data[i]) continue;
+    if (m->plugin[i] == probe_slot) {
+      if (check_probe((const afm_data*)d->plugin_data[i], st, msg, n)) return -1;
+    } else if (m->plugin[i] == servo_slot) {
+      if (check_servo((const servo_data*)d->plugin_data[i], st, m->plugin_statenum[i], msg, n))
+        return -1;
+    }
+  }
+  for (int i = 0; i < m->nq; i++)
+    if (!isfinite(d->qpos[i])) return bad(msg, n, "qpos[%d] = %g is not finite", i, d->qpos[i]);
+  for (int i = 0; i < m->nv; i++)
+    if (!isfinite(d->qvel[i])) return bad(msg, n, "qvel[%d] = %g is not finite", i, d->qvel[i]);
+  for (int i = 0; i < m->na; i++)
+    if (!isfinite(d->act[i])) return bad(msg, n, "act[%d] = %g is not finite", i, d->act[i]);
+  for (int i = 0; i < m->nv; i++)
+    if (!isfinite(d->qacc_warmstart[i]) || !isfinite(d->qfrc_applied[i]))
+      return bad(msg, n, "qacc_warmstart[%d] = %g or qfrc_applied[%d] = %g is not finite", i,
+                 d->qacc_warmstart[i], i, d->qfrc_applied[i]);
+  for (int i = 0; i < 6 * m->nbody; i++)
+    if (!isfinite(d->xfrc_applied[i]))
+      return bad(msg, n, "xfrc_applied[%d] = %g is not finite", i, d->xfrc_applied[i]);
+  for (int i = 0; i < m->nu; i++)
+    if (!isfinite(d->ctrl[i])) return bad(msg, n, "ctrl[%d] = %g is not finite", i, d->ctrl[i]);
+  for (int i = 0; i < m->nuserdata; i++)
+    if (isnan(d->userdata[i])) return bad(msg, n, "userdata[%d] is NaN", i);
+  if (!isfinite(d->time)) return bad(msg, n, "time = %g is not finite", d->time);
+  return 0;
+}
