@@ -80,7 +80,7 @@ foreach(model plant controller)
     BUILD_WITH_INSTALL_RPATH TRUE INSTALL_RPATH "$ORIGIN")
 endforeach()
 target_include_directories(afmsim_plant PRIVATE "${MUJOCO_DIR}/include")
-target_link_libraries(afmsim_plant PRIVATE afmsim_probe_fmu "${MUJOCO_LIBRARY}" m)
+target_link_libraries(afmsim_plant PRIVATE afmsim_probe_fmu "${MUJOCO_LIBRARY}" m ${CMAKE_DL_LIBS})
 target_sources(afmsim_controller PRIVATE afmsim/csrc/afm_control.c)
 target_link_libraries(afmsim_controller PRIVATE m)
 

@@ -173,7 +173,7 @@ def run(out: str | Path, mode: Mode = QUICK,
                 key = f"{'pirc' if rc else 'pi'}_{speed * 1e6:g}"
                 say(f"  scans: {key}")
                 r = _recorded_scan(plant, sc, scan_design(),
-                                   out / "recordings" / f"scan_{key}.rrd")
+                                   out / "recordings" / f"scan_{key}.rrd", say)
                 arrays[f"{key}_error"] = r.profile["error_m"]
                 arrays[f"{key}_force"] = r.profile["mean_force_n"]
                 arrays[f"{key}_peak_force"] = r.profile["peak_force_n"]
@@ -205,7 +205,7 @@ def run(out: str | Path, mode: Mode = QUICK,
                 key = f"{'pirc' if rc else 'pi'}_{speed * 1e6:g}"
                 say(f"  images: {key} ({sc.lines} lines)")
                 r = _recorded_scan(rot, sc, scan_design(),
-                                   out / "recordings" / f"image_{key}.rrd")
+                                   out / "recordings" / f"image_{key}.rrd", say)
                 arrays[f"{key}_height"] = r.trace["height_sensor_m"]
                 info[key] = {"summary": r.summary}
                 sim += sc.lines * r.meta["ticks_per_line"] * T
@@ -227,7 +227,7 @@ def run(out: str | Path, mode: Mode = QUICK,
         results = data / "tune.jsonl"
         results.unlink(missing_ok=True)  # its results belong to the configuration saved
         o = tune.tune(d, sc, results=results, widen=mode.tune_span is None, **ranges,
-                      progress=lambda r, done, planned: say(
+                      progress=lambda r, done, planned: r and say(
                           f"  tune: {done}/{planned} scans (nq = {r.nq}, nb = {r.nb}, "
                           f"CSE {r.cse:.4g})"))
         figures.tune_map(out / "fig_tune.png", o.results, o.best, o.path)
@@ -247,7 +247,8 @@ def run(out: str | Path, mode: Mode = QUICK,
     return out / "report.md"
 
 
-def _recorded_scan(plant: Plant, cfg: ScanConfig, design, path: Path):
+def _recorded_scan(plant: Plant, cfg: ScanConfig, design, path: Path,
+                   say: Callable[[str], None] | None = None):
     from afmsim.recording import ScanRecorder
 
     T = plant.servo_period_s
@@ -258,7 +259,16 @@ def _recorded_scan(plant: Plant, cfg: ScanConfig, design, path: Path):
                       (-2e-8, 2e-8)) as rec:
         rec.model3d(plant.model)
 
+        t0 = last = time.perf_counter()
+
         def on_line(line, sig, images):
+            nonlocal last
+            now = time.perf_counter()
+            if say and (now - last > 10.0 or line + 1 == cfg.lines) and cfg.lines > 1:
+                last = now
+                left = (now - t0) / (line + 1) * (cfg.lines - line - 1)
+                say(f"    {path.stem}: line {line + 1}/{cfg.lines}, {now - t0:.0f} s, "
+                    f"{left:.0f} s left")
             rec.line(line, line * n * T, T, {k: sig[k] for k in (
                 "amplitude_m", "error_m", "z_command_m", "mean_force_n")},
                 {"height_m": images["height_sensor_m"], "mean_force_n": images["mean_force_n"],

@@ -193,38 +193,89 @@ def sinusoid(amplitude_m: float = 20e-9, period_m: float = 1e-6, angle_rad: floa
                      name="sinusoid")
 
 
-def load_height_map(path: str | Path, pixel_m: float, height_scale_m: float | None = None
-                    ) -> HeightMap:
-    """A user's height map: .npy (heights in metres), or a 16-bit grey PNG or TIFF whose
-    counts times height_scale_m (m per count) are the heights. Pixel size pixel_m (m);
-    the map is centred on the sample holder, row 0 at -y."""
+#: the largest height map load_height_map reads by default (pixels): 5000 x 5000, 100 MB as
+#: MuJoCo's float32 heightfield; larger maps need max_pixels raised on purpose
+MAX_PIXELS = 25_000_000
+
+
+def load_height_map(path: str | Path, pixel_m: float, height_scale_m: float | None = None,
+                    max_pixels: int = MAX_PIXELS) -> HeightMap:
+    """A user's height map: .npy (real heights in metres), or a 16-bit grey PNG or TIFF
+    whose counts times height_scale_m (m per count) are the heights. Pixel size pixel_m
+    (m); the map is centred on the sample holder, row 0 at -y. Maps of more than
+    max_pixels pixels are refused before they are decoded."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"height map not found: {path}")
-    if not pixel_m > 0:
+    if not (math.isfinite(pixel_m) and pixel_m > 0):
         raise ValueError(f"pixel_m={pixel_m!r} must be > 0")
+    if height_scale_m is not None and not (math.isfinite(height_scale_m)
+                                           and height_scale_m > 0):
+        raise ValueError(f"height_scale_m={height_scale_m!r} must be > 0 (m per count)")
+    suffix = path.suffix.lower()
     try:
-        if path.suffix.lower() == ".npy":
-            h = np.load(path, allow_pickle=False).astype(float)
-        elif path.suffix.lower() in (".png", ".tif", ".tiff"):
-            from PIL import Image
-
-            with Image.open(path) as im:
-                if im.mode not in ("I;16", "I;16B", "I;16L", "I", "L"):
-                    raise ValueError(f"{path}: expected a grey-scale image, got mode {im.mode}")
-                h = np.asarray(im, dtype=float)
+        if suffix == ".npy":
+            h = _read_npy(path, max_pixels)
+        elif suffix in (".png", ".tif", ".tiff"):
             if height_scale_m is None:
                 raise ValueError("a PNG or TIFF height map needs height_scale_m (m per count)")
-            h = h * height_scale_m
+            h = _read_image(path, max_pixels) * height_scale_m
         else:
-            raise ValueError(f"{path}: unknown height map format (use .npy, .png or .tif)")
-    except (OSError, ValueError) as e:
+            raise ValueError("unknown height map format (use .npy, .png or .tif)")
+    except (OSError, ValueError, EOFError, SyntaxError, struct.error) as e:
         raise ValueError(f"cannot read height map {path}: {e}") from None
-    h = np.flipud(h) if path.suffix.lower() != ".npy" else h  # images store row 0 at +y
-    if h.ndim != 2:
-        raise ValueError(f"{path}: height map must be 2-D, got shape {h.shape}")
+    h = np.flipud(h) if suffix != ".npy" else h  # images store row 0 at +y
     ny, nx = h.shape
-    return HeightMap(h, (nx - 1) * pixel_m / 2, (ny - 1) * pixel_m / 2, name=path.stem)
+    try:
+        return HeightMap(h, (nx - 1) * pixel_m / 2, (ny - 1) * pixel_m / 2, name=path.stem)
+    except ValueError as e:
+        raise ValueError(f"height map {path}: {e}") from None
+
+
+def _check_shape(shape: tuple, max_pixels: int) -> None:
+    if len(shape) != 2:
+        raise ValueError(f"a height map is 2-D, this one has shape {shape}")
+    if shape[0] < 2 or shape[1] < 2:
+        raise ValueError(f"a height map needs at least 2 x 2 pixels, got {shape}")
+    if shape[0] * shape[1] > max_pixels:
+        raise ValueError(f"{shape[1]} x {shape[0]} pixels exceed the limit of {max_pixels} "
+                         "(raise it with max_pixels / --max-pixels)")
+
+
+def _read_npy(path: Path, max_pixels: int) -> np.ndarray:
+    """A .npy of real numbers, its header checked before the data are read."""
+    with open(path, "rb") as f:
+        try:
+            version = np.lib.format.read_magic(f)
+            read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                    else np.lib.format.read_array_header_2_0)
+            shape, _, dtype = read(f)
+        except ValueError as e:
+            raise ValueError(f"not a .npy file ({e})") from None
+        if dtype.hasobject:
+            raise ValueError("the .npy holds Python objects, not numbers")
+        if dtype.kind not in "biuf":
+            raise ValueError(f"heights must be real numbers, the .npy holds {dtype}")
+        _check_shape(tuple(shape), max_pixels)
+    h = np.load(path, allow_pickle=False)
+    return h.astype(float)
+
+
+def _read_image(path: Path, max_pixels: int) -> np.ndarray:
+    from PIL import Image
+
+    # PIL's own guard against decompression bombs is replaced by max_pixels, checked
+    # from the header before any pixel is decoded
+    guard = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None
+    try:
+        with Image.open(path) as im:  # reads the header only
+            _check_shape((im.size[1], im.size[0]), max_pixels)
+            if im.mode not in ("I;16", "I;16B", "I;16L", "I", "L"):
+                raise ValueError(f"expected a grey-scale image, got mode {im.mode}")
+            return np.asarray(im, dtype=float)
+    finally:
+        Image.MAX_IMAGE_PIXELS = guard
 
 
 def write_mujoco_bin(hm: HeightMap, path: str | Path) -> None:

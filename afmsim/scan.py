@@ -67,6 +67,17 @@ class ScanConfig:
             if not (lo <= -c - half and -c + half <= hi):
                 raise ValueError(f"scan of {2 * half!r} m about {c!r} m exceeds the {axis} "
                                  f"travel [{lo!r}, {hi!r}] m")
+        # the engage starts start_gap_m above the highest point; the stage then lifts
+        # the lowest one to the tip: the relief must leave that engage height in travel
+        relief = float(plant.model.hfield("sample").size[2])
+        z0 = operating_point(plant, self)[2]
+        zlo, zhi = plant.travel_m["stage_z"]
+        if z0 < zlo:
+            room = z0 + relief - zlo
+            raise ValueError(f"the sample's relief of {relief:.4g} m does not fit the z travel "
+                             f"[{zlo:g}, {zhi:g}] m: engaging {self.start_gap_m:g} m above its "
+                             f"highest point needs a z command of {z0:.4g} m; at most "
+                             f"{room:.4g} m of relief fits")
         hx, hy = (float(v) for v in plant.model.hfield("sample").size[:2])
         if (abs(self.center_m[0]) + self.size_m / 2 > hx
                 or abs(self.center_m[1]) + self.height_m / 2 > hy):
@@ -178,6 +189,28 @@ def design_for_scan(plant: Plant, cfg: ScanConfig, **kwargs) -> StageDesign:
                    notes=d.notes + notes)
 
 
+def _force_figures(traces: dict[str, list[np.ndarray]], plant: Plant, a_set: float,
+                   cfg: ScanConfig) -> tuple[dict[str, float], metrics.ContactGuard]:
+    """metrics.force_summary of the per-period traces of the lines scanned."""
+    c = plant.config
+    return metrics.force_summary(
+        *(np.concatenate(traces[n]) for n in ("mean_force_n", "peak_force_n", "amplitude_m",
+                                              "peak_indentation_m")),
+        float(c["free_amplitude"]), a_set, float(c["k"]), float(c["q"]), float(c["tip_radius"]),
+        cfg.indentation_limit_ratio)
+
+
+def _save_partial(folder: Path, cfg: ScanConfig, engage: dict, lines_done: int, cse: float,
+                  traces: dict[str, list[np.ndarray]], plant: Plant, a_set: float) -> None:
+    """summary.json of an interrupted scan: the lines finished, marked partial."""
+    summary: dict = {"partial": True, "lines_done": lines_done, "lines": cfg.lines}
+    if lines_done:
+        done = {k: v[:lines_done] for k, v in traces.items()}
+        summary |= {"cse": cse, **_force_figures(done, plant, a_set, cfg)[0]}
+    (folder / "summary.json").write_text(json.dumps(
+        {"config": asdict(cfg), "summary": summary, "engage": engage}, indent=2, default=float))
+
+
 def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
          out: str | Path | None = None,
          progress: Callable[[int], None] | None = None,
@@ -198,7 +231,6 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     if n < 2 * cfg.pixels:
         raise ValueError(f"{n} servo ticks per line are fewer than 2 per pixel: lower the "
                          f"speed or the pixel count")
-    k, q = float(plant.config["k"]), float(plant.config["q"])
     travel = plant.travel_m["stage_z"]
     # the controller's output u moves z the other way: z = z0 - u
     ctrl = design.controller(n, False, z0 - travel[1], z0 - travel[0])
@@ -235,49 +267,53 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     traces: dict[str, list[np.ndarray]] = {k_: [] for k_ in ("mean_force_n", "peak_force_n",
                                                              "amplitude_m",
                                                              "peak_indentation_m")}
-    for line in range(cfg.lines):
-        yv = y_of_line[line]
-        for i in range(n):
-            e = a_set - m.lockin_amplitude_m
-            z = z0 - ctrl.update(e)
-            m = plant.step(z, -x_path[i], -yv)
-            sig["x_m"][i] = x_path[i]
-            sig["z_command_m"][i] = z
-            sig["stage_z_m"][i] = m.stage_z_m
-            sig["amplitude_m"][i] = m.lockin_amplitude_m
-            sig["phase_rad"][i] = m.lockin_phase_rad
-            sig["error_m"][i] = e
-            sig["mean_force_n"][i] = m.mean_force_n
-            sig["peak_force_n"][i] = m.peak_force_n
-            sig["peak_indentation_m"][i] = m.peak_indentation_m
-            sig["true_height_m"][i] = m.surface_height_m - m.stage_z_m
-        if progress:
-            progress(n)
-        abs_err_sum += float(np.sum(np.abs(sig["error_m"])))
-        for k_, v in traces.items():
-            v.append(sig[k_].copy())
-        vals = {"height_command_m": -sig["z_command_m"], "height_sensor_m": -sig["stage_z_m"],
-                "error_m": sig["error_m"], "amplitude_m": sig["amplitude_m"],
-                "phase_rad": sig["phase_rad"], "mean_force_n": sig["mean_force_n"],
-                "peak_force_n": sig["peak_force_n"],
-                "peak_indentation_m": sig["peak_indentation_m"],
-                "true_height_m": sig["true_height_m"]}
-        counts = np.bincount(pix, minlength=cfg.pixels)
-        for name, v in vals.items():
-            trace[name][line] = np.bincount(pix, v[:half], cfg.pixels) / counts
-            retrace[name][line] = (np.bincount(pix, v[half:2 * half][::-1], cfg.pixels)
-                                   / counts)
-            if out is not None:
-                trace[name].flush()
-                retrace[name].flush()
-        if on_line:
-            on_line(line, sig, trace)
+    lines_done = 0
+    try:
+        for line in range(cfg.lines):
+            yv = y_of_line[line]
+            for i in range(n):
+                e = a_set - m.lockin_amplitude_m
+                z = z0 - ctrl.update(e)
+                m = plant.step(z, -x_path[i], -yv)
+                sig["x_m"][i] = x_path[i]
+                sig["z_command_m"][i] = z
+                sig["stage_z_m"][i] = m.stage_z_m
+                sig["amplitude_m"][i] = m.lockin_amplitude_m
+                sig["phase_rad"][i] = m.lockin_phase_rad
+                sig["error_m"][i] = e
+                sig["mean_force_n"][i] = m.mean_force_n
+                sig["peak_force_n"][i] = m.peak_force_n
+                sig["peak_indentation_m"][i] = m.peak_indentation_m
+                sig["true_height_m"][i] = m.surface_height_m - m.stage_z_m
+            if progress:
+                progress(n)
+            abs_err_sum += float(np.sum(np.abs(sig["error_m"])))
+            for k_, v in traces.items():
+                v.append(sig[k_].copy())
+            vals = {"height_command_m": -sig["z_command_m"], "height_sensor_m": -sig["stage_z_m"],
+                    "error_m": sig["error_m"], "amplitude_m": sig["amplitude_m"],
+                    "phase_rad": sig["phase_rad"], "mean_force_n": sig["mean_force_n"],
+                    "peak_force_n": sig["peak_force_n"],
+                    "peak_indentation_m": sig["peak_indentation_m"],
+                    "true_height_m": sig["true_height_m"]}
+            counts = np.bincount(pix, minlength=cfg.pixels)
+            for name, v in vals.items():
+                trace[name][line] = np.bincount(pix, v[:half], cfg.pixels) / counts
+                retrace[name][line] = (np.bincount(pix, v[half:2 * half][::-1], cfg.pixels)
+                                       / counts)
+                if out is not None:
+                    trace[name].flush()
+                    retrace[name].flush()
+            if on_line:
+                on_line(line, sig, trace)
+            lines_done = line + 1
+    except KeyboardInterrupt:
+        if out is not None:  # what was scanned is kept: its images and their summary
+            _save_partial(Path(out), cfg, engage, lines_done, abs_err_sum * T * cfg.speed_m_s
+                          / (cfg.step_height_m * cfg.step_width_m), traces, plant, a_set)
+        raise
 
-    a_free = float(plant.config["free_amplitude"])
-    cat = lambda name: np.concatenate(traces[name])  # noqa: E731
-    forces, guard = metrics.force_summary(
-        cat("mean_force_n"), cat("peak_force_n"), cat("amplitude_m"), cat("peak_indentation_m"),
-        a_free, a_set, k, q, float(plant.config["tip_radius"]), cfg.indentation_limit_ratio)
+    forces, guard = _force_figures(traces, plant, a_set, cfg)
     h_meas = -sig["stage_z_m"][:half]
     summary = {
         "cse": abs_err_sum * T * cfg.speed_m_s / (cfg.step_height_m * cfg.step_width_m),

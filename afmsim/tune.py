@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -77,8 +78,15 @@ class Store:
                 os.fsync(f.fileno())
 
 
+def _ignore_interrupts() -> None:
+    """Workers leave Ctrl-C to the parent, which stops the search and keeps the results."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class _Runner:
     """Runs evaluations in parallel on local processes or a Dask cluster."""
+
+    timeout_s = 10.0  # for the scheduler to answer
 
     def __init__(self, workers: int | None, scheduler: str | None):
         self.scheduler = scheduler
@@ -89,14 +97,21 @@ class _Runner:
         if self.scheduler:
             from dask.distributed import Client
 
-            self._client = Client(self.scheduler)
+            try:
+                self._client = Client(self.scheduler, timeout=self.timeout_s)
+            except (OSError, TimeoutError) as e:
+                raise ValueError(f"no Dask scheduler answers at {self.scheduler} (waited "
+                                 f"{self.timeout_s:g} s: {e})") from None
         else:
-            self._pool = ProcessPoolExecutor(max_workers=self.workers)
+            self._pool = ProcessPoolExecutor(max_workers=self.workers,
+                                             initializer=_ignore_interrupts)
         return self
 
     def __exit__(self, *exc) -> None:
         if self._client is not None:
             self._client.close()
+        elif exc[0] is not None:  # interrupted or failed: the scans not started are dropped
+            self._pool.shutdown(wait=False, cancel_futures=True)
         else:
             self._pool.shutdown()
 
@@ -141,14 +156,16 @@ def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None 
          nb_range: tuple[int, int] | None = None, start: tuple[int, int] | None = None,
          grid: bool = False, results: str | Path | None = None, workers: int | None = None,
          scheduler: str | None = None, model: str | None = None,
-         progress: Callable[[TuneResult, int, int], None] | None = None, max_rounds: int = 5,
+         progress: Callable[[TuneResult | None, int, int], None] | None = None,
+         max_rounds: int = 5,
          widen: bool = True, ticks_per_line: int | None = None,
          probe: dict | None = None) -> TuneOutcome:
     """Search (nq, nb) minimising the CSE. Ranges default to the design's advances +-10
     (nq) and 1 .. max(10, 2 nb) (nb); start defaults to the design's pair. When the best
     pair lies on an edge of a range, the iterative search widens that edge (by the
     range's width, up to advance_limits) and goes on; what stays on an edge is said in
-    edge_notes. progress(result, done, planned) after each scan, planned the number of
+    edge_notes. progress(result, done, planned) after each scan (result None when a sweep
+    is planned, before it starts), planned the number of
     scans known to be needed so far (it grows when a sweep or a widening is planned).
     probe: overrides of the plant's probe configuration (afmsim.Plant's probe=), such as
     the tip's; the results file records them, and refuses results of another."""
@@ -175,6 +192,8 @@ def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None 
 
     def run(pairs: list[tuple[int, int]], runner: _Runner) -> None:
         planned.update(pairs)
+        if progress:
+            progress(None, done[0], len(planned))
         todo = [p for p in dict.fromkeys(pairs) if p not in store.results]
         for r in runner.map([(nq, nb, cfg_dict, design, model, probe) for nq, nb in todo]):
             store.add(r)

@@ -12,6 +12,8 @@
  * is turned into a longjmp back to the FMI entry, which reports AFM_ERROR with the
  * message; the host process is never exited.
  */
+#define _GNU_SOURCE /* dladdr, RTLD_NODELETE */
+#include <dlfcn.h>
 #include <math.h>
 #include <pthread.h>
 #include <setjmp.h>
@@ -370,7 +372,21 @@ static int do_read_defaults(afm_model* p, void* arg) {
   return rc;
 }
 
+/* MuJoCo keeps what it allocates for its plugin table and its first model (about 100 KB)
+ * until the process ends; it has no call that frees them. An importer that unloads and
+ * reloads the FMU would lose that much at each load, as the freshly loaded libmujoco
+ * allocates them again. So the bundled libmujoco and plugin library stay loaded once
+ * loaded (RTLD_NODELETE): the FMU's own library still unloads, and a reload finds them
+ * with their plugins registered. */
+static void keep_loaded(const void* symbol) {
+  Dl_info info;
+  if (dladdr(symbol, &info) && info.dli_fname)
+    dlopen(info.dli_fname, RTLD_NOW | RTLD_NOLOAD | RTLD_NODELETE);
+}
+
 afm_model* afm_model_new(const char* resource_dir, afm_log_fn log, void* env) {
+  keep_loaded((const void*)&mj_version);
+  keep_loaded((const void*)&afmsim_probe_slot);
   afm_model* p = (afm_model*)calloc(1, sizeof(afm_model));
   if (!p) return NULL;
   p->log = log;

@@ -22,7 +22,7 @@ def test_search_saves_results_as_they_come_and_resumes(design, tmp_path):
     path = tmp_path / "tune.jsonl"
     seen = []
     o = tune(design, CFG, nq_range=(6, 7), nb_range=(3, 4), start=(7, 4),
-             results=path, workers=2, widen=False, progress=lambda r, d, p: seen.append(r))
+             results=path, workers=2, widen=False, progress=lambda r, d, p: r and seen.append(r))
     best, res = o.best, o.results
     assert len(seen) == len(res) >= 3
     assert best == min(res, key=lambda p: res[p].cse)
@@ -32,7 +32,7 @@ def test_search_saves_results_as_they_come_and_resumes(design, tmp_path):
     # a second run finds every scan it needs in the file and runs none
     again = []
     o2 = tune(design, CFG, nq_range=(6, 7), nb_range=(3, 4), start=(7, 4),
-              results=path, workers=2, widen=False, progress=lambda r, d, p: again.append(r))
+              results=path, workers=2, widen=False, progress=lambda r, d, p: r and again.append(r))
     best2, res2 = o2.best, o2.results
     assert again == [] and best2 == best and res2 == res
 

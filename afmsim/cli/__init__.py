@@ -7,10 +7,11 @@ scanning (scan, tune, reproduce) and fmu; common holds the options they share.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import warnings
 
-from afmsim.cli import fmu, probe, scanning, stage
+from afmsim.cli import common, fmu, probe, scanning, stage
 
 COMMANDS = {"info": probe.cmd_info, "tap": probe.cmd_tap, "sysid": stage.cmd_sysid,
             "stagefit": stage.cmd_stagefit, "track": stage.cmd_track,
@@ -35,13 +36,29 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; errors end in one line on stderr (exit status 2), Ctrl-C in one
+    line saying what was kept (130), a closed pipe quietly."""
     from afmsim.fmu import FMUBuildError
 
     args = build_parser().parse_args(argv)
+    common.kept.clear()
     with warnings.catch_warnings():
         warnings.showwarning = _one_line_warning
         try:
             return COMMANDS[args.command](args)
-        except (ValueError, FileNotFoundError, FMUBuildError) as e:
+        except KeyboardInterrupt:
+            kept = "; ".join(common.kept) if common.kept else "nothing was written yet"
+            print(f"\nafmsim: interrupted; {kept}", file=sys.stderr)
+            return 130
+        except BrokenPipeError:
+            # the reader went away (afmsim info | head): stop without a word
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            return 0
+        except OSError as e:
+            where = f" {e.filename}" if e.filename else ""
+            print(f"afmsim: error: cannot use{where}: {e.strerror or e}", file=sys.stderr)
+            return 2
+        except (ValueError, FMUBuildError, RuntimeError, FloatingPointError) as e:
             print(f"afmsim: error: {e}", file=sys.stderr)
             return 2

@@ -5,6 +5,13 @@ from __future__ import annotations
 import argparse
 import importlib.metadata
 import math
+import os
+import sys
+import time
+from pathlib import Path
+
+#: what an interrupted command has kept, said in one line when Ctrl-C stops it
+kept: list[str] = []
 
 
 def versions() -> list[tuple[str, str]]:
@@ -105,3 +112,96 @@ def print_forces(s: dict) -> None:
     print(f"  {'servo periods beyond the contact law':36s} {s['contact_guard_periods']:12d} "
           f"(indentation > {s['contact_guard_limit_m'] * 1e9:.3g} nm; worst "
           f"{s['contact_guard_worst_indentation_m'] * 1e9:.3g} nm)")
+
+
+class Progress:
+    """Progress of a long run: a tqdm bar on a terminal; elsewhere (CI, a pipe, nohup) a
+    line on stderr every `every` of the way or every `seconds`, with the rate and the
+    time left. update(n), total, n and set_postfix as tqdm's."""
+
+    def __init__(self, total: int, desc: str, unit: str, every: float = 0.05,
+                 seconds: float = 10.0) -> None:
+        self.total, self.desc, self.unit, self.n = total, desc, unit, 0
+        self._bar = None
+        if sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, desc=desc, unit=unit)
+        self._every, self._seconds = every, seconds
+        self._t0 = self._last_t = time.perf_counter()
+        self._last_n = 0
+        self._postfix = ""
+
+    def __enter__(self) -> Progress:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def set_postfix(self, **kw) -> None:
+        if self._bar is not None:
+            self._bar.set_postfix(**kw)
+        self._postfix = ", ".join(f"{k}={v}" for k, v in kw.items())
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        if self._bar is not None:
+            self._bar.total = self.total
+            self._bar.update(n)
+            return
+        now = time.perf_counter()
+        step = self._every * self.total if self.total else float("inf")
+        if self.n - self._last_n >= step or now - self._last_t >= self._seconds or (
+                self.total and self.n >= self.total and self._last_n < self.total):
+            self._print(now)
+
+    def _print(self, now: float) -> None:
+        self._last_n, self._last_t = self.n, now
+        elapsed = now - self._t0
+        rate = self.n / elapsed if elapsed > 0 else 0.0
+        if self.total:
+            left = (self.total - self.n) / rate if rate > 0 else float("nan")
+            where = f"{100 * self.n / self.total:3.0f}% ({self.n}/{self.total} {self.unit})"
+            eta = f", {left:.0f} s left" if self.n < self.total else ""
+        else:
+            where, eta = f"{self.n} {self.unit}", ""
+        extra = f", {self._postfix}" if self._postfix else ""
+        print(f"{self.desc}: {where}, {elapsed:.0f} s{eta}{extra}", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+def output_folder(path: str) -> Path:
+    """The output folder, created now: a clear error before any work if it cannot be."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise ValueError(f"output folder {p} is a file") from None
+    except NotADirectoryError:
+        raise ValueError(f"output folder {p} lies below a file") from None
+    except OSError as e:
+        raise ValueError(f"cannot create the output folder {p}: {e.strerror}") from None
+    if not os.access(p, os.W_OK):
+        raise ValueError(f"output folder {p} is not writable")
+    return p
+
+
+def output_file(path: str | Path) -> Path:
+    """A file to be written (a recording, say): its folder created and writable, and the
+    path not a folder, before any work."""
+    p = Path(path)
+    output_folder(str(p.parent) if str(p.parent) else ".")
+    if p.is_dir():
+        raise ValueError(f"{p} is a folder; give a file name")
+    existed = p.exists()
+    try:
+        with open(p, "ab"):
+            pass
+    except OSError as e:
+        raise ValueError(f"cannot write {p}: {e.strerror}") from None
+    if not existed:
+        p.unlink(missing_ok=True)
+    return p

@@ -12,6 +12,9 @@ def cmd_fmu(args: argparse.Namespace) -> int:
 
     if args.model is not None:
         raise ValueError("afmsim fmu build packs the built-in model; --model is not supported")
+    from afmsim.cli import common
+
+    common.output_folder(args.out)
     versions = [v if "." in v else f"{v}.0" for v in args.fmi]
     paths = fmu.build_all(args.out, models=args.which, fmi_versions=versions,
                           progress=lambda p: print(f"  {p}", file=sys.stderr))

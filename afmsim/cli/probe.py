@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import sys
+import math
 
 import numpy as np
 
@@ -31,23 +31,27 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def cmd_tap(args: argparse.Namespace) -> int:
     """Steady tapping over the sample at a fixed stage height: a quick look at the probe."""
-    from tqdm import tqdm
-
     from afmsim.plant import Plant
 
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise ValueError(f"--duration {args.duration!r} s must be > 0")
+    rrd = common.output_file(args.rrd) if args.rrd else None
     plant = Plant(args.model, probe=common.probe_overrides(args))
     m = plant.reset(args.z, args.x, 0.0)
     n = int(round(args.duration / plant.servo_period_s))
     if n < 1:
-        raise SystemExit(f"--duration {args.duration!r} s is shorter than one servo period")
+        raise ValueError(f"--duration {args.duration!r} s is shorter than one servo period "
+                         f"({plant.servo_period_s:g} s)")
     rows = []
     series = {k: [] for k in ("time_s", "lockin_amplitude_m", "lockin_phase_rad",
                               "mean_force_n", "peak_force_n", "deflection_m")}
-    for _ in tqdm(range(n), desc="tapping", unit="tick", disable=not sys.stderr.isatty()):
-        m = plant.step(args.z, args.x, 0.0)
-        rows.append((m.lockin_amplitude_m, m.mean_force_n, m.peak_force_n))
-        for k, v in series.items():
-            v.append(getattr(m, k))
+    with common.Progress(n, "tapping", "tick") as bar:
+        for _ in range(n):
+            m = plant.step(args.z, args.x, 0.0)
+            rows.append((m.lockin_amplitude_m, m.mean_force_n, m.peak_force_n))
+            for k, v in series.items():
+                v.append(getattr(m, k))
+            bar.update(1)
     tail = np.array(rows[len(rows) // 2:])
     free = float(plant.config["free_amplitude"])
     print(f"stage z {args.z:g} m, x {args.x:g} m, {args.duration:g} s simulated")
@@ -64,7 +68,7 @@ def cmd_tap(args: argparse.Namespace) -> int:
         from afmsim.recording import record_series
 
         t = np.array(series.pop("time_s"))
-        path = record_series(args.rrd, t, {k: np.array(v) for k, v in series.items()},
+        path = record_series(rrd, t, {k: np.array(v) for k, v in series.items()},
                              vars(args), burst=plant.deflection_burst(), spawn=args.spawn)
         print(f"recording: {path}")
     return 0

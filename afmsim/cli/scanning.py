@@ -15,6 +15,12 @@ def _sample(args: argparse.Namespace):
     """The sample chosen on the command line (None: the model's own)."""
     from afmsim import samples
 
+    for name in ("angle", "sidewall_angle", "edge_radius"):
+        v = getattr(args, name)
+        if not math.isfinite(v):
+            raise ValueError(f"--{name.replace('_', '-')} {v!r} is not a number")
+    if args.pitch is not None and not (math.isfinite(args.pitch) and args.pitch > 0):
+        raise ValueError(f"--pitch {args.pitch!r} m must be > 0")
     walls = math.radians(args.sidewall_angle)
     if not math.isfinite(walls) or not 0 <= args.sidewall_angle < 90:
         raise ValueError(f"--sidewall-angle {args.sidewall_angle!r} deg must be in [0, 90) "
@@ -26,7 +32,7 @@ def _sample(args: argparse.Namespace):
     if args.sample == "grating" and args.angle == 0.0 and args.pitch is None and not shaped:
         return None
     if args.sample == "grating":
-        pitch = args.pitch or 3e-6
+        pitch = 3e-6 if args.pitch is None else args.pitch
         kw = {"pitch_m": pitch, "sidewall_rad": walls, "edge_radius_m": args.edge_radius}
         if args.angle == 0.0:
             return samples.grating(**kw)
@@ -34,18 +40,18 @@ def _sample(args: argparse.Namespace):
                                half_y_m=4e-6, pixel_m=10e-9, **kw)
     if args.sample == "flat":
         return samples.flat()
-    return samples.load_height_map(args.sample, args.pixel_size, args.height_scale)
+    return samples.load_height_map(args.sample, args.pixel_size, args.height_scale,
+                                   max_pixels=args.max_pixels)
 
 
 def _scan_compare(args: argparse.Namespace) -> int:
     """PI against PI + RC on the same scan, with the RC's improvement."""
     from dataclasses import replace
 
-    from tqdm import tqdm
-
     from afmsim.plant import Plant
     from afmsim.scan import ScanConfig, design_for_scan, scan
 
+    common.output_folder(args.out)
     plant = Plant(args.model, sample=_sample(args), probe=common.probe_overrides(args))
     cfg0 = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
                       speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint,
@@ -57,10 +63,13 @@ def _scan_compare(args: argparse.Namespace) -> int:
     for rc in (False, True):
         cfg = replace(cfg0, rc=rc)
         n = int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
-        with tqdm(total=cfg.lines * n, unit="tick", desc="PI+RC" if rc else "PI",
-                  disable=not sys.stderr.isatty()) as bar:
-            results[rc] = scan(plant, cfg, design=design,
-                               out=f"{args.out}/{'pirc' if rc else 'pi'}", progress=bar.update)
+        folder = f"{args.out}/{'pirc' if rc else 'pi'}"
+        common.kept[:] = [f"the finished lines are in {folder}/ (images *.npy, summary.json "
+                          "marked partial)"]
+        if rc:
+            common.kept.append(f"the PI scan in {args.out}/pi is complete")
+        with common.Progress(cfg.lines * n, "PI+RC" if rc else "PI", "tick") as bar:
+            results[rc] = scan(plant, cfg, design=design, out=folder, progress=bar.update)
     print(f"grating scan, {args.lines} lines of {args.size * 1e6:g} um at "
           f"{args.speed * 1e6:g} um/s: PI against PI + RC (nq = {design.nq}, "
           f"nb = {design.nb})")
@@ -76,15 +85,14 @@ def _scan_compare(args: argparse.Namespace) -> int:
 def cmd_scan(args: argparse.Namespace) -> int:
     """The main job: a tapping-mode scan of the grating in closed loop."""
     import json
-    from pathlib import Path
-
-    from tqdm import tqdm
 
     from afmsim.plant import Plant
     from afmsim.scan import ScanConfig, design_for_scan, scan
 
     if args.compare:
         return _scan_compare(args)
+    out = common.output_folder(args.out)
+    rrd = None if args.rrd == "none" else common.output_file(args.rrd or out / "scan.rrd")
     plant = Plant(args.model, sample=_sample(args), probe=common.probe_overrides(args))
     cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
                      speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint,
@@ -93,8 +101,6 @@ def cmd_scan(args: argparse.Namespace) -> int:
     cfg.validate(plant)
     design = design_for_scan(plant, cfg, **common.design_kwargs(args))
     common.print_design(design)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     if design.nb_reading is not None:
         from afmsim import figures
 
@@ -102,11 +108,13 @@ def cmd_scan(args: argparse.Namespace) -> int:
         print(f"  nb phase plot: {png}")
     n = int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
     recorder = None
-    if args.rrd != "none":
+    common.kept[:] = [f"the finished lines are in {out}/ (images *.npy, summary.json marked "
+                      "partial)"]
+    if rrd is not None:
         from afmsim.recording import ScanRecorder
 
         a_free = float(plant.config["free_amplitude"])
-        recorder = ScanRecorder(args.rrd or out / "scan.rrd",
+        recorder = ScanRecorder(rrd,
                                 {"scan": vars(args) | {"command": "scan"},
                                  "probe": dict(plant.config),
                                  "tip": common.describe_tip(plant.config)},
@@ -115,9 +123,9 @@ def cmd_scan(args: argparse.Namespace) -> int:
                                 error_range_m=(-0.3 * a_free, 0.3 * a_free),
                                 spawn=args.spawn)
         recorder.model3d(plant.model)
+        common.kept.append(f"the recording {rrd} holds them")
     T = plant.servo_period_s
-    with tqdm(total=cfg.lines * n, unit="tick", desc="scanning",
-              disable=not sys.stderr.isatty()) as bar:
+    with common.Progress(cfg.lines * n, "scanning", "tick") as bar:
         def on_line(line, sig, images):
             if recorder is not None:
                 recorder.line(line, line * n * T, T,
@@ -130,10 +138,13 @@ def cmd_scan(args: argparse.Namespace) -> int:
                               burst=plant.deflection_burst())
                 recorder.poses(plant.model, plant.data)
 
-        r = scan(plant, cfg, design=design, out=out, progress=bar.update, on_line=on_line)
-    if recorder is not None:
-        recorder.metrics(r.summary)
-        recorder.close()
+        try:
+            r = scan(plant, cfg, design=design, out=out, progress=bar.update, on_line=on_line)
+            if recorder is not None:
+                recorder.metrics(r.summary)
+        finally:
+            if recorder is not None:
+                recorder.close()
     s = r.summary
     name = "PI+RC" if cfg.rc else "PI"
     what = plant.sample.name if plant.sample is not None else "the default grating"
@@ -159,13 +170,14 @@ def cmd_tune(args: argparse.Namespace) -> int:
     """The paper's search of nb and nq minimising the CSE, scans in parallel."""
     from pathlib import Path
 
-    from tqdm import tqdm
-
     from afmsim import figures
     from afmsim import tune as tn
     from afmsim.plant import Plant
     from afmsim.scan import ScanConfig, design_for_scan
 
+    results = common.output_file(args.results)
+    rrd = None if args.rrd == "none" else common.output_file(
+        args.rrd or results.with_suffix(".rrd"))
     plant = Plant(args.model, probe=common.probe_overrides(args))
     cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
                      speed_m_s=args.speed, setpoint=args.setpoint)
@@ -176,8 +188,14 @@ def cmd_tune(args: argparse.Namespace) -> int:
     nb_range = tuple(args.nb_range) if args.nb_range else None
     start = (args.nq if args.nq is not None else design.nq,
              args.nb if args.nb is not None else design.nb)
-    with tqdm(total=0, unit="scan", desc="tuning", disable=not sys.stderr.isatty()) as bar:
+    common.kept[:] = [f"the finished scans are in {results}; a rerun resumes from them"]
+    with common.Progress(0, "tuning", "scan") as bar:
         def progress(r, done, planned):
+            if r is None:  # a sweep or grid is planned: say how many scans it means
+                if planned != bar.total:
+                    print(f"tuning: {planned} scans planned, {done} done", file=sys.stderr)
+                bar.total = planned
+                return
             bar.total = planned
             bar.update(done - bar.n)
             bar.set_postfix(nq=r.nq, nb=r.nb, cse=f"{r.cse:.4g}")
@@ -197,11 +215,11 @@ def cmd_tune(args: argparse.Namespace) -> int:
         print(note)
     png = figures.tune_map(Path(args.results).with_suffix(".png"), res, best, o.path)
     print(f"best: nq = {best[0]}, nb = {best[1]} (results in {args.results}; map {png})")
-    if args.rrd != "none":
+    if rrd is not None:
         from afmsim.recording import record_series
 
         order = sorted(res)
-        path = record_series(args.rrd or Path(args.results).with_suffix(".rrd"),
+        path = record_series(rrd,
                              np.arange(len(order)),
                              {"nq": [p[0] for p in order], "nb": [p[1] for p in order],
                               "cse": [res[p].cse for p in order],
@@ -218,6 +236,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from afmsim import reproduce
 
     mode = reproduce.FULL if args.full else reproduce.QUICK
+    out = common.output_folder(args.out)
+    common.kept[:] = [f"the finished experiments are in {out}/data; a rerun resumes from them"]
     path = reproduce.run(args.out, mode, progress=lambda s: print(f"  {s}", file=sys.stderr),
                          probe=common.probe_overrides(args))
     print(f"report: {path}")
@@ -239,6 +259,11 @@ def _add_sample_args(p: argparse.ArgumentParser) -> None:
                    help="height map pixel size, m (default 1e-8)")
     g.add_argument("--height-scale", type=float, default=None,
                    help="PNG/TIFF height map: metres per count")
+    from afmsim.samples import MAX_PIXELS
+
+    g.add_argument("--max-pixels", type=int, default=MAX_PIXELS,
+                   help=f"largest height map read, pixels (default {MAX_PIXELS}: 5000 x 5000, "
+                        "100 MB as MuJoCo's heightfield)")
 
 
 def add_parsers(sub) -> None:

@@ -38,11 +38,12 @@ def _paper_g():
 
 def cmd_sysid(args: argparse.Namespace) -> int:
     """Identify the default stage as the paper did and compare with its G(z)."""
-    from pathlib import Path
 
     from afmsim import sysid
     from afmsim.plant import Plant
 
+    out = common.output_folder(args.out)
+    rrd = None if args.rrd == "none" else common.output_file(args.rrd or out / "sysid.rrd")
     plant = Plant(args.model)
     T = plant.servo_period_s
     u = sysid.prbs(args.samples, args.amplitude, seed=args.seed, hold=4)
@@ -74,14 +75,12 @@ def cmd_sysid(args: argparse.Namespace) -> int:
     for key, label, unit in labels:
         pv = f"{r[key]:12.4g}" if key in r else f"{'':>12s}"
         print(f"{label + (' (' + unit + ')' if unit else ''):28s} {s[key]:12.4g} {pv}")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     png = out / "sysid_bode.png"
     from afmsim import figures
 
     figures.bode(png, m, ref, sysid.empirical_frequency_response(u, y, T, 0.05))
     print(f"\nBode plot: {png}")
-    if args.rrd != "none":
+    if rrd is not None:
         from afmsim.recording import record_curves
 
         f = np.logspace(0, np.log10(0.5 / T * 0.999), 400)
@@ -91,7 +90,7 @@ def cmd_sysid(args: argparse.Namespace) -> int:
                 h = mod.frequency_response(f)
                 curves[f"{name}/magnitude_db"] = 20 * np.log10(np.abs(h))
                 curves[f"{name}/phase_deg"] = np.degrees(np.unwrap(np.angle(h)))
-        rrd = record_curves(args.rrd or out / "sysid.rrd", "bode", f, curves, {"bode": png},
+        rrd = record_curves(rrd, "bode", f, curves, {"bode": png},
                             {"sysid": vars(args) | {"summary": s}}, spawn=args.spawn)
         print(f"recording: {rrd}")
     return 0
@@ -101,6 +100,7 @@ def cmd_stagefit(args: argparse.Namespace) -> int:
     """Fit the physical stage to a target G(z) and print the MJCF values."""
     from afmsim import stagefit
 
+    rrd = common.output_file(args.rrd) if args.rrd else None
     num, den, _ = _published(args.target)
     p, rep = stagefit.fit(num, den, servo_period_s=args.servo_period, timestep_s=args.timestep,
                           progress=lambda d, c: print(f"  latency {d * 1e6:7.1f} us: cost {c:.4g}",
@@ -130,7 +130,7 @@ def cmd_stagefit(args: argparse.Namespace) -> int:
                   "fitted/phase_deg": np.degrees(np.unwrap(np.angle(fitted))),
                   "target/magnitude_db": 20 * np.log10(np.abs(target)),
                   "target/phase_deg": np.degrees(np.unwrap(np.angle(target)))}
-        path = record_curves(args.rrd, "bode", f, curves, None,
+        path = record_curves(rrd, "bode", f, curves, None,
                              {"stagefit": stagefit.as_dict(p)}, spawn=args.spawn)
         print(f"recording: {path}")
     return 0
@@ -138,15 +138,15 @@ def cmd_stagefit(args: argparse.Namespace) -> int:
 
 def cmd_track(args: argparse.Namespace) -> int:
     """The paper's stage tracking experiments, PI against PI + RC."""
-    from tqdm import tqdm
-
     from afmsim import control
     from afmsim import experiments as ex
     from afmsim.plant import Plant
 
-    plant = Plant(args.model)
     if args.periods < 1:
         raise ValueError(f"--periods {args.periods} must be >= 1")
+    out = common.output_folder(args.out)
+    rrd = None if args.rrd == "none" else common.output_file(args.rrd or out / "track.rrd")
+    plant = Plant(args.model)
     d = ex.design_for_stage(plant, **common.design_kwargs(args))
     if args.filters != "designed":
         d = _paper_design(d, args)
@@ -156,23 +156,19 @@ def cmd_track(args: argparse.Namespace) -> int:
     print(f"PI loop: gain margin {a.gain_margin_pi:.3g}, phase margin "
           f"{a.phase_margin_pi_deg:.1f} deg; max R(w) = {a.max_regeneration:.3g} "
           f"({'stable' if a.rc_stable else 'NOT guaranteed stable'})")
-    with tqdm(total=ex.total_ticks(plant, args.periods), unit="tick", desc="tracking",
-              disable=not sys.stderr.isatty()) as bar:
+    with common.Progress(ex.total_ticks(plant, args.periods), "tracking", "tick") as bar:
         res = ex.tracking_experiments(plant, d, periods=args.periods, progress=bar.update)
-    from pathlib import Path
 
     from afmsim import figures
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     png_loop = figures.loop_analysis(out / "loop_analysis.png", a)
     png_track = figures.tracking(out / "tracking.png", res)
     if d.nb_reading is not None:
         print(f"nb phase plot: {figures.nb_phase(out / 'nb_phase.png', d.nb_reading, d.g.dt)}")
-    if args.rrd != "none":
+    if rrd is not None:
         from afmsim.recording import TrackRecorder
 
-        with TrackRecorder(args.rrd or out / "track.rrd", vars(args) | {"kp": d.kp, "ki": d.ki},
+        with TrackRecorder(rrd, vars(args) | {"kp": d.kp, "ki": d.ki},
                            spawn=args.spawn) as rec:
             for r in res.values():
                 rec.run(r)

@@ -1,0 +1,119 @@
+"""The command line: bad input ends in one line (`afmsim: error: ...`, status 2) before
+any work, an interrupt in one line saying what was kept (130), nothing in tracebacks."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from afmsim import cli
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("inputs")
+    (d / "empty.npy").write_bytes(b"")
+    (d / "random.npy").write_bytes(np.random.default_rng(0).bytes(300))
+    np.save(d / "complex.npy", np.ones((4, 4)) * (1 + 1j))
+    np.save(d / "objects.npy", np.array([[None, 1], [2, 3]], dtype=object), allow_pickle=True)
+    np.save(d / "nan.npy", np.array([[np.nan, 1.0], [2.0, 3.0]]))
+    x = np.linspace(-3e-6, 3e-6, 601)
+    np.save(d / "step1m.npy", np.vstack([np.where(x > 0, 1.0, 0.0)] * 2))
+    from PIL import Image
+
+    Image.new("I;16", (6000, 5000)).save(d / "big.png")
+    (d / "a_file").write_text("")
+    (d / "garbage.json").write_bytes(b"\x93\x82\xff garbage")
+    return d
+
+
+CASES = [
+    (["scan", "--sample", "{d}/empty.npy"], "empty.npy: not a .npy file"),
+    (["scan", "--sample", "{d}/random.npy"], "random.npy: not a .npy file"),
+    (["scan", "--sample", "{d}/complex.npy"], "real numbers"),
+    (["scan", "--sample", "{d}/objects.npy"], "Python objects"),
+    (["scan", "--sample", "{d}/nan.npy"], "nan.npy: heights_m contains NaN"),
+    (["scan", "--sample", "{d}/big.png", "--height-scale", "1e-9"],
+     "6000 x 5000 pixels exceed the limit of 25000000"),
+    (["scan", "--sample", "{d}/step1m.npy"], "relief of 1 m does not fit the z travel"),
+    (["scan", "--out", "{d}/a_file"], "a_file is a file"),
+    (["scan", "--out", "{d}/a_file/below"], "lies below a file"),
+    (["scan", "--rrd", "/proc/no/such.rrd"], "cannot create the output folder /proc/no"),
+    (["scan", "--angle", "nan"], "--angle nan is not a number"),
+    (["scan", "--pitch", "0"], "--pitch 0.0 m must be > 0"),
+    (["scan", "--cone-angle", "95"], "--cone-angle 95.0 deg must be in (0, 90)"),
+    (["scan", "--sidewall-angle", "-5"], "--sidewall-angle -5.0 deg"),
+    (["scan", "--sample", "flat", "--sidewall-angle", "10"], "shape the grating"),
+    (["scan", "--indentation-limit", "0"], "indentation_limit_ratio 0.0"),
+    (["tap", "--duration", "-1"], "--duration -1.0 s must be > 0"),
+    (["track", "--periods", "0"], "--periods 0 must be >= 1"),
+    (["stagefit", "--target", "{d}/garbage.json"], "garbage.json: not a JSON file"),
+    (["tune", "--nb-range", "1", "100000", "--results", "{d}/t.jsonl"],
+     "do not fit a line of 1429 servo ticks"),
+    (["tune", "--grid", "--nq-range", "1", "100", "--nb-range", "0", "100", "--results",
+      "{d}/t.jsonl"], "a grid of 10100 scans is more than 2000"),
+]
+
+
+@pytest.mark.parametrize("argv,message", CASES, ids=[" ".join(c[0][:3]) for c in CASES])
+def test_bad_input_is_one_line_before_any_work(files, argv, message, capsys, tmp_path):
+    argv = [a.format(d=files) for a in argv]
+    if argv[0] == "scan" and "--out" not in argv:
+        argv += ["--out", str(tmp_path / "out")]
+    t0 = time.perf_counter()
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("afmsim: error: "), err
+    assert message in err[0]
+    assert time.perf_counter() - t0 < 20  # refused up front, not after a run
+
+
+def test_no_scheduler_answers(tmp_path, capsys):
+    argv = ["tune", "--scheduler", "tcp://127.0.0.1:1", "--results", str(tmp_path / "t.jsonl")]
+    assert cli.main(argv) == 2
+    assert "no Dask scheduler answers at tcp://127.0.0.1:1" in capsys.readouterr().err
+
+
+def test_closed_pipe_is_quiet():
+    r = subprocess.run(f"{sys.executable} -m afmsim.cli info | head -1", shell=True,
+                       capture_output=True, text=True, timeout=60)
+    assert r.stderr == "" and r.stdout.startswith("model:")
+
+
+def test_ctrl_c_keeps_the_scanned_lines(tmp_path):
+    """SIGINT in the middle of a long scan: one line naming what was kept, status 130;
+    the finished lines are in the images, summary.json says partial, and the recording
+    reads back."""
+    import json
+
+    out = tmp_path / "scan"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-m", "afmsim.cli", "scan", "--lines", "400",
+                          "--out", str(out)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=env)
+    # wait for the first progress line of the scan itself (the design comes first)
+    for line in p.stderr:
+        if line.startswith("scanning:"):
+            break
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("afmsim: interrupted; the finished lines are in")
+    assert "Traceback" not in err
+    summary = json.loads((out / "summary.json").read_text())["summary"]
+    assert summary["partial"] is True and 0 < summary["lines_done"] < 400
+    img = np.load(out / "trace_height_sensor_m.npy")
+    done = summary["lines_done"]
+    assert np.isfinite(img[:done]).all() and np.isnan(img[done + 1:]).all()
+    from pathlib import Path
+
+    rerun = Path(sys.executable).with_name("rerun")
+    v = subprocess.run([str(rerun), "rrd", "verify", str(out / "scan.rrd")],
+                       capture_output=True, text=True, timeout=120)
+    assert v.returncode == 0, v.stderr
