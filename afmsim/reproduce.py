@@ -374,8 +374,10 @@ def write_report(out: Path, mode: Mode, timing: list[dict]) -> None:
         pairs.setdefault(label, {})[ctrl.rstrip("]")] = v
     for label, v in pairs.items():
         if "PI" in v and "PI+RC" in v:
-            gain = 100 * (1 - v["PI+RC"] / v["PI"]) if v["PI"] else float("nan")
-            lines.append(f"| {label} | {v['PI']:.4g} | {v['PI+RC']:.4g} | {gain:+.1f} % |")
+            # no relative change from zero (a force never above nominal, no period beyond
+            # the contact law): the column says so instead of a NaN
+            gain = f"{100 * (1 - v['PI+RC'] / v['PI']):+.1f} %" if v["PI"] else "- (PI: 0)"
+            lines.append(f"| {label} | {v['PI']:.4g} | {v['PI+RC']:.4g} | {gain} |")
     recs = sorted((out / "recordings").glob("*.rrd")) if (out / "recordings").is_dir() else []
     lines += ["", "## Recordings", "", "Open with `rerun FILE`:", ""]
     lines += [f"- [`{p.relative_to(out)}`]({p.relative_to(out)})" for p in recs]

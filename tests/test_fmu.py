@@ -586,3 +586,48 @@ def test_plant_set_state_refuses_a_tampered_state():
     bad[1] = np.nan
     with pytest.raises(ValueError, match="not finite"):
         plant.set_state(bad)
+
+
+LOAD_CYCLES = r'''
+import ctypes, _ctypes, os, re, sys
+d = sys.argv[1]
+token = re.search(r'instantiationToken="([^"]*)"',
+                  open(os.path.join(d, "modelDescription.xml")).read()).group(1)
+lib = os.path.join(d, "binaries", "x86_64-linux", "afmsim_plant.so")
+def rss_kb():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmRSS"):
+            return int(line.split()[1])
+def cycle():
+    h = ctypes.CDLL(lib, mode=os.RTLD_LOCAL | os.RTLD_NOW)
+    h.fmi3InstantiateCoSimulation.restype = ctypes.c_void_p
+    h.fmi3InstantiateCoSimulation.argtypes = ([ctypes.c_char_p] * 3 + [ctypes.c_bool] * 4
+                                              + [ctypes.c_void_p, ctypes.c_size_t]
+                                              + [ctypes.c_void_p] * 3)
+    c = h.fmi3InstantiateCoSimulation(b"x", token.encode(), (d + "/resources/").encode(),
+                                      False, False, False, False, None, 0, None, None, None)
+    assert c
+    h.fmi3FreeInstance.argtypes = [ctypes.c_void_p]
+    h.fmi3FreeInstance(c)
+    handle = h._handle
+    del h
+    _ctypes.dlclose(handle)
+for _ in range(5):
+    cycle()
+r0 = rss_kb()
+for _ in range(30):
+    cycle()
+print((rss_kb() - r0) / 30)
+'''
+
+
+def test_load_instantiate_free_unload_does_not_grow(fmus, tmp_path):
+    """30 cycles of loading the plant FMU's library, instantiating, freeing and unloading
+    it keep the process's memory flat (each used to keep about 100 KB: MuJoCo's plugin
+    table and first-model allocations, which a reloaded libmujoco makes anew)."""
+    d = tmp_path / "plant"
+    extract(str(fmus["plant", "3.0"]), str(d))
+    r = subprocess.run([sys.executable, "-c", LOAD_CYCLES, str(d)], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert float(r.stdout.strip()) < 20.0  # KB per cycle

@@ -141,6 +141,7 @@ def test_scan_arguments(opts, data, tmp_path, monkeypatch, capsys):
         raise _Reached
 
     monkeypatch.setattr(afmsim.scan, "design_for_scan", reached)
+    capsys.readouterr()  # the fixture is shared by the examples: start from nothing
     argv = ["scan", "--out", str(tmp_path / "out"), "--rrd", "none"]
     for opt in opts:
         v = data.draw(SCAN_OPTIONS[opt])

@@ -1,0 +1,43 @@
+"""A longer fuzzing run than CI's: tests/test_fuzz.py with every example count scaled.
+
+    .venv/bin/python benchmarks/fuzz.py [SCALE]   (default 25)
+
+Prints, for each property, the examples hypothesis ran and how they ended, then the
+pytest outcome (a failure prints the smallest falsifying example). CI runs the same
+properties at scale 1.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+
+def main() -> int:
+    scale = int(sys.argv[1]) if len(sys.argv) > 1 else 25
+    tests = Path(__file__).resolve().parent.parent / "tests" / "test_fuzz.py"
+    env = dict(os.environ, AFMSIM_FUZZ_EXAMPLES=str(scale))
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                        "--hypothesis-show-statistics", str(tests)], env=env,
+                       capture_output=True, text=True)
+    total = 0
+    for block in re.split(r"\n(?=.*test_fuzz\.py::)", r.stdout):
+        name = re.search(r"test_fuzz\.py::(\S+):", block)
+        runs = re.search(r"(\d+) passing examples?, (\d+) failing examples?, (\d+) invalid", block)
+        if name and runs:
+            passing, failing, invalid = (int(g) for g in runs.groups())
+            total += passing + failing
+            print(f"{name.group(1):48s} {passing:6d} passing {failing:4d} failing "
+                  f"{invalid:5d} invalid")
+    print(f"{total} examples at scale {scale}")
+    print(r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.stderr[-2000:])
+    if r.returncode:
+        print(r.stdout[-6000:])
+    return r.returncode
+
+
+if __name__ == "__main__":
+    sys.exit(main())
