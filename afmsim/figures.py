@@ -99,25 +99,42 @@ def tracking(path: str | Path, runs: dict) -> Path:
     return Path(path)
 
 
-def scan_profiles(path: str | Path, profiles: dict[str, dict[str, np.ndarray]]) -> Path:
-    """Per scan speed: the last trace's height (PI, PI + RC, true), error and force."""
+def scan_profiles(path: str | Path, profiles: dict[str, dict[str, np.ndarray]],
+                  nominal_force_n: float | None = None) -> Path:
+    """Per scan speed, as the paper's Figs. 13-14: the last trace's height (PI, PI + RC
+    and the true tip-dilated surface, each measured profile offset by its mean distance
+    from the true one, the offset profile_error removes), the amplitude error and the
+    mean tip force with the nominal force (red); the force axis shows the nominal region
+    and the edge spikes beyond it are annotated with their peak."""
     plt = _plt()
     speeds = sorted({k.split("_")[1] for k in profiles}, key=float)
     fig, axes = plt.subplots(3, len(speeds), figsize=(5.5 * len(speeds), 8), squeeze=False)
     for j, sp in enumerate(speeds):
+        steady, peaks = [], []
         for ctrl, label in (("pi", "PI"), ("pirc", "PI + RC")):
             p = profiles.get(f"{ctrl}_{sp}")
             if p is None:
                 continue
             n = p["x_m"].size // 2
             x = p["x_m"][:n] * 1e6
-            h = p["height"][:n]
-            axes[0, j].plot(x, (h - h.min()) * 1e9, lw=0.8, label=label)
+            h, t = p["height"][:n], p["true"][:n]
+            axes[0, j].plot(x, (h + np.mean(t - h)) * 1e9, lw=0.8, label=label)
             axes[1, j].plot(x, p["error"][:n] * 1e9, lw=0.6, label=label)
-            axes[2, j].plot(x, p["force"][:n] * 1e9, lw=0.6, label=label)
+            f = p["force"][:n] * 1e9
+            axes[2, j].plot(x, f, lw=0.6, label=label)
+            steady.append(np.percentile(f, 90))
+            k = int(np.argmax(f))
+            peaks.append(f"{label} {f[k]:.3g} nN at x = {x[k]:.2f} um")
             if ctrl == "pi":
-                t = p["true"][:n]
-                axes[0, j].plot(x, (t - t.min()) * 1e9, "k--", lw=0.8, label="true (dilated)")
+                axes[0, j].plot(x, t * 1e9, "k--", lw=0.8, label="true (dilated)")
+        if nominal_force_n is not None:
+            axes[2, j].axhline(nominal_force_n * 1e9, color="r", lw=0.8,
+                               label=f"nominal {nominal_force_n * 1e9:.3g} nN")
+            top = max(3 * nominal_force_n * 1e9, 1.5 * max(steady or [0]))
+            axes[2, j].set_ylim(0, top)
+            axes[2, j].text(0.02, 0.96, "peaks: " + "; ".join(peaks), fontsize=7, va="top",
+                            transform=axes[2, j].transAxes,
+                            bbox={"facecolor": "white", "alpha": 0.8, "lw": 0})
         axes[0, j].set_title(f"grating at {sp} um/s (last trace)")
         axes[0, j].set_ylabel("height (nm)")
         axes[1, j].set_ylabel("amplitude error (nm)")
@@ -133,19 +150,30 @@ def scan_profiles(path: str | Path, profiles: dict[str, dict[str, np.ndarray]]) 
 
 
 def images(path: str | Path, imgs: dict[str, np.ndarray], extent_um: float) -> Path:
-    """Height images side by side (PI against PI + RC per speed)."""
+    """Height images as the paper shows them: a row per speed, PI | PI + RC in columns,
+    one colour scale per row (shared by the pair; each image's floor, its 1st percentile,
+    at 0) with its colour bar in nm."""
     plt = _plt()
-    keys = sorted(imgs)
-    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 4), squeeze=False)
-    for ax, k in zip(axes[0], keys, strict=True):
-        im = imgs[k]
-        ax.imshow((im - np.nanmin(im)) * 1e9, origin="lower", cmap="viridis", aspect="auto",
-                  extent=[-extent_um / 2, extent_um / 2, -extent_um / 2, extent_um / 2])
-        ctrl, sp = k.split("_")
-        ax.set_title(f"{'PI + RC' if ctrl == 'pirc' else 'PI'}, {sp} um/s")
-        ax.set_xlabel("x (um)")
-    axes[0, 0].set_ylabel("y (um)")
-    fig.tight_layout()
+    speeds = sorted({k.split("_")[1] for k in imgs}, key=float)
+    fig, axes = plt.subplots(len(speeds), 2, figsize=(9, 4 * len(speeds)), squeeze=False)
+    ext = [-extent_um / 2, extent_um / 2, -extent_um / 2, extent_um / 2]
+    for i, sp in enumerate(speeds):
+        pair = {c: imgs.get(f"{c}_{sp}") for c in ("pi", "pirc")}
+        shown = {c: (im - np.nanpercentile(im, 1)) * 1e9 for c, im in pair.items()
+                 if im is not None}
+        lo = min(np.nanpercentile(v, 0.5) for v in shown.values())
+        hi = max(np.nanpercentile(v, 99.5) for v in shown.values())
+        for j, (c, title) in enumerate((("pi", "PI"), ("pirc", "PI + RC"))):
+            ax = axes[i, j]
+            if c not in shown:
+                ax.set_axis_off()
+                continue
+            h = ax.imshow(shown[c], origin="lower", cmap="afmhot", vmin=lo, vmax=hi,
+                          extent=ext, aspect="equal", interpolation="nearest")
+            ax.set_title(f"{title}, {sp} um/s")
+            ax.set_xlabel("x (um)")
+            ax.set_ylabel("y (um)")
+        fig.colorbar(h, ax=list(axes[i]), label="height (nm)", shrink=0.9)
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return Path(path)

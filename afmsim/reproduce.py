@@ -185,9 +185,12 @@ def run(out: str | Path, mode: Mode = QUICK,
                 info[key] = {"summary": r.summary, "config": asdict(sc),
                              "force_model": _force_constants(plant, sc)}
                 sim += sc.lines * r.meta["ticks_per_line"] * T
+        fm = next(iter(info.values()))["force_model"]
+        nominal = metrics.nominal_force(fm["free_amplitude_m"], fm["setpoint_m"], fm["k_n_m"],
+                                        fm["q"])
         figures.scan_profiles(out / "fig_scans.png", {
             k: {f: arrays[f"{k}_{f}"] for f in ("height", "error", "force", "true")}
-            | {"x_m": arrays[f"{k}_x"]} for k in info})
+            | {"x_m": arrays[f"{k}_x"]} for k in info}, nominal)
         _save(data, "scans", arrays, {"runs": info}, cfg)
         return sim
 

@@ -199,11 +199,12 @@ MAX_PIXELS = 25_000_000
 
 
 def load_height_map(path: str | Path, pixel_m: float, height_scale_m: float | None = None,
-                    max_pixels: int = MAX_PIXELS) -> HeightMap:
-    """A user's height map: .npy (real heights in metres), or a 16-bit grey PNG or TIFF
-    whose counts times height_scale_m (m per count) are the heights. Pixel size pixel_m
-    (m); the map is centred on the sample holder, row 0 at -y. Maps of more than
-    max_pixels pixels are refused before they are decoded."""
+                    max_pixels: int = MAX_PIXELS, channel: str | int = 0) -> HeightMap:
+    """A user's height map: .npy (real heights in metres), a 16-bit grey PNG or TIFF
+    whose counts times height_scale_m (m per count) are the heights, or a channel of a
+    Gwyddion .gwy file (by title or index; heights in m, its own pixel size). Pixel size
+    pixel_m (m, .npy and images); the map is centred on the sample holder, row 0 at -y.
+    Maps of more than max_pixels pixels are refused before they are decoded."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"height map not found: {path}")
@@ -213,21 +214,29 @@ def load_height_map(path: str | Path, pixel_m: float, height_scale_m: float | No
                                            and height_scale_m > 0):
         raise ValueError(f"height_scale_m={height_scale_m!r} must be > 0 (m per count)")
     suffix = path.suffix.lower()
+    pixel_y_m = pixel_m
     try:
-        if suffix == ".npy":
+        if suffix == ".gwy":
+            from afmsim import gwy
+
+            h, pixel_m, pixel_y_m, unit = gwy.read_channel(path, channel)
+            if unit != "m":
+                raise ValueError(f"channel {channel!r} is in {unit!r}, not heights in m")
+            _check_shape(h.shape, max_pixels)
+        elif suffix == ".npy":
             h = _read_npy(path, max_pixels)
         elif suffix in (".png", ".tif", ".tiff"):
             if height_scale_m is None:
                 raise ValueError("a PNG or TIFF height map needs height_scale_m (m per count)")
             h = _read_image(path, max_pixels) * height_scale_m
         else:
-            raise ValueError("unknown height map format (use .npy, .png or .tif)")
+            raise ValueError("unknown height map format (use .npy, .png, .tif or .gwy)")
     except (OSError, ValueError, EOFError, SyntaxError, struct.error) as e:
         raise ValueError(f"cannot read height map {path}: {e}") from None
-    h = np.flipud(h) if suffix != ".npy" else h  # images store row 0 at +y
+    h = np.flipud(h) if suffix in (".png", ".tif", ".tiff") else h  # row 0 at +y there
     ny, nx = h.shape
     try:
-        return HeightMap(h, (nx - 1) * pixel_m / 2, (ny - 1) * pixel_m / 2, name=path.stem)
+        return HeightMap(h, (nx - 1) * pixel_m / 2, (ny - 1) * pixel_y_m / 2, name=path.stem)
     except ValueError as e:
         raise ValueError(f"height map {path}: {e}") from None
 

@@ -26,6 +26,14 @@ from afmsim.plant import Plant
 
 IMAGES = ("height_command_m", "height_sensor_m", "error_m", "amplitude_m", "phase_rad",
           "mean_force_n", "peak_force_n", "peak_indentation_m", "true_height_m")
+#: the images' titles and SI units in the Gwyddion file
+IMAGE_TITLES = {"height_command_m": ("height (z command)", "m"),
+                "height_sensor_m": ("height (z sensor)", "m"),
+                "error_m": ("amplitude error", "m"), "amplitude_m": ("amplitude", "m"),
+                "phase_rad": ("phase", "rad"), "mean_force_n": ("mean force (true)", "N"),
+                "peak_force_n": ("peak force (true)", "N"),
+                "peak_indentation_m": ("peak indentation", "m"),
+                "true_height_m": ("true height (tip-dilated)", "m")}
 
 
 @dataclass(frozen=True)
@@ -200,6 +208,26 @@ def _force_figures(traces: dict[str, list[np.ndarray]], plant: Plant, a_set: flo
         cfg.indentation_limit_ratio)
 
 
+def write_gwy(path: str | Path, cfg: ScanConfig, trace: dict[str, np.ndarray],
+              retrace: dict[str, np.ndarray], meta: dict | None = None) -> Path:
+    """The scan's images as one Gwyddion file: a channel per image, trace and retrace
+    (unscanned lines left out), over the scanned rectangle, with the scan's parameters
+    as metadata."""
+    from afmsim import gwy
+
+    chans = []
+    for name in IMAGES:
+        title, unit = IMAGE_TITLES[name]
+        chans.append(gwy.Channel(f"{title}, trace", trace[name], unit))
+        chans.append(gwy.Channel(f"{title}, retrace", retrace[name], unit))
+    px = cfg.size_m / cfg.pixels
+    x0 = cfg.center_m[0] - cfg.size_m / 2 + px / 2
+    y0 = cfg.center_m[1] - cfg.height_m / 2
+    info = {f"scan {k}": v for k, v in asdict(cfg).items()} | dict(meta or {})
+    return gwy.write(path, chans, (x0, x0 + (cfg.pixels - 1) * px),
+                     (y0, y0 + cfg.height_m), info)
+
+
 def _save_partial(folder: Path, cfg: ScanConfig, engage: dict, lines_done: int, cse: float,
                   traces: dict[str, list[np.ndarray]], plant: Plant, a_set: float) -> None:
     """summary.json of an interrupted scan: the lines finished, marked partial."""
@@ -311,6 +339,9 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
         if out is not None:  # what was scanned is kept: its images and their summary
             _save_partial(Path(out), cfg, engage, lines_done, abs_err_sum * T * cfg.speed_m_s
                           / (cfg.step_height_m * cfg.step_width_m), traces, plant, a_set)
+            if lines_done:
+                write_gwy(Path(out) / "images.gwy", cfg, trace, retrace,
+                          {"afmsim: partial": f"{lines_done} of {cfg.lines} lines"})
         raise
 
     forces, guard = _force_figures(traces, plant, a_set, cfg)
@@ -331,4 +362,7 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
                          "ki": ctrl.ki, "nq": design.nq, "nb": design.nb})
     if out is not None:
         result.save(out)
+        write_gwy(Path(out) / "images.gwy", cfg, result.trace, result.retrace,
+                  {f"probe {k}": v for k, v in plant.config.items()}
+                  | {f"result {k}": v for k, v in summary.items()})
     return result

@@ -41,7 +41,7 @@ def _sample(args: argparse.Namespace):
     if args.sample == "flat":
         return samples.flat()
     return samples.load_height_map(args.sample, args.pixel_size, args.height_scale,
-                                   max_pixels=args.max_pixels)
+                                   max_pixels=args.max_pixels, channel=args.channel)
 
 
 def _scan_compare(args: argparse.Namespace) -> int:
@@ -247,7 +247,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def _add_sample_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("sample")
     g.add_argument("--sample", default="grating",
-                   help="grating (default), flat, or a height map: .npy (m) or 16-bit PNG/TIFF")
+                   help="grating (default), flat, or a height map: .npy (m), 16-bit PNG/TIFF, "
+                        "or a Gwyddion .gwy file (see --channel)")
+    g.add_argument("--channel", default="0",
+                   help=".gwy height map: the channel, by title or index (default 0)")
     g.add_argument("--angle", type=float, default=0.0, help="grating rotation, degrees")
     g.add_argument("--pitch", type=float, default=None, help="grating pitch, m (default 3e-6)")
     g.add_argument("--sidewall-angle", type=float, default=0.0, metavar="DEG",
