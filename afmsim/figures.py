@@ -43,6 +43,64 @@ def bode(path: str | Path, model, ref=None, empirical=None) -> Path:
     return Path(path)
 
 
+def step_response(path: str | Path, model, ref=None, n: int = 100) -> Path:
+    """Unit step responses of the identified stage and the published G(z) (paper Fig. 4),
+    over n servo samples; num, den in descending powers of z."""
+    from scipy.signal import dlti, dstep
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for name, mod, style in (("identified (simulated stage)", model, "-"),
+                             ("published G(z)", ref, "--")):
+        if mod is None:
+            continue
+        t, (y,) = dstep(dlti(mod.num, mod.den, dt=mod.dt), n=n)
+        ax.step(t * 1e3, y[:, 0], style, where="post", label=name)
+    ax.set_xlabel("time (ms)")
+    ax.set_ylabel("z / command")
+    ax.set_title("stage step response")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def rc_filters(path: str | Path, q, b, nq: int, nb: int, dt: float) -> Path:
+    """The RC's filters (paper Fig. 6): magnitude and phase of q and b, and with their
+    advances z^nq q and z^nb b (a linear-phase q advanced by its delay has zero phase);
+    phases are drawn where the filter's gain is above -40 dB."""
+    plt = _plt()
+    f = np.logspace(0, np.log10(0.5 / dt * 0.999), 500)
+    z = np.exp(2j * np.pi * f * dt)
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
+    for name, filt, adv in (("q", q, nq), ("b", b, nb)):
+        h = filt.frequency_response(f)
+        mag = 20 * np.log10(np.abs(h))
+        line, = ax1.semilogx(f, mag, label=name)
+        c = line.get_color()
+        # the phase only where the filter passes something (a stop band's phase jumps at
+        # each zero and means nothing)
+        passes = np.where(mag > -40, 1.0, np.nan)
+        ax2.semilogx(f, passes * np.degrees(np.unwrap(np.angle(h))), color=c, lw=0.8,
+                     label=name)
+        ax2.semilogx(f, passes * np.degrees(np.unwrap(np.angle(h * z ** adv))), "--", color=c,
+                     label=f"z^{adv} {name}")
+    ax1.set_ylabel("magnitude (dB)")
+    ax2.set_ylabel("phase (deg)")
+    ax2.set_xlabel("frequency (Hz)")
+    ax2.set_ylim(-360, 360)
+    ax1.legend(fontsize=8)
+    ax2.legend(fontsize=8)
+    for ax in (ax1, ax2):
+        ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
 def loop_analysis(path: str | Path, a) -> Path:
     """|L|, |S|, |T| with and without the RC, and the regeneration spectrum R(w)."""
     plt = _plt()

@@ -278,7 +278,12 @@ class Plant:
         try:
             self.model = spec.compile()
         except Exception as e:
-            raise ValueError(f"cannot build the plant from {path}: {e}") from None
+            msg = str(e)
+            if "afmsim." in msg:  # the plugin's own words say what is wrong
+                msg = msg[msg.index("afmsim."):]
+            lines = list(dict.fromkeys(ln.strip() for ln in msg.splitlines() if ln.strip()))
+            msg = lines[0] if lines and lines[0].startswith("afmsim.") else "; ".join(lines)
+            raise ValueError(f"cannot build the plant from {path}: {msg}") from None
         self.spec = spec
         if sample is not None:
             self._write_sample(sample)

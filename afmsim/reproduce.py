@@ -65,7 +65,7 @@ def _saved_config(data_dir: Path, name: str) -> dict | None:
 
 
 # the layout of the saved data; results saved in another layout are recomputed
-DATA_VERSION = 2
+DATA_VERSION = 3
 
 
 def run(out: str | Path, mode: Mode = QUICK,
@@ -126,6 +126,7 @@ def run(out: str | Path, mode: Mode = QUICK,
         u = sysid.prbs(3000, 50e-9, seed=0, hold=4)
         y = sysid.run_stage(plant, u, experiments.Z0_M)
         m = sysid.arx(u, y, T)
+        figures.step_response(out / "fig_step.png", m, _published())
         figures.bode(out / "fig_bode.png", m, _published(),
                      sysid.empirical_frequency_response(u, y, T, 0.05))
         _save(data, "sysid", {"u": u, "y": y}, {"num": m.num.tolist(), "den": m.den.tolist()},
@@ -143,6 +144,7 @@ def run(out: str | Path, mode: Mode = QUICK,
                                        "max_regeneration": a.max_regeneration}
             if key == "stage":
                 figures.loop_analysis(out / "fig_loop.png", a)
+                figures.rc_filters(out / "fig_filters.png", d.q, d.b, d.nq, d.nb, T)
             figures.nb_phase(out / f"fig_nb_{key}.png", d.nb_reading, T)
         _save(data, "design", {"f_hz": a.f_hz, "regeneration": a.regeneration}, info, cfg)
         return 0.0
@@ -362,7 +364,9 @@ def write_report(out: Path, mode: Mode, timing: list[dict]) -> None:
              "experiment run on the simulated plant. Numbers below are recomputed from "
              "`data/` by `afmsim.reproduce.report_numbers`.", "",
              "## Stage identification (ARX 3/7)", "", "![Bode](fig_bode.png)", "",
-             "## Filters and loop analysis", "", *design_lines, "![loop](fig_loop.png)", "",
+             "![step response](fig_step.png)", "",
+             "## Filters and loop analysis", "", *design_lines,
+             "![q and b](fig_filters.png)", "", "![loop](fig_loop.png)", "",
              "nb read off the phase of b T, for tracking and for scans:", "",
              "![nb stage](fig_nb_stage.png) ![nb scan](fig_nb_scan.png)", "",
              "## Tracking", "", "![tracking](fig_tracking.png)", "",

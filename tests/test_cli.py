@@ -79,8 +79,9 @@ def test_no_scheduler_answers(tmp_path, capsys):
 
 
 def test_closed_pipe_is_quiet():
+    # cwd="/": the installed package, not the source tree
     r = subprocess.run(f"{sys.executable} -m afmsim.cli info | head -1", shell=True,
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=60, cwd="/")
     assert r.stderr == "" and r.stdout.startswith("model:")
 
 
@@ -94,7 +95,7 @@ def test_ctrl_c_keeps_the_scanned_lines(tmp_path):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     p = subprocess.Popen([sys.executable, "-m", "afmsim.cli", "scan", "--lines", "400",
                           "--out", str(out)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, env=env)
+                         stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
     # wait for the first progress line of the scan itself (the design comes first)
     for line in p.stderr:
         if line.startswith("scanning:"):

@@ -251,7 +251,7 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   err |= cfg_double(m, inst, "coarse_ratio", 5, &cr);
   err |= cfg_double(m, inst, "fine_gap", 0.5e-9, &a->fine_gap);
   err |= cfg_double(m, inst, "far_gap", 10e-9, &a->far_gap);
-  a->coarse_ratio = (int)cr;
+  a->coarse_ratio = (cr >= 1.0 && cr <= 1e6) ? (int)cr : 0;  /* 0: refused below */
   if (err) return -1;
   a->lockin_order = (int)lo;
   a->rms_order = (int)ro;
@@ -287,7 +287,7 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   if (!(a->temperature >= 0.0)) FAIL("afmsim.probe: temperature must be >= 0");
   if (!(spc >= 8.0)) FAIL("afmsim.probe: substeps_per_cycle=%g must be >= 8", spc);
   if (a->coarse_ratio < 1 || cr != a->coarse_ratio)
-    FAIL("afmsim.probe: coarse_ratio=%g must be a whole number >= 1", cr);
+    FAIL("afmsim.probe: coarse_ratio=%g must be a whole number in [1, 1e6]", cr);
   if (!(a->fine_gap >= 0.0)) FAIL("afmsim.probe: fine_gap must be >= 0");
   if (!(a->far_gap >= a->fine_gap)) FAIL("afmsim.probe: far_gap must be >= fine_gap");
 
@@ -354,6 +354,14 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   for (int i = 0; i < nm; i++) if (a->f0 * fr[i] > fmax) fmax = a->f0 * fr[i];
   /* fine sub-steps: spc per cycle of the highest mode, a whole number of coarse steps */
   const int cr_ = a->reference ? 1 : a->coarse_ratio;
+  /* a bound that keeps one MuJoCo step finite: at 2e-5 s and 100 sub-steps per cycle it
+   * admits modes up to 500 MHz (the fourth mode of a 15 MHz lever) */
+  const double max_sub = 1e6;
+  const double want = a->reference ? 1.0 : ceil(spc * fmax * a->timestep / cr_ - 1e-9) * cr_;
+  if (!(want <= max_sub))
+    FAIL("afmsim.probe: the highest mode (%g Hz) needs %g sub-steps per MuJoCo step of %g s, "
+         "more than %g: lower f0, the mode ratios or substeps_per_cycle, or the timestep",
+         fmax, want, a->timestep, max_sub);
   a->ncoarse = a->reference ? 1 : (int)ceil(spc * fmax * a->timestep / cr_ - 1e-9);
   if (a->ncoarse < 1) a->ncoarse = 1;
   a->nsub = a->ncoarse * cr_;
