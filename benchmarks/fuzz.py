@@ -20,13 +20,15 @@ def main() -> int:
     scale = int(sys.argv[1]) if len(sys.argv) > 1 else 25
     tests = Path(__file__).resolve().parent.parent / "tests" / "test_fuzz.py"
     env = dict(os.environ, AFMSIM_FUZZ_EXAMPLES=str(scale))
-    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+    # the pytest script, not python -m pytest: the installed package, not the source tree
+    pytest = Path(sys.executable).with_name("pytest")
+    r = subprocess.run([str(pytest), "-q", "-p", "no:cacheprovider",
                         "--hypothesis-show-statistics", str(tests)], env=env,
                        capture_output=True, text=True)
     total = 0
     for block in re.split(r"\n(?=.*test_fuzz\.py::)", r.stdout):
         name = re.search(r"test_fuzz\.py::(\S+):", block)
-        runs = re.search(r"(\d+) passing examples?, (\d+) failing examples?, (\d+) invalid", block)
+        runs = re.search(r"(\d+) passing, (\d+) failing, and (\d+) invalid", block)
         if name and runs:
             passing, failing, invalid = (int(g) for g in runs.groups())
             total += passing + failing

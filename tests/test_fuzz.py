@@ -98,12 +98,12 @@ def test_mjcf_overrides(stiffness, damping, timestep):
     def edit(spec):
         j = spec.joint("stage_z")
         j.stiffness = [float(stiffness), 0, 0]
-        j.damping = [float(damping)]
+        j.damping = [float(damping), 0, 0]
         spec.option.timestep = timestep
 
     try:
         plant = Plant(edit=edit)
-    except (ValueError, TypeError, OverflowError):
+    except ValueError:  # refused by MuJoCo's compiler or the plugin, in one message
         return
     try:
         for _ in range(3):

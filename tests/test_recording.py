@@ -52,7 +52,7 @@ def test_recording_verifies(recorded):
 
 def test_signals_read_back_as_logged(recorded):
     path, r, n, T, _ = recorded
-    rbs = batches(path, "/signals/amplitude_m")
+    rbs = batches(path, "/signals/amplitude_nm")
     t = np.concatenate([b.column(b.schema.get_field_index("sim_time")).cast("int64")
                         .to_numpy() for b in rbs])
     v = np.concatenate([np.concatenate(b.column(b.schema.get_field_index("Scalars:scalars"))
@@ -60,7 +60,7 @@ def test_signals_read_back_as_logged(recorded):
     assert t.size == 2 * n                               # every tick of both lines
     assert np.all(np.diff(np.sort(t)) == round(T * 1e9))  # integer ns, one servo period
     order = np.argsort(t)
-    assert np.array_equal(v[order][-n:], r.profile["amplitude_m"])  # the last line, exact
+    assert np.array_equal(v[order][-n:], r.profile["amplitude_m"] * 1e9)  # shown in nm
 
 
 def test_final_image_equals_the_scan_result(recorded):
@@ -77,9 +77,11 @@ def test_final_image_equals_the_scan_result(recorded):
     while isinstance(raw, list) and raw and isinstance(raw[0], list):
         raw = raw[0]
     buf = np.frombuffer(bytes(raw), dtype=np.float32)
-    img = buf.reshape(r.trace["height_sensor_m"].shape)
+    lines, pixels = r.trace["height_sensor_m"].shape
+    rows = max(1, pixels // (2 * lines))  # each line drawn as rows, for a readable aspect
+    img = buf.reshape(lines * rows, pixels)
     expected = (r.trace["height_sensor_m"] - lo).astype(np.float32)
-    assert np.array_equal(img, expected)
+    assert np.array_equal(img, np.repeat(expected, rows, axis=0))
 
 
 def test_model_geometry_is_in_the_recording(recorded):
