@@ -592,7 +592,19 @@ static int do_step(afm_model* p, void* arg) {
     p->drive_applied = p->cur.in[3];
   }
   for (int a = 0; a < 3; a++) d->ctrl[p->act[a]] = p->cur.in[a];
+  const int unstable[] = {mjWARN_BADQACC, mjWARN_BADQPOS, mjWARN_BADQVEL, mjWARN_BADCTRL};
+  long long bad = 0;
+  for (int k = 0; k < 4; k++) bad += d->warning[unstable[k]].number;
   for (long long i = 0; i < n; i++) mj_step(m, d);
+  for (int k = 0; k < 4; k++) bad -= d->warning[unstable[k]].number;
+  if (bad != 0) {
+    /* MuJoCo met a NaN, an infinity or a huge value and reset the state: stop, as
+     * afmsim.Plant does, rather than go on from the reset */
+    logf_(p, AFM_ERROR, "the simulation became unstable near t = %.17g s (MuJoCo reset it)",
+          afm_model_time(p));
+    p->initialized = -1;
+    return AFM_ERROR;
+  }
   /* sensors at the new state (mj_step leaves them one step behind), as afmsim.Plant */
   mj_fwdPosition(m, d);
   mj_sensorPos(m, d);
