@@ -90,6 +90,18 @@ int afm_model_load(afm_model* m, const void* buffer, size_t size);
 /* shared helpers (afm_fmu_common.c) */
 const afm_var* afm_find_var(unsigned vr);
 const char* afm_var_name(unsigned vr);  /* "?" when there is none */
+
+/* FMU states an instance handed out, in a list, so that a pointer it did not hand out
+ * is told apart (and never dereferenced) */
+typedef struct afm_state {
+  struct afm_state* next;
+  size_t size;
+  unsigned char data[];
+} afm_state;
+int afm_state_owned(const afm_state* list, const afm_state* s);
+afm_state* afm_state_new(afm_state** list, size_t size);  /* NULL when out of memory */
+void afm_state_free(afm_state** list, afm_state* s);      /* s must be owned */
+void afm_state_free_all(afm_state** list);
 /* 0 if a get (set = 0) or a set of vr as type is allowed in the current state
  * (initialized: initialization has ended; stopped: terminated or failed), else -1 with
  * the reason in why */

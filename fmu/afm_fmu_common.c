@@ -2,6 +2,7 @@
  * the FMI state machine, and formatted logging. */
 #include <stdarg.h>
 #include <stdio.h>
+#include <stdlib.h>
 
 #include "afm_fmu.h"
 
@@ -53,4 +54,36 @@ void afm_logf(afm_log_fn log, void* env, int status, const char* fmt, ...) {
   vsnprintf(buf, sizeof(buf), fmt, ap);
   va_end(ap);
   log(env, status, status == AFM_ERROR ? "logStatusError" : "logStatusWarning", buf);
+}
+
+int afm_state_owned(const afm_state* list, const afm_state* s) {
+  for (const afm_state* p = list; p; p = p->next) if (p == s) return 1;
+  return 0;
+}
+
+afm_state* afm_state_new(afm_state** list, size_t size) {
+  afm_state* s = (afm_state*)malloc(sizeof(afm_state) + size);
+  if (!s) return NULL;
+  s->size = size;
+  s->next = *list;
+  *list = s;
+  return s;
+}
+
+void afm_state_free(afm_state** list, afm_state* s) {
+  for (afm_state** p = list; *p; p = &(*p)->next) {
+    if (*p == s) {
+      *p = s->next;
+      free(s);
+      return;
+    }
+  }
+}
+
+void afm_state_free_all(afm_state** list) {
+  while (*list) {
+    afm_state* next = (*list)->next;
+    free(*list);
+    *list = next;
+  }
 }

@@ -11,12 +11,6 @@
 
 typedef enum { M_INSTANTIATED, M_INIT, M_STEP, M_TERMINATED, M_ERROR } mode_t_;
 
-typedef struct State_ {
-  struct State_* next;   /* every state this instance handed out */
-  size_t size;
-  unsigned char data[];
-} State;
-
 typedef struct {
   afm_model* model;
   char* name;
@@ -25,7 +19,7 @@ typedef struct {
   mode_t_ mode;
   double start_time;
   int preset;  /* a state was set before initialization */
-  State* states;
+  afm_state* states;
 } Instance;
 
 static void model_log(void* env, int status, const char* category, const char* message) {
@@ -151,11 +145,7 @@ void fmi2FreeInstance(fmi2Component c) {
   Instance* in = (Instance*)c;
   if (!in) return;
   afm_model_free(in->model);
-  while (in->states) {
-    State* next = in->states->next;
-    free(in->states);
-    in->states = next;
-  }
+  afm_state_free_all(&in->states);
   free(in->name);
   free(in);
 }
@@ -295,28 +285,9 @@ fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
 
 /* ---------------------------------------------------------------- FMU state */
 
-static int owned(Instance* in, State* s) {
-  for (State* p = in->states; p; p = p->next) if (p == s) return 1;
-  return 0;
-}
+static int owned(Instance* in, const afm_state* s) { return afm_state_owned(in->states, s); }
 
-static void unlink_state(Instance* in, State* s) {
-  for (State** p = &in->states; *p; p = &(*p)->next) {
-    if (*p == s) {
-      *p = s->next;
-      return;
-    }
-  }
-}
-
-static State* new_state(Instance* in, size_t n) {
-  State* s = (State*)malloc(sizeof(State) + n);
-  if (!s) return NULL;
-  s->size = n;
-  s->next = in->states;
-  in->states = s;
-  return s;
-}
+static afm_state* new_state(Instance* in, size_t n) { return afm_state_new(&in->states, n); }
 
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate* FMUstate) {
   INSTANCE(c);
@@ -325,11 +296,10 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate* FMUstate) {
   if (n == 0) return fail(in, "GetFMUstate: no state before initialization ends");
   /* a pointer this instance did not hand out is treated as NULL (some importers pass
    * an uninitialised one) */
-  State* s = (State*)*FMUstate;
+  afm_state* s = (afm_state*)*FMUstate;
   if (s && (!owned(in, s) || s->size != n)) {
     if (owned(in, s)) {
-      unlink_state(in, s);
-      free(s);
+      afm_state_free(&in->states, s);
     }
     s = NULL;
   }
@@ -341,7 +311,7 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate* FMUstate) {
 
 fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
   INSTANCE(c);
-  State* s = (State*)FMUstate;
+  afm_state* s = (afm_state*)FMUstate;
   if (!s || !owned(in, s)) return fail(in, "SetFMUstate: not a state of this instance");
   const int before = in->mode == M_INSTANTIATED || in->mode == M_INIT;
   if (afm_model_load(in->model, s->data, s->size) != AFM_OK) return fmi2Error;
@@ -353,17 +323,16 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
 fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate* FMUstate) {
   INSTANCE(c);
   if (!FMUstate || !*FMUstate) return fmi2OK;
-  State* s = (State*)*FMUstate;
+  afm_state* s = (afm_state*)*FMUstate;
   if (!owned(in, s)) return fail(in, "FreeFMUstate: not a state of this instance");
-  unlink_state(in, s);
-  free(s);
+  afm_state_free(&in->states, s);
   *FMUstate = NULL;
   return fmi2OK;
 }
 
 fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t* size) {
   INSTANCE(c);
-  State* s = (State*)FMUstate;
+  afm_state* s = (afm_state*)FMUstate;
   if (!s || !owned(in, s)) return fail(in, "SerializedFMUstateSize: not a state of this instance");
   *size = s->size;
   return fmi2OK;
@@ -372,7 +341,7 @@ fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, si
 fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serialized[],
                                  size_t size) {
   INSTANCE(c);
-  State* s = (State*)FMUstate;
+  afm_state* s = (afm_state*)FMUstate;
   if (!s || !owned(in, s)) return fail(in, "SerializeFMUstate: not a state of this instance");
   if (size < s->size) return fail(in, "SerializeFMUstate: %zu bytes, %zu needed", size, s->size);
   memcpy(serialized, s->data, s->size);
@@ -387,7 +356,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serialized[],
   if (size != n)
     return fail(in, "DeSerializeFMUstate: %zu bytes is not a state of this instance (%zu)", size,
                 n);
-  State* s = (State*)*FMUstate;
+  afm_state* s = (afm_state*)*FMUstate;
   if (!s || !owned(in, s) || s->size != size) s = new_state(in, size);
   if (!s) return fail(in, "DeSerializeFMUstate: out of memory");
   memcpy(s->data, serialized, size);

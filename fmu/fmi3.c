@@ -10,13 +10,6 @@
 
 typedef enum { M_INSTANTIATED, M_INIT, M_STEP, M_TERMINATED, M_ERROR } mode_t_;
 
-typedef struct State State;
-struct State {
-  State* next;  /* the instance's states, to tell its own from any other pointer */
-  size_t size;
-  unsigned char data[];
-};
-
 typedef struct {
   afm_model* model;
   char* name;
@@ -26,7 +19,7 @@ typedef struct {
   mode_t_ mode;
   double start_time;
   int preset;  /* a state was set before initialization */
-  State* states;
+  afm_state* states;
 } Instance;
 
 static void model_log(void* env, int status, const char* category, const char* message) {
@@ -134,11 +127,7 @@ void fmi3FreeInstance(fmi3Instance instance) {
   Instance* in = (Instance*)instance;
   if (!in) return;
   afm_model_free(in->model);
-  while (in->states) {
-    State* next = in->states->next;
-    free(in->states);
-    in->states = next;
-  }
+  afm_state_free_all(&in->states);
   free(in->name);
   free(in);
 }
@@ -356,40 +345,21 @@ fmi3Status fmi3GetVariableDependencies(fmi3Instance instance, fmi3ValueReference
 
 /* ---------------------------------------------------------------- FMU state */
 
-static int owned(Instance* in, const State* s) {
-  for (State* p = in->states; p; p = p->next) if (p == s) return 1;
-  return 0;
-}
+static int owned(Instance* in, const afm_state* s) { return afm_state_owned(in->states, s); }
 
-static void unlink_state(Instance* in, State* s) {
-  for (State** p = &in->states; *p; p = &(*p)->next) {
-    if (*p == s) {
-      *p = s->next;
-      return;
-    }
-  }
-}
-
-static State* new_state(Instance* in, size_t n) {
-  State* s = (State*)malloc(sizeof(State) + n);
-  if (!s) return NULL;
-  s->size = n;
-  s->next = in->states;
-  in->states = s;
-  return s;
-}
+static afm_state* new_state(Instance* in, size_t n) { return afm_state_new(&in->states, n); }
 
 fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
   INSTANCE(instance);
   if (!FMUState) return fail(in, "GetFMUState: NULL pointer");
   size_t n = afm_model_state_size(in->model);
-  if (n == 0) return fail(in, "GetFMUState: the plant cannot be built with these parameters");
+  if (n == 0) return fail(in, "GetFMUState: no state: the model cannot be built with these "
+                             "parameters");
   /* a pointer this instance did not hand out is treated as NULL (never written to) */
-  State* s = (State*)*FMUState;
+  afm_state* s = (afm_state*)*FMUState;
   if (s && (!owned(in, s) || s->size != n)) {
     if (owned(in, s)) {
-      unlink_state(in, s);
-      free(s);
+      afm_state_free(&in->states, s);
     }
     s = NULL;
   }
@@ -401,7 +371,7 @@ fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
 
 fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
   INSTANCE(instance);
-  State* s = (State*)FMUState;
+  afm_state* s = (afm_state*)FMUState;
   if (!s || !owned(in, s)) return fail(in, "SetFMUState: not a state of this instance");
   const int before = in->mode == M_INSTANTIATED || in->mode == M_INIT;
   if (afm_model_load(in->model, s->data, s->size) != AFM_OK) return fmi3Error;
@@ -413,10 +383,9 @@ fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
 fmi3Status fmi3FreeFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
   INSTANCE(instance);
   if (!FMUState || !*FMUState) return fmi3OK;
-  State* s = (State*)*FMUState;
+  afm_state* s = (afm_state*)*FMUState;
   if (!owned(in, s)) return fail(in, "FreeFMUState: not a state of this instance");
-  unlink_state(in, s);
-  free(s);
+  afm_state_free(&in->states, s);
   *FMUState = NULL;
   return fmi3OK;
 }
@@ -424,7 +393,7 @@ fmi3Status fmi3FreeFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
 fmi3Status fmi3SerializedFMUStateSize(fmi3Instance instance, fmi3FMUState FMUState,
                                       size_t* size) {
   INSTANCE(instance);
-  State* s = (State*)FMUState;
+  afm_state* s = (afm_state*)FMUState;
   if (!s || !owned(in, s) || !size)
     return fail(in, "SerializedFMUStateSize: not a state of this instance");
   *size = s->size;
@@ -434,7 +403,7 @@ fmi3Status fmi3SerializedFMUStateSize(fmi3Instance instance, fmi3FMUState FMUSta
 fmi3Status fmi3SerializeFMUState(fmi3Instance instance, fmi3FMUState FMUState,
                                  fmi3Byte serializedState[], size_t size) {
   INSTANCE(instance);
-  State* s = (State*)FMUState;
+  afm_state* s = (afm_state*)FMUState;
   if (!s || !owned(in, s)) return fail(in, "SerializeFMUState: not a state of this instance");
   if (!serializedState) return fail(in, "SerializeFMUState: NULL buffer");
   if (size < s->size) return fail(in, "SerializeFMUState: %zu bytes, %zu needed", size, s->size);
@@ -451,7 +420,7 @@ fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte seriali
   if (size != n)
     return fail(in, "DeserializeFMUState: %zu bytes is not a state of this instance (%zu)",
                 size, n);
-  State* s = new_state(in, size);
+  afm_state* s = new_state(in, size);
   if (!s) return fail(in, "DeserializeFMUState: out of memory");
   memcpy(s->data, serializedState, size);
   *FMUState = s;

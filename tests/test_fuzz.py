@@ -178,10 +178,15 @@ START = [["enter_init"], ["exit_init"], ["step", 2], ["get_state"], ["serialize"
 
 @pytest.mark.parametrize("model", ["plant", "controller"])
 def test_fmi_call_sequences_and_states(fmus, model):
+    counts = os.environ.get("AFMSIM_FUZZ_COUNTS")  # benchmarks/fuzz.py's tally
+
     @examples(6)
     @given(ops=st.lists(OPS, min_size=1, max_size=12))
     def run(ops):
         seq = START + [list(o) for o in ops]
+        if counts:
+            with open(counts, "a") as f:
+                f.write(f"{model} {len(seq)}\n")
         for fmi in ("3.0", "2.0"):
             r = subprocess.run([sys.executable, str(FUZZ), str(fmus[model, fmi]),
                                 json.dumps(seq, allow_nan=True)], capture_output=True,
