@@ -207,6 +207,44 @@ def scan_profiles(path: str | Path, profiles: dict[str, dict[str, np.ndarray]],
     return Path(path)
 
 
+def line_profile(sig: dict[str, np.ndarray], line: int, nominal_force_n: float | None = None
+                 ) -> bytes:
+    """One line against the scan position, as PNG bytes for a recording: the measured
+    height (z sensor, trace and retrace, offset by their mean distance to the true
+    surface) over the true tip-dilated surface, the amplitude error, and the mean tip
+    force with the nominal force."""
+    import io
+
+    plt = _plt()
+    n = sig["x_m"].size // 2
+    x = sig["x_m"][:2 * n] * 1e6
+    h, t = -sig["stage_z_m"][:2 * n], sig["true_height_m"][:2 * n]
+    h = h + np.mean(t - h)
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(6.4, 4.8))
+    axes[0].plot(x[:n], t[:n] * 1e9, "k--", lw=0.8, label="true (dilated)")
+    axes[0].plot(x[:n], h[:n] * 1e9, lw=0.9, label="trace")
+    axes[0].plot(x[n:], h[n:] * 1e9, lw=0.9, label="retrace")
+    axes[1].plot(x[:n], sig["error_m"][:n] * 1e9, lw=0.7, label="trace")
+    axes[1].plot(x[n:], sig["error_m"][n:2 * n] * 1e9, lw=0.7, label="retrace")
+    f = sig["mean_force_n"][:2 * n] * 1e9
+    axes[2].plot(x[:n], f[:n], lw=0.7, label="trace")
+    axes[2].plot(x[n:], f[n:], lw=0.7, label="retrace")
+    if nominal_force_n is not None:
+        axes[2].axhline(nominal_force_n * 1e9, color="r", lw=0.8, label="nominal")
+        axes[2].set_ylim(0, max(3 * nominal_force_n * 1e9, 1.5 * np.percentile(f, 90)))
+    for ax, label in zip(axes, ("height (nm)", "error (nm)", "force (nN)"), strict=True):
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.25)
+        ax.legend(fontsize=6, loc="upper right")
+    axes[0].set_title(f"line {line} against x (peak force {f.max():.3g} nN)", fontsize=9)
+    axes[2].set_xlabel("x (um)")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    return buf.getvalue()
+
+
 def images(path: str | Path, imgs: dict[str, np.ndarray], extent_um: float) -> Path:
     """Height images as the paper shows them: a row per speed, PI | PI + RC in columns,
     one colour scale per row (shared by the pair; each image's floor, its 1st percentile,

@@ -183,6 +183,12 @@ class ScanRecorder:
             self.rec.log(f"images/{name}", rr.DepthImage(img, meter=1.0,
                                                          depth_range=[0.0, hi - lo]))
 
+    def profile(self, line: int, png: bytes) -> None:
+        """A figure of one line against the scan position (PNG bytes), on the line
+        timeline (at the line's end on sim_time, as its images)."""
+        self.rec.log("profiles/line", self._rr.EncodedImage(contents=png,
+                                                           media_type="image/png"))
+
     def metrics(self, summary: dict[str, float]) -> None:
         self.rec.log("run/metrics", self._rr.TextDocument(markdown_table(summary, "metrics"),
                                                           media_type="text/markdown"),
@@ -274,7 +280,10 @@ def scan_blueprint(ranges: dict | None = None):
                            rrb.Spatial2DView(origin="/images/error_m", name=names["error"]),
                            rrb.Spatial2DView(origin="/images/mean_force_n",
                                              name=names["force"])),
-            rrb.Spatial3DView(origin="/model", name=f"plant (um; the sample's relief x{RELIEF:g})"),
+            rrb.Horizontal(
+                rrb.Spatial3DView(origin="/model",
+                                  name=f"plant (um; the sample's relief x{RELIEF:g})"),
+                rrb.Spatial2DView(origin="/profiles", name="the line against x (um)")),
             rrb.Horizontal(rrb.TextDocumentView(origin="/run/parameters", name="parameters"),
                            rrb.TextDocumentView(origin="/run/metrics", name="metrics")),
         ),

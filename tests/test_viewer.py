@@ -25,7 +25,7 @@ def _panels(png: Path) -> dict[str, np.ndarray]:
     def region(x0, x1, y0, y1):
         return im[int(y0 * h):int(y1 * h), int(x0 * w):int(x1 * w)]
 
-    return {"plant": region(0.52, 0.98, 0.40, 0.64), "topography": region(0.505, 0.66, 0.08, 0.33)}
+    return {"plant": region(0.52, 0.74, 0.40, 0.64), "topography": region(0.505, 0.66, 0.08, 0.33)}
 
 
 def _check_rendering(png: Path) -> None:

@@ -125,6 +125,12 @@ def cmd_scan(args: argparse.Namespace) -> int:
         recorder.model3d(plant.model)
         common.kept.append(f"the recording {rrd} holds them")
     T = plant.servo_period_s
+    from afmsim import figures, metrics
+
+    every = max(1, -(-cfg.lines // 16))
+    a_free = float(plant.config["free_amplitude"])
+    nominal = metrics.nominal_force(a_free, cfg.setpoint * a_free, float(plant.config["k"]),
+                                    float(plant.config["q"]))
     with common.Progress(cfg.lines * n, "scanning", "tick") as bar:
         def on_line(line, sig, images):
             if recorder is not None:
@@ -137,6 +143,8 @@ def cmd_scan(args: argparse.Namespace) -> int:
                                "error_m": images["error_m"]},
                               burst=plant.deflection_burst())
                 recorder.poses(plant.model, plant.data)
+                if line % every == 0 or line == cfg.lines - 1:  # at most about 16 figures
+                    recorder.profile(line, figures.line_profile(sig, line, nominal))
 
         try:
             r = scan(plant, cfg, design=design, out=out, progress=bar.update, on_line=on_line)
