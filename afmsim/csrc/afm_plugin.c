@@ -345,6 +345,10 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
 
   /* timing */
   a->timestep = m->opt.timestep;
+  /* one servo period is one call of the host: a bound keeps each call finite (10 Hz is
+   * far below any z servo) */
+  if (!(a->servo_period > 0.0 && a->servo_period <= 0.1))
+    FAIL("afmsim.probe: servo_period=%g s must be in (0, 0.1] s", a->servo_period);
   double ratio = a->servo_period / a->timestep;
   a->steps_per_servo = (int)llround(ratio);
   if (a->steps_per_servo < 1 || fabs(ratio - a->steps_per_servo) > 1e-6)
@@ -362,6 +366,10 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
     FAIL("afmsim.probe: the highest mode (%g Hz) needs %g sub-steps per MuJoCo step of %g s, "
          "more than %g: lower f0, the mode ratios or substeps_per_cycle, or the timestep",
          fmax, want, a->timestep, max_sub);
+  if (!(want * a->steps_per_servo <= 2e7))
+    FAIL("afmsim.probe: %g sub-steps per servo period of %g s (the highest mode at %g Hz) are "
+         "more than 2e7, seconds for each step of the plant: lower the servo period, f0, the "
+         "mode ratios or substeps_per_cycle", want * a->steps_per_servo, a->servo_period, fmax);
   a->ncoarse = a->reference ? 1 : (int)ceil(spc * fmax * a->timestep / cr_ - 1e-9);
   if (a->ncoarse < 1) a->ncoarse = 1;
   a->nsub = a->ncoarse * cr_;
