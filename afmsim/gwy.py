@@ -28,9 +28,9 @@ class Channel:
 def write(path: str | Path, channels: list[Channel], x_range_m: tuple[float, float],
           y_range_m: tuple[float, float], meta: Mapping[str, object] | None = None) -> Path:
     """Write the channels, all over the same rectangle [x0, x1] x [y0, y1] (m, the
-    centres of the first and last pixels), to a .gwy file. Rows that are all NaN (not
-    scanned) are dropped from the top; other NaNs are written as the channel's mean and
-    listed in the metadata."""
+    centres of the first and last pixels), to a .gwy file. Rows that are all NaN (lines
+    not scanned yet: the last ones) are left out and the rectangle shrinks with them;
+    other NaNs are written as the channel's mean and counted in the metadata."""
     from gwyfile.objects import GwyContainer, GwyDataField, GwySIUnit
 
     path = Path(path)
