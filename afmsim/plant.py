@@ -441,7 +441,7 @@ class Plant:
         if x_m is not None or y_m is not None:
             for name, value in self._commands(z_m, x_m, y_m).items():
                 ctrl[self._act[name]] = value
-        bad = self._instability_count()
+        t_end = self.data.time + (self.steps_per_tick - 0.5) * self.timestep_s
         mujoco.mj_step(self.model, self.data, nstep=self.steps_per_tick)
         # sensors at the new state (mj_step leaves them one MuJoCo step behind)
         mujoco.mj_fwdPosition(self.model, self.data)
@@ -449,20 +449,13 @@ class Plant:
         m = self.measure()
         if not math.isfinite(m.deflection_m + m.stage_z_m + m.scanner_x_m + m.scanner_y_m):
             raise FloatingPointError(f"the simulation diverged at t = {m.time_s!r} s")
-        if self._instability_count() != bad:
+        if self.data.time < t_end:
             # MuJoCo found a NaN, an infinity or a huge value and reset the state to the
-            # model's initial one: what follows would look plausible and be wrong
+            # model's initial one (time 0): what follows would look plausible and be wrong
             raise FloatingPointError(f"the simulation became unstable near t = {m.time_s!r} s "
                                      "(MuJoCo reset it); check the model's stiffness, damping "
                                      "and timestep")
         return m
-
-    _UNSTABLE = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
-                 mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADCTRL)
-
-    def _instability_count(self) -> int:
-        w = self.data.warning
-        return sum(int(w[int(k)].number) for k in self._UNSTABLE)
 
     def measure(self) -> Measurement:
         """The current measurement (as returned by the last step)."""

@@ -109,3 +109,18 @@ def test_any_model_parameter_can_be_overridden(plant_cls):
     plant = plant_cls(edit=stiffer)
     assert plant.model.joint("stage_z").stiffness[0] == 4e6
     assert {p.name: p.value for p in plant.parameters()}["stage_z.stiffness"] == 4e6
+
+
+def test_a_run_mujoco_resets_is_stopped():
+    """MuJoCo meets a huge value (a stage stiffness of 1e30 N/m at 20 us steps), resets the
+    state to the model's initial one and goes on: the plant says so instead of returning
+    plausible numbers from the reset."""
+    from afmsim import Plant
+
+    def edit(spec):
+        spec.joint("stage_z").stiffness = [1e30, 0, 0]
+
+    plant = Plant(edit=edit)
+    with pytest.raises(FloatingPointError, match="MuJoCo reset it"):
+        for _ in range(3):
+            plant.step(5e-6)
