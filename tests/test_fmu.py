@@ -589,15 +589,25 @@ def test_plant_set_state_refuses_a_tampered_state():
 
 
 LOAD_CYCLES = r'''
-import ctypes, _ctypes, os, re, sys
+import ctypes, _ctypes, gc, os, re, sys
 d = sys.argv[1]
 token = re.search(r'instantiationToken="([^"]*)"',
                   open(os.path.join(d, "modelDescription.xml")).read()).group(1)
 lib = os.path.join(d, "binaries", "x86_64-linux", "afmsim_plant.so")
-def rss_kb():
-    for line in open("/proc/self/status"):
-        if line.startswith("VmRSS"):
-            return int(line.split()[1])
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in
+                "arena ordblks smblks hblks hblkhd usmblks fsmblks uordblks fordblks keepcost"
+                .split()]
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = MallInfo2
+def measure():
+    # Python's own garbage (the ctypes wrappers of each cycle) goes first, so that what
+    # remains is what the library kept: heap in use (glibc), resident set, mappings
+    gc.collect()
+    m = libc.mallinfo2()
+    rss = next(int(line.split()[1]) for line in open("/proc/self/status")
+               if line.startswith("VmRSS"))
+    return (m.uordblks + m.hblkhd) / 1024, rss, len(open("/proc/self/maps").readlines())
 def cycle():
     h = ctypes.CDLL(lib, mode=os.RTLD_LOCAL | os.RTLD_NOW)
     h.fmi3InstantiateCoSimulation.restype = ctypes.c_void_p
@@ -614,20 +624,29 @@ def cycle():
     _ctypes.dlclose(handle)
 for _ in range(5):
     cycle()
-r0 = rss_kb()
-for _ in range(30):
+h0, r0, m0 = measure()
+n = 40
+for _ in range(n):
     cycle()
-print((rss_kb() - r0) / 30)
+h1, r1, m1 = measure()
+print((h1 - h0) / n, (r1 - r0) / n, m1 - m0)
 '''
 
 
 def test_load_instantiate_free_unload_does_not_grow(fmus, tmp_path):
-    """30 cycles of loading the plant FMU's library, instantiating, freeing and unloading
-    it keep the process's memory flat (each used to keep about 100 KB: MuJoCo's plugin
-    table and first-model allocations, which a reloaded libmujoco makes anew)."""
+    """40 cycles of loading the plant FMU's library, instantiating, freeing and unloading
+    it keep the process's memory flat. Each cycle used to keep about 100 KB of heap:
+    MuJoCo's plugin table and first-model allocations, which a reloaded libmujoco makes
+    anew. The heap in use is the exact measure (here about 0.1 KB per cycle, Python's
+    own); the resident set also counts the allocator's fragmentation (0.3 KB here, once
+    24 KB per cycle in CI when Python's garbage of each cycle was not yet collected), and
+    no mapping may be left behind by an unload."""
     d = tmp_path / "plant"
     extract(str(fmus["plant", "3.0"]), str(d))
     r = subprocess.run([sys.executable, "-c", LOAD_CYCLES, str(d)], capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert float(r.stdout.strip()) < 20.0  # KB per cycle
+    heap_kb, rss_kb, mappings = (float(v) for v in r.stdout.split())
+    assert heap_kb < 5.0, (heap_kb, rss_kb)  # KB per cycle, against 100 KB before the fix
+    assert rss_kb < 20.0, (heap_kb, rss_kb)
+    assert mappings <= 0
