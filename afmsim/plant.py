@@ -55,7 +55,9 @@ class Measurement:
 
     mean_force_n, peak_force_n, min_gap_m, peak_indentation_m and
     dissipated_energy_j (per drive cycle) cover the servo period just finished;
-    the others are instantaneous. Forces are positive when repulsive.
+    the others are instantaneous. Forces are positive when repulsive. The peak force
+    and the smallest gap are located inside the integrator's sub-steps (on the quintic
+    Hermite path of the gap through each sub-step's ends), not read at its stages.
     """
 
     time_s: float

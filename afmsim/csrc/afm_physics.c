@@ -534,6 +534,7 @@ static void step_one_mode(const afm_cantilever* c, double* x, double t, const af
   x[1] = bv + (ka * e2[3] + 2.0 * bc * e1[3] + kd) / 6.0 + p2v;
 
   out->mean_force = (f1 + 2.0 * (f2 + f3) + f4) / 6.0;
+  out->start_force = f1;
   double fmax = f1 > f2 ? f1 : f2;
   if (f3 > fmax) fmax = f3;
   if (f4 > fmax) fmax = f4;
@@ -605,6 +606,7 @@ void afm_cantilever_step(const afm_cantilever* c, double* x, double t, const afm
   }
 #undef KICK
   out->mean_force = (f[0] + 2.0 * (f[1] + f[2]) + f[3]) / 6.0;
+  out->start_force = f[0];
   double fmax = f[0], gmin = g[0];
   for (int i = 1; i < 4; i++) {
     if (f[i] > fmax) fmax = f[i];
@@ -640,6 +642,7 @@ static void step2_one_mode(const afm_cantilever* c, double* x, double t, const a
   x[0] = e2[0] * yq + e2[1] * yv + kb * e1[1] + (zr * cs[4] - zi * cs[5]);
   x[1] = e2[2] * yq + e2[3] * yv + kb * e1[3] - w * (zr * cs[5] + zi * cs[4]);
   out->mean_force = f1;
+  out->start_force = f0;
   out->max_force = f0 > f1 ? f0 : f1;
   out->min_gap = g0 < g1 ? g0 : g1;
   out->work = h * dissipation(k->force, g1, r1);
@@ -679,10 +682,74 @@ void afm_cantilever_step2(const afm_cantilever* c, double* x, double t, const af
     x[2 * n + 1] = e2[2] * y[n][0] + e2[3] * y[n][1] + kb * e1[3] + xpe[n][1];
   }
   out->mean_force = f1;
+  out->start_force = f0;
   out->max_force = f0 > f1 ? f0 : f1;
   out->min_gap = g0 < g1 ? g0 : g1;
   out->work = h * dissipation(k->force, g1, r1);
   double zm = 0.0;
   for (int n = 0; n < nm; n++) zm += u[2 * n];
   out->mid_deflection = zm;
+}
+
+/* ------------------------------------------------------------------------ */
+/* the gap between the stages of a step                                      */
+
+void afm_hermite5(const double e0[3], const double e1[3], double h, double s, double* g,
+                  double* rate, double* curv) {
+  const double s2 = s * s, s3 = s2 * s, s4 = s3 * s, s5 = s4 * s;
+  const double v0 = h * e0[1], v1 = h * e1[1], a0 = h * h * e0[2], a1 = h * h * e1[2];
+  const double dg = e1[0] - e0[0];
+  /* quintic Hermite basis: g = g0 + H1 v0 + H2 a0 + H3 a1 + H4 v1 + H5 (g1 - g0) */
+  *g = e0[0] + (s - 6.0 * s3 + 8.0 * s4 - 3.0 * s5) * v0
+     + (0.5 * s2 - 1.5 * s3 + 1.5 * s4 - 0.5 * s5) * a0
+     + (0.5 * s3 - s4 + 0.5 * s5) * a1 + (-4.0 * s3 + 7.0 * s4 - 3.0 * s5) * v1
+     + (10.0 * s3 - 15.0 * s4 + 6.0 * s5) * dg;
+  const double d = (1.0 - 18.0 * s2 + 32.0 * s3 - 15.0 * s4) * v0
+                 + (s - 4.5 * s2 + 6.0 * s3 - 2.5 * s4) * a0
+                 + (1.5 * s2 - 4.0 * s3 + 2.5 * s4) * a1
+                 + (-12.0 * s2 + 28.0 * s3 - 15.0 * s4) * v1
+                 + (30.0 * s2 - 60.0 * s3 + 30.0 * s4) * dg;
+  const double dd = (-36.0 * s + 96.0 * s2 - 60.0 * s3) * v0
+                  + (1.0 - 9.0 * s + 18.0 * s2 - 10.0 * s3) * a0
+                  + (3.0 * s - 12.0 * s2 + 10.0 * s3) * a1
+                  + (-24.0 * s + 84.0 * s2 - 60.0 * s3) * v1
+                  + (60.0 * s - 180.0 * s2 + 120.0 * s3) * dg;
+  *rate = d / h;
+  *curv = dd / (h * h);
+}
+
+double afm_hermite5_min(const double e0[3], const double e1[3], double h, double* s_min) {
+  const double lo = e0[0] < e1[0] ? e0[0] : e1[0];
+  *s_min = -1.0;
+  if (!(e0[1] < 0.0 && e1[1] > 0.0)) return lo;
+  /* start from the minimum of the cubic through the values and rates, then Newton on
+   * the quintic's rate */
+  const double p0 = h * e0[1], p1 = h * e1[1];
+  const double a = 6.0 * (e0[0] - e1[0]) + 3.0 * (p0 + p1);
+  const double b = 6.0 * (e1[0] - e0[0]) - 4.0 * p0 - 2.0 * p1;
+  double s;
+  if (fabs(a) <= 1e-12 * (fabs(b) + fabs(p0))) {
+    s = -p0 / b;
+  } else {
+    const double disc = b * b - 4.0 * a * p0;
+    const double q = -0.5 * (b + (b >= 0.0 ? sqrt(disc > 0.0 ? disc : 0.0)
+                                           : -sqrt(disc > 0.0 ? disc : 0.0)));
+    const double sa = q / a, sb = q != 0.0 ? p0 / q : sa;
+    s = 2.0 * a * sa + b > 0.0 ? sa : sb;
+  }
+  if (!(s > 0.0 && s < 1.0)) s = 0.5;
+  double g, rate, curv;
+  for (int i = 0; i < 8; i++) {
+    afm_hermite5(e0, e1, h, s, &g, &rate, &curv);
+    if (!(curv > 0.0)) break;
+    const double sn = s - rate / (curv * h);
+    if (!(sn > 0.0 && sn < 1.0)) break;
+    const double ds = sn - s;
+    s = sn;
+    if (fabs(ds) < 1e-12) break;
+  }
+  afm_hermite5(e0, e1, h, s, &g, &rate, &curv);
+  if (!(g < lo)) return lo;
+  *s_min = s;
+  return g;
 }

@@ -181,6 +181,7 @@ typedef struct {
   double min_gap;      /* smallest gap at the stage evaluations, m            */
   double work;         /* energy dissipated by the Kelvin-Voigt term, J (>= 0)     */
   double mid_deflection; /* afm_cantilever_step2: deflection at the midpoint stage, m */
+  double start_force;    /* force at the first stage (the step's start), N */
 } afm_substep_out;
 
 /* The driven steady state of the linear modes: z_n = zr_n cos(theta) - zi_n sin(theta). */
@@ -213,6 +214,19 @@ void afm_cantilever_step(const afm_cantilever* c, double* x, double t, const afm
 void afm_cantilever_step2(const afm_cantilever* c, double* x, double t, const afm_contact* k,
                           const afm_drive_response* dr, const double cs[6],
                           afm_substep_out* out);
+
+/* ------------------------------------------------------------------------ */
+/* the gap between the stages of a step                                      */
+
+/* The quintic Hermite interpolant over a step of length h (s) of the gap through its
+ * value (m), rate (m/s) and second derivative (m/s^2) at both ends, e0 and e1: at s in
+ * [0, 1], the gap, its rate and its second derivative. Its error is O(h^6). */
+void afm_hermite5(const double e0[3], const double e1[3], double h, double s, double* g,
+                  double* rate, double* curv);
+
+/* Its minimum inside the step, where the gap falls at the start and rises at the end:
+ * the minimum and its place s in *s_min; else the smaller end value and *s_min = -1. */
+double afm_hermite5_min(const double e0[3], const double e1[3], double h, double* s_min);
 
 #ifdef __cplusplus
 }

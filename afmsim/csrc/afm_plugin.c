@@ -680,6 +680,86 @@ static double gap_bound(const afm_data* a, const afm_cantilever* cj, const doubl
   return (gap < gap_end ? gap : gap_end) - (1.01 * amax / 8.0 + 0.5 * a->accel_margin) * hj * hj;
 }
 
+/* the gap (m), its rate (m/s) and its second derivative (m/s^2) at modal state x,
+ * interval time t, drive force fd cos(theta), tip-sample force f; e[2] only if acc */
+static inline void gap_state(const afm_data* a, const double* x, double t,
+                             const afm_contact* k, double fdc, double f, int acc,
+                             double e[3]) {
+  double z = 0.0, zdot = 0.0;
+  for (int n = 0; n < a->cant.nmodes; n++) { z += x[2 * n]; zdot += x[2 * n + 1]; }
+  e[0] = k->tip_rest + z - (k->surface0 + k->surface_rate * t);
+  e[1] = zdot - k->surface_rate;
+  if (!acc) return;
+  double dd = 0.0;
+  for (int n = 0; n < a->cant.nmodes; n++) {
+    const double w = a->cant.omega[n];
+    dd += (fdc * a->cant.drive[n] + f) / a->cant.mass[n] - w * w * x[2 * n]
+          - w / a->cant.q[n] * x[2 * n + 1];
+  }
+  e[2] = dd;
+}
+
+/* the largest force along the Hermite path of a step in viscous contact (where it is
+ * not at the smallest gap): golden-section search on s in (0, 1) */
+static double hermite_peak_force(const afm_force_params* p, int jkr, const double e0[3],
+                                 const double e1[3], double h) {
+  const double phi = 0.6180339887498949;
+  double lo = 0.0, hi = 1.0, g, r, dd;
+  double s1 = hi - phi * (hi - lo), s2 = lo + phi * (hi - lo);
+  afm_hermite5(e0, e1, h, s1, &g, &r, &dd);
+  double f1 = afm_force(p, g, r, jkr);
+  afm_hermite5(e0, e1, h, s2, &g, &r, &dd);
+  double f2 = afm_force(p, g, r, jkr);
+  for (int i = 0; i < 40; i++) {  /* the bracket shrinks to 0.618^40 = 4e-9 of the step */
+    if (f1 < f2) {
+      lo = s1; s1 = s2; f1 = f2; s2 = lo + phi * (hi - lo);
+      afm_hermite5(e0, e1, h, s2, &g, &r, &dd);
+      f2 = afm_force(p, g, r, jkr);
+    } else {
+      hi = s2; s2 = s1; f2 = f1; s1 = hi - phi * (hi - lo);
+      afm_hermite5(e0, e1, h, s1, &g, &r, &dd);
+      f1 = afm_force(p, g, r, jkr);
+    }
+  }
+  return f1 > f2 ? f1 : f2;
+}
+
+/* Smallest gap and largest force of a step from modal state x0 at time t0 to x1 at
+ * t1 = t0 + h (drive force fd0, fd1 at the ends, tip-sample force f0 at the start),
+ * from its stages (fmax_stages, the ends' gaps) and, where the gap has its minimum
+ * inside the step, on the quintic Hermite path through the ends' gaps, rates and
+ * second derivatives. Without viscosity each force law here is largest at the smallest
+ * gap a step reaches (the force rises with indentation, and with distance in the
+ * attraction); with it, the largest force on the path is searched for. */
+static inline void extrema(const afm_data* a, const afm_contact* k, const double* x0,
+                           double t0, double fd0, double f0, const double* x1, double fd1,
+                           double h, double fmax_stages, double* fmax, double* gmin) {
+  double e0[3], e1[3];
+  gap_state(a, x0, t0, k, fd0, f0, 0, e0);
+  gap_state(a, x1, t0 + h, k, fd1, 0.0, 0, e1);
+  const double lo = e0[0] < e1[0] ? e0[0] : e1[0];
+  if (lo < *gmin) *gmin = lo;
+  if (fmax_stages > *fmax) *fmax = fmax_stages;
+  if (!(e0[1] < 0.0 && e1[1] > 0.0)) return;  /* no minimum of the gap inside */
+  const afm_force_params* p = k->force;
+  /* Where the gap curves upwards over the step, as at the bottom of a swing, it lies
+   * above both tangents at the ends: max(g0 + r0 t, g1 - r1 (h - t)) >= max(g0 - h |r0|,
+   * g1 - h r1). A step that cannot come below the smallest gap so far (with a factor 2
+   * on that bound) cannot hold the smallest gap, nor, without viscosity, the largest
+   * force (which is at the smallest gap); it is not searched. */
+  const double floor0 = e0[0] + 2.0 * h * e0[1], floor1 = e1[0] - 2.0 * h * e1[1];
+  if (p->viscosity == 0.0 && (floor0 > floor1 ? floor0 : floor1) > *gmin) return;
+  const double f1 = afm_force(p, e1[0], e1[1], k->jkr_contact);
+  gap_state(a, x0, t0, k, fd0, f0, 1, e0);
+  gap_state(a, x1, t0 + h, k, fd1, f1, 1, e1);
+  double s, gs = afm_hermite5_min(e0, e1, h, &s);
+  if (s < 0.0) return;
+  if (gs < *gmin) *gmin = gs;
+  const double f = p->viscosity > 0.0 ? hermite_peak_force(p, k->jkr_contact, e0, e1, h)
+                                      : afm_force(p, gs, 0.0, k->jkr_contact);
+  if (f > *fmax) *fmax = f;
+}
+
 static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st) {
   mjtNum* s = st + a->nscalar_adr;
   mjtNum* x = st + a->xadr;
@@ -700,7 +780,7 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
   const double cch = cos(0.5 * w * hc), sch = sin(0.5 * w * hc);
   const double ccf = cch * cch - sch * sch, scf = 2.0 * sch * cch;  /* over hc */
   double impulse = 0.0, work = 0.0, fmax = s[S_ACC_FMAX], gmin = s[S_ACC_GMIN];
-  double noise[AFM_MAX_MODES];
+  double noise[AFM_MAX_MODES], x0[2 * AFM_MAX_MODES];
   const int thermal = a->temperature > 0.0;
   uint64_t ctr = (uint64_t)s[S_NOISE_CTR];
   afm_substep_out out;
@@ -721,11 +801,12 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
       const double ce2 = ce * ccf - se * scf, se2 = se * ccf + ce * scf;
       if (gap_bound(a, &a->cant_2c, x, &k, &dr, amax0, t0, c, sn, ce2, se2) > a->far_gap) {
         cs[0] = c; cs[1] = sn; cs[2] = ce; cs[3] = se; cs[4] = ce2; cs[5] = se2;
+        for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
         afm_cantilever_step2(&a->cant_2c, x, t0, &k, &dr, cs, &out);
         impulse += out.mean_force * 2.0 * hc;
         work += out.work;
-        if (out.max_force > fmax) fmax = out.max_force;
-        if (out.min_gap < gmin) gmin = out.min_gap;
+        extrema(a, &k, x0, t0, fd * c, out.start_force, x, fd * ce2, 2.0 * hc, out.max_force,
+                &fmax, &gmin);
         demodulate(a, st, out.mid_deflection, ce, se);
         c = ce2;
         sn = se2;
@@ -745,12 +826,13 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
       cs[0] = c; cs[1] = sn;
       cs[2] = c * cch - sn * sch; cs[3] = sn * cch + c * sch;
       cs[4] = ce; cs[5] = se;
+      for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
       if (far) afm_cantilever_step2(&a->cant_c, x, t0, &k, &dr, cs, &out);
       else afm_cantilever_step(&a->cant_c, x, t0, &k, &dr, cs, NULL, &out);
       impulse += out.mean_force * hc;
       work += out.work;
-      if (out.max_force > fmax) fmax = out.max_force;
-      if (out.min_gap < gmin) gmin = out.min_gap;
+      extrema(a, &k, x0, t0, fd * c, out.start_force, x, fd * ce, hc, out.max_force, &fmax,
+              &gmin);
       double cn = c * ccf - sn * scf;
       sn = sn * ccf + c * scf;
       c = cn;
@@ -762,11 +844,12 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
         cs[0] = c; cs[1] = sn;
         cs[2] = c * ch - sn * sh; cs[3] = sn * ch + c * sh;
         cs[4] = c * cf - sn * sf; cs[5] = sn * cf + c * sf;
+        for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
         afm_cantilever_step(&a->cant, x, t0 + i * h, &k, &dr, cs, thermal ? noise : NULL, &out);
         impulse += out.mean_force * h;
         work += out.work;
-        if (out.max_force > fmax) fmax = out.max_force;
-        if (out.min_gap < gmin) gmin = out.min_gap;
+        extrema(a, &k, x0, t0 + i * h, fd * c, out.start_force, x, fd * cs[4], h,
+                out.max_force, &fmax, &gmin);
         double cn = c * cf - sn * sf;
         sn = sn * cf + c * sf;
         c = cn;
