@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from afmsim import control, sysid
+from afmsim import control, loop, sysid
 from afmsim.plant import Plant
 
 Z0_M = 5e-6  # operating point of the stage experiments: mid-travel, probe 5 um away
@@ -186,9 +186,12 @@ class TrackingResult:
 
 def track(plant: Plant, ctrl: control.PIRC, reference_m: np.ndarray, period: int,
           name: str, z0_m: float = Z0_M,
-          progress: Callable[[int], None] | None = None) -> TrackingResult:
+          progress: Callable[[int], None] | None = None,
+          compiled: bool = True) -> TrackingResult:
     """Run the stage in closed loop on a reference about z0_m, one command per servo tick:
-    e = r - y from the stage sensor, z command = z0_m + controller output."""
+    e = r - y from the stage sensor, z command = z0_m + controller output. compiled runs
+    500 ticks per call in C (afmsim.loop); False steps the plant from Python, with the
+    same numbers bit for bit."""
     ctrl.reset()
     if ctrl.rc_enabled:
         ctrl.set_rc(False)
@@ -196,15 +199,23 @@ def track(plant: Plant, ctrl: control.PIRC, reference_m: np.ndarray, period: int
     m = plant.reset(z0_m)
     n = reference_m.size
     y = np.empty(n)
-    u = np.empty(n)
-    for k in range(n):
-        y[k] = m.stage_z_m - z0_m
-        u[k] = ctrl.update(reference_m[k] - y[k])
-        m = plant.step(z0_m + u[k])
-        if progress and k % 500 == 0:
-            progress(min(500, n - k))
+    z = np.empty(n)
+    for k0 in range(0, n, 500):
+        k1 = min(k0 + 500, n)
+        if compiled:
+            run = loop.run_tracking(plant, ctrl, reference_m[k0:k1], z0_m, m.stage_z_m)
+            y[k0:k1] = run.measured_m
+            z[k0:k1] = run.z_command_m
+            m = run.last
+        else:
+            for k in range(k0, k1):
+                y[k] = m.stage_z_m - z0_m
+                z[k] = z0_m + ctrl.update(reference_m[k] - y[k])
+                m = plant.step(z[k])
+        if progress:
+            progress(k1 - k0)
     t = np.arange(n) * plant.servo_period_s
-    return TrackingResult(name, period, t, reference_m, y, z0_m + u,
+    return TrackingResult(name, period, t, reference_m, y, z,
                           {"kp": ctrl.kp, "ki": ctrl.ki, "rc": ctrl.rc_enabled,
                            "nq": ctrl.nq, "nb": ctrl.nb})
 

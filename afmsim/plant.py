@@ -184,6 +184,18 @@ PROBE_KEYS: dict[str, tuple[str, str, Any]] = {
 }
 
 
+def diverged_error(time_s: float) -> FloatingPointError:
+    """What a step raises when a measurement is not finite."""
+    return FloatingPointError(f"the simulation diverged at t = {time_s!r} s")
+
+
+def reset_error(time_s: float) -> FloatingPointError:
+    """What a step raises when MuJoCo reset the state during it."""
+    return FloatingPointError(f"the simulation became unstable near t = {time_s!r} s "
+                              "(MuJoCo reset it); check the model's stiffness, damping "
+                              "and timestep")
+
+
 def describe_tip(config: Mapping[str, str]) -> str:
     """One line on the tip of a probe configuration (Plant.config)."""
     r = float(config.get("tip_radius", "7e-9")) * 1e9
@@ -450,13 +462,11 @@ class Plant:
         mujoco.mj_sensorPos(self.model, self.data)
         m = self.measure()
         if not math.isfinite(m.deflection_m + m.stage_z_m + m.scanner_x_m + m.scanner_y_m):
-            raise FloatingPointError(f"the simulation diverged at t = {m.time_s!r} s")
+            raise diverged_error(m.time_s)
         if self.data.time < t_end:
             # MuJoCo found a NaN, an infinity or a huge value and reset the state to the
             # model's initial one (time 0): what follows would look plausible and be wrong
-            raise FloatingPointError(f"the simulation became unstable near t = {m.time_s!r} s "
-                                     "(MuJoCo reset it); check the model's stiffness, damping "
-                                     "and timestep")
+            raise reset_error(m.time_s)
         return m
 
     def measure(self) -> Measurement:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from afmsim import control, metrics, sysid
+from afmsim import control, loop, metrics, sysid
 from afmsim.experiments import StageDesign, design_for_stage, read_nb
 from afmsim.plant import Plant
 
@@ -243,11 +243,13 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
          out: str | Path | None = None,
          progress: Callable[[int], None] | None = None,
          on_line: Callable[[int, dict[str, np.ndarray], dict[str, np.ndarray]], None] | None
-         = None) -> ScanResult:
+         = None, compiled: bool = True) -> ScanResult:
     """Engage, then scan cfg.lines lines; returns images, the last line and metrics.
 
     on_line(line, signals, trace_images) is called after each line with its tick
-    signals and the trace images so far (for recordings and progress displays)."""
+    signals and the trace images so far (for recordings and progress displays).
+    compiled runs each line in C (afmsim.loop); False steps the plant from Python
+    tick by tick, with the same numbers bit for bit (slower: the reference)."""
     cfg.validate(plant)
     if design is None:
         design = design_for_scan(plant, cfg)
@@ -299,20 +301,34 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     try:
         for line in range(cfg.lines):
             yv = y_of_line[line]
-            for i in range(n):
-                e = a_set - m.lockin_amplitude_m
-                z = z0 - ctrl.update(e)
-                m = plant.step(z, -x_path[i], -yv)
-                sig["x_m"][i] = x_path[i]
-                sig["z_command_m"][i] = z
-                sig["stage_z_m"][i] = m.stage_z_m
-                sig["amplitude_m"][i] = m.lockin_amplitude_m
-                sig["phase_rad"][i] = m.lockin_phase_rad
-                sig["error_m"][i] = e
-                sig["mean_force_n"][i] = m.mean_force_n
-                sig["peak_force_n"][i] = m.peak_force_n
-                sig["peak_indentation_m"][i] = m.peak_indentation_m
-                sig["true_height_m"][i] = m.surface_height_m - m.stage_z_m
+            if compiled:  # the line in one call of afm_loop.c: the same numbers
+                run = loop.run_line(plant, ctrl, a_set, z0, m.lockin_amplitude_m, -x_path,
+                                    np.full(n, -yv))
+                sig["x_m"][:] = x_path
+                sig["z_command_m"][:] = run.z_command_m
+                sig["error_m"][:] = run.error_m
+                sig["stage_z_m"][:] = run.signal("stage_z_m")
+                sig["amplitude_m"][:] = run.signal("lockin_amplitude_m")
+                sig["phase_rad"][:] = run.signal("lockin_phase_rad")
+                for k_ in ("mean_force_n", "peak_force_n", "peak_indentation_m"):
+                    sig[k_][:] = run.signal(k_)
+                sig["true_height_m"][:] = run.signal("surface_height_m") - sig["stage_z_m"]
+                m = run.last
+            else:  # the reference: Python steps the plant tick by tick
+                for i in range(n):
+                    e = a_set - m.lockin_amplitude_m
+                    z = z0 - ctrl.update(e)
+                    m = plant.step(z, -x_path[i], -yv)
+                    sig["x_m"][i] = x_path[i]
+                    sig["z_command_m"][i] = z
+                    sig["stage_z_m"][i] = m.stage_z_m
+                    sig["amplitude_m"][i] = m.lockin_amplitude_m
+                    sig["phase_rad"][i] = m.lockin_phase_rad
+                    sig["error_m"][i] = e
+                    sig["mean_force_n"][i] = m.mean_force_n
+                    sig["peak_force_n"][i] = m.peak_force_n
+                    sig["peak_indentation_m"][i] = m.peak_indentation_m
+                    sig["true_height_m"][i] = m.surface_height_m - m.stage_z_m
             if progress:
                 progress(n)
             abs_err_sum += float(np.sum(np.abs(sig["error_m"])))
