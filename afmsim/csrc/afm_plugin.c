@@ -612,15 +612,36 @@ static void afm_compute(const mjModel* m, mjData* d, int inst, int capability) {
 }
 
 /* demodulators: one sample of the deflection z at drive phase (c, sn) */
-static void demodulate(const afm_data* a, mjtNum* st, double z, double c, double sn) {
-  mjtNum* li = st + a->li_adr;
-  afm_lowpass_step(li, a->lockin_order, a->alpha_lockin, z * c);
-  afm_lowpass_step(li + a->lockin_order, a->lockin_order, a->alpha_lockin, z * sn);
-  afm_lowpass_step(st + a->rms_adr, a->rms_order, a->alpha_rms, z * z);
-  if (a->burst_n) {  /* the raw deflection, at the demodulators' sample rate */
-    mjtNum* cnt = st + a->nscalar_adr + S_BURST_COUNT;
-    st[a->burst_adr + (long)(*cnt) % a->burst_n] = z;
-    *cnt += 1.0;
+/* The demodulators' state, held in locals over one MuJoCo step (in mjData, the
+ * compiler must assume every store into it may change the filters' next input). */
+typedef struct {
+  double li[2 * AFM_MAX_LP_ORDER], rms[AFM_MAX_LP_ORDER];
+  double count;  /* burst samples written so far */
+  mjtNum* burst;
+} afm_demod;
+
+static void demod_load(const afm_data* a, mjtNum* st, afm_demod* dm) {
+  memcpy(dm->li, st + a->li_adr, sizeof(double) * 2 * a->lockin_order);
+  memcpy(dm->rms, st + a->rms_adr, sizeof(double) * a->rms_order);
+  dm->count = st[a->nscalar_adr + S_BURST_COUNT];
+  dm->burst = a->burst_n ? st + a->burst_adr : NULL;
+}
+
+static void demod_store(const afm_data* a, mjtNum* st, const afm_demod* dm) {
+  memcpy(st + a->li_adr, dm->li, sizeof(double) * 2 * a->lockin_order);
+  memcpy(st + a->rms_adr, dm->rms, sizeof(double) * a->rms_order);
+  st[a->nscalar_adr + S_BURST_COUNT] = dm->count;
+}
+
+/* one sample of the deflection z at drive phase (c, sn) through the demodulators */
+static inline void demodulate(const afm_data* a, afm_demod* dm, double z, double c,
+                              double sn) {
+  afm_lowpass_step(dm->li, a->lockin_order, a->alpha_lockin, z * c);
+  afm_lowpass_step(dm->li + a->lockin_order, a->lockin_order, a->alpha_lockin, z * sn);
+  afm_lowpass_step(dm->rms, a->rms_order, a->alpha_rms, z * z);
+  if (dm->burst) {  /* the raw deflection, at the demodulators' sample rate */
+    dm->burst[(long)dm->count % a->burst_n] = z;
+    dm->count += 1.0;
   }
 }
 
@@ -787,6 +808,8 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
   afm_drive_response dr;
   afm_drive_response_init(&a->cant, fd, w, &dr);
   double cs[6];
+  afm_demod dm;
+  demod_load(a, st, &dm);
   double amax0 = a->accel_margin;  /* drive and attraction, per unit... over the masses */
   for (int n = 0; n < nm; n++) amax0 += fabs(fd * a->cant.drive[n]) / a->cant.mass[n];
   for (int ic = 0; ic < a->ncoarse; ic++) {
@@ -807,12 +830,12 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
         work += out.work;
         extrema(a, &k, x0, t0, fd * c, out.start_force, x, fd * ce2, 2.0 * hc, out.max_force,
                 &fmax, &gmin);
-        demodulate(a, st, out.mid_deflection, ce, se);
+        demodulate(a, &dm, out.mid_deflection, ce, se);
         c = ce2;
         sn = se2;
         double z = 0.0;
         for (int n = 0; n < nm; n++) z += x[2 * n];
-        demodulate(a, st, z, c, sn);
+        demodulate(a, &dm, z, c, sn);
         ic++;
         continue;
       }
@@ -866,8 +889,9 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
     }
     double z = 0.0;
     for (int n = 0; n < nm; n++) z += x[2 * n];
-    demodulate(a, st, z, c, sn);
+    demodulate(a, &dm, z, c, sn);
   }
+  demod_store(a, st, &dm);
   s[S_NOISE_CTR] = (double)ctr;
   s[S_JKR] = k.jkr_contact;
   s[S_FAVG] = impulse / dt;
@@ -917,7 +941,10 @@ static void advance_reference(const mjModel* m, mjData* d, const afm_data* a, mj
   double th = fmod(s[S_THETA] + s[S_DRIVE_W] * dt, 2.0 * M_PI);
   s[S_THETA] = th;
   s[S_REF_T0] = d->time;
-  demodulate(a, st, z, cos(th), sin(th));
+  afm_demod dm;
+  demod_load(a, st, &dm);
+  demodulate(a, &dm, z, cos(th), sin(th));
+  demod_store(a, st, &dm);
   if (a->temperature > 0.0) {
     uint64_t ctr = (uint64_t)s[S_NOISE_CTR];
     s[S_REF_NOISE] = a->noise_sigma[0] * afm_normal(a->seed, ctr++);
