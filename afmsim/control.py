@@ -16,6 +16,7 @@ from __future__ import annotations
 import ctypes
 import json
 import math
+import re
 import warnings
 from dataclasses import dataclass, field
 from importlib import resources
@@ -87,6 +88,14 @@ class DiscreteFilter:
     def frequency_response(self, f_hz: np.ndarray) -> np.ndarray:
         z = np.exp(2j * np.pi * np.asarray(f_hz, dtype=float) * self.dt)
         return np.polyval(self.num, z) / np.polyval(self.den, z)
+
+    def to_control(self):
+        """The filter as a python-control TransferFunction with its sample time dt (s)
+        and its name."""
+        import control as pyc  # python-control (afmsim.control is this module)
+
+        return pyc.tf(self.num, self.den, self.dt,
+                      name=re.sub(r"\W+", "_", self.name).strip("_") or "filter")
 
     def sos(self) -> np.ndarray:
         """Second-order sections [b0 b1 b2 a0 a1 a2] (numerically sound at high order)."""
@@ -172,6 +181,42 @@ def group_delay_samples(f: DiscreteFilter, f_hz: float | np.ndarray = 1.0) -> np
 def pi_filter(kp: float, ki: float, dt: float) -> DiscreteFilter:
     """The PI as run: u(k) = kp e(k) + I(k), I(k) = I(k-1) + ki dt e(k)."""
     return DiscreteFilter([kp + ki * dt, -kp], [1.0, -1.0], dt, name="PI")
+
+
+def loop_to_control(g: DiscreteFilter, pi: DiscreteFilter, q: DiscreteFilter | None = None,
+                    b: DiscreteFilter | None = None, period: int = 0, nq: int = 0,
+                    nb: int = 0) -> dict:
+    """The loop in python-control at the sample time: "G", "PI" (and "q", "b") as
+    TransferFunctions; "L_pi" = PI G, "S_pi" = 1 / (1 + L), "T_pi" = L / (1 + L) and,
+    with q, b and the period (samples), the add-on "rc" = b z^-(n-nq-nb) q /
+    (1 - q z^-(n-nq)) with "L_rc" = G (1 + rc) PI, "S_rc", "T_rc": the functions analyze
+    evaluates (Eq. 3-4), as StateSpace systems. Connected in state space they keep the
+    frequency response to about 1e-13 of analyze's; multiplied out as polynomials they
+    would lose digits to the stage's poles near z = 1 (1e-12 for L_pi). The RC's systems
+    have about n states."""
+    import control as pyc  # python-control (afmsim.control is this module)
+
+    dt = g.dt
+    out = {"G": g.to_control(), "PI": pi.to_control()}
+    gs, ps = pyc.ss(out["G"]), pyc.ss(out["PI"])
+    lpi = gs * ps
+    out |= {"L_pi": lpi, "S_pi": pyc.feedback(1, lpi), "T_pi": pyc.feedback(lpi, 1)}
+    if q is None and b is None and not period:
+        return out
+    if q is None or b is None or not period > nq + nb:
+        raise ValueError(f"the RC needs q, b and period > nq + nb (period={period}, nq={nq}, "
+                         f"nb={nb})")
+    check_rc_filters(q, b, None)
+
+    def delay(n: int):  # z^-n
+        return pyc.ss(pyc.tf([1.0], np.r_[1.0, np.zeros(n)], dt))
+
+    out |= {"q": q.to_control(), "b": b.to_control()}
+    qs, bs = pyc.ss(out["q"]), pyc.ss(out["b"])
+    rc = bs * delay(period - nq - nb) * qs * pyc.feedback(1, -qs * delay(period - nq))
+    lrc = gs * (1 + rc) * ps
+    return out | {"rc": rc, "L_rc": lrc, "S_rc": pyc.feedback(1, lrc),
+                  "T_rc": pyc.feedback(lrc, 1)}
 
 
 def closed_loop(g: DiscreteFilter, pi: DiscreteFilter) -> DiscreteFilter:

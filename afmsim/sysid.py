@@ -59,6 +59,10 @@ class IdentifiedModel:
     def tf(self) -> control.TransferFunction:
         return control.tf(self.num, self.den, self.dt)
 
+    def to_control(self) -> control.TransferFunction:
+        """G(z) as a python-control TransferFunction with its sample time dt (s)."""
+        return control.tf(self.num, self.den, self.dt, name="G")
+
     def frequency_response(self, f_hz: np.ndarray) -> np.ndarray:
         """Complex G(e^{j 2 pi f dt}) at the frequencies f_hz."""
         z = np.exp(2j * np.pi * np.asarray(f_hz, dtype=float) * self.dt)
