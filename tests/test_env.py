@@ -1,0 +1,82 @@
+"""The Gymnasium environment (afmsim.env): Gymnasium's checker, seeded episodes, and
+the built-in PI+RC through it against afmsim scan."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+gym = pytest.importorskip("gymnasium")
+
+from gymnasium.utils.env_checker import check_env  # noqa: E402
+
+from afmsim import Plant  # noqa: E402
+from afmsim import env as afm_env  # noqa: E402
+from afmsim import experiments as ex  # noqa: E402
+from afmsim.scan import ScanConfig, scan  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def design():
+    return ex.design_for_stage(Plant())
+
+
+def test_passes_gymnasiums_checker(design):
+    env = gym.make(afm_env.ENV_ID, config=ScanConfig(lines=1), design=design)
+    check_env(env.unwrapped)
+
+
+def test_a_seeded_episode_repeats_exactly(design):
+    """Two samples to draw from; the same seed draws the same one and the same actions
+    give the same observations, bit for bit."""
+    env = afm_env.ZScanEnv(ScanConfig(lines=1), samples=("grating", "step"), design=design)
+    runs = []
+    for _ in range(2):
+        obs, info = env.reset(seed=3)
+        seq = [obs]
+        for k in range(50):
+            obs, *_ = env.step(np.array([info["z0_m"] + 1e-9 * k]))
+            seq.append(obs)
+        runs.append(np.array(seq))
+    assert np.array_equal(runs[0], runs[1])
+    drawn = set()
+    for seed in range(8):
+        env.reset(seed=seed)
+        drawn.add(id(env.plant))
+    assert len(drawn) == 2  # both samples get drawn
+
+
+def test_pi_rc_through_the_environment_is_afmsim_scan(design):
+    """The engage's controller, its RC switched on, stepping the environment: every
+    error of every line equals the scan's, so the CSE does too."""
+    cfg = ScanConfig(lines=2)
+    env = gym.make(afm_env.ENV_ID, config=cfg, design=design)
+    obs, info = env.reset(seed=0)
+    ctrl = env.unwrapped.controller
+    ctrl.set_rc(True)
+    n, z0 = env.unwrapped.n, info["z0_m"]
+    errors = np.empty(cfg.lines * n)
+    done, k = False, 0
+    while not done:
+        errors[k] = obs[0]
+        obs, reward, done, truncated, info = env.step(np.array([z0 - ctrl.update(obs[0])]))
+        k += 1
+    assert k == cfg.lines * n and not truncated
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = scan(Plant(), cfg, design=design)
+    lines = errors.reshape(cfg.lines, n)
+    assert np.array_equal(lines[-1], res.profile["error_m"])
+    total = 0.0
+    for v in lines:  # summed as scan sums
+        total += float(np.sum(np.abs(v)))
+    period = env.unwrapped.plant.servo_period_s
+    cse = total * period * cfg.speed_m_s / (cfg.step_height_m * cfg.step_width_m)
+    assert cse == res.summary["cse"]
+
+
+def test_refuses_unknown_samples_and_weights():
+    with pytest.raises(ValueError, match="sample 'moon' is not one of"):
+        afm_env.ZScanEnv(samples=("moon",))
+    with pytest.raises(ValueError, match="force_weight=-1"):
+        afm_env.ZScanEnv(force_weight=-1)
