@@ -377,3 +377,138 @@ def build_all(out_dir: str | Path, models=MODELS, fmi_versions=FMI_VERSIONS,
             if progress:
                 progress(paths[-1])
     return paths
+
+
+# ---------------------------------------------------------------- the loop as a system
+
+SSP_NAME = "afmsim_closed_loop.ssp"
+#: the closed loop's connections: (from component, its output, to component, its input)
+SSP_CONNECTIONS = (("plant", "amplitude_m", "controller", "amplitude_m"),
+                   ("controller", "z_command_m", "plant", "z_command_m"))
+_SSC = "http://ssp-standard.org/SSP1/SystemStructureCommon"
+_SSD = "http://ssp-standard.org/SSP1/SystemStructureDescription"
+
+
+def system_description(fmus: dict[str, Path], step_s: float, stop_s: float) -> str:
+    """SystemStructure.ssd (SSP 1.0) of the closed loop: a Component per FMU (fmus:
+    {"plant": path, "controller": path}, FMI 2.0) with the connected inputs and every
+    output as connectors, and SSP_CONNECTIONS between them."""
+    import xml.etree.ElementTree as ET
+
+    from fmpy import read_model_description
+
+    ET.register_namespace("ssc", _SSC)
+    ET.register_namespace("ssd", _SSD)
+    root = ET.Element(f"{{{_SSD}}}SystemStructureDescription", version="1.0",
+                      name="afmsim_closed_loop")
+    system = ET.SubElement(root, f"{{{_SSD}}}System", name="closed_loop",
+                           description="afmsim: the z controller FMU on the plant FMU")
+    elements = ET.SubElement(system, f"{{{_SSD}}}Elements")
+    inputs = {(c[2], c[3]) for c in SSP_CONNECTIONS}
+    for name in ("controller", "plant"):
+        md = read_model_description(str(fmus[name]), validate=False)
+        comp = ET.SubElement(elements, f"{{{_SSD}}}Component", name=name,
+                             source=f"resources/{Path(fmus[name]).name}",
+                             type="application/x-fmu-sharedlibrary")
+        conns = ET.SubElement(comp, f"{{{_SSD}}}Connectors")
+        for v in md.modelVariables:
+            # an input that is not connected is left out: FMPy's master would set it
+            # to 0 each step; it keeps its start value instead
+            if v.type == "Real" and (v.causality == "output"
+                                     or (v.causality == "input" and (name, v.name) in inputs)):
+                c = ET.SubElement(conns, f"{{{_SSD}}}Connector", name=v.name,
+                                  kind=v.causality)
+                ET.SubElement(c, f"{{{_SSC}}}Real")
+    connections = ET.SubElement(system, f"{{{_SSD}}}Connections")
+    for a, ac, b, bc in SSP_CONNECTIONS:
+        ET.SubElement(connections, f"{{{_SSD}}}Connection", startElement=a, startConnector=ac,
+                      endElement=b, endConnector=bc)
+    ET.SubElement(root, f"{{{_SSD}}}DefaultExperiment", startTime="0", stopTime=repr(stop_s))
+    ET.indent(root)
+    return ("<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n"
+            + ET.tostring(root, encoding="unicode") + "\n")
+
+
+def build_ssp(out_dir: str | Path, fmus: dict[str, Path] | None = None,
+              stop_s: float = 1.0) -> Path:
+    """The closed loop as an SSP archive (SSP_NAME in out_dir): SystemStructure.ssd and
+    the FMI 2.0 plant and controller FMUs (built into out_dir unless given) as its
+    resources, with the FMUs' default parameters; FMPy's fmpy.ssp.simulation.simulate_ssp
+    runs it. Returns its path."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if fmus is None:
+        fmus = {m: build_fmu(m, "2.0", out) for m in ("plant", "controller")}
+    ssd = system_description(fmus, 2e-4, stop_s)
+    path = out / SSP_NAME
+    part = path.with_suffix(".ssp.part")
+    with zipfile.ZipFile(part, "w", zipfile.ZIP_DEFLATED) as z:
+        entries = [("SystemStructure.ssd", ssd.encode())]
+        entries += [(f"resources/{Path(fmus[m]).name}", Path(fmus[m]).read_bytes())
+                    for m in ("controller", "plant")]
+        for name, data in entries:  # fixed order and times: a reproducible archive
+            zi = zipfile.ZipInfo(name, (1980, 1, 1, 0, 0, 0))
+            zi.compress_type = zipfile.ZIP_DEFLATED
+            zi.external_attr = 0o644 << 16
+            z.writestr(zi, data)
+    part.replace(path)
+    return path
+
+
+CONTAINER_NAME = "afmsim_closed_loop.fmu"
+#: the plant's and the controller's outputs the container exposes (FMU, variable)
+CONTAINER_OUTPUTS = (("plant", "stage_z_m"), ("plant", "amplitude_m"), ("plant", "phase_rad"),
+                     ("plant", "mean_force_n"), ("plant", "peak_force_n"),
+                     ("controller", "z_command_m"), ("controller", "error_m"))
+
+
+def build_container(out_dir: str | Path, fmus: dict[str, Path] | None = None) -> Path:
+    """The closed loop as one FMI 2.0 co-simulation FMU (CONTAINER_NAME in out_dir):
+    fmu-manipulation-toolbox's container (extra afmsim[container]) holding the FMI 2.0
+    controller and plant FMUs (built into out_dir unless given), linked as in
+    SSP_CONNECTIONS, stepped together at the servo period (both on the values of the
+    previous step, as FMPy's SSP master), exposing CONTAINER_OUTPUTS (named
+    plant.NAME, controller.NAME) and the controller's rc_enabled as an input."""
+    import json
+    import logging
+
+    try:
+        from fmu_manipulation_toolbox.assembly import Assembly
+    except ImportError:
+        raise FMUBuildError("the container FMU needs fmu-manipulation-toolbox: pip install "
+                            "'afmsim[container]'") from None
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if fmus is None:
+        fmus = {m: build_fmu(m, "2.0", out) for m in ("plant", "controller")}
+    names = {m: Path(fmus[m]).name for m in ("plant", "controller")}
+    desc = {
+        "name": CONTAINER_NAME, "step_size": 2e-4, "mt": False, "sequential": False,
+        "auto_link": False, "auto_input": False, "auto_output": False,
+        "fmu": [names["controller"], names["plant"]],
+        "link": [[names[a], ac, names[b], bc] for a, ac, b, bc in SSP_CONNECTIONS],
+        "output": [[names[m], v, f"{m}.{v}"] for m, v in CONTAINER_OUTPUTS],
+        "input": [["controller.rc_enabled", names["controller"], "rc_enabled"]],
+    }
+    log = logging.getLogger("fmu_manipulation_toolbox")
+    level = log.level
+    # its notes on the ports left out (the plant's scanner and drive inputs keep their
+    # start values; it logs each as an error) are not ours to print; a failed build
+    # raises
+    log.setLevel(logging.CRITICAL)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            root = Path(tmp)
+            for m in ("plant", "controller"):
+                shutil.copyfile(fmus[m], root / names[m])
+            (root / "container.json").write_text(json.dumps(desc, indent=2))
+            try:
+                Assembly("container.json", fmu_directory=root).make_fmu(fmi_version=2)
+            except Exception as e:  # its own error classes, and OSError
+                raise FMUBuildError(f"fmu-manipulation-toolbox could not build the container "
+                                    f"FMU: {e}") from None
+            path = out / CONTAINER_NAME
+            shutil.copyfile(root / CONTAINER_NAME, path)
+    finally:
+        log.setLevel(level)
+    return path
