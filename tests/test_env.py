@@ -80,3 +80,21 @@ def test_refuses_unknown_samples_and_weights():
         afm_env.ZScanEnv(samples=("moon",))
     with pytest.raises(ValueError, match="force_weight=-1"):
         afm_env.ZScanEnv(force_weight=-1)
+
+
+def test_vector_form_steps_copies_like_single_environments(design):
+    """Gymnasium's vector API over two copies: each copy's observations are those of a
+    single environment with its seed."""
+    kw = dict(config=ScanConfig(lines=1), samples=("grating", "step"), design=design)
+    envs = gym.make_vec(afm_env.ENV_ID, num_envs=2, vectorization_mode="sync", **kw)
+    obs, info = envs.reset(seed=[4, 5])
+    assert obs.shape == (2, len(afm_env.OBSERVATIONS))
+    z = info["z0_m"][:, None] - 2e-9
+    for _ in range(20):
+        obs, *_ = envs.step(z)
+    for i, seed in enumerate((4, 5)):
+        single = afm_env.ZScanEnv(**kw)
+        o, _ = single.reset(seed=seed)
+        for _ in range(20):
+            o, *_ = single.step(z[i])
+        assert np.array_equal(obs[i], o)
