@@ -34,13 +34,11 @@ def compiled_against_python(plant: Plant, design, repeats: int) -> None:
     cfg = ScanConfig()
     best = {False: float("inf"), True: float("inf")}
     results = {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the default scan's contact-law warning
-        for _ in range(repeats):
-            for compiled in (False, True):
-                t0 = time.perf_counter()
-                results[compiled] = r = scan(plant, cfg, design=design, compiled=compiled)
-                best[compiled] = min(best[compiled], time.perf_counter() - t0)
+    for _ in range(repeats):
+        for compiled in (False, True):
+            t0 = time.perf_counter()
+            results[compiled] = r = scan(plant, cfg, design=design, compiled=compiled)
+            best[compiled] = min(best[compiled], time.perf_counter() - t0)
     sim = cfg.lines * r.meta["ticks_per_line"] * plant.servo_period_s
     print(f"{'default scan (engage and 4 lines)':44s} {'wall s':>8s} {'sim s/wall s':>13s}")
     for compiled, name in ((False, "Python loop (Plant.step per tick)"),
@@ -57,6 +55,8 @@ def main() -> None:
     ap.add_argument("--image-lines", type=int, default=64)
     ap.add_argument("--skip-image", action="store_true")
     args = ap.parse_args()
+    # the contact-law warnings of the scans are not the benchmark's output
+    warnings.simplefilter("ignore")
     plant = Plant()
     design = experiments.design_for_stage(plant)
     compiled_against_python(plant, design, args.repeats)
