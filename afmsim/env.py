@@ -130,8 +130,10 @@ class ZScanEnv(gym.Env):
         if choice is None:
             index = int(self.np_random.integers(len(self.samples)))
         elif isinstance(choice, HeightMap):
-            self.samples = self.samples + (choice,)
-            index = len(self.samples) - 1
+            known = [i for i, s in enumerate(self.samples) if s is choice]
+            if not known:  # a new map: its plant is built once and kept
+                self.samples = self.samples + (choice,)
+            index = known[0] if known else len(self.samples) - 1
         else:
             names = [s for s in self.samples if not isinstance(s, HeightMap)]
             if choice not in names:
