@@ -118,3 +118,30 @@ def test_deflection_burst_is_the_raw_motion(plant_cls):
     w = 2 * math.pi * 350e3
     c, s = np.linalg.lstsq(np.column_stack([np.cos(w * t), np.sin(w * t)]), z, rcond=None)[0]
     assert abs(math.hypot(c, s) / 52e-9 - 1) < 1e-6
+
+
+def test_thermal_equipartition_per_mode_at_coarse_steps(plant_cls):
+    """Three modes at Q = 10, no drive, far from the sample, with only 8 sub-steps per
+    cycle of the third mode (6.1 MHz): each mode's k_n <q_n^2> = k_B T. The thermal
+    increments are the exact discretisation of each mode's Ornstein-Uhlenbeck process,
+    so the step length does not bias them; the force held over each step that they
+    replace put mode 3 (w3 h)^2 / 12 = 5 % low (measured: 0.946). 20000 samples 20 us
+    apart (mode 1 decorrelates in 9 us): the relative standard error of a variance is
+    about 1 %; the test allows 4 of them."""
+    kb, temp, k = 1.380649e-23, 300.0, 42.0
+    ratios = (1.0, 6.2669, 17.5475)
+    plant = plant_cls(
+        sample=flat(),
+        probe={"temperature": temp, "free_amplitude": 0.0, "q": 10, "mode_q": "10 10",
+               "nmodes": 3, "seed": 11, "servo_period": 2e-5, "substeps_per_cycle": 8,
+               "coarse_ratio": 1},
+    )
+    plant.reset(FAR_Z)
+    q = np.empty((20000, 3))
+    slots = plant._state_adr + 2 * np.arange(3)
+    for i in range(len(q)):
+        plant.step(FAR_Z)
+        q[i] = plant.data.plugin_state[slots]
+    for n, ratio in enumerate(ratios):
+        kn = k * ratio**2  # Euler-Bernoulli: k_n = k (f_n / f_1)^2
+        assert abs(kn * np.mean(q[50:, n] ** 2) / (kb * temp) - 1) < 0.04, n

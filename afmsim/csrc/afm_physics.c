@@ -453,6 +453,7 @@ static void damped_propagator(double w, double q, double t, double e[4]) {
 
 int afm_cantilever_prepare(afm_cantilever* c, double h) {
   if (c->nmodes < 1 || c->nmodes > AFM_MAX_MODES || !(h > 0.0)) return -1;
+  memset(c->noise_chol, 0, sizeof(c->noise_chol));
   for (int n = 0; n < c->nmodes; n++) {
     if (!(c->mass[n] > 0.0) || !(c->omega[n] > 0.0) || !(c->q[n] > 0.5)) return -1;
     damped_propagator(c->omega[n], c->q[n], 0.5 * h, c->e_half[n]);
@@ -460,6 +461,33 @@ int afm_cantilever_prepare(afm_cantilever* c, double h) {
   }
   c->h = h;
   return 0;
+}
+
+void afm_cantilever_noise(afm_cantilever* c, double kT) {
+  for (int n = 0; n < c->nmodes; n++) {
+    const double m = c->mass[n], k = m * c->omega[n] * c->omega[n];
+    const double sq = kT / k, sv = kT / m;
+    const double* e = c->e_full[n];
+    const double s11 = sq - (e[0] * e[0] * sq + e[1] * e[1] * sv);
+    const double s21 = -(e[0] * e[2] * sq + e[1] * e[3] * sv);
+    const double s22 = sv - (e[2] * e[2] * sq + e[3] * e[3] * sv);
+    const double l11 = s11 > 0.0 ? sqrt(s11) : 0.0;
+    const double l21 = l11 > 0.0 ? s21 / l11 : 0.0;
+    const double r = s22 - l21 * l21;
+    c->noise_chol[n][0] = l11;
+    c->noise_chol[n][1] = l21;
+    c->noise_chol[n][2] = r > 0.0 ? sqrt(r) : 0.0;
+  }
+}
+
+void afm_cantilever_add_noise(const afm_cantilever* c, double* x, uint64_t seed,
+                              uint64_t* counter) {
+  for (int n = 0; n < c->nmodes; n++) {
+    const double z1 = afm_normal(seed, (*counter)++), z2 = afm_normal(seed, (*counter)++);
+    const double* l = c->noise_chol[n];
+    x[2 * n] += l[0] * z1;
+    x[2 * n + 1] += l[1] * z1 + l[2] * z2;
+  }
 }
 
 void afm_drive_response_init(const afm_cantilever* c, double force, double omega,

@@ -163,6 +163,10 @@ typedef struct {
   double e_half[AFM_MAX_MODES][4];
   double e_full[AFM_MAX_MODES][4];
   double h;
+  /* Thermal noise over one step h, exactly: the Cholesky factor (l11, l21, l22) of the
+   * covariance of mode n's (displacement, velocity) increment driven by its white
+   * thermal force. Filled by afm_cantilever_noise; zero without noise. */
+  double noise_chol[AFM_MAX_MODES][3];
 } afm_cantilever;
 
 /* Everything that enters the tip-sample force during one integration interval. */
@@ -192,6 +196,19 @@ typedef struct {
 
 /* Fills the propagators for step h. Returns 0, or -1 if a parameter is invalid. */
 int afm_cantilever_prepare(afm_cantilever* c, double h);
+
+/* Fills c->noise_chol for thermal energy kT (J) over the step c->h (after
+ * afm_cantilever_prepare). A mode driven by white force noise of one-sided PSD 4 kT c_n
+ * has the stationary covariance diag(kT / k_n, kT / m_n) (equipartition); over a step
+ * its state moves by the exact propagator E plus a Gaussian increment of covariance
+ * diag(kT / k_n, kT / m_n) - E diag(kT / k_n, kT / m_n) E^T, whatever the step's length
+ * (Gillespie 1996, the exact discretisation of the Ornstein-Uhlenbeck process). */
+void afm_cantilever_noise(afm_cantilever* c, double kT);
+
+/* Adds the thermal increment of one step to the modal state x from the seeded
+ * counter-based normals (two per mode, counters *counter onwards). */
+void afm_cantilever_add_noise(const afm_cantilever* c, double* x, uint64_t seed,
+                              uint64_t* counter);
 
 /* Steady response of each mode to a drive force amplitude `force` (N, times the mode's
  * drive ratio) at angular frequency omega. */

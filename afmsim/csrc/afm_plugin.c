@@ -381,6 +381,12 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   if (!a->reference) {
     a->cant_2c = a->cant;
     afm_cantilever_prepare(&a->cant_2c, 2.0 * h * cr_);
+    if (a->temperature > 0.0) {  /* exact thermal increments over each kind of step */
+      const double kT = AFM_BOLTZMANN * a->temperature;
+      afm_cantilever_noise(&a->cant, kT);
+      afm_cantilever_noise(&a->cant_c, kT);
+      afm_cantilever_noise(&a->cant_2c, kT);
+    }
   }
   /* largest acceleration the attraction beyond fine_gap can give any mode */
   a->accel_margin = 0.0;
@@ -395,7 +401,7 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   h *= cr_;
   a->alpha_lockin = afm_lowpass_alpha(a->lockin_order, a->lockin_bandwidth, h);
   a->alpha_rms = afm_lowpass_alpha(a->rms_order, a->rms_bandwidth, h);
-  /* white force noise of one-sided PSD 4 kB T c, held over each fine step */
+  /* reference: white force noise of one-sided PSD 4 kB T c, held over each MuJoCo step */
   for (int i = 0; i < nm; i++) {
     double c = a->cant.mass[i] * a->cant.omega[i] / a->cant.q[i];
     a->noise_sigma[i] = sqrt(2.0 * AFM_BOLTZMANN * a->temperature * c / (a->timestep / a->nsub));
@@ -801,7 +807,7 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
   const double cch = cos(0.5 * w * hc), sch = sin(0.5 * w * hc);
   const double ccf = cch * cch - sch * sch, scf = 2.0 * sch * cch;  /* over hc */
   double impulse = 0.0, work = 0.0, fmax = s[S_ACC_FMAX], gmin = s[S_ACC_GMIN];
-  double noise[AFM_MAX_MODES], x0[2 * AFM_MAX_MODES];
+  double x0[2 * AFM_MAX_MODES];
   const int thermal = a->temperature > 0.0;
   uint64_t ctr = (uint64_t)s[S_NOISE_CTR];
   afm_substep_out out;
@@ -818,9 +824,10 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
      * a weak, distant attraction: two coarse intervals in one two-stage step, whose
      * midpoint stage gives the demodulators their sample in between. Closer, one
      * coarse step while the gap cannot come within fine_gap; else fine steps. */
-    int coarse = !thermal && cr > 1, far = 0;
+    int coarse = cr > 1, far = 0;
     const double ce = c * ccf - sn * scf, se = sn * ccf + c * scf;  /* phase at t0 + hc */
-    if (coarse && ic + 1 < a->ncoarse) {
+    /* with noise, every demodulator sample is at a step's end, after its increment */
+    if (coarse && !thermal && ic + 1 < a->ncoarse) {
       const double ce2 = ce * ccf - se * scf, se2 = se * ccf + ce * scf;
       if (gap_bound(a, &a->cant_2c, x, &k, &dr, amax0, t0, c, sn, ce2, se2) > a->far_gap) {
         cs[0] = c; cs[1] = sn; cs[2] = ce; cs[3] = se; cs[4] = ce2; cs[5] = se2;
@@ -856,23 +863,24 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
       work += out.work;
       extrema(a, &k, x0, t0, fd * c, out.start_force, x, fd * ce, hc, out.max_force, &fmax,
               &gmin);
+      /* the thermal increment of the step, added at its end (the force saw the path
+       * without it) */
+      if (thermal) afm_cantilever_add_noise(&a->cant_c, x, a->seed, &ctr);
       double cn = c * ccf - sn * scf;
       sn = sn * ccf + c * scf;
       c = cn;
     } else {
       for (int i = 0; i < cr; i++) {
-        if (thermal) {
-          for (int n = 0; n < nm; n++) noise[n] = a->noise_sigma[n] * afm_normal(a->seed, ctr++);
-        }
         cs[0] = c; cs[1] = sn;
         cs[2] = c * ch - sn * sh; cs[3] = sn * ch + c * sh;
         cs[4] = c * cf - sn * sf; cs[5] = sn * cf + c * sf;
         for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
-        afm_cantilever_step(&a->cant, x, t0 + i * h, &k, &dr, cs, thermal ? noise : NULL, &out);
+        afm_cantilever_step(&a->cant, x, t0 + i * h, &k, &dr, cs, NULL, &out);
         impulse += out.mean_force * h;
         work += out.work;
         extrema(a, &k, x0, t0 + i * h, fd * c, out.start_force, x, fd * cs[4], h,
                 out.max_force, &fmax, &gmin);
+        if (thermal) afm_cantilever_add_noise(&a->cant, x, a->seed, &ctr);
         double cn = c * cf - sn * sf;
         sn = sn * cf + c * sf;
         c = cn;
