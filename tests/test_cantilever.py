@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from afmsim import flat
 
@@ -145,3 +146,51 @@ def test_thermal_equipartition_per_mode_at_coarse_steps(plant_cls):
     for n, ratio in enumerate(ratios):
         kn = k * ratio**2  # Euler-Bernoulli: k_n = k (f_n / f_1)^2
         assert abs(kn * np.mean(q[50:, n] ** 2) / (kb * temp) - 1) < 0.04, n
+
+
+@pytest.mark.parametrize("nmodes", [1, 3])
+def test_thermal_spectrum_is_the_sum_of_lorentzians(plant_cls, nmodes):
+    """The deflection's power spectrum (no drive, far from the sample, Q = 10 on every
+    mode) against the analytic one: the expected periodogram of the 1400-sample burst
+    computed from the exact autocovariance, sum over modes of (k_B T / k_n) e^(-s t)
+    (cos w_d t + s / w_d sin w_d t). Over each mode's half-power band the mean of 300
+    periodograms agrees within 4 standard errors, 4 / sqrt(300 bins); a band of fewer
+    than 3 bins is not resolved by the window (mode 1 in the 11 us burst of three
+    modes, whose equipartition the test above checks)."""
+    kb, temp, k, f0, q = 1.380649e-23, 300.0, 42.0, 350e3, 10.0
+    probe = {"temperature": temp, "free_amplitude": 0.0, "q": q, "seed": 5}
+    if nmodes == 3:
+        probe |= {"nmodes": 3, "mode_q": "10 10", "substeps_per_cycle": 20,
+                  "coarse_ratio": 1}
+    plant = plant_cls(sample=flat(), probe=probe)
+    plant.reset(FAR_Z)
+    for _ in range(3):
+        plant.step(FAR_Z)
+    windows, total = 300, None
+    for _ in range(windows):  # each servo period's burst: independent windows
+        plant.step(FAR_Z)
+        t, z = plant.deflection_burst()
+        dt, n = t[1] - t[0], len(z)
+        p = np.abs(np.fft.rfft(z)) ** 2 * dt / n
+        total = p if total is None else total + p
+    measured = total / windows
+    f = np.fft.rfftfreq(n, dt)
+    lag = np.arange(n) * dt
+    ratios = (1.0, 6.2669, 17.5475)[:nmodes]
+    cov = np.zeros(n)
+    for r in ratios:
+        w = 2 * math.pi * f0 * r
+        s, wd = w / (2 * q), w * math.sqrt(1 - 1 / (4 * q * q))
+        cov += kb * temp / (k * r * r) * np.exp(-s * lag) * (np.cos(wd * lag)
+                                                             + s / wd * np.sin(wd * lag))
+    tri = cov * (1 - np.arange(n) / n)  # E[periodogram] = dt sum_|j|<n (1 - |j|/n) C_j e^-iwj
+    expected = dt * (tri[0] + 2 * np.real(np.fft.rfft(tri) - tri[0]))
+    checked = 0
+    for r in ratios:
+        band = (f > f0 * r * (1 - 0.5 / q)) & (f < f0 * r * (1 + 0.5 / q))
+        if band.sum() < 3:
+            continue
+        ratio = measured[band].mean() / expected[band].mean()
+        assert abs(ratio - 1) < 4 / math.sqrt(windows * band.sum()), (r, ratio)
+        checked += 1
+    assert checked == (1 if nmodes == 1 else 2)
