@@ -68,7 +68,8 @@ class ZScanEnv(gym.Env):
     nominal tapping force. The episode ends (terminated) after config.lines lines.
 
     samples: names from SAMPLE_NAMES and HeightMaps, one drawn per reset with the
-    episode's seed (reset's options={"sample": name or HeightMap} picks one instead).
+    episode's seed (reset's options={"sample": name or HeightMap} picks one instead,
+    without changing what later resets draw from).
     The plant of each sample is built once and kept; the controller design
     (experiments.design_for_stage, about a second) is made once, on the first reset,
     unless given.
@@ -94,8 +95,8 @@ class ZScanEnv(gym.Env):
         self.error_weight, self.force_weight = float(error_weight), float(force_weight)
         self.probe = dict(probe or {})
         self.design = design
-        self._plants: dict[int, Plant] = {}
-        self.plant = self._plant(0)
+        self._plants: dict[Any, tuple[str | HeightMap, Plant]] = {}
+        self.plant = self._plant(self.samples[0])
         p = self.plant
         self.n, self.setpoint_m, _ = operating_point(p, self.config)
         a_free = float(p.config["free_amplitude"])
@@ -114,33 +115,26 @@ class ZScanEnv(gym.Env):
                    if cfg.lines > 1 else np.array([cfg.center_m[1]]))
 
     # ------------------------------------------------------------------ plants
-    def _plant(self, index: int) -> Plant:
-        if index not in self._plants:
-            s = self.samples[index]
-            hm = s if isinstance(s, HeightMap) else _named_sample(s)
+    def _plant(self, sample: str | HeightMap) -> Plant:
+        """The plant of a sample (a name or a HeightMap), built once and kept."""
+        key = sample if isinstance(sample, str) else id(sample)
+        if key not in self._plants:
+            hm = sample if isinstance(sample, HeightMap) else _named_sample(sample)
             plant = Plant(sample=hm, probe=self.probe)
             self.config.validate(plant)
-            self._plants[index] = plant
-        return self._plants[index]
+            self._plants[key] = (sample, plant)  # the map is held, so its id stays its own
+        return self._plants[key][1]
 
     # ------------------------------------------------------------------ Env API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         choice = (options or {}).get("sample")
-        if choice is None:
-            index = int(self.np_random.integers(len(self.samples)))
-        elif isinstance(choice, HeightMap):
-            known = [i for i, s in enumerate(self.samples) if s is choice]
-            if not known:  # a new map: its plant is built once and kept
-                self.samples = self.samples + (choice,)
-            index = known[0] if known else len(self.samples) - 1
-        else:
-            names = [s for s in self.samples if not isinstance(s, HeightMap)]
-            if choice not in names:
-                raise ValueError(f"options sample {choice!r} is not among this environment's "
-                                 f"samples {names}")
-            index = self.samples.index(choice)
-        self.plant = p = self._plant(index)
+        if choice is None:  # drawn from `samples` with the episode's seed
+            choice = self.samples[int(self.np_random.integers(len(self.samples)))]
+        elif not isinstance(choice, HeightMap) and choice not in SAMPLE_NAMES:
+            raise ValueError(f"options sample {choice!r} is not one of "
+                             f"{', '.join(SAMPLE_NAMES)} or a HeightMap")
+        self.plant = p = self._plant(choice)
         if self.design is None:
             self.design = experiments.design_for_stage(p)
         d = self.design

@@ -98,3 +98,15 @@ def test_vector_form_steps_copies_like_single_environments(design):
         for _ in range(20):
             o, *_ = single.step(z[i])
         assert np.array_equal(obs[i], o)
+
+
+def test_options_pick_a_sample_without_changing_the_draws(design):
+    env = afm_env.ZScanEnv(ScanConfig(lines=1), samples=("grating",), design=design)
+    env.reset(seed=0)
+    grating_plant = env.plant
+    env.reset(seed=0, options={"sample": "step"})
+    assert env.plant is not grating_plant
+    env.reset(seed=1)
+    assert env.plant is grating_plant  # the draws are still from ("grating",)
+    with pytest.raises(ValueError, match="options sample 'moon' is not one of"):
+        env.reset(options={"sample": "moon"})
