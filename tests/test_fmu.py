@@ -57,17 +57,23 @@ def _signals(m) -> list[float]:
             m.peak_force_n]
 
 
-def python_closed_loop(steps: int, jacobi: bool = False) -> np.ndarray:
-    """The loop of afmsim.scan on the Python plant, with the controller FMU's default
-    design: rows of the command computed at each tick and the plant's signals.
-
-    jacobi: plant step k runs on the command of tick k-1 (ecos' master algorithm)."""
+def default_scan_loop():
+    """The default plant and the controller FMU's default design as afmsim.scan builds
+    them: (plant, controller, setpoint, z0)."""
     plant = Plant()
     cfg = ScanConfig()
     n, a_set, z0 = operating_point(plant, cfg)
     design = design_for_scan(plant, cfg)
     lo, hi = plant.travel_m["stage_z"]
-    ctrl = design.controller(n, False, z0 - hi, z0 - lo)
+    return plant, design.controller(n, False, z0 - hi, z0 - lo), a_set, z0
+
+
+def python_closed_loop(steps: int, jacobi: bool = False) -> np.ndarray:
+    """The loop of afmsim.scan on the Python plant, with the controller FMU's default
+    design: rows of the command computed at each tick and the plant's signals.
+
+    jacobi: plant step k runs on the command of tick k-1 (ecos' master algorithm)."""
+    plant, ctrl, a_set, z0 = default_scan_loop()
     m = plant.reset(z0)
     rows = [[z0, *_signals(m)]]
     z_prev = z0

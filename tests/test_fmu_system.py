@@ -9,10 +9,9 @@ import pytest
 from fmpy import simulate_fmu
 from fmpy.ssp.simulation import simulate_ssp
 from fmpy.validation import validate_fmu
+from test_fmu import default_scan_loop  # tests/ is on the path (pytest's rootdir mode)
 
 from afmsim import fmu as afmfmu
-from afmsim.plant import Plant
-from afmsim.scan import ScanConfig, design_for_scan, operating_point
 
 STEPS = 500  # 0.1 s: the loop engages from where the schedule starts it and taps
 COLUMNS = ("controller.z_command_m", "plant.amplitude_m", "plant.stage_z_m",
@@ -26,12 +25,7 @@ def jacobi_loop(steps: int, plant_start_z: float | None) -> np.ndarray:
     plant is initialized at and its first command (None: the controller's initial
     output z0, as the container initializes it; the SSP master starts both of its
     connections at 0). The controller is the controller FMU's default design."""
-    plant = Plant()
-    cfg = ScanConfig()
-    n, a_set, z0 = operating_point(plant, cfg)
-    design = design_for_scan(plant, cfg)
-    lo, hi = plant.travel_m["stage_z"]
-    ctrl = design.controller(n, False, z0 - hi, z0 - lo)
+    plant, ctrl, a_set, z0 = default_scan_loop()
     z_in = z0 if plant_start_z is None else plant_start_z
     m = plant.reset(z_in)
     amp_in = m.lockin_amplitude_m if plant_start_z is None else 0.0
