@@ -173,11 +173,16 @@ PROBE_KEYS: dict[str, tuple[str, str, Any]] = {
     "seed": ("", "thermal noise seed", _num(0, 2**53, integer=True)),
     "servo_period": ("s", "servo period T (at most 0.1 s: one step of the plant)",
                      _num(0, 0.1, lo_open=True)),
-    "substeps_per_cycle": ("", "fine sub-steps per cycle of the highest mode", _num(8)),
+    "substeps_per_cycle": ("", "fine sub-steps per cycle of the drive or the fastest driven "
+                           "mode (integrator contact), of the highest mode (rk4-fixed)",
+                           _num(8)),
     "coarse_ratio": ("", "fine sub-steps per coarse (free-flight) sub-step",
                      _num(1, integer=True)),
     "fine_gap": ("m", "gap below which fine sub-steps are used", _num(0)),
     "far_gap": ("m", "gap beyond which coarse sub-steps use the two-stage scheme", _num(0)),
+    "integrator": ("", "fast mode's sub-step rule: contact (per cycle of the tip's motion, "
+                   "undriven modes carried exactly) or rk4-fixed (per cycle of the highest "
+                   "mode)", _choice("contact", "rk4-fixed")),
     "sample_geom": ("", "heightfield geom of the sample", lambda v: None),
     "tip_site": ("", "site at the tip apex", lambda v: None),
     "cantilever_joint": ("", "reference mode: the cantilever's slide joint", lambda v: None),
@@ -244,7 +249,11 @@ class Plant:
 
     model: path of an MJCF (default: the package's models/afm.xml).
     sample: a HeightMap to put into the sample heightfield (default: the model's).
-    probe: overrides of the probe plugin configuration (see PROBE_KEYS).
+    probe: overrides of the probe plugin configuration (see PROBE_KEYS); "integrator"
+        picks the fast cantilever's sub-step rule: "contact" (default: steps from the
+        tip's motion and the contact, split at the force law's kinks and jumps, higher
+        modes carried exactly) or "rk4-fixed" (the rule before it, per cycle of the
+        highest mode).
     reference: replace the fast cantilever by an ordinary MuJoCo slide joint
         stepped by MuJoCo's RK4 at reference_steps_per_cycle steps per cycle.
     edit: a function that changes any other parameter of the model before it is
@@ -498,7 +507,11 @@ class Plant:
 
     def deflection_burst(self) -> tuple[np.ndarray, np.ndarray]:
         """The last burst_samples raw deflection samples (m) at the demodulators' sample
-        rate (20 per drive cycle by default), oldest first, with their times (s)."""
+        rate (20 per drive cycle by default), oldest first, with their times (s).
+
+        Deflection above half that rate aliases: with the default integrator (contact)
+        the samples follow the drive, so the third eigenmode (17.5 f0) folds over; the
+        rk4-fixed integrator samples 20 times per cycle of the highest mode."""
         n = int(float(self.config.get("burst_samples", "0")))
         if n == 0:
             raise ValueError("the probe keeps no deflection burst (burst_samples = 0)")

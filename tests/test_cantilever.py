@@ -121,21 +121,24 @@ def test_deflection_burst_is_the_raw_motion(plant_cls):
     assert abs(math.hypot(c, s) / 52e-9 - 1) < 1e-6
 
 
-def test_thermal_equipartition_per_mode_at_coarse_steps(plant_cls):
-    """Three modes at Q = 10, no drive, far from the sample, with only 8 sub-steps per
-    cycle of the third mode (6.1 MHz): each mode's k_n <q_n^2> = k_B T. The thermal
-    increments are the exact discretisation of each mode's Ornstein-Uhlenbeck process,
-    so the step length does not bias them; the force held over each step that they
-    replace put mode 3 (w3 h)^2 / 12 = 5 % low (measured: 0.946). 20000 samples 20 us
-    apart (mode 1 decorrelates in 9 us): the relative standard error of a variance is
-    about 1 %; the test allows 4 of them."""
+@pytest.mark.parametrize("integrator", ["contact", "rk4-fixed"])
+def test_thermal_equipartition_per_mode_at_coarse_steps(plant_cls, integrator):
+    """Three modes at Q = 10, no drive, far from the sample, at coarse steps: rk4-fixed
+    with 8 sub-steps per cycle of the third mode (6.1 MHz); the contact integrator with
+    8 per drive cycle, each step 2.5 cycles of the third mode long (its shortest sample
+    step). Each mode's k_n <q_n^2> = k_B T under both schedules: the thermal increments
+    are the exact discretisation of each mode's Ornstein-Uhlenbeck process, so the step
+    length does not bias them; the force held over each step that they replace put
+    mode 3 (w3 h)^2 / 12 = 5 % low at rk4-fixed's steps (measured: 0.946). 20000 samples
+    20 us apart (mode 1 decorrelates in 9 us): the relative standard error of a variance
+    is about 1 %; the test allows 4 of them."""
     kb, temp, k = 1.380649e-23, 300.0, 42.0
     ratios = (1.0, 6.2669, 17.5475)
     plant = plant_cls(
         sample=flat(),
         probe={"temperature": temp, "free_amplitude": 0.0, "q": 10, "mode_q": "10 10",
                "nmodes": 3, "seed": 11, "servo_period": 2e-5, "substeps_per_cycle": 8,
-               "coarse_ratio": 1},
+               "coarse_ratio": 1, "integrator": integrator},
     )
     plant.reset(FAR_Z)
     q = np.empty((20000, 3))
@@ -154,9 +157,11 @@ def test_thermal_spectrum_is_the_sum_of_lorentzians(plant_cls, nmodes):
     mode) against the analytic one: the expected periodogram of the 1400-sample burst
     computed from the exact autocovariance, sum over modes of (k_B T / k_n) e^(-s t)
     (cos w_d t + s / w_d sin w_d t). Over each mode's half-power band the mean of 300
-    periodograms agrees within 4 standard errors, 4 / sqrt(300 bins); a band of fewer
-    than 3 bins is not resolved by the window (mode 1 in the 11 us burst of three
-    modes, whose equipartition the test above checks)."""
+    periodograms agrees within 4 standard errors, 4 / sqrt(300 bins). Three modes: the
+    burst samples 2.5 times per cycle of the third mode (the contact integrator's rule
+    for its sample step), so every band is resolved in its 91 us; mode 3's lies below
+    the Nyquist frequency, and what folds over it is in the expected periodogram, which
+    is that of the samples."""
     kb, temp, k, f0, q = 1.380649e-23, 300.0, 42.0, 350e3, 10.0
     probe = {"temperature": temp, "free_amplitude": 0.0, "q": q, "seed": 5}
     if nmodes == 3:
@@ -185,12 +190,8 @@ def test_thermal_spectrum_is_the_sum_of_lorentzians(plant_cls, nmodes):
                                                              + s / wd * np.sin(wd * lag))
     tri = cov * (1 - np.arange(n) / n)  # E[periodogram] = dt sum_|j|<n (1 - |j|/n) C_j e^-iwj
     expected = dt * (tri[0] + 2 * np.real(np.fft.rfft(tri) - tri[0]))
-    checked = 0
     for r in ratios:
         band = (f > f0 * r * (1 - 0.5 / q)) & (f < f0 * r * (1 + 0.5 / q))
-        if band.sum() < 3:
-            continue
+        assert band.sum() >= 3, (r, band.sum())
         ratio = measured[band].mean() / expected[band].mean()
         assert abs(ratio - 1) < 4 / math.sqrt(windows * band.sum()), (r, ratio)
-        checked += 1
-    assert checked == (1 if nmodes == 1 else 2)

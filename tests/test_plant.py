@@ -63,6 +63,7 @@ def test_drive_is_settable_at_run_time(plant_cls):
     ({"f0": float("nan")}, "not finite"),
     ({"stiffness": 1}, "unknown probe parameter"),
     ({"viscosity": 10, "force_model": "lj"}, "applies to dmt or hertz"),
+    ({"integrator": "euler"}, "'euler' is not one of contact, rk4-fixed"),
 ])
 def test_bad_parameters_are_refused(plant_cls, probe, fragment):
     with pytest.raises(ValueError, match=fragment):

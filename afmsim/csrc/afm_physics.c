@@ -145,6 +145,29 @@ double afm_force(const afm_force_params* p, double gap, double gap_rate, int jkr
   return force_eval(p, gap, gap_rate, jkr_contact);
 }
 
+double afm_force_stiffness(const afm_force_params* p, double gap, int jkr_contact) {
+  switch (p->model) {
+    case AFM_FORCE_DMT:
+      if (gap > p->a0) return 2.0 * p->vdw / (gap * gap * gap);
+      return 1.5 * p->elastic * sqrt(p->a0 - gap);
+    case AFM_FORCE_HERTZ:
+      return gap < 0.0 ? 1.5 * p->elastic * sqrt(-gap) : 0.0;
+    case AFM_FORCE_LJ: {
+      /* dF/dd = HR/(6 d^3) [2 - 8 (a0/d)^6], at the clamp's edge below it */
+      double g = gap > 0.05 * p->a0 ? gap : 0.05 * p->a0;
+      double s2 = (p->a0 / g) * (p->a0 / g);
+      return fabs(p->vdw / (g * g * g) * (2.0 - 8.0 * s2 * s2 * s2));
+    }
+    case AFM_FORCE_JKR:
+      /* the contact's elastic stiffness 2 E* a (contact radius a), not dF/d(delta), which
+       * grows without bound towards pull-off, where the branch ends with a vertical
+       * tangent (F ~ sqrt(delta - delta_c)): the steps are graded towards it there */
+      return jkr_contact ? 2.0 * p->estar * afm_jkr_contact_radius(p, -gap) : 0.0;
+    default:
+      return 0.0;
+  }
+}
+
 /* ------------------------------------------------------------------------ */
 /* tip-dilated heightfield                                                   */
 
@@ -428,6 +451,26 @@ static uint64_t splitmix64(uint64_t z) {
   return z ^ (z >> 31);
 }
 
+void afm_normal_pair(uint64_t seed, uint64_t* counter, double* z1, double* z2) {
+  /* Marsaglia's polar method (no trigonometry): a point of the unit disc from the
+   * counter's two words, tried until one falls inside (pi/4 of them do) */
+  const uint64_t key = splitmix64(seed);
+  for (;;) {
+    const uint64_t c = (*counter)++;
+    uint64_t b1 = splitmix64(key + 2 * c * 0x9E3779B97F4A7C15ull);
+    uint64_t b2 = splitmix64(key + (2 * c + 1) * 0x9E3779B97F4A7C15ull);
+    double u = (double)(b1 >> 11) * 0x1.0p-52 - 1.0;  /* [-1, 1) */
+    double v = (double)(b2 >> 11) * 0x1.0p-52 - 1.0;
+    double r2 = u * u + v * v;
+    if (r2 > 0.0 && r2 < 1.0) {
+      double f = sqrt(-2.0 * log(r2) / r2);
+      *z1 = u * f;
+      *z2 = v * f;
+      return;
+    }
+  }
+}
+
 double afm_normal(uint64_t seed, uint64_t counter) {
   uint64_t key = splitmix64(seed);
   uint64_t b1 = splitmix64(key + 2 * counter * 0x9E3779B97F4A7C15ull);
@@ -480,14 +523,22 @@ void afm_cantilever_noise(afm_cantilever* c, double kT) {
   }
 }
 
+void afm_cantilever_noise_draw(const afm_cantilever* c, uint64_t seed, uint64_t* counter,
+                               double* w) {
+  for (int n = 0; n < c->nmodes; n++) {
+    double z1, z2;
+    afm_normal_pair(seed, counter, &z1, &z2);
+    const double* l = c->noise_chol[n];
+    w[2 * n] = l[0] * z1;
+    w[2 * n + 1] = l[1] * z1 + l[2] * z2;
+  }
+}
+
 void afm_cantilever_add_noise(const afm_cantilever* c, double* x, uint64_t seed,
                               uint64_t* counter) {
-  for (int n = 0; n < c->nmodes; n++) {
-    const double z1 = afm_normal(seed, (*counter)++), z2 = afm_normal(seed, (*counter)++);
-    const double* l = c->noise_chol[n];
-    x[2 * n] += l[0] * z1;
-    x[2 * n + 1] += l[1] * z1 + l[2] * z2;
-  }
+  double w[2 * AFM_MAX_MODES];
+  afm_cantilever_noise_draw(c, seed, counter, w);
+  for (int n = 0; n < 2 * c->nmodes; n++) x[n] += w[n];
 }
 
 void afm_drive_response_init(const afm_cantilever* c, double force, double omega,
@@ -512,20 +563,21 @@ static inline void particular(const afm_drive_response* r, int n, double cs, dou
 
 /* tip-sample force at modal positions/velocities x and interval time tau */
 static inline double stage_force(const afm_cantilever* c, const double* x, double tau,
-                                 const afm_contact* k, double* gap_out, double* rate_out) {
+                                 const afm_contact* k, double* gap_out, double* rate_out,
+                                 const double* known) {
   double z = 0.0, zdot = 0.0;
   for (int n = 0; n < c->nmodes; n++) { z += x[2 * n]; zdot += x[2 * n + 1]; }
   double gap = k->tip_rest + z - (k->surface0 + k->surface_rate * tau);
   double rate = zdot - k->surface_rate;
   *gap_out = gap;
   *rate_out = rate;
-  return force_eval(k->force, gap, rate, k->jkr_contact);
+  return known ? *known : force_eval(k->force, gap, rate, k->jkr_contact);
 }
 
 /* afm_cantilever_step written out for one mode: the default cantilever's hot loop. */
 static void step_one_mode(const afm_cantilever* c, double* x, double t, const afm_contact* k,
-                          const afm_drive_response* dr, const double cs[6], double noise,
-                          afm_substep_out* out) {
+                          const afm_drive_response* dr, const double cs[6],
+                          const double* start_force, afm_substep_out* out) {
   const double h = c->h, hm = h / c->mass[0];
   const double* e1 = c->e_half[0];
   const double* e2 = c->e_full[0];
@@ -543,20 +595,20 @@ static void step_one_mode(const afm_cantilever* c, double* x, double t, const af
   double g1, g2, g3, g4, f1, f2, f3, f4, r1, r2, r3, r4, gmin, uq, uv;
 
   g1 = base + x[0]; r1 = x[1] - sr; gmin = g1;
-  f1 = force_eval(p, g1, r1, jc);
-  const double ka = hm * (f1 + noise);
+  f1 = start_force ? *start_force : force_eval(p, g1, r1, jc);
+  const double ka = hm * f1;
   uq = aq + 0.5 * ka * e1[1] + p1q; uv = av + 0.5 * ka * e1[3] + p1v;
   g2 = base - sr * 0.5 * h + uq; r2 = uv - sr; if (g2 < gmin) gmin = g2;
   f2 = force_eval(p, g2, r2, jc);
-  const double kb = hm * (f2 + noise);
+  const double kb = hm * f2;
   uq = aq + p1q; uv = av + 0.5 * kb + p1v;
   g3 = base - sr * 0.5 * h + uq; r3 = uv - sr; if (g3 < gmin) gmin = g3;
   f3 = force_eval(p, g3, r3, jc);
-  const double kc = hm * (f3 + noise);
+  const double kc = hm * f3;
   uq = bq + kc * e1[1] + p2q; uv = bv + kc * e1[3] + p2v;
   g4 = base - sr * h + uq; r4 = uv - sr; if (g4 < gmin) gmin = g4;
   f4 = force_eval(p, g4, r4, jc);
-  const double kd = hm * (f4 + noise);
+  const double kd = hm * f4;
   const double bc = kb + kc;
   x[0] = bq + (ka * e2[1] + 2.0 * bc * e1[1]) / 6.0 + p2q;
   x[1] = bv + (ka * e2[3] + 2.0 * bc * e1[3] + kd) / 6.0 + p2v;
@@ -577,11 +629,11 @@ static void step_one_mode(const afm_cantilever* c, double* x, double t, const af
  * modes plus the tip-sample force, so the drive is integrated exactly and only the
  * tip-sample force (and noise) goes through the Runge-Kutta stages. */
 void afm_cantilever_step(const afm_cantilever* c, double* x, double t, const afm_contact* k,
-                         const afm_drive_response* dr, const double cs[6], const double* noise,
-                         afm_substep_out* out) {
+                         const afm_drive_response* dr, const double cs[6],
+                         const double* start_force, afm_substep_out* out) {
   const int nm = c->nmodes;
   if (nm == 1) {
-    step_one_mode(c, x, t, k, dr, cs, noise ? noise[0] : 0.0, out);
+    step_one_mode(c, x, t, k, dr, cs, start_force, out);
     return;
   }
   const double h = c->h;
@@ -603,31 +655,31 @@ void afm_cantilever_step(const afm_cantilever* c, double* x, double t, const afm
     fy[n][1] = e2[2] * yq + e2[3] * yv;
   }
 #define KICK(K, F) \
-  for (int n = 0; n < nm; n++) K[n] = h * ((F) + (noise ? noise[n] : 0.0)) / c->mass[n];
+  for (int n = 0; n < nm; n++) K[n] = h * (F) / c->mass[n];
 
-  f[0] = stage_force(c, x, t, k, &g[0], &r[0]);
+  f[0] = stage_force(c, x, t, k, &g[0], &r[0], start_force);
   KICK(ka, f[0]);
   for (int n = 0; n < nm; n++) {  /* E_half (y + (0, ka/2)) + x_p(t + h/2) */
     u[2 * n] = ey[n][0] + 0.5 * ka[n] * c->e_half[n][1] + xp[1][n][0];
     u[2 * n + 1] = ey[n][1] + 0.5 * ka[n] * c->e_half[n][3] + xp[1][n][1];
   }
-  f[1] = stage_force(c, u, t + 0.5 * h, k, &g[1], &r[1]);
+  f[1] = stage_force(c, u, t + 0.5 * h, k, &g[1], &r[1], NULL);
   KICK(kb, f[1]);
   for (int n = 0; n < nm; n++) {  /* E_half y + (0, kb/2) + x_p(t + h/2) */
     u[2 * n] = ey[n][0] + xp[1][n][0];
     u[2 * n + 1] = ey[n][1] + 0.5 * kb[n] + xp[1][n][1];
   }
-  f[2] = stage_force(c, u, t + 0.5 * h, k, &g[2], &r[2]);
+  f[2] = stage_force(c, u, t + 0.5 * h, k, &g[2], &r[2], NULL);
   KICK(kc, f[2]);
   for (int n = 0; n < nm; n++) {  /* E_full y + E_half (0, kc) + x_p(t + h) */
     u[2 * n] = fy[n][0] + kc[n] * c->e_half[n][1] + xp[2][n][0];
     u[2 * n + 1] = fy[n][1] + kc[n] * c->e_half[n][3] + xp[2][n][1];
   }
-  f[3] = stage_force(c, u, t + h, k, &g[3], &r[3]);
+  f[3] = stage_force(c, u, t + h, k, &g[3], &r[3], NULL);
   for (int n = 0; n < nm; n++) {
     const double* e1 = c->e_half[n];
     const double* e2 = c->e_full[n];
-    double kd = h * (f[3] + (noise ? noise[n] : 0.0)) / c->mass[n];
+    double kd = h * f[3] / c->mass[n];
     double bc = kb[n] + kc[n];
     x[2 * n] = fy[n][0] + (ka[n] * e2[1] + 2.0 * bc * e1[1]) / 6.0 + xp[2][n][0];
     x[2 * n + 1] = fy[n][1] + (ka[n] * e2[3] + 2.0 * bc * e1[3] + kd) / 6.0 + xp[2][n][1];
@@ -688,7 +740,7 @@ void afm_cantilever_step2(const afm_cantilever* c, double* x, double t, const af
   const double h = c->h;
   double u[2 * AFM_MAX_MODES] = {0}, y[AFM_MAX_MODES][2], xpe[AFM_MAX_MODES][2];
   double g0, r0, g1, r1;
-  const double f0 = stage_force(c, x, t, k, &g0, &r0);
+  const double f0 = stage_force(c, x, t, k, &g0, &r0, NULL);
   for (int n = 0; n < nm; n++) {  /* midpoint E_half (y + (0, ka/2)) + x_p(t + h/2) */
     const double* e1 = c->e_half[n];
     double pq, pv;
@@ -701,7 +753,7 @@ void afm_cantilever_step2(const afm_cantilever* c, double* x, double t, const af
     u[2 * n + 1] = e1[2] * y[n][0] + e1[3] * vq + pv;
     particular(dr, n, cs[4], cs[5], &xpe[n][0], &xpe[n][1]);
   }
-  const double f1 = stage_force(c, u, t + 0.5 * h, k, &g1, &r1);
+  const double f1 = stage_force(c, u, t + 0.5 * h, k, &g1, &r1, NULL);
   for (int n = 0; n < nm; n++) {  /* E_full y + E_half (0, kb) + x_p(t + h) */
     const double* e1 = c->e_half[n];
     const double* e2 = c->e_full[n];
@@ -780,4 +832,24 @@ double afm_hermite5_min(const double e0[3], const double e1[3], double h, double
   if (!(g < lo)) return lo;
   *s_min = s;
   return g;
+}
+
+double afm_first_crossing(double g, double rate, double acc, double target, double tmax) {
+  const double c0 = g - target, b = rate, a = 0.5 * acc;
+  if (c0 == 0.0) return -1.0;
+  double r1 = -1.0, r2 = -1.0;
+  if (fabs(a) * tmax < 1e-12 * fabs(b)) {  /* linear */
+    if (b != 0.0) r1 = -c0 / b;
+  } else {
+    const double disc = b * b - 4.0 * a * c0;
+    if (disc < 0.0) return -1.0;
+    /* the cancellation-free pair of roots */
+    const double qq = -0.5 * (b + (b >= 0.0 ? sqrt(disc) : -sqrt(disc)));
+    r1 = qq / a;
+    r2 = qq != 0.0 ? c0 / qq : -1.0;
+  }
+  double t = -1.0;
+  if (r1 > 0.0 && r1 <= tmax) t = r1;
+  if (r2 > 0.0 && r2 <= tmax && (t < 0.0 || r2 < t)) t = r2;
+  return t;
 }

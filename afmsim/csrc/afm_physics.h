@@ -57,6 +57,12 @@ double afm_indentation(const afm_force_params* p, double gap);
  * by the other models. */
 double afm_force(const afm_force_params* p, double gap, double gap_rate, int jkr_contact);
 
+/* |dF/dd| (N/m) of the conservative force at gap d: the stiffness (or, in the
+ * attraction, the softening) the interaction adds to the tip, whose time scale
+ * sqrt(m / |dF/dd|) the contact integrator resolves. JKR: the contact's elastic
+ * stiffness 2 E* a on the contact branch (none off it). */
+double afm_force_stiffness(const afm_force_params* p, double gap, int jkr_contact);
+
 /* JKR branch after a gap change: contact forms at d <= 0, breaks at d > -delta_c
  * where delta_c is the (negative) critical indentation of fixed-grip pull-off. */
 int afm_jkr_update_contact(const afm_force_params* p, double gap, int jkr_contact);
@@ -149,6 +155,10 @@ static inline double afm_lowpass_step(double* state, int order, double alpha, do
 /* Standard normal deviate, a pure function of (seed, counter). */
 double afm_normal(uint64_t seed, uint64_t counter);
 
+/* Two independent standard normal deviates (Marsaglia's polar method), a pure function
+ * of (seed, *counter); advances *counter by the tries it took (4/pi on average). */
+void afm_normal_pair(uint64_t seed, uint64_t* counter, double* z1, double* z2);
+
 /* ------------------------------------------------------------------------ */
 /* the multi-mode cantilever                                                 */
 
@@ -205,8 +215,12 @@ int afm_cantilever_prepare(afm_cantilever* c, double h);
  * (Gillespie 1996, the exact discretisation of the Ornstein-Uhlenbeck process). */
 void afm_cantilever_noise(afm_cantilever* c, double kT);
 
-/* Adds the thermal increment of one step to the modal state x from the seeded
- * counter-based normals (two per mode, counters *counter onwards). */
+/* The thermal increment of one step, w = (dq_0, dv_0, dq_1, ...), from the seeded
+ * counter-based normals (one pair per mode, from counter *counter on). */
+void afm_cantilever_noise_draw(const afm_cantilever* c, uint64_t seed, uint64_t* counter,
+                               double* w);
+
+/* Adds the thermal increment of one step to the modal state x (noise_draw). */
 void afm_cantilever_add_noise(const afm_cantilever* c, double* x, uint64_t seed,
                               uint64_t* counter);
 
@@ -220,10 +234,10 @@ void afm_drive_response_init(const afm_cantilever* c, double force, double omega
  * propagated exactly through the free damped modes and the tip-sample force is added
  * with the integrating-factor RK4 of Lawson (1967): the drive is exact, the nonlinear
  * force fourth order. cs holds cos and sin of the drive phase at t, t + h/2 and t + h.
- * noise[n] is a force held over the step on mode n (or NULL). */
+ * start_force: the tip-sample force at the start where the caller has it (or NULL). */
 void afm_cantilever_step(const afm_cantilever* c, double* x, double t, const afm_contact* k,
-                         const afm_drive_response* dr, const double cs[6], const double* noise,
-                         afm_substep_out* out);
+                         const afm_drive_response* dr, const double cs[6],
+                         const double* start_force, afm_substep_out* out);
 
 /* The same with the two-stage (midpoint) Lawson scheme, for free flight where the only
  * tip-sample force is a weak, distant attraction; mean_force and work by the midpoint
@@ -244,6 +258,10 @@ void afm_hermite5(const double e0[3], const double e1[3], double h, double s, do
 /* Its minimum inside the step, where the gap falls at the start and rises at the end:
  * the minimum and its place s in *s_min; else the smaller end value and *s_min = -1. */
 double afm_hermite5_min(const double e0[3], const double e1[3], double h, double* s_min);
+
+/* The first time t in (0, tmax] at which the quadratic g + rate t + acc t^2 / 2 reaches
+ * target (the gap's Taylor path from a step's start), or -1 if it does not. */
+double afm_first_crossing(double g, double rate, double acc, double target, double tmax);
 
 #ifdef __cplusplus
 }

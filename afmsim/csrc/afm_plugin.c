@@ -78,10 +78,42 @@ static const char* kAttributes[] = {
   "mode_stiffness_ratios", "mode_q", "mode_drive_ratios", "free_amplitude", "drive_frequency",
   "burst_samples", "lockin_order",
   "lockin_bandwidth", "rms_order", "rms_bandwidth", "temperature", "seed", "servo_period",
-  "substeps_per_cycle", "coarse_ratio", "fine_gap", "far_gap", "sample_geom", "tip_site",
-  "cantilever_joint",
+  "substeps_per_cycle", "coarse_ratio", "fine_gap", "far_gap", "integrator", "sample_geom",
+  "tip_site", "cantilever_joint",
 };
 #define NATTR ((int)(sizeof(kAttributes) / sizeof(kAttributes[0])))
+
+/* contact integrator: a fine step is split down to h / 2^AFM_LEVELS where the contact's
+ * stiffness needs it, to pieces of at most AFM_CONTACT_THETA rad of its rate */
+#define AFM_LEVELS 12
+#define AFM_CONTACT_THETA 0.3
+/* contact integrator: an event's time is refined by up to AFM_EVENT_NEWTON Newton
+ * steps on the stepped path until the end gap misses the event gap by at most
+ * AFM_EVENT_TOL h times the gap's rate (the time to AFM_EVENT_TOL of a step) */
+#define AFM_EVENT_NEWTON 3
+#define AFM_EVENT_TOL 1e-3
+/* contact integrator: the demodulators' samples per cycle of the highest mode, at least */
+#define AFM_SAMPLES_PER_MODE_CYCLE 2.5
+
+/* Half and full rotations of the drive phase over a step (cos, sin of w h / 2 and w h). */
+typedef struct { double ch, sh, cf, sf; } afm_rotation;
+
+static inline void rotation(double w, double h, afm_rotation* r) {
+  r->ch = cos(0.5 * w * h);
+  r->sh = sin(0.5 * w * h);
+  r->cf = r->ch * r->ch - r->sh * r->sh;
+  r->sf = 2.0 * r->sh * r->ch;
+}
+
+/* How the fast mode counts its sub-steps (attribute "integrator"). */
+typedef enum {
+  /* "contact" (default): per cycle of the tip's own motion, the drive or the fastest
+   * driven mode; the modes that only the tip-sample force excites (higher eigenmodes)
+   * are carried exactly by the propagators, whatever their frequency */
+  AFM_RULE_CONTACT = 0,
+  /* "rk4-fixed": per cycle of the highest mode, driven or not (the rule before) */
+  AFM_RULE_FIXED = 1,
+} afm_step_rule;
 
 typedef struct {
   int reference;
@@ -93,9 +125,14 @@ typedef struct {
   afm_cantilever cant;    /* fast mode propagators at the fine sub-step */
   afm_cantilever cant_c;  /* ... and at the coarse sub-step (free flight) */
   afm_cantilever cant_2c; /* ... and at two coarse sub-steps (far from the sample) */
+  afm_cantilever cant_l[AFM_LEVELS];  /* contact integrator: at h / 2^l, l = 1.. */
+  double inv_mass_sum;    /* sum of 1 / m_n, 1/kg */
   int ncoarse, coarse_ratio;
+  int step_rule;    /* afm_step_rule */
+  double step_frequency;  /* Hz: substeps_per_cycle count per cycle of this */
   double fine_gap, far_gap, accel_margin;
   double jkr_loop;  /* energy lost per JKR contact cycle, J */
+  double jkr_pulloff_gap;  /* JKR: the gap at which contact breaks, m (> 0) */
   double k1, q1, f0, free_amplitude, drive_frequency;
   int lockin_order, rms_order;
   double lockin_bandwidth, rms_bandwidth;
@@ -210,6 +247,11 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   else if (!strcmp(mode, "reference")) a->reference = 1;
   else FAIL("afmsim.probe: mode='%s' is not one of fast, reference", mode);
 
+  const char* integ = cfg_string(m, inst, "integrator", "contact");
+  if (!strcmp(integ, "contact")) a->step_rule = AFM_RULE_CONTACT;
+  else if (!strcmp(integ, "rk4-fixed")) a->step_rule = AFM_RULE_FIXED;
+  else FAIL("afmsim.probe: integrator='%s' is not one of contact, rk4-fixed", integ);
+
   const char* fm = cfg_string(m, inst, "force_model", "dmt");
   if (!strcmp(fm, "dmt")) a->force.model = AFM_FORCE_DMT;
   else if (!strcmp(fm, "hertz")) a->force.model = AFM_FORCE_HERTZ;
@@ -262,6 +304,8 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   afm_force_prepare(&a->force);
   a->jkr_loop = (a->force.model == AFM_FORCE_JKR && a->force.radius > 0.0 &&
                  a->force.adhesion > 0.0) ? afm_jkr_loop_energy(&a->force) : 0.0;
+  a->jkr_pulloff_gap = (a->force.model == AFM_FORCE_JKR && a->force.radius > 0.0 &&
+                        a->force.adhesion > 0.0) ? -afm_jkr_critical_indentation(&a->force) : 0.0;
 
   if (!(a->force.radius >= 0.0)) FAIL("afmsim.probe: tip_radius=%g must be >= 0", a->force.radius);
   if (a->tip_shape == AFM_TIP_CONE && !(a->cone_half_angle > 0.0 && a->cone_half_angle < 0.5 * M_PI))
@@ -354,24 +398,62 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   if (a->steps_per_servo < 1 || fabs(ratio - a->steps_per_servo) > 1e-6)
     FAIL("afmsim.probe: servo_period=%g s is not a whole number of timesteps (%g s)",
          a->servo_period, a->timestep);
-  double fmax = a->f0 * fr[nm - 1];
-  for (int i = 0; i < nm; i++) if (a->f0 * fr[i] > fmax) fmax = a->f0 * fr[i];
-  /* fine sub-steps: spc per cycle of the highest mode, a whole number of coarse steps */
-  const int cr_ = a->reference ? 1 : a->coarse_ratio;
+  /* fine sub-steps: spc per cycle of the step frequency, a whole number of coarse steps.
+   * rk4-fixed: the highest mode. contact: the tip's motion, whose time scale the contact
+   * inherits (its duration is a fraction of the drive period; its stiffness only shifts
+   * the modes the force couples): the drive frequency or the fastest driven mode. The
+   * undriven modes move only by the tip-sample force, which the Lawson steps integrate
+   * against their exact propagators; that the force's own time scale is resolved at spc
+   * per drive cycle is what the tests check against rk4-fixed at 400 per highest-mode
+   * cycle. */
+  double fmax = a->f0 * fr[0];
+  for (int i = 0; i < nm; i++) {
+    int counts = a->step_rule == AFM_RULE_FIXED || i == 0 || a->drive_ratio[i] != 0.0;
+    if (counts && a->f0 * fr[i] > fmax) fmax = a->f0 * fr[i];
+  }
+  if (a->step_rule == AFM_RULE_CONTACT && a->drive_frequency > fmax) fmax = a->drive_frequency;
+  a->step_frequency = fmax;
+  /* The demodulators and the burst sample the deflection once per coarse step. Under
+   * the contact rule that step follows the drive, so it is shortened until the highest
+   * mode has at least AFM_SAMPLES_PER_MODE_CYCLE samples per cycle (above the Nyquist
+   * rate: its motion, which the tip-sample force excites, would fold onto lower
+   * frequencies and into the lock-in's input): fewer fine steps per coarse one, and
+   * more coarse steps if even one fine step is too long. */
+  double fhigh = a->f0 * fr[0];
+  for (int i = 0; i < nm; i++) if (a->f0 * fr[i] > fhigh) fhigh = a->f0 * fr[i];
+  int cr_ = a->reference ? 1 : a->coarse_ratio;
+  double ncoarse_min = 1.0;
+  /* JKR with higher modes: its force jumps at snap-in and pull-off and rises steeply in
+   * between, which the higher modes follow; measured against rk4-fixed at 400 sub-steps
+   * per third-mode cycle, their amplitudes are 3.7 % off at 100 fine steps per drive
+   * cycle and 0.02 % at 200: twice the fine steps per coarse step */
+  if (!a->reference && a->step_rule == AFM_RULE_CONTACT && a->force.model == AFM_FORCE_JKR &&
+      nm > 1) {
+    spc *= 2.0;
+    cr_ *= 2;
+  }
+  if (!a->reference && a->step_rule == AFM_RULE_CONTACT) {
+    const double per_sample = spc * fmax / (AFM_SAMPLES_PER_MODE_CYCLE * fhigh);
+    if (cr_ > per_sample) cr_ = per_sample >= 1.0 ? (int)per_sample : 1;
+    ncoarse_min = ceil(AFM_SAMPLES_PER_MODE_CYCLE * fhigh * a->timestep - 1e-9);
+  }
   /* a bound that keeps one MuJoCo step finite: at 2e-5 s and 100 sub-steps per cycle it
    * admits modes up to 500 MHz (the fourth mode of a 15 MHz lever) */
   const double max_sub = 1e6;
-  const double want = a->reference ? 1.0 : ceil(spc * fmax * a->timestep / cr_ - 1e-9) * cr_;
+  double nc = ceil(spc * fmax * a->timestep / cr_ - 1e-9);
+  if (nc < ncoarse_min) nc = ncoarse_min;
+  const double want = a->reference ? 1.0 : nc * cr_;
   if (!(want <= max_sub))
-    FAIL("afmsim.probe: the highest mode (%g Hz) needs %g sub-steps per MuJoCo step of %g s, "
+    FAIL("afmsim.probe: stepping at %g Hz needs %g sub-steps per MuJoCo step of %g s, "
          "more than %g: lower f0, the mode ratios or substeps_per_cycle, or the timestep",
          fmax, want, a->timestep, max_sub);
   if (!(want * a->steps_per_servo <= 2e7))
-    FAIL("afmsim.probe: %g sub-steps per servo period of %g s (the highest mode at %g Hz) are "
+    FAIL("afmsim.probe: %g sub-steps per servo period of %g s (stepping at %g Hz) are "
          "more than 2e7, seconds for each step of the plant: lower the servo period, f0, the "
          "mode ratios or substeps_per_cycle", want * a->steps_per_servo, a->servo_period, fmax);
-  a->ncoarse = a->reference ? 1 : (int)ceil(spc * fmax * a->timestep / cr_ - 1e-9);
+  a->ncoarse = a->reference ? 1 : (int)nc;
   if (a->ncoarse < 1) a->ncoarse = 1;
+  a->coarse_ratio = cr_;
   a->nsub = a->ncoarse * cr_;
   double h = a->timestep / a->nsub;
   a->cant_c = a->cant;
@@ -381,6 +463,12 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
   if (!a->reference) {
     a->cant_2c = a->cant;
     afm_cantilever_prepare(&a->cant_2c, 2.0 * h * cr_);
+    a->inv_mass_sum = 0.0;
+    for (int i = 0; i < nm; i++) a->inv_mass_sum += 1.0 / a->cant.mass[i];
+    for (int l = 1; l <= AFM_LEVELS; l++) {
+      a->cant_l[l - 1] = a->cant;
+      afm_cantilever_prepare(&a->cant_l[l - 1], h / (double)(1 << l));
+    }
     if (a->temperature > 0.0) {  /* exact thermal increments over each kind of step */
       const double kT = AFM_BOLTZMANN * a->temperature;
       afm_cantilever_noise(&a->cant, kT);
@@ -623,6 +711,7 @@ static void afm_compute(const mjModel* m, mjData* d, int inst, int capability) {
 typedef struct {
   double li[2 * AFM_MAX_LP_ORDER], rms[AFM_MAX_LP_ORDER];
   double count;  /* burst samples written so far */
+  long pos;      /* where the next one goes: count mod the ring's length */
   mjtNum* burst;
 } afm_demod;
 
@@ -631,6 +720,7 @@ static void demod_load(const afm_data* a, mjtNum* st, afm_demod* dm) {
   memcpy(dm->rms, st + a->rms_adr, sizeof(double) * a->rms_order);
   dm->count = st[a->nscalar_adr + S_BURST_COUNT];
   dm->burst = a->burst_n ? st + a->burst_adr : NULL;
+  dm->pos = a->burst_n ? (long)dm->count % a->burst_n : 0;
 }
 
 static void demod_store(const afm_data* a, mjtNum* st, const afm_demod* dm) {
@@ -646,7 +736,8 @@ static inline void demodulate(const afm_data* a, afm_demod* dm, double z, double
   afm_lowpass_step(dm->li + a->lockin_order, a->lockin_order, a->alpha_lockin, z * sn);
   afm_lowpass_step(dm->rms, a->rms_order, a->alpha_rms, z * z);
   if (dm->burst) {  /* the raw deflection, at the demodulators' sample rate */
-    dm->burst[(long)dm->count % a->burst_n] = z;
+    dm->burst[dm->pos] = z;
+    if (++dm->pos == a->burst_n) dm->pos = 0;
     dm->count += 1.0;
   }
 }
@@ -787,6 +878,139 @@ static inline void extrema(const afm_data* a, const afm_contact* k, const double
   if (f > *fmax) *fmax = f;
 }
 
+/* The gap (m) at which the force law is next not smooth, for the contact integrator:
+ * DMT's contact at a0 (a kink: the attraction's slope HR / 3 a0^3 meets none), Hertz's
+ * and JKR's at 0 (F ~ delta^3/2), JKR's pull-off on the contact branch (a jump).
+ * Returns 0 where there is none (LJ). */
+static inline int event_gap(const afm_data* a, int jkr_contact, double* ge) {
+  switch (a->force.model) {
+    case AFM_FORCE_DMT: *ge = a->force.a0; return 1;
+    case AFM_FORCE_HERTZ: *ge = 0.0; return 1;
+    case AFM_FORCE_JKR: *ge = jkr_contact ? a->jkr_pulloff_gap : 0.0; return 1;
+    default: return 0;
+  }
+}
+
+/* One fine step of the contact integrator, of length h = a->cant.h from interval time t
+ * at drive phase (c, sn) (rot: its rotations over h), in pieces:
+ * - from the contact's own time scale: a piece is at most theta / w_c, where w_c^2 =
+ *   |dF/dd| sum 1/m_n is the rate the interaction's stiffness gives the tip at the
+ *   smallest gap the piece can reach on the force-free path (h / 2^l, l <= AFM_LEVELS);
+ * - at the force law's kink or jump (event_gap), where the gap's Taylor path from the
+ *   piece's start (gap, rate and curvature with the force there) crosses it, so that
+ *   no RK4 step straddles it (at fixed steps the error then depends on where the
+ *   contact falls between them); JKR changes branch there. Splits closer than h / 64 to
+ *   a piece's ends are not made (the error of a kink there is (1/32)^2 of one mid-step);
+ *   Newton's method on the stepped path then puts the end on the event gap.
+ * The tip-sample force of a soft contact (DMT and Hertz at the defaults: w_c h < 0.2)
+ * needs no pieces but those of the events; the stiff repulsion of LJ does. stiff: 0
+ * where the caller found w_c h <= theta at the smallest gap the whole interval can
+ * reach (then no piece is shortened for it). */
+static void located_step(const afm_data* a, afm_contact* k, double* x, double t, double c,
+                         double sn, const afm_rotation* rot, double w, double fd,
+                         const afm_drive_response* dr, double amax0, int stiff,
+                         double* fprev, double* impulse, double* work, double* fmax,
+                         double* gmin) {
+  const int nm = a->cant.nmodes;
+  const double h = a->cant.h;
+  double x0[2 * AFM_MAX_MODES], cs[6], rem = h, tt = t;
+  afm_substep_out out;
+  afm_cantilever local;
+  int events = 0;
+  double fnear = *fprev;  /* |force| of the last piece, N */
+  while (rem > 0.0) {
+    double e[3], amax = amax0, ge;
+    gap_state(a, x, tt, k, 0.0, 0.0, 0, e);
+    for (int n = 0; n < nm; n++) {
+      const double wn = a->cant.omega[n];
+      amax += wn * (wn * fabs(x[2 * n]) + fabs(x[2 * n + 1]));
+    }
+    /* the piece from the contact's time scale */
+    int level = 0;
+    double tau = rem;
+    while (stiff) {
+      const double low = e[0] - fabs(e[1]) * tau - 0.5 * amax * tau * tau;
+      const double wc2 = afm_force_stiffness(&a->force, low, k->jkr_contact) * a->inv_mass_sum;
+      if (wc2 * tau * tau <= AFM_CONTACT_THETA * AFM_CONTACT_THETA || level == AFM_LEVELS) break;
+      level++;
+      tau = h / (double)(1 << level);
+      if (tau > rem) tau = rem;
+    }
+    /* ... and at an event inside it: predicted only where the gap, within the reach of
+     * its rate and of twice its curvature's bound (with the force last seen), can cross
+     * the event gap; the force at the start is then the step's first stage too */
+    int event = 0, have_f = 0;
+    double f = 0.0;
+    if (events < 4 && event_gap(a, k->jkr_contact, &ge)) {
+      const double d0 = e[0] - ge, bend = (amax + fnear * a->inv_mass_sum) * tau * tau;
+      if (d0 > 0.0 ? d0 + (e[1] < 0.0 ? e[1] * tau : 0.0) - bend <= 0.0
+                   : d0 + (e[1] > 0.0 ? e[1] * tau : 0.0) + bend >= 0.0) {
+        f = afm_force(&a->force, e[0], e[1], k->jkr_contact);
+        have_f = 1;
+        gap_state(a, x, tt, k, fd * c, f, 1, e);
+        const double tc = afm_first_crossing(e[0], e[1], e[2], ge, tau);
+        if (a->force.model == AFM_FORCE_JKR && k->jkr_contact && tc > h / 16.0) {
+          /* towards JKR's pull-off, where F ~ sqrt(delta - delta_c), halves of the time
+           * left to it, down to h / 16 (RK4's error on the root's singularity falls as
+           * the last piece's length^3/2) */
+          tau = 0.5 * tc;
+        } else if (tc > h / 64.0 && tc < tau - h / 64.0) {
+          tau = tc;
+          event = 1;
+          events++;
+        }
+      }
+    }
+    if (rem - tau < h / 64.0) tau = rem;  /* no sliver left over */
+    const afm_cantilever* cj = &a->cant;
+    afm_rotation rp = *rot;
+    for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
+    /* an event's piece ends where the step's own path meets the event gap: the Taylor
+     * path's time, corrected by Newton's method on the stepped end gap (the force
+     * along the piece bends the path: JKR's towards pull-off) */
+    for (int iter = 0;; iter++) {
+      if (tau != h) {
+        if (!event && level > 0 && tau == h / (double)(1 << level)) {
+          cj = &a->cant_l[level - 1];
+        } else {
+          local = a->cant;
+          afm_cantilever_prepare(&local, tau);
+          cj = &local;
+        }
+        rotation(w, tau, &rp);
+      }
+      cs[0] = c; cs[1] = sn;
+      cs[2] = c * rp.ch - sn * rp.sh; cs[3] = sn * rp.ch + c * rp.sh;
+      cs[4] = c * rp.cf - sn * rp.sf; cs[5] = sn * rp.cf + c * rp.sf;
+      afm_cantilever_step(cj, x, tt, k, dr, cs, have_f ? &f : NULL, &out);
+      if (!event || iter == AFM_EVENT_NEWTON) break;
+      double e1[3];
+      gap_state(a, x, tt + tau, k, 0.0, 0.0, 0, e1);
+      const double miss = e1[0] - ge;
+      if (fabs(miss) <= AFM_EVENT_TOL * fabs(e1[1]) * h || e1[1] == 0.0) break;
+      const double t_new = tau - miss / e1[1];
+      if (!(t_new > h / 64.0 && t_new < rem - h / 64.0)) break;
+      tau = t_new;
+      for (int n = 0; n < 2 * nm; n++) x[n] = x0[n];
+    }
+    fnear = fabs(out.max_force) > fabs(out.start_force) ? fabs(out.max_force)
+                                                        : fabs(out.start_force);
+    *impulse += out.mean_force * tau;
+    *work += out.work;
+    extrema(a, k, x0, tt, fd * c, out.start_force, x, fd * cs[4], tau, out.max_force, fmax,
+            gmin);
+    tt += tau;
+    rem -= tau;
+    c = cs[4];
+    sn = cs[5];
+    if (event && a->force.model == AFM_FORCE_JKR) {
+      if (k->jkr_contact) *work += a->jkr_loop;  /* pull-off closes the loop */
+      k->jkr_contact = !k->jkr_contact;
+    }
+  }
+  *fprev = fnear;
+}
+
 static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st) {
   mjtNum* s = st + a->nscalar_adr;
   mjtNum* x = st + a->xadr;
@@ -804,9 +1028,11 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
   double c = cos(s[S_THETA]), sn = sin(s[S_THETA]);
   const double ch = cos(0.5 * w * h), sh = sin(0.5 * w * h);
   const double cf = ch * ch - sh * sh, sf = 2.0 * sh * ch;  /* rotation over h */
+  const afm_rotation rot = {ch, sh, cf, sf};
   const double cch = cos(0.5 * w * hc), sch = sin(0.5 * w * hc);
   const double ccf = cch * cch - sch * sch, scf = 2.0 * sch * cch;  /* over hc */
   double impulse = 0.0, work = 0.0, fmax = s[S_ACC_FMAX], gmin = s[S_ACC_GMIN];
+  double fprev = fabs(s[S_F]);  /* contact integrator: |force| last seen, N */
   double x0[2 * AFM_MAX_MODES];
   const int thermal = a->temperature > 0.0;
   uint64_t ctr = (uint64_t)s[S_NOISE_CTR];
@@ -826,8 +1052,15 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
      * coarse step while the gap cannot come within fine_gap; else fine steps. */
     int coarse = cr > 1, far = 0;
     const double ce = c * ccf - sn * scf, se = sn * ccf + c * scf;  /* phase at t0 + hc */
-    /* with noise, every demodulator sample is at a step's end, after its increment */
-    if (coarse && !thermal && ic + 1 < a->ncoarse) {
+    /* with noise: rk4-fixed takes no pairs (every demodulator sample is at a step's
+     * end, after its increment); the contact integrator draws the increments of both
+     * halves, the first for the midpoint's sample */
+    const int contact = a->step_rule == AFM_RULE_CONTACT;
+    /* the bound lies below the gap now: within far_gap it cannot pass (not computed) */
+    double znow = 0.0;
+    for (int n = 0; n < nm; n++) znow += x[2 * n];
+    const int maybe_far = k.tip_rest + znow - (k.surface0 + k.surface_rate * t0) > a->far_gap;
+    if (coarse && maybe_far && (!thermal || contact) && ic + 1 < a->ncoarse) {
       const double ce2 = ce * ccf - se * scf, se2 = se * ccf + ce * scf;
       if (gap_bound(a, &a->cant_2c, x, &k, &dr, amax0, t0, c, sn, ce2, se2) > a->far_gap) {
         cs[0] = c; cs[1] = sn; cs[2] = ce; cs[3] = se; cs[4] = ce2; cs[5] = se2;
@@ -837,6 +1070,19 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
         work += out.work;
         extrema(a, &k, x0, t0, fd * c, out.start_force, x, fd * ce2, 2.0 * hc, out.max_force,
                 &fmax, &gmin);
+        if (thermal) {
+          /* the exact increment over 2 hc is E(hc) w1 + w2, w1 and w2 those of its halves;
+           * the midpoint has w1 */
+          double w1[2 * AFM_MAX_MODES], w2[2 * AFM_MAX_MODES];
+          afm_cantilever_noise_draw(&a->cant_c, a->seed, &ctr, w1);
+          afm_cantilever_noise_draw(&a->cant_c, a->seed, &ctr, w2);
+          for (int n = 0; n < nm; n++) {
+            const double* e2 = a->cant_c.e_full[n];
+            out.mid_deflection += w1[2 * n];
+            x[2 * n] += e2[0] * w1[2 * n] + e2[1] * w1[2 * n + 1] + w2[2 * n];
+            x[2 * n + 1] += e2[2] * w1[2 * n] + e2[3] * w1[2 * n + 1] + w2[2 * n + 1];
+          }
+        }
         demodulate(a, &dm, out.mid_deflection, ce, se);
         c = ce2;
         sn = se2;
@@ -847,8 +1093,9 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
         continue;
       }
     }
+    double low = -INFINITY;
     if (coarse) {
-      double low = gap_bound(a, &a->cant_c, x, &k, &dr, amax0, t0, c, sn, ce, se);
+      low = gap_bound(a, &a->cant_c, x, &k, &dr, amax0, t0, c, sn, ce, se);
       coarse = low > a->fine_gap;
       far = low > a->far_gap;
     }
@@ -870,17 +1117,28 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
       sn = sn * ccf + c * scf;
       c = cn;
     } else {
+      /* contact integrator: whether the contact's stiffness can shorten a fine step here,
+       * from that at the smallest gap the interval can reach (the JKR contact branch
+       * assumed: it may form during the interval) */
+      const int stiff = a->step_rule == AFM_RULE_CONTACT &&
+          afm_force_stiffness(&a->force, low, 1) * a->inv_mass_sum * h * h >
+              AFM_CONTACT_THETA * AFM_CONTACT_THETA;
       for (int i = 0; i < cr; i++) {
-        cs[0] = c; cs[1] = sn;
-        cs[2] = c * ch - sn * sh; cs[3] = sn * ch + c * sh;
-        cs[4] = c * cf - sn * sf; cs[5] = sn * cf + c * sf;
-        for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
-        afm_cantilever_step(&a->cant, x, t0 + i * h, &k, &dr, cs, NULL, &out);
-        impulse += out.mean_force * h;
-        work += out.work;
-        extrema(a, &k, x0, t0 + i * h, fd * c, out.start_force, x, fd * cs[4], h,
-                out.max_force, &fmax, &gmin);
-        if (thermal) afm_cantilever_add_noise(&a->cant, x, a->seed, &ctr);
+        if (a->step_rule == AFM_RULE_CONTACT) {
+          located_step(a, &k, x, t0 + i * h, c, sn, &rot, w, fd, &dr, amax0, stiff, &fprev,
+                       &impulse, &work, &fmax, &gmin);
+        } else {
+          cs[0] = c; cs[1] = sn;
+          cs[2] = c * ch - sn * sh; cs[3] = sn * ch + c * sh;
+          cs[4] = c * cf - sn * sf; cs[5] = sn * cf + c * sf;
+          for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
+          afm_cantilever_step(&a->cant, x, t0 + i * h, &k, &dr, cs, NULL, &out);
+          impulse += out.mean_force * h;
+          work += out.work;
+          extrema(a, &k, x0, t0 + i * h, fd * c, out.start_force, x, fd * cs[4], h,
+                  out.max_force, &fmax, &gmin);
+        }
+        if (thermal && !contact) afm_cantilever_add_noise(&a->cant, x, a->seed, &ctr);
         double cn = c * cf - sn * sf;
         sn = sn * cf + c * sf;
         c = cn;
@@ -894,6 +1152,9 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
           if (was && !k.jkr_contact) work += a->jkr_loop;  /* pull-off closes the loop */
         }
       }
+      /* contact integrator: the interval's thermal increment at its end, as for a coarse
+       * step (the fine steps' force saw the path without it) */
+      if (thermal && contact) afm_cantilever_add_noise(&a->cant_c, x, a->seed, &ctr);
     }
     double z = 0.0;
     for (int n = 0; n < nm; n++) z += x[2 * n];
