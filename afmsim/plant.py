@@ -176,7 +176,9 @@ PROBE_KEYS: dict[str, tuple[str, str, Any]] = {
     "substeps_per_cycle": ("", "fine sub-steps per cycle of the drive or the fastest driven "
                            "mode (integrator contact), of the highest mode (rk4-fixed)",
                            _num(8)),
-    "coarse_ratio": ("", "fine sub-steps per coarse (free-flight) sub-step",
+    "coarse_ratio": ("", "fine sub-steps per coarse (free-flight) sub-step, at most (the "
+                     "contact integrator lowers it to sample the highest mode 2.5 times per "
+                     "cycle)",
                      _num(1, integer=True)),
     "fine_gap": ("m", "gap below which fine sub-steps are used", _num(0)),
     "far_gap": ("m", "gap beyond which coarse sub-steps use the two-stage scheme", _num(0)),
