@@ -891,6 +891,24 @@ static inline int event_gap(const afm_data* a, int jkr_contact, double* ge) {
   }
 }
 
+/* Whether the gap, within the reach of its rate and of twice its curvature's bound
+ * over a step of length h from state x at interval time t (with the force last seen,
+ * fnear), can cross the force law's next event gap: where it cannot, the contact
+ * integrator's step is rk4-fixed's. */
+static inline int event_within(const afm_data* a, const afm_contact* k, const double* x,
+                               double t, double h, double amax0, double fnear) {
+  double e[3], ge, amax = amax0 + fnear * a->inv_mass_sum;
+  if (!event_gap(a, k->jkr_contact, &ge)) return 0;
+  gap_state(a, x, t, k, 0.0, 0.0, 0, e);
+  for (int n = 0; n < a->cant.nmodes; n++) {
+    const double wn = a->cant.omega[n];
+    amax += wn * (wn * fabs(x[2 * n]) + fabs(x[2 * n + 1]));
+  }
+  const double d0 = e[0] - ge, bend = amax * h * h;
+  return d0 > 0.0 ? d0 + (e[1] < 0.0 ? e[1] * h : 0.0) - bend <= 0.0
+                  : d0 + (e[1] > 0.0 ? e[1] * h : 0.0) + bend >= 0.0;
+}
+
 /* One fine step of the contact integrator, of length h = a->cant.h from interval time t
  * at drive phase (c, sn) (rot: its rotations over h), in pieces:
  * - from the contact's own time scale: a piece is at most theta / w_c, where w_c^2 =
@@ -906,11 +924,10 @@ static inline int event_gap(const afm_data* a, int jkr_contact, double* ge) {
  * needs no pieces but those of the events; the stiff repulsion of LJ does. stiff: 0
  * where the caller found w_c h <= theta at the smallest gap the whole interval can
  * reach (then no piece is shortened for it). */
-static void located_step(const afm_data* a, afm_contact* k, double* x, double t, double c,
-                         double sn, const afm_rotation* rot, double w, double fd,
-                         const afm_drive_response* dr, double amax0, int stiff,
-                         double* fprev, double* impulse, double* work, double* fmax,
-                         double* gmin) {
+static void located_step(
+    const afm_data* a, afm_contact* k, double* x, double t, double c, double sn,
+    const afm_rotation* rot, double w, double fd, const afm_drive_response* dr, double amax0,
+    int stiff, double* fprev, double* impulse, double* work, double* fmax, double* gmin) {
   const int nm = a->cant.nmodes;
   const double h = a->cant.h;
   double x0[2 * AFM_MAX_MODES], cs[6], rem = h, tt = t;
@@ -1124,10 +1141,10 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
           afm_force_stiffness(&a->force, low, 1) * a->inv_mass_sum * h * h >
               AFM_CONTACT_THETA * AFM_CONTACT_THETA;
       for (int i = 0; i < cr; i++) {
-        if (a->step_rule == AFM_RULE_CONTACT) {
+        if (contact && (stiff || event_within(a, &k, x, t0 + i * h, h, amax0, fprev))) {
           located_step(a, &k, x, t0 + i * h, c, sn, &rot, w, fd, &dr, amax0, stiff, &fprev,
                        &impulse, &work, &fmax, &gmin);
-        } else {
+        } else {  /* rk4-fixed's step, and the contact integrator's away from events */
           cs[0] = c; cs[1] = sn;
           cs[2] = c * ch - sn * sh; cs[3] = sn * ch + c * sh;
           cs[4] = c * cf - sn * sf; cs[5] = sn * cf + c * sf;
@@ -1137,6 +1154,10 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
           work += out.work;
           extrema(a, &k, x0, t0 + i * h, fd * c, out.start_force, x, fd * cs[4], h,
                   out.max_force, &fmax, &gmin);
+          if (contact) {
+            fprev = fabs(out.max_force) > fabs(out.start_force) ? fabs(out.max_force)
+                                                                : fabs(out.start_force);
+          }
         }
         if (thermal && !contact) afm_cantilever_add_noise(&a->cant, x, a->seed, &ctr);
         double cn = c * cf - sn * sf;
