@@ -8,11 +8,11 @@ a new point of the heightfield.
 
 Then the probe variants of the same tapping (1 and 3 modes, with and without thermal
 noise at 300 K) under each integrator, contact (the default) and rk4-fixed (the rule
-it replaced), each against 1 mode without noise under contact; runs alternate, best of
---repeats. Then each integrator's accuracy on every force model (steady tapping on the
-grating line, and on a flat sample at 15 nm driven 100 Hz below f0), against the same
-plant converged (contact integrator, 1000 fine steps per cycle). The last line is the
-default tapping's speed-up over rk4-fixed.
+it replaced), each against 1 mode without noise under the same integrator; runs
+alternate, best of --repeats. Then each integrator's accuracy on every force model
+(steady tapping on the grating line, and on a flat sample at 15 nm driven 100 Hz below
+f0), against the same plant converged (contact integrator, 1000 fine steps per cycle).
+The last line is the default tapping's speed-up over rk4-fixed.
 
     python benchmarks/bench_plant.py [--seconds 1.0] [--reference-spc 48]
                                      [--probe-seconds 0.1] [--repeats 3]
@@ -107,13 +107,12 @@ def main() -> None:
             for integ in integrators:
                 rate, _ = run(Plant(probe=probe | {"integrator": integ}), args.probe_seconds)
                 best[name, integ] = max(rate, best.get((name, integ), 0.0))
-    base = best["1 mode", "contact"]
     print(f"{'probe, the same tapping':28s} {'integrator':>10s} {'sim s / wall s':>15s} "
           f"{'against 1 mode':>15s}")
     for name, _ in variants:
         for integ in integrators:
             rate = best[name, integ]
-            print(f"{name:28s} {integ:>10s} {rate:15.3f} {base / rate:14.2f}x")
+            print(f"{name:28s} {integ:>10s} {rate:15.3f} {best['1 mode', integ] / rate:14.2f}x")
     print()
 
     print("accuracy against the converged plant (worst of the two cases above):")
