@@ -511,9 +511,9 @@ class Plant:
         """The last burst_samples raw deflection samples (m) at the demodulators' sample
         rate (20 per drive cycle by default), oldest first, with their times (s).
 
-        Deflection above half that rate aliases: with the default integrator (contact)
-        the samples follow the drive, so the third eigenmode (17.5 f0) folds over; the
-        rk4-fixed integrator samples 20 times per cycle of the highest mode."""
+        With higher modes the rate is at least 2.5 samples per cycle of the highest one
+        (the default integrator, contact) or 20 (rk4-fixed), so no mode folds over;
+        harmonics of the deflection above half the rate do."""
         n = int(float(self.config.get("burst_samples", "0")))
         if n == 0:
             raise ValueError("the probe keeps no deflection burst (burst_samples = 0)")
