@@ -627,7 +627,7 @@ static void step_one_mode(const afm_cantilever* c, double* x, double t, const af
 
 /* The deviation y = x - x_p from the driven steady state x_p obeys the free damped
  * modes plus the tip-sample force, so the drive is integrated exactly and only the
- * tip-sample force (and noise) goes through the Runge-Kutta stages. */
+ * tip-sample force goes through the Runge-Kutta stages. */
 void afm_cantilever_step(const afm_cantilever* c, double* x, double t, const afm_contact* k,
                          const afm_drive_response* dr, const double cs[6],
                          const double* start_force, afm_substep_out* out) {

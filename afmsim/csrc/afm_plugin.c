@@ -129,7 +129,6 @@ typedef struct {
   double inv_mass_sum;    /* sum of 1 / m_n, 1/kg */
   int ncoarse, coarse_ratio;
   int step_rule;    /* afm_step_rule */
-  double step_frequency;  /* Hz: substeps_per_cycle count per cycle of this */
   double fine_gap, far_gap, accel_margin;
   double jkr_loop;  /* energy lost per JKR contact cycle, J */
   double jkr_pulloff_gap;  /* JKR: the gap at which contact breaks, m (> 0) */
@@ -412,7 +411,6 @@ static int parse(const mjModel* m, int inst, afm_data* a) {
     if (counts && a->f0 * fr[i] > fmax) fmax = a->f0 * fr[i];
   }
   if (a->step_rule == AFM_RULE_CONTACT && a->drive_frequency > fmax) fmax = a->drive_frequency;
-  a->step_frequency = fmax;
   /* The demodulators and the burst sample the deflection once per coarse step. Under
    * the contact rule that step follows the drive, so it is shortened until the highest
    * mode has at least AFM_SAMPLES_PER_MODE_CYCLE samples per cycle (above the Nyquist
@@ -891,10 +889,16 @@ static inline int event_gap(const afm_data* a, int jkr_contact, double* ge) {
   }
 }
 
-/* Whether the gap, within the reach of its rate and of twice its curvature's bound
- * over a step of length h from state x at interval time t (with the force last seen,
- * fnear), can cross the force law's next event gap: where it cannot, the contact
- * integrator's step is rk4-fixed's. */
+/* Whether a gap d0 away from an event gap, moving at rate, can cross it within tau when
+ * its path bends by at most bend (twice the curvature's bound times tau^2 / 2). */
+static inline int can_cross(double d0, double rate, double tau, double bend) {
+  return d0 > 0.0 ? d0 + (rate < 0.0 ? rate * tau : 0.0) - bend <= 0.0
+                  : d0 + (rate > 0.0 ? rate * tau : 0.0) + bend >= 0.0;
+}
+
+/* Whether the gap, over a step of length h from state x at interval time t (with the
+ * force last seen, fnear), can cross the force law's next event gap: where it cannot,
+ * the contact integrator's step is rk4-fixed's. */
 static inline int event_within(const afm_data* a, const afm_contact* k, const double* x,
                                double t, double h, double amax0, double fnear) {
   double e[3], ge, amax = amax0 + fnear * a->inv_mass_sum;
@@ -904,9 +908,7 @@ static inline int event_within(const afm_data* a, const afm_contact* k, const do
     const double wn = a->cant.omega[n];
     amax += wn * (wn * fabs(x[2 * n]) + fabs(x[2 * n + 1]));
   }
-  const double d0 = e[0] - ge, bend = amax * h * h;
-  return d0 > 0.0 ? d0 + (e[1] < 0.0 ? e[1] * h : 0.0) - bend <= 0.0
-                  : d0 + (e[1] > 0.0 ? e[1] * h : 0.0) + bend >= 0.0;
+  return can_cross(e[0] - ge, e[1], h, amax * h * h);
 }
 
 /* One fine step of the contact integrator, of length h = a->cant.h from interval time t
@@ -959,9 +961,7 @@ static void located_step(
     int event = 0, have_f = 0;
     double f = 0.0;
     if (events < 4 && event_gap(a, k->jkr_contact, &ge)) {
-      const double d0 = e[0] - ge, bend = (amax + fnear * a->inv_mass_sum) * tau * tau;
-      if (d0 > 0.0 ? d0 + (e[1] < 0.0 ? e[1] * tau : 0.0) - bend <= 0.0
-                   : d0 + (e[1] > 0.0 ? e[1] * tau : 0.0) + bend >= 0.0) {
+      if (can_cross(e[0] - ge, e[1], tau, (amax + fnear * a->inv_mass_sum) * tau * tau)) {
         f = afm_force(&a->force, e[0], e[1], k->jkr_contact);
         have_f = 1;
         gap_state(a, x, tt, k, fd * c, f, 1, e);
@@ -1043,11 +1043,11 @@ static void advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
   const int cr = a->coarse_ratio;
   const double hc = a->cant_c.h;
   double c = cos(s[S_THETA]), sn = sin(s[S_THETA]);
-  const double ch = cos(0.5 * w * h), sh = sin(0.5 * w * h);
-  const double cf = ch * ch - sh * sh, sf = 2.0 * sh * ch;  /* rotation over h */
-  const afm_rotation rot = {ch, sh, cf, sf};
-  const double cch = cos(0.5 * w * hc), sch = sin(0.5 * w * hc);
-  const double ccf = cch * cch - sch * sch, scf = 2.0 * sch * cch;  /* over hc */
+  afm_rotation rot, rotc;  /* the drive's rotations over h and hc */
+  rotation(w, h, &rot);
+  rotation(w, hc, &rotc);
+  const double ch = rot.ch, sh = rot.sh, cf = rot.cf, sf = rot.sf;
+  const double cch = rotc.ch, sch = rotc.sh, ccf = rotc.cf, scf = rotc.sf;
   double impulse = 0.0, work = 0.0, fmax = s[S_ACC_FMAX], gmin = s[S_ACC_GMIN];
   double fprev = fabs(s[S_F]);  /* contact integrator: |force| last seen, N */
   double x0[2 * AFM_MAX_MODES];
