@@ -1,11 +1,13 @@
 """Free cantilever: resonance, Q, amplitude, higher eigenmodes, thermal noise."""
 
+import ctypes
 import math
 
 import numpy as np
 import pytest
+from scipy import stats
 
-from afmsim import flat
+from afmsim import _native, flat
 
 FAR_Z = 9.0e-6  # the sample 1 um below the resting tip: free oscillation
 
@@ -104,6 +106,52 @@ def test_thermal_noise_is_seeded(plant_cls):
     zb = [b.step(FAR_Z).deflection_m for _ in range(5)]
     zc = [c.step(FAR_Z).deflection_m for _ in range(5)]
     assert za == zb and za != zc
+
+
+def _normals(seed, counter, n):
+    """n of the plugin's counter-based standard normals and the counter after them."""
+    lib = _native.load_plugin()
+    f = lib.afm_normal_fill
+    f.restype = None
+    f.argtypes = [ctypes.c_uint64, ctypes.POINTER(ctypes.c_uint64), ctypes.c_int,
+                  ctypes.POINTER(ctypes.c_double)]
+    ctr = ctypes.c_uint64(counter)
+    z = np.empty(n)
+    f(seed, ctypes.byref(ctr), n, z.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+    return z, ctr.value
+
+
+def test_thermal_normals_are_standard_normal():
+    """The thermal increments' normals (a ziggurat of 256 layers, afm_physics.c) against
+    N(0, 1) on 2^24 draws of a fixed seed: 512 equiprobable bins (a chi-square test;
+    each bin's count has a statistical error of 0.6 %, and a wrong layer or wedge
+    moves it by far more), and the tail beyond the base layer's edge
+    r = 3.654, drawn by another path, with its count within 5 Poisson standard
+    deviations and its mean excess within 5 of its standard errors (the exponential
+    tail's mean excess is 1 / r nearly; computed here exactly from scipy's normal)."""
+    n = 1 << 24
+    z, ctr = _normals(11, 0, n)
+    assert n <= ctr < 1.05 * n  # one 64-bit word a draw but for the wedges and the tail
+    edges = stats.norm.ppf(np.linspace(0, 1, 513))
+    counts = np.histogram(z, edges)[0]
+    assert stats.chisquare(counts).pvalue > 1e-3
+    r = 3.6541528853610088
+    tail = np.abs(z[np.abs(z) > r]) - r
+    expected = 2 * n * stats.norm.sf(r)
+    assert abs(tail.size - expected) < 5 * math.sqrt(expected)
+    dist = stats.truncnorm(r, np.inf)
+    assert abs(tail.mean() - (dist.mean() - r)) < 5 * dist.std() / math.sqrt(tail.size)
+
+
+def test_thermal_normals_are_a_function_of_seed_and_counter():
+    """Draws resumed from a counter continue the same sequence; another seed gives
+    another one."""
+    z, ctr = _normals(3, 100, 1000)
+    head, mid = _normals(3, 100, 400)
+    tail, end = _normals(3, mid, 600)
+    assert np.array_equal(z, np.concatenate([head, tail])) and end == ctr
+    other, _ = _normals(4, 100, 1000)
+    assert not np.any(other == z)
 
 
 def test_deflection_burst_is_the_raw_motion(plant_cls):
