@@ -22,7 +22,7 @@ import numpy as np
 from afmsim import _native
 from afmsim.samples import HeightMap
 
-#: Values of the probe sensor, in the plugin's order (afm_plugin.c, OUT_*).
+#: Values of the probe sensor, in the plugin's order (afm_plugin.h, OUT_*).
 PROBE_OUTPUTS = (
     "lockin_amplitude_m",
     "lockin_phase_rad",
@@ -426,7 +426,7 @@ class Plant:
     def _hold_stage(self, z: float) -> None:
         """Put the z drive electronics in the steady state that holds the stage at z:
         the servo's integral supplies the flexure force, its amplifier output equals
-        it, and its latency line is full of z (state layout: afm_plugin.c)."""
+        it, and its latency line is full of z (state layout: afm_plugin.h)."""
         if self._servo is None:
             if self._stage_act >= 0:
                 self.data.act[self._stage_act] = z

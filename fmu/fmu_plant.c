@@ -536,7 +536,7 @@ static int hold(afm_model* p, void* arg) {
   }
   double z = p->cur.in[0];
   if (p->servo_adr >= 0) {
-    /* the servo's steady state (layout: afm_plugin.c) */
+    /* the servo's steady state (layout: afm_servo.c) */
     double force = p->stage_k * z;
     mjtNum* s = d->plugin_state + p->servo_adr;
     s[0] = p->servo_ki > 0 ? force / p->servo_ki : 0.0;

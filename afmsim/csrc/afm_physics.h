@@ -1,7 +1,8 @@
 /* afmsim: pure C physics of the tapping-mode AFM probe.
  *
  * Nothing in this file knows about MuJoCo: the same functions serve the MuJoCo
- * engine plugin (afm_plugin.c), the FMU, and the tests (through ctypes).
+ * engine plugins (afm_plugin.c and the files afm_plugin.h lists), the FMU, and the
+ * tests (through ctypes).
  * SI units throughout. Sign convention: z points up, from the sample to the
  * probe; the gap d is tip apex height minus the (tip-dilated) sample height;
  * a positive force is repulsive (pushes the tip up and the sample down).

@@ -1,0 +1,444 @@
+/* afmsim: the probe's fast mode over one MuJoCo step: the cantilever's modes by exact-
+ * propagator RK4 sub-steps (fine near the sample, coarse in free flight, two coarse
+ * intervals in one far from it), the contact integrator's located events and
+ * stiffness-limited pieces, the thermal increments, the step's extrema and the
+ * demodulators' samples. */
+#include "afm_plugin.h"
+
+/* Lower bound of the gap over the next step of length cj->h from modal state x at
+ * drive phase (c, sn) and interval time t; (ce, se) is the drive phase at its end.
+ * The tip's path without tip-sample force is known exactly (free modes plus the
+ * driven steady state); the gap over the step is at least the smaller of its values
+ * at the two ends less amax h^2 / 8 (|gap''| <= amax: the free modes' sum w_n^2 A_n,
+ * the drive and the largest attraction beyond fine_gap, over the modal masses), less
+ * what that attraction can move the tip, accel_margin h^2 / 2. */
+static double gap_bound(const afm_data* a, const afm_cantilever* cj, const double* x,
+                        const afm_contact* k, const afm_drive_response* dr, double amax0,
+                        double t, double c, double sn, double ce, double se) {
+  const int nm = a->cant.nmodes;
+  const double hj = cj->h;
+  double z = 0.0, z_end = 0.0, amax = amax0;
+  for (int n = 0; n < nm; n++) {
+    double wn = a->cant.omega[n], qn = x[2 * n], vn = x[2 * n + 1];
+    const double* e2 = cj->e_full[n];
+    double pq = dr->zr[n] * c - dr->zi[n] * sn;
+    double pv = -dr->omega * (dr->zr[n] * sn + dr->zi[n] * c);
+    z += qn;
+    z_end += e2[0] * (qn - pq) + e2[1] * (vn - pv) + dr->zr[n] * ce - dr->zi[n] * se;
+    amax += wn * (wn * fabs(qn) + fabs(vn));  /* >= w^2 A, without a sqrt */
+  }
+  double surf0 = k->surface0 + k->surface_rate * t;
+  double gap = k->tip_rest + z - surf0;
+  double gap_end = k->tip_rest + z_end - (surf0 + k->surface_rate * hj);
+  return (gap < gap_end ? gap : gap_end) - (1.01 * amax / 8.0 + 0.5 * a->accel_margin) * hj * hj;
+}
+
+/* the gap (m), its rate (m/s) and its second derivative (m/s^2) at modal state x,
+ * interval time t, drive force fd cos(theta), tip-sample force f; e[2] only if acc */
+static inline void gap_state(const afm_data* a, const double* x, double t,
+                             const afm_contact* k, double fdc, double f, int acc,
+                             double e[3]) {
+  double z = 0.0, zdot = 0.0;
+  for (int n = 0; n < a->cant.nmodes; n++) { z += x[2 * n]; zdot += x[2 * n + 1]; }
+  e[0] = k->tip_rest + z - (k->surface0 + k->surface_rate * t);
+  e[1] = zdot - k->surface_rate;
+  if (!acc) return;
+  double dd = 0.0;
+  for (int n = 0; n < a->cant.nmodes; n++) {
+    const double w = a->cant.omega[n];
+    dd += (fdc * a->cant.drive[n] + f) / a->cant.mass[n] - w * w * x[2 * n]
+          - w / a->cant.q[n] * x[2 * n + 1];
+  }
+  e[2] = dd;
+}
+
+/* the largest force along the Hermite path of a step in viscous contact (where it is
+ * not at the smallest gap): golden-section search on s in (0, 1) */
+static double hermite_peak_force(const afm_force_params* p, int jkr, const double e0[3],
+                                 const double e1[3], double h) {
+  const double phi = 0.6180339887498949;
+  double lo = 0.0, hi = 1.0, g, r, dd;
+  double s1 = hi - phi * (hi - lo), s2 = lo + phi * (hi - lo);
+  afm_hermite5(e0, e1, h, s1, &g, &r, &dd);
+  double f1 = afm_force(p, g, r, jkr);
+  afm_hermite5(e0, e1, h, s2, &g, &r, &dd);
+  double f2 = afm_force(p, g, r, jkr);
+  for (int i = 0; i < 40; i++) {  /* the bracket shrinks to 0.618^40 = 4e-9 of the step */
+    if (f1 < f2) {
+      lo = s1; s1 = s2; f1 = f2; s2 = lo + phi * (hi - lo);
+      afm_hermite5(e0, e1, h, s2, &g, &r, &dd);
+      f2 = afm_force(p, g, r, jkr);
+    } else {
+      hi = s2; s2 = s1; f2 = f1; s1 = hi - phi * (hi - lo);
+      afm_hermite5(e0, e1, h, s1, &g, &r, &dd);
+      f1 = afm_force(p, g, r, jkr);
+    }
+  }
+  return f1 > f2 ? f1 : f2;
+}
+
+/* Smallest gap and largest force of a step from modal state x0 at time t0 to x1 at
+ * t1 = t0 + h (drive force fd0, fd1 at the ends, tip-sample force f0 at the start),
+ * from its stages (fmax_stages, the ends' gaps) and, where the gap has its minimum
+ * inside the step, on the quintic Hermite path through the ends' gaps, rates and
+ * second derivatives. Without viscosity each force law here is largest at the smallest
+ * gap a step reaches (the force rises with indentation, and with distance in the
+ * attraction); with it, the largest force on the path is searched for. */
+static inline void extrema(const afm_data* a, const afm_contact* k, const double* x0,
+                           double t0, double fd0, double f0, const double* x1, double fd1,
+                           double h, double fmax_stages, double* fmax, double* gmin) {
+  double e0[3], e1[3];
+  gap_state(a, x0, t0, k, fd0, f0, 0, e0);
+  gap_state(a, x1, t0 + h, k, fd1, 0.0, 0, e1);
+  const double lo = e0[0] < e1[0] ? e0[0] : e1[0];
+  if (lo < *gmin) *gmin = lo;
+  if (fmax_stages > *fmax) *fmax = fmax_stages;
+  if (!(e0[1] < 0.0 && e1[1] > 0.0)) return;  /* no minimum of the gap inside */
+  const afm_force_params* p = k->force;
+  /* Where the gap curves upwards over the step, as at the bottom of a swing, it lies
+   * above both tangents at the ends: max(g0 + r0 t, g1 - r1 (h - t)) >= max(g0 - h |r0|,
+   * g1 - h r1). A step that cannot come below the smallest gap so far (with a factor 2
+   * on that bound) cannot hold the smallest gap, nor, without viscosity, the largest
+   * force (which is at the smallest gap); it is not searched. */
+  const double floor0 = e0[0] + 2.0 * h * e0[1], floor1 = e1[0] - 2.0 * h * e1[1];
+  if (p->viscosity == 0.0 && (floor0 > floor1 ? floor0 : floor1) > *gmin) return;
+  const double f1 = afm_force(p, e1[0], e1[1], k->jkr_contact);
+  gap_state(a, x0, t0, k, fd0, f0, 1, e0);
+  gap_state(a, x1, t0 + h, k, fd1, f1, 1, e1);
+  double s, gs = afm_hermite5_min(e0, e1, h, &s);
+  if (s < 0.0) return;
+  if (gs < *gmin) *gmin = gs;
+  const double f = p->viscosity > 0.0 ? hermite_peak_force(p, k->jkr_contact, e0, e1, h)
+                                      : afm_force(p, gs, 0.0, k->jkr_contact);
+  if (f > *fmax) *fmax = f;
+}
+
+/* The gap (m) at which the force law is next not smooth, for the contact integrator:
+ * DMT's contact at a0 (a kink: the attraction's slope HR / 3 a0^3 meets none), Hertz's
+ * and JKR's at 0 (F ~ delta^3/2), JKR's pull-off on the contact branch (a jump).
+ * Returns 0 where there is none (LJ). */
+static inline int event_gap(const afm_data* a, int jkr_contact, double* ge) {
+  switch (a->force.model) {
+    case AFM_FORCE_DMT: *ge = a->force.a0; return 1;
+    case AFM_FORCE_HERTZ: *ge = 0.0; return 1;
+    case AFM_FORCE_JKR: *ge = jkr_contact ? a->jkr_pulloff_gap : 0.0; return 1;
+    default: return 0;
+  }
+}
+
+/* Whether a gap d0 away from an event gap, moving at rate, can cross it within tau when
+ * its path bends by at most bend (twice the curvature's bound times tau^2 / 2). */
+static inline int can_cross(double d0, double rate, double tau, double bend) {
+  return d0 > 0.0 ? d0 + (rate < 0.0 ? rate * tau : 0.0) - bend <= 0.0
+                  : d0 + (rate > 0.0 ? rate * tau : 0.0) + bend >= 0.0;
+}
+
+/* Whether the gap, over a step of length h from state x at interval time t (with the
+ * force last seen, fnear), can cross the force law's next event gap: where it cannot,
+ * the contact integrator's step is rk4-fixed's. */
+static inline int event_within(const afm_data* a, const afm_contact* k, const double* x,
+                               double t, double h, double amax0, double fnear) {
+  double e[3], ge, amax = amax0 + fnear * a->inv_mass_sum;
+  if (!event_gap(a, k->jkr_contact, &ge)) return 0;
+  gap_state(a, x, t, k, 0.0, 0.0, 0, e);
+  for (int n = 0; n < a->cant.nmodes; n++) {
+    const double wn = a->cant.omega[n];
+    amax += wn * (wn * fabs(x[2 * n]) + fabs(x[2 * n + 1]));
+  }
+  return can_cross(e[0] - ge, e[1], h, amax * h * h);
+}
+
+/* One fine step of the contact integrator, of length h = a->cant.h from interval time t
+ * at drive phase (c, sn) (rot: its rotations over h), in pieces:
+ * - from the contact's own time scale: a piece is at most theta / w_c, where w_c^2 =
+ *   |dF/dd| sum 1/m_n is the rate the interaction's stiffness gives the tip at the
+ *   smallest gap the piece can reach on the force-free path (h / 2^l, l <= AFM_LEVELS);
+ * - at the force law's kink or jump (event_gap), where the gap's Taylor path from the
+ *   piece's start (gap, rate and curvature with the force there) crosses it, so that
+ *   no RK4 step straddles it (at fixed steps the error then depends on where the
+ *   contact falls between them); JKR changes branch there. Splits closer than h / 64 to
+ *   a piece's ends are not made (the error of a kink there is (1/32)^2 of one mid-step);
+ *   Newton's method on the stepped path then puts the end on the event gap.
+ * The tip-sample force of a soft contact (DMT and Hertz at the defaults: w_c h < 0.2)
+ * needs no pieces but those of the events; the stiff repulsion of LJ does. stiff: 0
+ * where the caller found w_c h <= theta at the smallest gap the whole interval can
+ * reach (then no piece is shortened for it). */
+static void located_step(
+    const afm_data* a, afm_contact* k, double* x, double t, double c, double sn,
+    const afm_rotation* rot, double w, double fd, const afm_drive_response* dr, double amax0,
+    int stiff, double* fprev, double* impulse, double* work, double* fmax, double* gmin) {
+  const int nm = a->cant.nmodes;
+  const double h = a->cant.h;
+  double x0[2 * AFM_MAX_MODES], cs[6], rem = h, tt = t;
+  afm_substep_out out;
+  afm_cantilever local;
+  int events = 0;
+  double fnear = *fprev;  /* |force| of the last piece, N */
+  while (rem > 0.0) {
+    double e[3], amax = amax0, ge = 0.0;
+    gap_state(a, x, tt, k, 0.0, 0.0, 0, e);
+    for (int n = 0; n < nm; n++) {
+      const double wn = a->cant.omega[n];
+      amax += wn * (wn * fabs(x[2 * n]) + fabs(x[2 * n + 1]));
+    }
+    /* the piece from the contact's time scale */
+    int level = 0;
+    double tau = rem;
+    while (stiff) {
+      const double low = e[0] - fabs(e[1]) * tau - 0.5 * amax * tau * tau;
+      const double wc2 = afm_force_stiffness(&a->force, low, k->jkr_contact) * a->inv_mass_sum;
+      if (wc2 * tau * tau <= AFM_CONTACT_THETA * AFM_CONTACT_THETA || level == AFM_LEVELS) break;
+      level++;
+      tau = h / (double)(1 << level);
+      if (tau > rem) tau = rem;
+    }
+    /* ... and at an event inside it: predicted only where the gap, within the reach of
+     * its rate and of twice its curvature's bound (with the force last seen), can cross
+     * the event gap; the force at the start is then the step's first stage too */
+    int event = 0, have_f = 0;
+    double f = 0.0;
+    if (events < 4 && event_gap(a, k->jkr_contact, &ge)) {
+      if (can_cross(e[0] - ge, e[1], tau, (amax + fnear * a->inv_mass_sum) * tau * tau)) {
+        f = afm_force(&a->force, e[0], e[1], k->jkr_contact);
+        have_f = 1;
+        gap_state(a, x, tt, k, fd * c, f, 1, e);
+        const double tc = afm_first_crossing(e[0], e[1], e[2], ge, tau);
+        if (a->force.model == AFM_FORCE_JKR && k->jkr_contact && tc > h / 16.0) {
+          /* towards JKR's pull-off, where F ~ sqrt(delta - delta_c), halves of the time
+           * left to it, down to h / 16 (RK4's error on the root's singularity falls as
+           * the last piece's length^3/2) */
+          tau = 0.5 * tc;
+        } else if (tc > h / 64.0 && tc < tau - h / 64.0) {
+          tau = tc;
+          event = 1;
+          events++;
+        }
+      }
+    }
+    if (rem - tau < h / 64.0) tau = rem;  /* no sliver left over */
+    const afm_cantilever* cj = &a->cant;
+    afm_rotation rp = *rot;
+    for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
+    /* an event's piece ends where the step's own path meets the event gap: the Taylor
+     * path's time, corrected by Newton's method on the stepped end gap (the force
+     * along the piece bends the path: JKR's towards pull-off) */
+    for (int iter = 0;; iter++) {
+      if (tau != h) {
+        if (!event && level > 0 && tau == h / (double)(1 << level)) {
+          cj = &a->cant_l[level - 1];
+        } else {
+          local = a->cant;
+          afm_cantilever_prepare(&local, tau);
+          cj = &local;
+        }
+        rotation(w, tau, &rp);
+      }
+      cs[0] = c; cs[1] = sn;
+      cs[2] = c * rp.ch - sn * rp.sh; cs[3] = sn * rp.ch + c * rp.sh;
+      cs[4] = c * rp.cf - sn * rp.sf; cs[5] = sn * rp.cf + c * rp.sf;
+      afm_cantilever_step(cj, x, tt, k, dr, cs, have_f ? &f : NULL, &out);
+      if (!event || iter == AFM_EVENT_NEWTON) break;
+      double e1[3];
+      gap_state(a, x, tt + tau, k, 0.0, 0.0, 0, e1);
+      const double miss = e1[0] - ge;
+      if (fabs(miss) <= AFM_EVENT_TOL * fabs(e1[1]) * h || e1[1] == 0.0) break;
+      const double t_new = tau - miss / e1[1];
+      if (!(t_new > h / 64.0 && t_new < rem - h / 64.0)) break;
+      tau = t_new;
+      for (int n = 0; n < 2 * nm; n++) x[n] = x0[n];
+    }
+    fnear = fabs(out.max_force) > fabs(out.start_force) ? fabs(out.max_force)
+                                                        : fabs(out.start_force);
+    *impulse += out.mean_force * tau;
+    *work += out.work;
+    extrema(a, k, x0, tt, fd * c, out.start_force, x, fd * cs[4], tau, out.max_force, fmax,
+            gmin);
+    tt += tau;
+    rem -= tau;
+    c = cs[4];
+    sn = cs[5];
+    if (event && a->force.model == AFM_FORCE_JKR) {
+      if (k->jkr_contact) *work += a->jkr_loop;  /* pull-off closes the loop */
+      k->jkr_contact = !k->jkr_contact;
+    }
+  }
+  *fprev = fnear;
+}
+
+void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st) {
+  mjtNum* s = st + a->nscalar_adr;
+  mjtNum* x = st + a->xadr;
+  const int nm = a->cant.nmodes;
+  const double dt = a->timestep, h = a->cant.h;
+  afm_geometry g;
+  afm_probe_geometry(m, d, a, &g);
+  if (!s[S_VALID]) { s[S_SURF_PREV] = g.surface; s[S_VALID] = 1.0; }
+
+  afm_contact k = {&a->force, (int)s[S_JKR], s[S_SURF_PREV], (g.surface - s[S_SURF_PREV]) / dt,
+                   g.tip[2]};
+  const double w = s[S_DRIVE_W], fd = s[S_DRIVE_F];
+  const int cr = a->coarse_ratio;
+  const double hc = a->cant_c.h;
+  double c = cos(s[S_THETA]), sn = sin(s[S_THETA]);
+  afm_rotation rot, rotc;  /* the drive's rotations over h and hc */
+  rotation(w, h, &rot);
+  rotation(w, hc, &rotc);
+  const double ch = rot.ch, sh = rot.sh, cf = rot.cf, sf = rot.sf;
+  const double cch = rotc.ch, sch = rotc.sh, ccf = rotc.cf, scf = rotc.sf;
+  double impulse = 0.0, work = 0.0, fmax = s[S_ACC_FMAX], gmin = s[S_ACC_GMIN];
+  double fprev = fabs(s[S_F]);  /* contact integrator: |force| last seen, N */
+  double x0[2 * AFM_MAX_MODES];
+  const int thermal = a->temperature > 0.0;
+  uint64_t ctr = (uint64_t)s[S_NOISE_CTR];
+  afm_substep_out out;
+  afm_drive_response dr;
+  afm_drive_response_init(&a->cant, fd, w, &dr);
+  double cs[6];
+  afm_demod dm;
+  demod_load(a, st, &dm);
+  double amax0 = a->accel_margin;  /* drive and attraction, per unit... over the masses */
+  for (int n = 0; n < nm; n++) amax0 += fabs(fd * a->cant.drive[n]) / a->cant.mass[n];
+  for (int ic = 0; ic < a->ncoarse; ic++) {
+    const double t0 = ic * hc;
+    /* Far from the sample (gap_bound > far_gap) the only force left to integrate is
+     * a weak, distant attraction: two coarse intervals in one two-stage step, whose
+     * midpoint stage gives the demodulators their sample in between. Closer, one
+     * coarse step while the gap cannot come within fine_gap; else fine steps. */
+    int coarse = cr > 1, far = 0;
+    const double ce = c * ccf - sn * scf, se = sn * ccf + c * scf;  /* phase at t0 + hc */
+    /* with noise: rk4-fixed takes no pairs (every demodulator sample is at a step's
+     * end, after its increment); the contact integrator draws the increments of both
+     * halves, the first for the midpoint's sample */
+    const int contact = a->step_rule == AFM_RULE_CONTACT;
+    /* the bound lies below the gap now: within far_gap it cannot pass (not computed) */
+    double znow = 0.0;
+    for (int n = 0; n < nm; n++) znow += x[2 * n];
+    const int maybe_far = k.tip_rest + znow - (k.surface0 + k.surface_rate * t0) > a->far_gap;
+    if (coarse && maybe_far && (!thermal || contact) && ic + 1 < a->ncoarse) {
+      const double ce2 = ce * ccf - se * scf, se2 = se * ccf + ce * scf;
+      if (gap_bound(a, &a->cant_2c, x, &k, &dr, amax0, t0, c, sn, ce2, se2) > a->far_gap) {
+        cs[0] = c; cs[1] = sn; cs[2] = ce; cs[3] = se; cs[4] = ce2; cs[5] = se2;
+        for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
+        afm_cantilever_step2(&a->cant_2c, x, t0, &k, &dr, cs, &out);
+        impulse += out.mean_force * 2.0 * hc;
+        work += out.work;
+        extrema(a, &k, x0, t0, fd * c, out.start_force, x, fd * ce2, 2.0 * hc, out.max_force,
+                &fmax, &gmin);
+        if (thermal) {
+          /* the exact increment over 2 hc is E(hc) w1 + w2, w1 and w2 those of its halves;
+           * the midpoint has w1 */
+          double w1[2 * AFM_MAX_MODES], w2[2 * AFM_MAX_MODES];
+          afm_cantilever_noise_draw(&a->cant_c, a->seed, &ctr, w1);
+          afm_cantilever_noise_draw(&a->cant_c, a->seed, &ctr, w2);
+          for (int n = 0; n < nm; n++) {
+            const double* e2 = a->cant_c.e_full[n];
+            out.mid_deflection += w1[2 * n];
+            x[2 * n] += e2[0] * w1[2 * n] + e2[1] * w1[2 * n + 1] + w2[2 * n];
+            x[2 * n + 1] += e2[2] * w1[2 * n] + e2[3] * w1[2 * n + 1] + w2[2 * n + 1];
+          }
+        }
+        demodulate(a, &dm, out.mid_deflection, ce, se);
+        c = ce2;
+        sn = se2;
+        double z = 0.0;
+        for (int n = 0; n < nm; n++) z += x[2 * n];
+        demodulate(a, &dm, z, c, sn);
+        ic++;
+        continue;
+      }
+    }
+    double low = -INFINITY;
+    if (coarse) {
+      low = gap_bound(a, &a->cant_c, x, &k, &dr, amax0, t0, c, sn, ce, se);
+      coarse = low > a->fine_gap;
+      far = low > a->far_gap;
+    }
+    if (coarse) {
+      cs[0] = c; cs[1] = sn;
+      cs[2] = c * cch - sn * sch; cs[3] = sn * cch + c * sch;
+      cs[4] = ce; cs[5] = se;
+      for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
+      if (far) afm_cantilever_step2(&a->cant_c, x, t0, &k, &dr, cs, &out);
+      else afm_cantilever_step(&a->cant_c, x, t0, &k, &dr, cs, NULL, &out);
+      impulse += out.mean_force * hc;
+      work += out.work;
+      extrema(a, &k, x0, t0, fd * c, out.start_force, x, fd * ce, hc, out.max_force, &fmax,
+              &gmin);
+      /* the thermal increment of the step, added at its end (the force saw the path
+       * without it) */
+      if (thermal) afm_cantilever_add_noise(&a->cant_c, x, a->seed, &ctr);
+      double cn = c * ccf - sn * scf;
+      sn = sn * ccf + c * scf;
+      c = cn;
+    } else {
+      /* contact integrator: whether the contact's stiffness can shorten a fine step here,
+       * from that at the smallest gap the interval can reach (the JKR contact branch
+       * assumed: it may form during the interval) */
+      const int stiff = a->step_rule == AFM_RULE_CONTACT &&
+          afm_force_stiffness(&a->force, low, 1) * a->inv_mass_sum * h * h >
+              AFM_CONTACT_THETA * AFM_CONTACT_THETA;
+      for (int i = 0; i < cr; i++) {
+        if (contact && (stiff || event_within(a, &k, x, t0 + i * h, h, amax0, fprev))) {
+          located_step(a, &k, x, t0 + i * h, c, sn, &rot, w, fd, &dr, amax0, stiff, &fprev,
+                       &impulse, &work, &fmax, &gmin);
+        } else {  /* rk4-fixed's step, and the contact integrator's away from events */
+          cs[0] = c; cs[1] = sn;
+          cs[2] = c * ch - sn * sh; cs[3] = sn * ch + c * sh;
+          cs[4] = c * cf - sn * sf; cs[5] = sn * cf + c * sf;
+          for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
+          afm_cantilever_step(&a->cant, x, t0 + i * h, &k, &dr, cs, NULL, &out);
+          impulse += out.mean_force * h;
+          work += out.work;
+          extrema(a, &k, x0, t0 + i * h, fd * c, out.start_force, x, fd * cs[4], h,
+                  out.max_force, &fmax, &gmin);
+          if (contact) {
+            fprev = fabs(out.max_force) > fabs(out.start_force) ? fabs(out.max_force)
+                                                                : fabs(out.start_force);
+          }
+        }
+        if (thermal && !contact) afm_cantilever_add_noise(&a->cant, x, a->seed, &ctr);
+        double cn = c * cf - sn * sf;
+        sn = sn * cf + c * sf;
+        c = cn;
+        if (a->force.model == AFM_FORCE_JKR) {
+          double z = 0.0;
+          for (int n = 0; n < nm; n++) z += x[2 * n];
+          int was = k.jkr_contact;
+          k.jkr_contact = afm_jkr_update_contact(
+              &a->force, k.tip_rest + z - (k.surface0 + k.surface_rate * (t0 + (i + 1) * h)),
+              k.jkr_contact);
+          if (was && !k.jkr_contact) work += a->jkr_loop;  /* pull-off closes the loop */
+        }
+      }
+      /* contact integrator: the interval's thermal increment at its end, as for a coarse
+       * step (the fine steps' force saw the path without it) */
+      if (thermal && contact) afm_cantilever_add_noise(&a->cant_c, x, a->seed, &ctr);
+    }
+    double z = 0.0;
+    for (int n = 0; n < nm; n++) z += x[2 * n];
+    demodulate(a, &dm, z, c, sn);
+  }
+  demod_store(a, st, &dm);
+  s[S_NOISE_CTR] = (double)ctr;
+  s[S_JKR] = k.jkr_contact;
+  s[S_FAVG] = impulse / dt;
+  s[S_ACC_IMPULSE] += impulse;
+  s[S_ACC_DIS] += work;
+  s[S_ACC_FMAX] = fmax;
+  s[S_ACC_GMIN] = gmin;
+
+  double z = 0.0, zdot = 0.0;
+  for (int n = 0; n < nm; n++) { z += x[2 * n]; zdot += x[2 * n + 1]; }
+  s[S_Z] = z;
+  s[S_ZDOT] = zdot;
+  s[S_SURF] = g.surface;
+  s[S_RATE] = k.surface_rate;
+  s[S_GAP] = g.tip[2] + z - g.surface;
+  s[S_F] = afm_force(&a->force, s[S_GAP], zdot - k.surface_rate, k.jkr_contact);
+  s[S_SURF_PREV] = g.surface;
+  double th = s[S_THETA] + w * dt;
+  th = fmod(th, 2.0 * M_PI);
+  s[S_THETA] = th;
+  afm_probe_demodulator_outputs(a, st);
+  afm_probe_servo_tick(a, s);
+}

@@ -1,0 +1,232 @@
+/* afmsim: internals shared by the files of the MuJoCo plugin library ("afmsim.probe"
+ * and "afmsim.stage_servo"): the probe's state layout, its constants from the MJCF
+ * (afm_data), the demodulators, and the helpers of configuration and state checks.
+ *
+ * afm_plugin.c       callbacks, kinematics, the reference mode, registration, states
+ * afm_probe_config.c the probe's MJCF attributes, checked and turned into afm_data
+ * afm_fast.c         the fast mode's sub-steps over one MuJoCo step
+ * afm_servo.c        the stage servo plugin
+ */
+#ifndef AFMSIM_AFM_PLUGIN_H_
+#define AFMSIM_AFM_PLUGIN_H_
+
+#include <math.h>
+#include <stdarg.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include <mujoco/mujoco.h>
+
+#include "afm_physics.h"
+
+#ifndef M_PI
+#define M_PI 3.14159265358979323846
+#endif
+
+#define AFM_BOLTZMANN 1.380649e-23 /* J/K, exact (SI 2019) */
+
+/* sensor layout: one plugin sensor of AFM_NSENSOR values */
+enum {
+  OUT_LOCKIN_AMPLITUDE = 0, /* m   */
+  OUT_LOCKIN_PHASE,         /* rad, of the deflection relative to the drive */
+  OUT_RMS_AMPLITUDE,        /* m, sqrt(2) x RMS of the deflection */
+  OUT_DEFLECTION,           /* m   */
+  OUT_TIP_VELOCITY,         /* m/s */
+  OUT_GAP,                  /* m   */
+  OUT_FORCE,                /* N   */
+  OUT_MEAN_FORCE,           /* N, over the last servo period */
+  OUT_PEAK_FORCE,           /* N, over the last servo period */
+  OUT_MIN_GAP,              /* m, over the last servo period */
+  OUT_PEAK_INDENTATION,     /* m, over the last servo period */
+  OUT_DISSIPATED_ENERGY,    /* J per drive cycle, over the last servo period */
+  OUT_SURFACE_HEIGHT,       /* m, world z of the tip-dilated surface under the tip */
+  AFM_NSENSOR
+};
+
+/* scalar state slots, after the 2 * nmodes modal coordinates */
+enum {
+  S_THETA = 0,  /* drive phase at the current time, rad in [0, 2 pi) */
+  S_DRIVE_F,    /* drive force amplitude on mode 1, N (settable at run time) */
+  S_DRIVE_W,    /* drive angular frequency, rad/s (settable at run time) */
+  S_STEP,       /* MuJoCo steps into the current servo period */
+  S_SURF_PREV,  /* surface height at the last advance, m */
+  S_VALID,      /* 1 once S_SURF_PREV and S_F are set */
+  S_FAVG,       /* fast: mean tip-sample force over the last step, N */
+  S_JKR,        /* JKR branch: 1 in contact */
+  S_NOISE_CTR,  /* noise counter */
+  S_REF_T0,     /* reference: d->time at the last advance */
+  S_REF_NOISE,  /* reference: thermal force held over the step, N */
+  S_ACC_IMPULSE, S_ACC_FMAX, S_ACC_GMIN, S_ACC_DIS,
+  S_LAT_FMEAN, S_LAT_FMAX, S_LAT_GMIN, S_LAT_EDIS,
+  S_F, S_GAP, S_Z, S_ZDOT, S_SURF, S_RATE,
+  S_LI_AMP, S_LI_PHASE, S_RMS_AMP,
+  S_BURST_COUNT, /* deflection samples written to the burst ring so far */
+  S_BURST_DT,    /* their spacing, s */
+  S_NSCALAR
+};
+
+/* contact integrator: a fine step is split down to h / 2^AFM_LEVELS where the contact's
+ * stiffness needs it, to pieces of at most AFM_CONTACT_THETA rad of its rate */
+#define AFM_LEVELS 12
+#define AFM_CONTACT_THETA 0.3
+/* contact integrator: an event's time is refined by up to AFM_EVENT_NEWTON Newton
+ * steps on the stepped path until the end gap misses the event gap by at most
+ * AFM_EVENT_TOL h times the gap's rate (the time to AFM_EVENT_TOL of a step) */
+#define AFM_EVENT_NEWTON 3
+#define AFM_EVENT_TOL 1e-3
+/* contact integrator: the demodulators' samples per cycle of the highest mode, at least */
+#define AFM_SAMPLES_PER_MODE_CYCLE 2.5
+
+/* Half and full rotations of the drive phase over a step (cos, sin of w h / 2 and w h). */
+typedef struct { double ch, sh, cf, sf; } afm_rotation;
+
+static inline void rotation(double w, double h, afm_rotation* r) {
+  r->ch = cos(0.5 * w * h);
+  r->sh = sin(0.5 * w * h);
+  r->cf = r->ch * r->ch - r->sh * r->sh;
+  r->sf = 2.0 * r->sh * r->ch;
+}
+
+/* How the fast mode counts its sub-steps (attribute "integrator"). */
+typedef enum {
+  /* "contact" (default): per cycle of the tip's own motion, the drive or the fastest
+   * driven mode; the modes that only the tip-sample force excites (higher eigenmodes)
+   * are carried exactly by the propagators, whatever their frequency */
+  AFM_RULE_CONTACT = 0,
+  /* "rk4-fixed": per cycle of the highest mode, driven or not (the rule before) */
+  AFM_RULE_FIXED = 1,
+} afm_step_rule;
+
+typedef struct {
+  int reference;
+  afm_force_params force;
+  int tip_shape;           /* afm_tip_shape */
+  double cone_half_angle;  /* rad */
+  float* block_max;        /* the heightfield's block maxima (afm_hfield.block_max) */
+  int block, nblock;
+  afm_cantilever cant;    /* fast mode propagators at the fine sub-step */
+  afm_cantilever cant_c;  /* ... and at the coarse sub-step (free flight) */
+  afm_cantilever cant_2c; /* ... and at two coarse sub-steps (far from the sample) */
+  afm_cantilever cant_l[AFM_LEVELS];  /* contact integrator: at h / 2^l, l = 1.. */
+  double inv_mass_sum;    /* sum of 1 / m_n, 1/kg */
+  int ncoarse, coarse_ratio;
+  int step_rule;    /* afm_step_rule */
+  double fine_gap, far_gap, accel_margin;
+  double jkr_loop;  /* energy lost per JKR contact cycle, J */
+  double jkr_pulloff_gap;  /* JKR: the gap at which contact breaks, m (> 0) */
+  double k1, q1, f0, free_amplitude, drive_frequency;
+  int lockin_order, rms_order;
+  double lockin_bandwidth, rms_bandwidth;
+  double alpha_lockin, alpha_rms;  /* at the demodulator's sample step */
+  double temperature, noise_sigma[AFM_MAX_MODES];
+  double drive_ratio[AFM_MAX_MODES];  /* modal drive force relative to mode 1 */
+  uint64_t seed;
+  int steps_per_servo, nsub;
+  double timestep, servo_period;
+  int geom, hfield, sample_body, site, tip_body, cant_dof, cant_qpos;
+  int sensor_adr;
+  int xadr, nscalar_adr, li_adr, rms_adr, burst_adr, burst_n;
+} afm_data;
+
+typedef struct {
+  mjtNum tip[3];    /* world position of the tip apex (at rest in fast mode) */
+  mjtNum tip_zdot;  /* its vertical velocity (reference mode) */
+  mjtNum surface;   /* world z of the tip-dilated surface under the tip */
+  mjtNum surface_zdot;
+  mjtNum sample_point[3];
+} afm_geometry;
+
+/* demodulators: one sample of the deflection z at drive phase (c, sn) */
+/* The demodulators' state, held in locals over one MuJoCo step (in mjData, the
+ * compiler must assume every store into it may change the filters' next input). */
+typedef struct {
+  double li[2 * AFM_MAX_LP_ORDER], rms[AFM_MAX_LP_ORDER];
+  double count;  /* burst samples written so far */
+  long pos;      /* where the next one goes: count mod the ring's length */
+  mjtNum* burst;
+} afm_demod;
+
+static inline void demod_load(const afm_data* a, mjtNum* st, afm_demod* dm) {
+  memcpy(dm->li, st + a->li_adr, sizeof(double) * 2 * a->lockin_order);
+  memcpy(dm->rms, st + a->rms_adr, sizeof(double) * a->rms_order);
+  dm->count = st[a->nscalar_adr + S_BURST_COUNT];
+  dm->burst = a->burst_n ? st + a->burst_adr : NULL;
+  dm->pos = a->burst_n ? (long)dm->count % a->burst_n : 0;
+}
+
+static inline void demod_store(const afm_data* a, mjtNum* st, const afm_demod* dm) {
+  memcpy(st + a->li_adr, dm->li, sizeof(double) * 2 * a->lockin_order);
+  memcpy(st + a->rms_adr, dm->rms, sizeof(double) * a->rms_order);
+  st[a->nscalar_adr + S_BURST_COUNT] = dm->count;
+}
+
+/* one sample of the deflection z at drive phase (c, sn) through the demodulators */
+static inline void demodulate(const afm_data* a, afm_demod* dm, double z, double c,
+                              double sn) {
+  afm_lowpass_step(dm->li, a->lockin_order, a->alpha_lockin, z * c);
+  afm_lowpass_step(dm->li + a->lockin_order, a->lockin_order, a->alpha_lockin, z * sn);
+  afm_lowpass_step(dm->rms, a->rms_order, a->alpha_rms, z * z);
+  if (dm->burst) {  /* the raw deflection, at the demodulators' sample rate */
+    dm->burst[dm->pos] = z;
+    if (++dm->pos == a->burst_n) dm->pos = 0;
+    dm->count += 1.0;
+  }
+}
+
+/* ------------------------------------------------------------------------ */
+/* shared helpers                                                            */
+
+#define FAIL(...) do { mju_warning(__VA_ARGS__); return -1; } while (0)
+
+/* a numeric attribute of instance inst (dflt where absent); -1 (with a warning) where
+ * it is not a number */
+int afm_cfg_double(const mjModel* m, int inst, const char* key, double dflt, double* out);
+
+/* plugin_data holds constants only: a copied mjData gets its own copy */
+static inline void afm_copy_data(mjData* dest, const mjData* src, int inst, size_t size) {
+  void* a = malloc(size);
+  if (a) memcpy(a, (const void*)src->plugin_data[inst], size);
+  dest->plugin_data[inst] = (uintptr_t)a;
+}
+
+/* -1, with the message formatted into msg (n bytes) */
+static inline int afm_bad_state(char* msg, int n, const char* fmt, ...) {
+  if (msg && n > 0) {
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(msg, (size_t)n, fmt, ap);
+    va_end(ap);
+  }
+  return -1;
+}
+
+/* a whole number in [lo, hi] */
+static inline int afm_whole_in(double v, double lo, double hi) {
+  return isfinite(v) && v == floor(v) && v >= lo && v <= hi;
+}
+
+/* ------------------------------------------------------------------------ */
+/* across the probe's files                                                  */
+
+/* afm_probe_config.c: afm_data of instance inst from its attributes; -1 (with a
+ * warning naming the attribute and its limit) where they are invalid */
+int afm_probe_parse(const mjModel* m, int inst, afm_data* a);
+/* plugin_state and sensor sizes of instance inst (the nstate, nsensordata callbacks) */
+int afm_probe_nstate(const mjModel* m, int inst);
+int afm_probe_nsensordata(const mjModel* m, int inst, int sensor_id);
+/* afm_plugin.c: the tip, the dilated surface under it and their rates */
+void afm_probe_geometry(const mjModel* m, const mjData* d, const afm_data* a,
+                        afm_geometry* g);
+/* afm_plugin.c: the demodulators' outputs, and the servo period's bookkeeping, at the
+ * end of each MuJoCo step */
+void afm_probe_demodulator_outputs(const afm_data* a, mjtNum* st);
+void afm_probe_servo_tick(const afm_data* a, mjtNum* s);
+/* afm_fast.c: one MuJoCo step of the fast mode (st: the instance's plugin_state) */
+void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st);
+/* afm_servo.c: registers "afmsim.stage_servo"; checks a restored state of it */
+void afm_servo_register(void);
+int afm_servo_check_state(const void* data, const mjtNum* st, int nstate, char* msg, int n);
+
+#endif  /* AFMSIM_AFM_PLUGIN_H_ */
