@@ -122,7 +122,7 @@ def _normals(seed, counter, n):
 
 
 def test_thermal_normals_are_standard_normal():
-    """The thermal increments' normals (a ziggurat of 256 layers, afm_physics.c) against
+    """The thermal increments' normals (a ziggurat of 256 layers, afm_noise.c) against
     N(0, 1) on 2^24 draws of a fixed seed: 512 equiprobable bins (a chi-square test;
     each bin's count has a statistical error of 0.6 %, and a wrong layer or wedge
     moves it by far more), and the tail beyond the base layer's edge
