@@ -11,8 +11,11 @@ noise at 300 K) under each integrator, contact (the default) and rk4-fixed (the 
 it replaced), each against 1 mode without noise under the same integrator; runs
 alternate, best of --repeats. Then each integrator's accuracy on every force model
 (steady tapping on the grating line, and on a flat sample at 15 nm driven 100 Hz below
-f0), against the same plant converged (contact integrator, 1000 fine steps per cycle).
-The last line is the default tapping's speed-up over rk4-fixed.
+f0), against the same plant converged (contact integrator, 1000 fine steps per cycle),
+and the default against rk4-fixed at the fewest fine steps per cycle that give the
+same accuracy (the targets 1e-4, 0.05 deg, 1 %; for every model but LJ, and for every
+model). The last line is the default tapping's speed-up over rk4-fixed at the same
+steps.
 
     python benchmarks/bench_plant.py [--seconds 1.0] [--reference-spc 48]
                                      [--probe-seconds 0.1] [--repeats 3]
@@ -21,6 +24,7 @@ The last line is the default tapping's speed-up over rk4-fixed.
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import os
 import time
@@ -59,20 +63,45 @@ def settled(probe: dict, sample, z: float, drive_hz) -> tuple[float, float, floa
     return m.lockin_amplitude_m, m.lockin_phase_rad, m.mean_force_n
 
 
-def accuracy(integrator: str) -> dict[str, tuple[float, float, float]]:
+MODELS = ("dmt", "hertz", "lj", "jkr")
+TARGETS = (1e-4, 0.05, 0.01)  # amplitude, phase (deg), mean force: issue 13's table
+RK4_LADDER = (150, 200, 300, 400, 600, 800, 1200, 1600)  # fine steps per cycle
+
+
+@functools.cache
+def converged(model: str, case: int) -> tuple[float, float, float]:
+    _, sample, z, fd = ACCURACY_CASES[case]
+    return settled({"force_model": model} | CONVERGED, sample, z, fd)
+
+
+def accuracy(probe: dict) -> dict[str, tuple[float, float, float]]:
     """Worst |amplitude error|, |phase error| (deg) and |mean force error| per model."""
     out = {}
-    for model in ("dmt", "hertz", "lj", "jkr"):
+    for model in MODELS:
         worst = [0.0, 0.0, 0.0]
-        for _, sample, z, fd in ACCURACY_CASES:
-            ref = settled({"force_model": model} | CONVERGED, sample, z, fd)
-            got = settled({"force_model": model, "integrator": integrator}, sample, z, fd)
+        for case, (_, sample, z, fd) in enumerate(ACCURACY_CASES):
+            ref = converged(model, case)
+            got = settled({"force_model": model} | probe, sample, z, fd)
             errs = (abs(got[0] / ref[0] - 1), abs(math.degrees(got[1] - ref[1])),
                     abs(got[2] / ref[2] - 1))
             worst = [max(w, e) if math.isfinite(e) else math.inf
                      for w, e in zip(worst, errs, strict=True)]
         out[model] = tuple(worst)
     return out
+
+
+def meets(errors: tuple[float, float, float]) -> bool:
+    return all(e <= t for e, t in zip(errors, TARGETS, strict=True))
+
+
+def fewest_rk4_steps(models: tuple[str, ...]) -> int | None:
+    """The fewest fine steps per cycle of the ladder at which rk4-fixed meets the targets
+    for every one of models, or None."""
+    for n in RK4_LADDER:
+        errs = accuracy({"integrator": "rk4-fixed", "substeps_per_cycle": n})
+        if all(meets(errs[m]) for m in models):
+            return n
+    return None
 
 
 def main() -> None:
@@ -119,8 +148,27 @@ def main() -> None:
     print(f"{'model':6s} {'integrator':>10s} {'amplitude':>10s} {'phase deg':>10s} "
           f"{'mean force':>11s}")
     for integ in integrators:
-        for model, (ea, ep, ef) in accuracy(integ).items():
+        for model, (ea, ep, ef) in accuracy({"integrator": integ}).items():
             print(f"{model:6s} {integ:>10s} {ea:10.1e} {ep:10.4f} {ef:11.1e}")
+    print()
+
+    # The same accuracy: rk4-fixed at the fewest fine steps per cycle (of RK4_LADDER)
+    # that meet the targets, timed alternated with the default (best of --repeats)
+    print(f"the same accuracy (amplitude {TARGETS[0]:g}, phase {TARGETS[1]:g} deg, mean force "
+          f"{TARGETS[2]:.0%}), 1 mode:")
+    for label, models in (("every model but LJ", ("dmt", "hertz", "jkr")),
+                          ("every model", MODELS)):
+        n = fewest_rk4_steps(models)
+        if n is None:
+            print(f"  {label}: rk4-fixed meets the targets at none of {RK4_LADDER} steps")
+            continue
+        fast = slow = 0.0
+        for _ in range(args.repeats):
+            fast = max(fast, run(Plant(), args.probe_seconds)[0])
+            slow = max(slow, run(Plant(probe={"integrator": "rk4-fixed",
+                                              "substeps_per_cycle": n}), args.probe_seconds)[0])
+        print(f"  {label}: rk4-fixed needs {n} steps per cycle, {slow:.3f} sim s / wall s; "
+              f"the default (contact, 100) {fast:.3f}: {fast / slow:.1f}x")
     print()
     speedup = best["1 mode", "contact"] / best["1 mode", "rk4-fixed"]
     print(f"speed-up over rk4-fixed: {speedup:.1f}x")

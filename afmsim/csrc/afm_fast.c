@@ -162,16 +162,17 @@ static inline int event_within(const afm_data* a, const afm_contact* k, const do
  * The tip-sample force of a soft contact (DMT and Hertz at the defaults: w_c h < 0.2)
  * needs no pieces but those of the events; the stiff repulsion of LJ does. stiff: 0
  * where the caller found w_c h <= theta at the smallest gap the whole interval can
- * reach (then no piece is shortened for it). */
+ * reach (then no piece is shortened for it). piece: a copy of a->cant, whose
+ * propagators the pieces retime. */
 static void located_step(
     const afm_data* a, afm_contact* k, double* x, double t, double c, double sn,
     const afm_rotation* rot, double w, double fd, const afm_drive_response* dr, double amax0,
-    int stiff, double* fprev, double* impulse, double* work, double* fmax, double* gmin) {
+    int stiff, afm_cantilever* piece, double* fprev, double* impulse, double* work,
+    double* fmax, double* gmin) {
   const int nm = a->cant.nmodes;
   const double h = a->cant.h;
   double x0[2 * AFM_MAX_MODES], cs[6], rem = h, tt = t;
   afm_substep_out out;
-  afm_cantilever local;
   int events = 0;
   double fnear = *fprev;  /* |force| of the last piece, N */
   while (rem > 0.0) {
@@ -227,9 +228,8 @@ static void located_step(
         if (!event && level > 0 && tau == h / (double)(1 << level)) {
           cj = &a->cant_l[level - 1];
         } else {
-          local = a->cant;
-          afm_cantilever_prepare(&local, tau);
-          cj = &local;
+          afm_cantilever_retime(piece, tau);
+          cj = piece;
         }
         rotation(w, tau, &rp);
       }
@@ -295,6 +295,7 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
   afm_drive_response_init(&a->cant, fd, w, &dr);
   double cs[6];
   afm_demod dm;
+  afm_cantilever piece = a->cant;  /* the contact integrator's pieces retime a copy */
   demod_load(a, st, &dm);
   double amax0 = a->accel_margin;  /* drive and attraction, per unit... over the masses */
   for (int n = 0; n < nm; n++) amax0 += fabs(fd * a->cant.drive[n]) / a->cant.mass[n];
@@ -379,8 +380,8 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
               AFM_CONTACT_THETA * AFM_CONTACT_THETA;
       for (int i = 0; i < cr; i++) {
         if (contact && (stiff || event_within(a, &k, x, t0 + i * h, h, amax0, fprev))) {
-          located_step(a, &k, x, t0 + i * h, c, sn, &rot, w, fd, &dr, amax0, stiff, &fprev,
-                       &impulse, &work, &fmax, &gmin);
+          located_step(a, &k, x, t0 + i * h, c, sn, &rot, w, fd, &dr, amax0, stiff, &piece,
+                       &fprev, &impulse, &work, &fmax, &gmin);
         } else {  /* rk4-fixed's step, and the contact integrator's away from events */
           cs[0] = c; cs[1] = sn;
           cs[2] = c * ch - sn * sh; cs[3] = sn * ch + c * sh;

@@ -206,6 +206,19 @@ int afm_cantilever_prepare(afm_cantilever* c, double h) {
   return 0;
 }
 
+void afm_cantilever_retime(afm_cantilever* c, double h) {
+  for (int n = 0; n < c->nmodes; n++) {
+    const double* a = c->e_half[n];
+    damped_propagator(c->omega[n], c->q[n], 0.5 * h, c->e_half[n]);
+    double* e = c->e_full[n];
+    e[0] = a[0] * a[0] + a[1] * a[2];
+    e[1] = a[0] * a[1] + a[1] * a[3];
+    e[2] = a[2] * a[0] + a[3] * a[2];
+    e[3] = a[2] * a[1] + a[3] * a[3];
+  }
+  c->h = h;
+}
+
 void afm_drive_response_init(const afm_cantilever* c, double force, double omega,
                              afm_drive_response* r) {
   /* z = Re(Z e^{i theta}), Z = F / (k - m w^2 + i c w) for each mode */

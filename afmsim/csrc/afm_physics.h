@@ -212,6 +212,12 @@ typedef struct {
 /* Fills the propagators for step h. Returns 0, or -1 if a parameter is invalid. */
 int afm_cantilever_prepare(afm_cantilever* c, double h);
 
+/* The propagators of a prepared cantilever for another step h, without checks and
+ * without the noise factor (the contact integrator's pieces): E(h/2) as prepare
+ * computes it, E(h) = E(h/2)^2 (the flow's group property; one exponential and one
+ * sine-cosine per mode instead of two). */
+void afm_cantilever_retime(afm_cantilever* c, double h);
+
 /* Fills c->noise_chol for thermal energy kT (J) over the step c->h (after
  * afm_cantilever_prepare). A mode driven by white force noise of one-sided PSD 4 kT c_n
  * has the stationary covariance diag(kT / k_n, kT / m_n) (equipartition); over a step
