@@ -10,12 +10,12 @@ Then the probe variants of the same tapping (1 and 3 modes, with and without the
 noise at 300 K) under each integrator, contact (the default) and rk4-fixed (the rule
 it replaced), each against 1 mode without noise under the same integrator; runs
 alternate, best of --repeats. Then each integrator's accuracy on every force model
-(steady tapping on the grating line, and on a flat sample at 15 nm driven 100 Hz below
-f0), against the same plant converged (contact integrator, 1000 fine steps per cycle),
-and the default against rk4-fixed at the fewest fine steps per cycle that give the
-same accuracy (the targets 1e-4, 0.05 deg, 1 %; for every model but LJ, and for every
-model). The last line is the default tapping's speed-up over rk4-fixed at the same
-steps.
+(steady tapping on the grating line, on a flat sample at 30 nm, and at 15 nm driven
+100 Hz below f0), against the same plant converged (contact integrator, 1000 fine
+steps per cycle), and the default against rk4-fixed at the fewest fine steps per cycle
+that give the same accuracy (the targets 1e-4, 0.05 deg, 1 %; for every model but LJ,
+and for every model). The last line is the default tapping's speed-up over rk4-fixed
+at the same steps.
 
     python benchmarks/bench_plant.py [--seconds 1.0] [--reference-spc 48]
                                      [--probe-seconds 0.1] [--repeats 3]
@@ -49,7 +49,9 @@ def run(plant: Plant, sim_seconds: float) -> tuple[float, float]:
 
 
 CONVERGED = {"substeps_per_cycle": 1000, "coarse_ratio": 50}
+# JKR's flat 30 nm case is where rk4-fixed at 150 steps per cycle still misses the phase
 ACCURACY_CASES = (("tapping on the grating line", None, Z, None),
+                  ("flat, 30 nm", "flat", 10e-6 - 30e-9, None),
                   ("flat, 15 nm, 100 Hz below f0", "flat", 10e-6 - 15e-9, 349.9e3))
 
 
@@ -144,7 +146,8 @@ def main() -> None:
             print(f"{name:28s} {integ:>10s} {rate:15.3f} {best['1 mode', integ] / rate:14.2f}x")
     print()
 
-    print("accuracy against the converged plant (worst of the two cases above):")
+    print("accuracy against the converged plant, worst of: "
+          + "; ".join(name for name, *_ in ACCURACY_CASES))
     print(f"{'model':6s} {'integrator':>10s} {'amplitude':>10s} {'phase deg':>10s} "
           f"{'mean force':>11s}")
     for integ in integrators:
