@@ -96,11 +96,16 @@ def meets(errors: tuple[float, float, float]) -> bool:
     return all(e <= t for e, t in zip(errors, TARGETS, strict=True))
 
 
+@functools.cache
+def rk4_accuracy(steps_per_cycle: int) -> dict[str, tuple[float, float, float]]:
+    return accuracy({"integrator": "rk4-fixed", "substeps_per_cycle": steps_per_cycle})
+
+
 def fewest_rk4_steps(models: tuple[str, ...]) -> int | None:
     """The fewest fine steps per cycle of the ladder at which rk4-fixed meets the targets
     for every one of models, or None."""
     for n in RK4_LADDER:
-        errs = accuracy({"integrator": "rk4-fixed", "substeps_per_cycle": n})
+        errs = rk4_accuracy(n)
         if all(meets(errs[m]) for m in models):
             return n
     return None

@@ -117,14 +117,6 @@ static inline double zig_normal(uint64_t key, uint64_t* counter) {
 
 /* (the callers count in a local copy of *counter: stores through the pointer could
  * alias the tables, and the reloads would serialise the draws) */
-void afm_normal_pair(uint64_t seed, uint64_t* counter, double* z1, double* z2) {
-  const uint64_t key = splitmix64(seed);
-  uint64_t ctr = *counter;
-  *z1 = zig_normal(key, &ctr);
-  *z2 = zig_normal(key, &ctr);
-  *counter = ctr;
-}
-
 void afm_normal_fill(uint64_t seed, uint64_t* counter, int n, double* z) {
   const uint64_t key = splitmix64(seed);
   uint64_t ctr = *counter;

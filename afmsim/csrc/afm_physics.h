@@ -153,15 +153,13 @@ static inline double afm_lowpass_step(double* state, int order, double alpha, do
 /* ------------------------------------------------------------------------ */
 /* reproducible noise                                                        */
 
-/* Standard normal deviate, a pure function of (seed, counter). */
+/* Standard normal deviate, a pure function of (seed, counter) (Box-Muller; the
+ * reference configuration's thermal force, held over each MuJoCo step). */
 double afm_normal(uint64_t seed, uint64_t counter);
 
-/* Two independent standard normal deviates (the ziggurat method), a pure function of
- * (seed, *counter); advances *counter by the 64-bit words they took (1.03 each on
- * average). */
-void afm_normal_pair(uint64_t seed, uint64_t* counter, double* z1, double* z2);
-
-/* n standard normal deviates into z, as n / 2 calls of afm_normal_pair would give. */
+/* n standard normal deviates into z (the ziggurat method, as the thermal increments
+ * draw them), a pure function of (seed, *counter); advances *counter by the 64-bit
+ * words they took (1.03 a draw on average). */
 void afm_normal_fill(uint64_t seed, uint64_t* counter, int n, double* z);
 
 /* ------------------------------------------------------------------------ */
