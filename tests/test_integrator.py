@@ -102,3 +102,22 @@ def test_three_modes_match_the_highest_mode_rule(plant_cls, model, gap):
         k = int(np.argmax(np.abs(cr[:, mode])))
         assert abs(abs(c[k, mode]) / abs(cr[k, mode]) - 1) < 0.01, (mode, k + 1)
         assert abs(math.degrees(np.angle(c[k, mode] / cr[k, mode]))) < 1.0, (mode, k + 1)
+
+
+def test_jkr_pull_off_tolerances_do_not_grow_with_the_fine_step(plant_cls):
+    """JKR's pull-off, approached by halving the time left to it down to a sixteenth of
+    the event time scale, carries an error that grows as that last piece's length^3/2.
+    The scale is the fine step, at most a hundredth of the cycle: at 40 fine steps per
+    cycle on a flat sample at 30 nm the phase is within 0.05 deg of its value at 1000
+    (measured: 1e-4 deg; 1.76 deg when the scale was the fine step itself), the
+    amplitude within 1e-4 and the mean force within 1 % (3e-6, 3e-6)."""
+    z = 10e-6 - 30e-9
+
+    def run(**kw):
+        return settle(plant_cls(sample=flat(), probe={"force_model": "jkr"} | kw), z)
+
+    a = run(substeps_per_cycle=40, coarse_ratio=2)
+    ref = run(substeps_per_cycle=1000, coarse_ratio=50)
+    assert abs(math.degrees(a.lockin_phase_rad - ref.lockin_phase_rad)) < 0.05
+    assert abs(a.lockin_amplitude_m / ref.lockin_amplitude_m - 1) < 1e-4
+    assert abs(a.mean_force_n / ref.mean_force_n - 1) < 0.01

@@ -156,9 +156,13 @@ static inline int event_within(const afm_data* a, const afm_contact* k, const do
  * - at the force law's kink or jump (event_gap), where the gap's Taylor path from the
  *   piece's start (gap, rate and curvature with the force there) crosses it, so that
  *   no RK4 step straddles it (at fixed steps the error then depends on where the
- *   contact falls between them); JKR changes branch there. Splits closer than h / 64 to
+ *   contact falls between them); JKR changes branch there. Splits closer than he / 64 to
  *   a piece's ends are not made (the error of a kink there is (1/32)^2 of one mid-step);
- *   Newton's method on the stepped path then puts the end on the event gap.
+ *   Newton's method on the stepped path then puts the end on the event gap. he is the
+ *   fine step, at most a hundredth of the cycle (a->event_h): with fewer fine steps per
+ *   cycle the tolerances on the events stay those of a hundred (JKR's pull-off, whose
+ *   error grows as the last piece's length^3/2, missed the phase by 1.8 deg at 40 per
+ *   cycle with tolerances from the fine step, 0.05 deg with these).
  * The tip-sample force of a soft contact (DMT and Hertz at the defaults: w_c h < 0.2)
  * needs no pieces but those of the events; the stiff repulsion of LJ does. stiff: 0
  * where the caller found w_c h <= theta at the smallest gap the whole interval can
@@ -170,7 +174,7 @@ static void located_step(
     int stiff, afm_cantilever* piece, double* fprev, double* impulse, double* work,
     double* fmax, double* gmin) {
   const int nm = a->cant.nmodes;
-  const double h = a->cant.h;
+  const double h = a->cant.h, he = a->event_h;
   double x0[2 * AFM_MAX_MODES], cs[6], rem = h, tt = t;
   afm_substep_out out;
   int events = 0;
@@ -204,19 +208,19 @@ static void located_step(
         have_f = 1;
         gap_state(a, x, tt, k, fd * c, f, 1, e);
         const double tc = afm_first_crossing(e[0], e[1], e[2], ge, tau);
-        if (a->force.model == AFM_FORCE_JKR && k->jkr_contact && tc > h / 16.0) {
+        if (a->force.model == AFM_FORCE_JKR && k->jkr_contact && tc > he / 16.0) {
           /* towards JKR's pull-off, where F ~ sqrt(delta - delta_c), halves of the time
            * left to it, down to h / 16 (RK4's error on the root's singularity falls as
            * the last piece's length^3/2) */
           tau = 0.5 * tc;
-        } else if (tc > h / 64.0 && tc < tau - h / 64.0) {
+        } else if (tc > he / 64.0 && tc < tau - he / 64.0) {
           tau = tc;
           event = 1;
           events++;
         }
       }
     }
-    if (rem - tau < h / 64.0) tau = rem;  /* no sliver left over */
+    if (rem - tau < he / 64.0) tau = rem;  /* no sliver left over */
     const afm_cantilever* cj = &a->cant;
     afm_rotation rp = *rot;
     for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
@@ -241,9 +245,9 @@ static void located_step(
       double e1[3];
       gap_state(a, x, tt + tau, k, 0.0, 0.0, 0, e1);
       const double miss = e1[0] - ge;
-      if (fabs(miss) <= AFM_EVENT_TOL * fabs(e1[1]) * h || e1[1] == 0.0) break;
+      if (fabs(miss) <= AFM_EVENT_TOL * fabs(e1[1]) * he || e1[1] == 0.0) break;
       const double t_new = tau - miss / e1[1];
-      if (!(t_new > h / 64.0 && t_new < rem - h / 64.0)) break;
+      if (!(t_new > he / 64.0 && t_new < rem - he / 64.0)) break;
       tau = t_new;
       for (int n = 0; n < 2 * nm; n++) x[n] = x0[n];
     }

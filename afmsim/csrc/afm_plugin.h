@@ -111,6 +111,8 @@ typedef struct {
   afm_cantilever cant_2c; /* ... and at two coarse sub-steps (far from the sample) */
   afm_cantilever cant_l[AFM_LEVELS];  /* contact integrator: at h / 2^l, l = 1.. */
   double inv_mass_sum;    /* sum of 1 / m_n, 1/kg */
+  double event_h;  /* contact integrator: the time its event tolerances scale with, s (the
+                     fine step, at most a hundredth of the step frequency's cycle) */
   int ncoarse, coarse_ratio;
   int step_rule;    /* afm_step_rule */
   double fine_gap, far_gap, accel_margin;

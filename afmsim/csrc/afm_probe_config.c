@@ -308,6 +308,7 @@ int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
   a->coarse_ratio = cr_;
   a->nsub = a->ncoarse * cr_;
   double h = a->timestep / a->nsub;
+  a->event_h = spc >= 100.0 ? h : h * (spc / 100.0);
   a->cant_c = a->cant;
   if (!a->reference && (afm_cantilever_prepare(&a->cant, h) ||
                         afm_cantilever_prepare(&a->cant_c, h * cr_)))
