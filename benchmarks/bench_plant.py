@@ -14,8 +14,9 @@ alternate, best of --repeats. Then each integrator's accuracy on every force mod
 100 Hz below f0), against the same plant converged (contact integrator, 1000 fine
 steps per cycle), and the default against rk4-fixed at the fewest fine steps per cycle
 that give the same accuracy (the targets 1e-4, 0.05 deg, 1 %; for every model but LJ,
-and for every model). The last line is the default tapping's speed-up over rk4-fixed
-at the same steps.
+and for every model; 20 coarse steps per cycle, as in each integrator's own setting).
+The last line is the default tapping's speed-up over rk4-fixed at the same steps (100
+fine and 20 coarse steps per cycle, each integrator's own setting).
 
     python benchmarks/bench_plant.py [--seconds 1.0] [--reference-spc 48]
                                      [--probe-seconds 0.1] [--repeats 3]
@@ -67,7 +68,14 @@ def settled(probe: dict, sample, z: float, drive_hz) -> tuple[float, float, floa
 
 MODELS = ("dmt", "hertz", "lj", "jkr")
 TARGETS = (1e-4, 0.05, 0.01)  # amplitude, phase (deg), mean force: issue 13's table
-RK4_LADDER = (150, 200, 300, 400, 600, 800, 1200, 1600)  # fine steps per cycle
+# fine steps per cycle, each with 20 coarse steps per cycle as at rk4-fixed's own 100 and 5
+# (more coarse steps would make it dearer in free flight, which it steps as the default does)
+RK4_LADDER = (100, 120, 160, 200, 300, 400, 600, 800, 1200, 1600, 2000)
+
+
+def rk4_probe(steps_per_cycle: int) -> dict:
+    return {"integrator": "rk4-fixed", "substeps_per_cycle": steps_per_cycle,
+            "coarse_ratio": steps_per_cycle // 20}
 
 
 @functools.cache
@@ -98,7 +106,7 @@ def meets(errors: tuple[float, float, float]) -> bool:
 
 @functools.cache
 def rk4_accuracy(steps_per_cycle: int) -> dict[str, tuple[float, float, float]]:
-    return accuracy({"integrator": "rk4-fixed", "substeps_per_cycle": steps_per_cycle})
+    return accuracy(rk4_probe(steps_per_cycle))
 
 
 def fewest_rk4_steps(models: tuple[str, ...]) -> int | None:
@@ -173,8 +181,7 @@ def main() -> None:
         fast = slow = 0.0
         for _ in range(args.repeats):
             fast = max(fast, run(Plant(), args.probe_seconds)[0])
-            slow = max(slow, run(Plant(probe={"integrator": "rk4-fixed",
-                                              "substeps_per_cycle": n}), args.probe_seconds)[0])
+            slow = max(slow, run(Plant(probe=rk4_probe(n)), args.probe_seconds)[0])
         print(f"  {label}: rk4-fixed needs {n} steps per cycle, {slow:.3f} sim s / wall s; "
               f"the default (contact, 100) {fast:.3f}: {fast / slow:.1f}x")
     print()
