@@ -65,6 +65,23 @@ def test_minimum_gap_of_free_oscillation_is_the_swing(plant_cls):
     assert abs(m.min_gap_m / expected - 1) < 1e-3, (m.min_gap_m, expected)
 
 
+def test_peak_force_of_free_oscillation_is_the_attraction_at_the_top_of_the_swing(
+        plant_cls):
+    """100 nm above the sample no force is repulsive: the largest (least attractive)
+    force is -HR / 6 d^2 at the largest gap d, the resting gap plus the amplitude,
+    located inside the step that holds the top of the swing. With the coarse step at
+    T/10 the top (drive phase 90 deg at resonance) falls midway between two stage
+    evaluations: read there the force is 3.4 % too attractive (measured: the stages'
+    reading before the top was located; now 4e-5)."""
+    r, h = 7e-9, 1e-19
+    plant = plant_cls(sample=flat(), probe={"substeps_per_cycle": 40, "coarse_ratio": 4})
+    plant.reset(FREE_Z)
+    for _ in range(40):
+        m = plant.step(FREE_Z)
+    top = (10e-6 - m.stage_z_m) + m.lockin_amplitude_m
+    assert abs(m.peak_force_n / (-h * r / (6 * top * top)) - 1) < 1e-3
+
+
 def test_peak_force_is_the_force_law_at_the_smallest_gap(plant_cls):
     """Without viscosity the DMT force is largest at the smallest gap: the reported
     peak is the law at the reported minimum, both located inside the same step."""

@@ -103,8 +103,8 @@ def _scipy_kv_dissipation(gap0, eta, cycles=2400, tail=200):
 def test_viscous_dissipation_matches_scipy(plant_cls):
     """The dissipated power eta sqrt(R delta) ddot^2 switches on as sqrt(delta) at
     contact, so its quadrature over the ~10 fine steps in contact converges only as
-    h^1.5 (measured: +0.3 %, +0.7 %, -0.9 % at 100, 200, 400 steps per cycle); the
-    test allows 3 %."""
+    h^1.5 (measured: -1.8 %, -0.8 %, -0.3 % at 100, 200, 400 steps per cycle; rk4-fixed,
+    which steps across the contact, +0.3 %, +0.7 %, -0.9 %); the test allows 3 %."""
     eta, gap0 = 20.0, 40e-9
     plant = plant_cls(sample=flat(), probe={"viscosity": eta})
     m = run(plant, 10e-6 - gap0, 35)

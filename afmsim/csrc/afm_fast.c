@@ -78,39 +78,77 @@ static double hermite_peak_force(const afm_force_params* p, int jkr, const doubl
 }
 
 /* Smallest gap and largest force of a step from modal state x0 at time t0 to x1 at
- * t1 = t0 + h (drive force fd0, fd1 at the ends, tip-sample force f0 at the start),
- * from its stages (fmax_stages, the ends' gaps) and, where the gap has its minimum
- * inside the step, on the quintic Hermite path through the ends' gaps, rates and
- * second derivatives. Without viscosity each force law here is largest at the smallest
- * gap a step reaches (the force rises with indentation, and with distance in the
- * attraction); with it, the largest force on the path is searched for. */
+ * t1 = t0 + h (drive force fd0, fd1 at the ends, tip-sample force f0 at the start):
+ * at its ends (the force at the start, which is the exact state's; the end's is the
+ * next step's start, or the MuJoCo step's last force) and, where the gap has its
+ * minimum inside the step, on the quintic Hermite path through the ends' gaps, rates
+ * and second derivatives. Not at the RK4 stages between: their states are predictions
+ * (the second's pushed by the start's force alone), whose gaps in contact overshoot the
+ * path's (peak forces 0.4 % high at 60 steps per cycle). Without viscosity each force
+ * law here is largest at the smallest gap a step reaches where it is repulsive (the
+ * force rises with indentation), and at the largest where it is attractive only (it
+ * rises with distance); with it (in contact at an end or inside), the largest force on
+ * the path is searched for. */
 static inline void extrema(const afm_data* a, const afm_contact* k, const double* x0,
                            double t0, double fd0, double f0, const double* x1, double fd1,
-                           double h, double fmax_stages, double* fmax, double* gmin) {
+                           double h, double* fmax, double* gmin) {
   double e0[3], e1[3];
   gap_state(a, x0, t0, k, fd0, f0, 0, e0);
   gap_state(a, x1, t0 + h, k, fd1, 0.0, 0, e1);
   const double lo = e0[0] < e1[0] ? e0[0] : e1[0];
   if (lo < *gmin) *gmin = lo;
-  if (fmax_stages > *fmax) *fmax = fmax_stages;
-  if (!(e0[1] < 0.0 && e1[1] > 0.0)) return;  /* no minimum of the gap inside */
+  if (f0 > *fmax) *fmax = f0;
   const afm_force_params* p = k->force;
+  const int inside = e0[1] < 0.0 && e1[1] > 0.0;  /* a minimum of the gap inside */
+  const int viscous = p->viscosity > 0.0 &&
+      (inside || lo < (p->model == AFM_FORCE_DMT ? p->a0 : 0.0));
+  /* a maximum of the gap inside, while no force so far is repulsive: the attraction is
+   * weakest, the force largest, at the largest gap */
+  const int top = !viscous && e0[1] > 0.0 && e1[1] < 0.0 && *fmax < 0.0;
+  if (!inside && !viscous && !top) return;
   /* Where the gap curves upwards over the step, as at the bottom of a swing, it lies
    * above both tangents at the ends: max(g0 + r0 t, g1 - r1 (h - t)) >= max(g0 - h |r0|,
    * g1 - h r1). A step that cannot come below the smallest gap so far (with a factor 2
    * on that bound) cannot hold the smallest gap, nor, without viscosity, the largest
    * force (which is at the smallest gap); it is not searched. */
   const double floor0 = e0[0] + 2.0 * h * e0[1], floor1 = e1[0] - 2.0 * h * e1[1];
-  if (p->viscosity == 0.0 && (floor0 > floor1 ? floor0 : floor1) > *gmin) return;
+  if (inside && !viscous && (floor0 > floor1 ? floor0 : floor1) > *gmin) return;
   const double f1 = afm_force(p, e1[0], e1[1], k->jkr_contact);
   gap_state(a, x0, t0, k, fd0, f0, 1, e0);
   gap_state(a, x1, t0 + h, k, fd1, f1, 1, e1);
-  double s, gs = afm_hermite5_min(e0, e1, h, &s);
-  if (s < 0.0) return;
-  if (gs < *gmin) *gmin = gs;
-  const double f = p->viscosity > 0.0 ? hermite_peak_force(p, k->jkr_contact, e0, e1, h)
-                                      : afm_force(p, gs, 0.0, k->jkr_contact);
+  double s = -1.0, f;
+  if (top) {  /* the smallest of the negated gap */
+    const double n0[3] = {-e0[0], -e0[1], -e0[2]}, n1[3] = {-e1[0], -e1[1], -e1[2]};
+    const double gtop = -afm_hermite5_min(n0, n1, h, &s);
+    if (s < 0.0) return;
+    f = afm_force(p, gtop, 0.0, k->jkr_contact);
+  } else {
+    double gs = lo;
+    if (inside) {
+      gs = afm_hermite5_min(e0, e1, h, &s);
+      if (s >= 0.0 && gs < *gmin) *gmin = gs;
+    }
+    if (viscous) f = hermite_peak_force(p, k->jkr_contact, e0, e1, h);
+    else if (s >= 0.0) f = afm_force(p, gs, 0.0, k->jkr_contact);
+    else return;
+  }
   if (f > *fmax) *fmax = f;
+}
+
+/* extrema() for a coarse step whose gap stays above low, the bound gap_bound gave
+ * before it: where low is above the smallest gap so far and beyond 2 a0 (where every
+ * force law here rises with the gap and none depends on its rate: attraction only) and
+ * a force so far was repulsive, neither the step's gaps nor its forces can set a new
+ * extremum but its start's; the same numbers as extrema(), without its work. */
+static inline void extrema_coarse(const afm_data* a, const afm_contact* k, double low,
+                                  const double* x0, double t0, double fd0, double f0,
+                                  const double* x1, double fd1, double h, double* fmax,
+                                  double* gmin) {
+  if (low > *gmin && low > 2.0 * a->force.a0 && *fmax >= 0.0) {
+    if (f0 > *fmax) *fmax = f0;
+    return;
+  }
+  extrema(a, k, x0, t0, fd0, f0, x1, fd1, h, fmax, gmin);
 }
 
 /* The gap (m) at which the force law is next not smooth, for the contact integrator:
@@ -255,8 +293,7 @@ static void located_step(
                                                         : fabs(out.start_force);
     *impulse += out.mean_force * tau;
     *work += out.work;
-    extrema(a, k, x0, tt, fd * c, out.start_force, x, fd * cs[4], tau, out.max_force, fmax,
-            gmin);
+    extrema(a, k, x0, tt, fd * c, out.start_force, x, fd * cs[4], tau, fmax, gmin);
     tt += tau;
     rem -= tau;
     c = cs[4];
@@ -321,14 +358,15 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
     const int maybe_far = k.tip_rest + znow - (k.surface0 + k.surface_rate * t0) > a->far_gap;
     if (coarse && maybe_far && (!thermal || contact) && ic + 1 < a->ncoarse) {
       const double ce2 = ce * ccf - se * scf, se2 = se * ccf + ce * scf;
-      if (gap_bound(a, &a->cant_2c, x, &k, &dr, amax0, t0, c, sn, ce2, se2) > a->far_gap) {
+      const double low2 = gap_bound(a, &a->cant_2c, x, &k, &dr, amax0, t0, c, sn, ce2, se2);
+      if (low2 > a->far_gap) {
         cs[0] = c; cs[1] = sn; cs[2] = ce; cs[3] = se; cs[4] = ce2; cs[5] = se2;
         for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
         afm_cantilever_step2(&a->cant_2c, x, t0, &k, &dr, cs, &out);
         impulse += out.mean_force * 2.0 * hc;
         work += out.work;
-        extrema(a, &k, x0, t0, fd * c, out.start_force, x, fd * ce2, 2.0 * hc, out.max_force,
-                &fmax, &gmin);
+        extrema_coarse(a, &k, low2, x0, t0, fd * c, out.start_force, x, fd * ce2, 2.0 * hc,
+                       &fmax, &gmin);
         if (thermal) {
           /* the exact increment over 2 hc is E(hc) w1 + w2, w1 and w2 those of its halves;
            * the midpoint has w1 */
@@ -367,8 +405,8 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
       else afm_cantilever_step(&a->cant_c, x, t0, &k, &dr, cs, NULL, &out);
       impulse += out.mean_force * hc;
       work += out.work;
-      extrema(a, &k, x0, t0, fd * c, out.start_force, x, fd * ce, hc, out.max_force, &fmax,
-              &gmin);
+      extrema_coarse(a, &k, low, x0, t0, fd * c, out.start_force, x, fd * ce, hc, &fmax,
+                     &gmin);
       /* the thermal increment of the step, added at its end (the force saw the path
        * without it) */
       if (thermal) afm_cantilever_add_noise(&a->cant_c, x, a->seed, &ctr);
@@ -394,8 +432,8 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
           afm_cantilever_step(&a->cant, x, t0 + i * h, &k, &dr, cs, NULL, &out);
           impulse += out.mean_force * h;
           work += out.work;
-          extrema(a, &k, x0, t0 + i * h, fd * c, out.start_force, x, fd * cs[4], h,
-                  out.max_force, &fmax, &gmin);
+          extrema(a, &k, x0, t0 + i * h, fd * c, out.start_force, x, fd * cs[4], h, &fmax,
+                  &gmin);
           if (contact) {
             fprev = fabs(out.max_force) > fabs(out.start_force) ? fabs(out.max_force)
                                                                 : fabs(out.start_force);
@@ -440,6 +478,7 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
   s[S_RATE] = k.surface_rate;
   s[S_GAP] = g.tip[2] + z - g.surface;
   s[S_F] = afm_force(&a->force, s[S_GAP], zdot - k.surface_rate, k.jkr_contact);
+  if (s[S_F] > s[S_ACC_FMAX]) s[S_ACC_FMAX] = s[S_F];  /* the last step's end */
   s[S_SURF_PREV] = g.surface;
   double th = s[S_THETA] + w * dt;
   th = fmod(th, 2.0 * M_PI);

@@ -504,7 +504,9 @@ double afm_hermite5_min(const double e0[3], const double e1[3], double h, double
     if (!(sn > 0.0 && sn < 1.0)) break;
     const double ds = sn - s;
     s = sn;
-    if (fabs(ds) < 1e-12) break;
+    /* quadratic convergence: the next step would be ~1e-18, below the rounding of the
+     * rate (a tolerance of 1e-12 ran to the 8 iterations on rounding alone) */
+    if (fabs(ds) < 1e-9) break;
   }
   afm_hermite5(e0, e1, h, s, &g, &rate, &curv);
   if (!(g < lo)) return lo;

@@ -143,6 +143,13 @@ double afm_lowpass_alpha(int order, double bandwidth_hz, double h);
 
 /* One sample through the cascade (state has `order` entries); returns output. */
 static inline double afm_lowpass_step(double* state, int order, double alpha, double x) {
+  if (order == 3) {  /* the default, unrolled: 9 sections per demodulator sample */
+    const double s0 = state[0] + alpha * (x - state[0]);
+    const double s1 = state[1] + alpha * (s0 - state[1]);
+    const double s2 = state[2] + alpha * (s1 - state[2]);
+    state[0] = s0; state[1] = s1; state[2] = s2;
+    return s2;
+  }
   for (int i = 0; i < order; i++) {
     state[i] += alpha * (x - state[i]);
     x = state[i];
