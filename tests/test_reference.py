@@ -102,15 +102,16 @@ def _scipy_kv_dissipation(gap0, eta, cycles=2400, tail=200):
 
 def test_viscous_dissipation_matches_scipy(plant_cls):
     """The dissipated power eta sqrt(R delta) ddot^2 switches on as sqrt(delta) at
-    contact, so its quadrature over the ~10 fine steps in contact converges only as
-    h^1.5 (measured: -1.8 %, -0.8 %, -0.3 % at 100, 200, 400 steps per cycle; rk4-fixed,
-    which steps across the contact, +0.3 %, +0.7 %, -0.9 %); the test allows 3 %."""
+    contact. RK4's weights on the pieces that start or end there converge only as
+    h^1.5 (measured: -1.8 %, -0.8 %, -0.3 % at 100, 200, 400 steps per cycle); the
+    contact integrator weighs them by a rule exact for sqrt(s) (a + b s): -0.16 %,
+    -0.05 %, -0.01 %. The test allows 0.5 %."""
     eta, gap0 = 20.0, 40e-9
     plant = plant_cls(sample=flat(), probe={"viscosity": eta})
     m = run(plant, 10e-6 - gap0, 35)
     expected = _scipy_kv_dissipation(gap0, eta)
     assert expected > 0
-    assert abs(m.dissipated_energy_j / expected - 1) < 0.03
+    assert abs(m.dissipated_energy_j / expected - 1) < 0.005
 
 
 def test_jkr_loop_energy_per_cycle():

@@ -215,7 +215,8 @@ static void located_step(
   const double h = a->cant.h, he = a->event_h;
   double x0[2 * AFM_MAX_MODES], cs[6], rem = h, tt = t;
   afm_substep_out out;
-  int events = 0;
+  int events = 0, onset = 0;  /* onset: the piece starts where the tip entered contact */
+  const int kv = a->force.viscosity > 0.0;
   double fnear = *fprev;  /* |force| of the last piece, N */
   while (rem > 0.0) {
     double e[3], amax = amax0, ge = 0.0;
@@ -291,6 +292,14 @@ static void located_step(
     }
     fnear = fabs(out.max_force) > fabs(out.start_force) ? fabs(out.max_force)
                                                         : fabs(out.start_force);
+    if (kv && (onset || (event && e[0] < ge))) {
+      /* Kelvin-Voigt power goes as sqrt(delta), delta ~ t from where the tip enters or
+       * leaves the contact at one end of the piece: a rule exact for sqrt(s) (a + b s)
+       * from the midpoint and the other end (RK4's weights are 4 % low on sqrt(s)) */
+      const double other = onset ? out.power[2] : out.power[0];
+      out.work = tau * (AFM_KV_MID * out.power[1] + AFM_KV_END * other);
+    }
+    onset = kv && event && e[0] > ge;
     *impulse += out.mean_force * tau;
     *work += out.work;
     extrema(a, k, x0, tt, fd * c, out.start_force, x, fd * cs[4], tau, fmax, gmin);

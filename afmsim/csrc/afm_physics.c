@@ -298,9 +298,13 @@ static void step_one_mode(const afm_cantilever* c, double* x, double t, const af
   if (f4 > fmax) fmax = f4;
   out->max_force = fmax;
   out->min_gap = gmin;
-  out->work = p->viscosity == 0.0 ? 0.0 :
-      h * (dissipation(p, g1, r1) + 2.0 * (dissipation(p, g2, r2) + dissipation(p, g3, r3)) +
-           dissipation(p, g4, r4)) / 6.0;
+  out->work = 0.0;
+  if (p->viscosity != 0.0) {
+    const double p1 = dissipation(p, g1, r1), p2 = dissipation(p, g2, r2);
+    const double p3 = dissipation(p, g3, r3), p4 = dissipation(p, g4, r4);
+    out->work = h * (p1 + 2.0 * (p2 + p3) + p4) / 6.0;
+    out->power[0] = p1; out->power[1] = 0.5 * (p2 + p3); out->power[2] = p4;
+  }
 }
 
 /* The deviation y = x - x_p from the driven steady state x_p obeys the free damped
@@ -373,9 +377,13 @@ void afm_cantilever_step(const afm_cantilever* c, double* x, double t, const afm
   out->max_force = fmax;
   out->min_gap = gmin;
   const afm_force_params* p = k->force;
-  out->work = p->viscosity == 0.0 ? 0.0 :
-      h * (dissipation(p, g[0], r[0]) + 2.0 * (dissipation(p, g[1], r[1]) +
-           dissipation(p, g[2], r[2])) + dissipation(p, g[3], r[3])) / 6.0;
+  out->work = 0.0;
+  if (p->viscosity != 0.0) {
+    double pw[4];
+    for (int i = 0; i < 4; i++) pw[i] = dissipation(p, g[i], r[i]);
+    out->work = h * (pw[0] + 2.0 * (pw[1] + pw[2]) + pw[3]) / 6.0;
+    out->power[0] = pw[0]; out->power[1] = 0.5 * (pw[1] + pw[2]); out->power[2] = pw[3];
+  }
 }
 
 static void step2_one_mode(const afm_cantilever* c, double* x, double t, const afm_contact* k,

@@ -206,6 +206,8 @@ typedef struct {
   double work;         /* energy dissipated by the Kelvin-Voigt term, J (>= 0)     */
   double mid_deflection; /* afm_cantilever_step2: deflection at the midpoint stage, m */
   double start_force;    /* force at the first stage (the step's start), N */
+  double power[3];  /* Kelvin-Voigt power at the start, the midpoint (the mean of its two
+                       stages) and the end stage, W (set only with viscosity) */
 } afm_substep_out;
 
 /* The driven steady state of the linear modes: z_n = zr_n cos(theta) - zi_n sin(theta). */

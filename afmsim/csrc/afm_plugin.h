@@ -76,6 +76,10 @@ enum {
  * AFM_EVENT_TOL h times the gap's rate (the time to AFM_EVENT_TOL of a step) */
 #define AFM_EVENT_NEWTON 3
 #define AFM_EVENT_TOL 1e-3
+/* weights of the midpoint and of the far end for the integral over a piece of
+ * sqrt(s) (a + b s), s from the end where it vanishes: 8 sqrt(2) / 15 and 2 / 15 */
+#define AFM_KV_MID 0.7542472332656508
+#define AFM_KV_END 0.13333333333333333
 /* contact integrator: the demodulators' samples per cycle of the highest mode, at least */
 #define AFM_SAMPLES_PER_MODE_CYCLE 2.5
 
