@@ -249,7 +249,7 @@ static void located_step(
         const double tc = afm_first_crossing(e[0], e[1], e[2], ge, tau);
         if (a->force.model == AFM_FORCE_JKR && k->jkr_contact && tc > he / 16.0) {
           /* towards JKR's pull-off, where F ~ sqrt(delta - delta_c), halves of the time
-           * left to it, down to h / 16 (RK4's error on the root's singularity falls as
+           * left to it, down to he / 16 (RK4's error on the root's singularity falls as
            * the last piece's length^3/2) */
           tau = 0.5 * tc;
         } else if (tc > he / 64.0 && tc < tau - he / 64.0) {
