@@ -128,8 +128,21 @@ static inline void extrema(const afm_data* a, const afm_contact* k, const double
       gs = afm_hermite5_min(e0, e1, h, &s);
       if (s >= 0.0 && gs < *gmin) *gmin = gs;
     }
-    if (viscous) f = hermite_peak_force(p, k->jkr_contact, e0, e1, h);
-    else if (s >= 0.0) f = afm_force(p, gs, 0.0, k->jkr_contact);
+    if (viscous && inside) {
+      f = hermite_peak_force(p, k->jkr_contact, e0, e1, h);
+    } else if (viscous) {
+      /* searched only where the parabola through the forces at the ends and at the
+       * midpoint of the path rises at the start and falls at the end (a peak inside);
+       * else the largest of the three */
+      double g, r, dd;
+      afm_hermite5(e0, e1, h, 0.5, &g, &r, &dd);
+      const double fm = afm_force(p, g, r, k->jkr_contact);
+      const double cq = 2.0 * (f0 - 2.0 * fm + f1), bq = f1 - f0 - cq;
+      if (cq < 0.0 && bq > 0.0 && bq + 2.0 * cq < 0.0)
+        f = hermite_peak_force(p, k->jkr_contact, e0, e1, h);
+      else
+        f = fm > f1 ? fm : f1;
+    } else if (s >= 0.0) f = afm_force(p, gs, 0.0, k->jkr_contact);
     else return;
   }
   if (f > *fmax) *fmax = f;
