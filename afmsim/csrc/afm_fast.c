@@ -230,6 +230,10 @@ static void located_step(
   afm_substep_out out;
   int events = 0, onset = 0;  /* onset: the piece starts where the tip entered contact */
   const int kv = a->force.viscosity > 0.0;
+  /* no split within he / 64 of a piece's ends, but at JKR's jumps: there the force steps
+   * by the jump, and a piece that straddles one errs by it times the overlap (at he / 64
+   * the peak force of a 15 nm tapping read 0.9 % high) */
+  const double sliver = a->force.model == AFM_FORCE_JKR ? 0.0 : he / 64.0;
   double fnear = *fprev;  /* |force| of the last piece, N */
   while (rem > 0.0) {
     double e[3], amax = amax0, ge = 0.0;
@@ -265,14 +269,14 @@ static void located_step(
            * left to it, down to he / 16 (RK4's error on the root's singularity falls as
            * the last piece's length^3/2) */
           tau = 0.5 * tc;
-        } else if (tc > he / 64.0 && tc < tau - he / 64.0) {
+        } else if (tc > sliver && tc < tau - sliver) {
           tau = tc;
           event = 1;
           events++;
         }
       }
     }
-    if (rem - tau < he / 64.0) tau = rem;  /* no sliver left over */
+    if (rem - tau < sliver) tau = rem;  /* no sliver left over */
     const afm_cantilever* cj = &a->cant;
     afm_rotation rp = *rot;
     for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
@@ -299,7 +303,7 @@ static void located_step(
       const double miss = e1[0] - ge;
       if (fabs(miss) <= AFM_EVENT_TOL * fabs(e1[1]) * he || e1[1] == 0.0) break;
       const double t_new = tau - miss / e1[1];
-      if (!(t_new > he / 64.0 && t_new < rem - he / 64.0)) break;
+      if (!(t_new > sliver && t_new < rem - sliver)) break;
       tau = t_new;
       for (int n = 0; n < 2 * nm; n++) x[n] = x0[n];
     }
