@@ -253,9 +253,9 @@ class Plant:
     sample: a HeightMap to put into the sample heightfield (default: the model's).
     probe: overrides of the probe plugin configuration (see PROBE_KEYS); "integrator"
         picks the fast cantilever's sub-step rule: "contact" (default: steps from the
-        tip's motion and the contact, split at the force law's kinks and jumps, higher
-        modes carried exactly) or "rk4-fixed" (the rule before it, per cycle of the
-        highest mode).
+        tip's motion and the contact, split at the force law's kinks and jumps, a
+        contact's pieces laid out from its onset, higher modes carried exactly) or
+        "rk4-fixed" (the rule before it, per cycle of the highest mode).
     reference: replace the fast cantilever by an ordinary MuJoCo slide joint
         stepped by MuJoCo's RK4 at reference_steps_per_cycle steps per cycle.
     edit: a function that changes any other parameter of the model before it is

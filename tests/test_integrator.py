@@ -121,3 +121,44 @@ def test_jkr_pull_off_tolerances_do_not_grow_with_the_fine_step(plant_cls):
     assert abs(math.degrees(a.lockin_phase_rad - ref.lockin_phase_rad)) < 0.05
     assert abs(a.lockin_amplitude_m / ref.lockin_amplitude_m - 1) < 1e-4
     assert abs(a.mean_force_n / ref.mean_force_n - 1) < 0.01
+
+
+@pytest.mark.parametrize("model", ["hertz", "jkr"])
+@pytest.mark.parametrize("gap,drive_hz", [(15e-9, 349.9e3), (50e-9, None)])
+def test_peak_force_and_min_gap_within_a_thousandth(plant_cls, model, gap, drive_hz):
+    """The peak force and the smallest gap of steady tapping on a flat sample within
+    0.1 % of the plant at 1000 fine steps per cycle (issue 16's target). Driven 100 Hz
+    below f0 at 15 nm, the contact drifts along the grid of fine steps and the tick's
+    peak is the worst place it takes there; at 50 nm the contact is short, 3.6 % of the
+    cycle. Contact pieces laid out from the onset, at least AFM_CONTACT_PIECES of them
+    (measured, peak force: Hertz +0.015 % and -0.003 %, JKR -0.023 % and -0.041 %); on
+    the fine grid, as before, Hertz +0.150 % and -0.168 %, JKR +0.145 % and -0.118 %
+    (+0.89 % at 15 nm while JKR's jump-in could fall in a piece's last 64th)."""
+    z = 10e-6 - gap
+    probe = {"force_model": model} | ({"drive_frequency": drive_hz} if drive_hz else {})
+
+    def run(**kw):
+        return settle(plant_cls(sample=flat(), probe=probe | kw), z)
+
+    m = run()
+    ref = run(substeps_per_cycle=1000, coarse_ratio=50)
+    assert abs(m.peak_force_n / ref.peak_force_n - 1) < 1e-3
+    assert abs(m.min_gap_m / ref.min_gap_m - 1) < 1e-3
+
+
+@pytest.mark.parametrize("model", ["hertz", "jkr"])
+def test_steady_tapping_with_three_modes_is_periodic(plant_cls, model):
+    """Tapping at 30 nm with three modes, driven at f0, settles on a motion periodic in
+    the drive: mode 1 read at the end of each MuJoCo step (seven whole cycles apart)
+    repeats within 0.1 pm (measured: 2e-6 pm, the transient's rest). A layout of pieces
+    that changes with the state can instead sustain a slow oscillation of its own (one
+    that let contact pieces run on past the demodulators' sample times did: 60 pm, the
+    peak force 1.5 % high)."""
+    z = 10e-6 - 30e-9
+    plant = plant_cls(sample=flat(), probe={"force_model": model, "nmodes": 3})
+    settle(plant, z, ticks=60)
+    q = []
+    for _ in range(100):
+        mujoco.mj_step(plant.model, plant.data)
+        q.append(plant.data.plugin_state[plant._state_adr])
+    assert np.ptp(q) < 1e-13

@@ -199,8 +199,36 @@ static inline int event_within(const afm_data* a, const afm_contact* k, const do
   return can_cross(e[0] - ge, e[1], h, amax * h * h);
 }
 
-/* One fine step of the contact integrator, of length h = a->cant.h from interval time t
- * at drive phase (c, sn) (rot: its rotations over h), in pieces:
+/* A piece that starts (at_start) or ends where the tip enters or leaves Hertz's contact,
+ * whose force there rises as s^3/2 (s the time from that end): its update and mean force
+ * by weights on the RK4 stages exact for a + b s^3/2 + c s^5/2 instead of 1/6, 2/3, 1/6
+ * (on s^3/2 RK4's read 0.6 % off). Not for DMT, whose error there is the attraction's
+ * outside a0 (with them its peak force moved from 5e-4 to 1.1e-3 of the converged plant's
+ * at 100 steps per cycle; Hertz's from 6e-4 to 1.5e-4). cj: the piece's propagators,
+ * out its stages. */
+static void singular_end(const afm_data* a, const afm_cantilever* cj, double* x,
+                         afm_substep_out* out, int at_start) {
+  const double w0 = at_start ? AFM_S32_NEAR : AFM_S32_FAR;
+  const double w1 = at_start ? AFM_S32_FAR : AFM_S32_NEAR;
+  const double d0 = w0 - 1.0 / 6.0, dm = AFM_S32_MID - 2.0 / 3.0, d1 = w1 - 1.0 / 6.0;
+  const double f0 = out->start_force, fm = out->mid_force, f1 = out->end_force;
+  for (int n = 0; n < a->cant.nmodes; n++) {
+    const double hm = cj->h / a->cant.mass[n];
+    const double* e1 = cj->e_half[n];
+    const double* e2 = cj->e_full[n];
+    x[2 * n] += hm * (d0 * f0 * e2[1] + dm * fm * e1[1]);
+    x[2 * n + 1] += hm * (d0 * f0 * e2[3] + dm * fm * e1[3] + d1 * f1);
+  }
+  out->mean_force = w0 * f0 + AFM_S32_MID * fm + w1 * f1;
+}
+
+/* the drive's rotations over the halvings h / 2^l of the fine step, l = 1..AFM_LEVELS,
+ * computed as they are first needed in a MuJoCo step (bit l of have) */
+typedef struct { afm_rotation r[AFM_LEVELS]; unsigned have; } level_rotations;
+
+/* The contact integrator over span (s) from interval time t at drive phase (*cp, *snp),
+ * in pieces, up to the end of the span or of the first piece that ends at an event
+ * (returned: the time advanced; the phase at its end in *cp, *snp):
  * - from the contact's own time scale: a piece is at most theta / w_c, where w_c^2 =
  *   |dF/dd| sum 1/m_n is the rate the interaction's stiffness gives the tip at the
  *   smallest gap the piece can reach on the force-free path (h / 2^l, l <= AFM_LEVELS);
@@ -217,19 +245,22 @@ static inline int event_within(const afm_data* a, const afm_contact* k, const do
  * The tip-sample force of a soft contact (DMT and Hertz at the defaults: w_c h < 0.2)
  * needs no pieces but those of the events; the stiff repulsion of LJ does. stiff: 0
  * where the caller found w_c h <= theta at the smallest gap the whole interval can
- * reach (then no piece is shortened for it). piece: a copy of a->cant, whose
- * propagators the pieces retime. */
-static void located_step(
-    const afm_data* a, afm_contact* k, double* x, double t, double c, double sn,
-    const afm_rotation* rot, double w, double fd, const afm_drive_response* dr, double amax0,
-    int stiff, afm_cantilever* piece, double* fprev, double* impulse, double* work,
+ * reach (then no piece is shortened for it). base (rotations base_rot): the propagators
+ * of a piece as long as the span is meant to be; piece: a copy of a->cant, whose
+ * propagators other pieces retime. onset: the span starts where the tip entered the
+ * contact. */
+static double located_span(
+    const afm_data* a, afm_contact* k, double* x, double t, double span, double* cp,
+    double* snp, const afm_cantilever* base, const afm_rotation* base_rot, double w,
+    double fd, const afm_drive_response* dr, double amax0, int stiff, int onset,
+    afm_cantilever* piece, level_rotations* rl, double* fprev, double* impulse, double* work,
     double* fmax, double* gmin) {
   const int nm = a->cant.nmodes;
   const double h = a->cant.h, he = a->event_h;
-  double x0[2 * AFM_MAX_MODES], cs[6], rem = h, tt = t;
+  double x0[2 * AFM_MAX_MODES], cs[6], rem = span, tt = t, c = *cp, sn = *snp;
   afm_substep_out out;
-  int events = 0, onset = 0;  /* onset: the piece starts where the tip entered contact */
   const int kv = a->force.viscosity > 0.0;
+  const int s32 = a->force.model == AFM_FORCE_HERTZ;  /* singular_end's weights */
   /* no split within he / 64 of a piece's ends, but at JKR's jumps: there the force steps
    * by the jump, and a piece that straddles one errs by it times the overlap (at he / 64
    * the peak force of a 15 nm tapping read 0.9 % high) */
@@ -258,7 +289,7 @@ static void located_step(
      * the event gap; the force at the start is then the step's first stage too */
     int event = 0, have_f = 0;
     double f = 0.0;
-    if (events < 4 && event_gap(a, k->jkr_contact, &ge)) {
+    if (event_gap(a, k->jkr_contact, &ge)) {
       if (can_cross(e[0] - ge, e[1], tau, (amax + fnear * a->inv_mass_sum) * tau * tau)) {
         f = afm_force(&a->force, e[0], e[1], k->jkr_contact);
         have_f = 1;
@@ -272,31 +303,41 @@ static void located_step(
         } else if (tc > sliver && tc < tau - sliver) {
           tau = tc;
           event = 1;
-          events++;
         }
       }
     }
     if (rem - tau < sliver) tau = rem;  /* no sliver left over */
-    const afm_cantilever* cj = &a->cant;
-    afm_rotation rp = *rot;
+    const afm_cantilever* cj = base;
+    afm_rotation rp = *base_rot;
     for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
     /* an event's piece ends where the step's own path meets the event gap: the Taylor
      * path's time, corrected by Newton's method on the stepped end gap (the force
      * along the piece bends the path: JKR's towards pull-off) */
     for (int iter = 0;; iter++) {
-      if (tau != h) {
-        if (!event && level > 0 && tau == h / (double)(1 << level)) {
+      if (tau != base->h) {
+        if (tau == h) {
+          cj = &a->cant;
+        } else if (!event && level > 0 && tau == h / (double)(1 << level)) {
           cj = &a->cant_l[level - 1];
         } else {
           afm_cantilever_retime(piece, tau);
           cj = piece;
         }
-        rotation(w, tau, &rp);
+        if (level > 0 && cj == &a->cant_l[level - 1]) {
+          if (!(rl->have & (1u << level))) {
+            rotation(w, tau, &rl->r[level - 1]);
+            rl->have |= 1u << level;
+          }
+          rp = rl->r[level - 1];
+        } else {
+          rotation(w, tau, &rp);
+        }
       }
       cs[0] = c; cs[1] = sn;
       cs[2] = c * rp.ch - sn * rp.sh; cs[3] = sn * rp.ch + c * rp.sh;
       cs[4] = c * rp.cf - sn * rp.sf; cs[5] = sn * rp.cf + c * rp.sf;
       afm_cantilever_step(cj, x, tt, k, dr, cs, have_f ? &f : NULL, &out);
+      if (s32 && (onset || (event && e[0] < ge))) singular_end(a, cj, x, &out, onset);
       if (!event || iter == AFM_EVENT_NEWTON) break;
       double e1[3];
       gap_state(a, x, tt + tau, k, 0.0, 0.0, 0, e1);
@@ -316,7 +357,7 @@ static void located_step(
       const double other = onset ? out.power[2] : out.power[0];
       out.work = tau * (AFM_KV_MID * out.power[1] + AFM_KV_END * other);
     }
-    onset = kv && event && e[0] > ge;
+    onset = 0;
     *impulse += out.mean_force * tau;
     *work += out.work;
     extrema(a, k, x0, tt, fd * c, out.start_force, x, fd * cs[4], tau, fmax, gmin);
@@ -328,8 +369,53 @@ static void located_step(
       if (k->jkr_contact) *work += a->jkr_loop;  /* pull-off closes the loop */
       k->jkr_contact = !k->jkr_contact;
     }
+    if (event) break;  /* the caller lays out what follows the event */
   }
   *fprev = fnear;
+  *cp = c;
+  *snp = sn;
+  return tt - t;
+}
+
+/* The contact integrator's contact: on while the tip is in it, t_on its onset, t_grid
+ * the origin of its pieces (interval times of the current MuJoCo step), hk their length. */
+typedef struct { int on; double t_on, t_grid, hk; } contact_phase;
+
+/* A contact begins at interval time t, the tip's modal state x, its gap closing at rate:
+ * pieces of equal length, at least AFM_CONTACT_PIECES over the time the free first mode
+ * would take to turn the tip and bring it back, 2 |rate| / (w1^2 A1) (A1 its amplitude;
+ * a contact ends sooner, its repulsion turning the tip faster), and no longer than the
+ * fine step; after twice that time, fine steps (a JKR contact lasts until pull-off).
+ * cant_k, rot_k: the propagators and the drive's rotations over the pieces. */
+static void contact_begin(const afm_data* a, contact_phase* ph, double t, const double* x,
+                          double rate, double w, afm_cantilever* cant_k, afm_rotation* rot_k) {
+  const double h = a->cant.h, w1 = a->cant.omega[0];
+  const double amp = sqrt(x[0] * x[0] + x[1] * x[1] / (w1 * w1));
+  double hk = h;
+  if (amp > 0.0) {
+    const double turn = 2.0 * fabs(rate) / (w1 * w1 * amp);
+    if (turn < AFM_CONTACT_PIECES * h) hk = turn / AFM_CONTACT_PIECES;
+  }
+  ph->on = 1;
+  ph->t_on = ph->t_grid = t;
+  if (hk != cant_k->h) {
+    if (hk == h) *cant_k = a->cant;
+    else afm_cantilever_retime(cant_k, hk);
+    rotation(w, hk, rot_k);
+  }
+  ph->hk = hk;
+}
+
+/* JKR's branch after a step ending at interval time t: pull-off below the critical
+ * indentation (closing the loop's energy), contact from a gap of 0 */
+static inline void jkr_update(const afm_data* a, afm_contact* k, const double* x, double t,
+                              double* work) {
+  double z = 0.0;
+  for (int n = 0; n < a->cant.nmodes; n++) z += x[2 * n];
+  const int was = k->jkr_contact;
+  k->jkr_contact = afm_jkr_update_contact(
+      &a->force, k->tip_rest + z - (k->surface0 + k->surface_rate * t), k->jkr_contact);
+  if (was && !k->jkr_contact) *work += a->jkr_loop;  /* pull-off closes the loop */
 }
 
 void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st) {
@@ -363,6 +449,16 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
   double cs[6];
   afm_demod dm;
   afm_cantilever piece = a->cant;  /* the contact integrator's pieces retime a copy */
+  const double he = a->event_h;
+  contact_phase ph = {(int)s[S_CPH_ON], s[S_CPH_TON], s[S_CPH_TGRID], s[S_CPH_HK]};
+  afm_cantilever cant_k = a->cant;  /* the contact's pieces, of ph.hk */
+  afm_rotation rot_k = rot;
+  level_rotations rotl;
+  rotl.have = 0;
+  if (ph.on && ph.hk != h) {
+    afm_cantilever_retime(&cant_k, ph.hk);
+    rotation(w, ph.hk, &rot_k);
+  }
   demod_load(a, st, &dm);
   double amax0 = a->accel_margin;  /* drive and attraction, per unit... over the masses */
   for (int n = 0; n < nm; n++) amax0 += fabs(fd * a->cant.drive[n]) / a->cant.mass[n];
@@ -386,6 +482,7 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
       const double ce2 = ce * ccf - se * scf, se2 = se * ccf + ce * scf;
       const double low2 = gap_bound(a, &a->cant_2c, x, &k, &dr, amax0, t0, c, sn, ce2, se2);
       if (low2 > a->far_gap) {
+        ph.on = 0;  /* (left at the interval's start) */
         cs[0] = c; cs[1] = sn; cs[2] = ce; cs[3] = se; cs[4] = ce2; cs[5] = se2;
         for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
         afm_cantilever_step2(&a->cant_2c, x, t0, &k, &dr, cs, &out);
@@ -423,6 +520,7 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
       far = low > a->far_gap;
     }
     if (coarse) {
+      ph.on = 0;
       cs[0] = c; cs[1] = sn;
       cs[2] = c * cch - sn * sch; cs[3] = sn * cch + c * sch;
       cs[4] = ce; cs[5] = se;
@@ -446,11 +544,67 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
       const int stiff = a->step_rule == AFM_RULE_CONTACT &&
           afm_force_stiffness(&a->force, low, 1) * a->inv_mass_sum * h * h >
               AFM_CONTACT_THETA * AFM_CONTACT_THETA;
-      for (int i = 0; i < cr; i++) {
-        if (contact && (stiff || event_within(a, &k, x, t0 + i * h, h, amax0, fprev))) {
-          located_step(a, &k, x, t0 + i * h, c, sn, &rot, w, fd, &dr, amax0, stiff, &piece,
-                       &fprev, &impulse, &work, &fmax, &gmin);
-        } else {  /* rk4-fixed's step, and the contact integrator's away from events */
+      if (contact) {
+        /* contact integrator: fine steps on the interval's grid outside the contact;
+         * inside it pieces laid out from its onset, so that their layout, and with it the
+         * error of the contact's steps, does not depend on where the onset falls between
+         * the fine steps (detuned 100 Hz, the contact drifts along the grid, and at 100
+         * steps per cycle the peak force of a 15 nm Hertz tapping moved by 0.2 % with it) */
+        double tl = t0;
+        const double tend = t0 + hc;
+        while (tend - tl > 1e-9 * h) {
+          double e[3], ge = 0.0;
+          gap_state(a, x, tl, &k, 0.0, 0.0, 0, e);
+          const int inside = event_gap(a, k.jkr_contact, &ge) &&
+              (a->force.model == AFM_FORCE_JKR ? k.jkr_contact
+                                               : e[0] + e[1] * 2e-3 * he < ge);
+          int first = 0;
+          if (ph.on && !inside) {
+            ph.on = 0;
+          } else if (!ph.on && inside) {
+            contact_begin(a, &ph, tl, x, e[1], w, &cant_k, &rot_k);
+            first = 1;
+          } else if (ph.on && ph.hk < h &&
+                     tl >= ph.t_on + (2 * AFM_CONTACT_PIECES - 1e-6) * ph.hk) {
+            /* lasting beyond twice the free turn (JKR's adhesion): fine steps from here */
+            ph.hk = h;
+            cant_k = a->cant;
+            rot_k = rot;
+            ph.t_grid = tl;
+          }
+          /* the pieces' grid: the contact's from its onset, else the fine steps' */
+          const double base_h = ph.on ? ph.hk : h, origin = ph.on ? ph.t_grid : t0;
+          double span = origin + (floor((tl - origin) / base_h + 1e-6) + 1.0) * base_h - tl;
+          if (span > tend - tl - he / 64.0) span = tend - tl;  /* no sliver after it */
+          if (fabs(span - base_h) < 1e-9 * base_h) span = base_h;  /* (the sum's rounding) */
+          const int own = ph.on && span == ph.hk;
+          const afm_cantilever* cb = own ? &cant_k : &a->cant;
+          const afm_rotation* rb = own ? &rot_k : &rot;
+          if (span == cb->h && !stiff && !first &&
+              !event_within(a, &k, x, tl, span, amax0, fprev)) {
+            /* no event, no stiffness: rk4-fixed's step, of the fine step or of the
+             * contact's piece */
+            cs[0] = c; cs[1] = sn;
+            cs[2] = c * rb->ch - sn * rb->sh; cs[3] = sn * rb->ch + c * rb->sh;
+            cs[4] = c * rb->cf - sn * rb->sf; cs[5] = sn * rb->cf + c * rb->sf;
+            for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
+            afm_cantilever_step(cb, x, tl, &k, &dr, cs, NULL, &out);
+            impulse += out.mean_force * span;
+            work += out.work;
+            extrema(a, &k, x0, tl, fd * c, out.start_force, x, fd * cs[4], span, &fmax, &gmin);
+            fprev = fabs(out.max_force) > fabs(out.start_force) ? fabs(out.max_force)
+                                                                : fabs(out.start_force);
+            c = cs[4];
+            sn = cs[5];
+            tl += span;
+          } else {
+            tl += located_span(a, &k, x, tl, span, &c, &sn, cb, rb, w, fd, &dr, amax0, stiff,
+                               first, &piece, &rotl, &fprev, &impulse, &work, &fmax, &gmin);
+          }
+          if (a->force.model == AFM_FORCE_JKR) jkr_update(a, &k, x, tl, &work);
+        }
+      } else {
+        for (int i = 0; i < cr; i++) {  /* rk4-fixed */
           cs[0] = c; cs[1] = sn;
           cs[2] = c * ch - sn * sh; cs[3] = sn * ch + c * sh;
           cs[4] = c * cf - sn * sf; cs[5] = sn * cf + c * sf;
@@ -460,23 +614,11 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
           work += out.work;
           extrema(a, &k, x0, t0 + i * h, fd * c, out.start_force, x, fd * cs[4], h, &fmax,
                   &gmin);
-          if (contact) {
-            fprev = fabs(out.max_force) > fabs(out.start_force) ? fabs(out.max_force)
-                                                                : fabs(out.start_force);
-          }
-        }
-        if (thermal && !contact) afm_cantilever_add_noise(&a->cant, x, a->seed, &ctr);
-        double cn = c * cf - sn * sf;
-        sn = sn * cf + c * sf;
-        c = cn;
-        if (a->force.model == AFM_FORCE_JKR) {
-          double z = 0.0;
-          for (int n = 0; n < nm; n++) z += x[2 * n];
-          int was = k.jkr_contact;
-          k.jkr_contact = afm_jkr_update_contact(
-              &a->force, k.tip_rest + z - (k.surface0 + k.surface_rate * (t0 + (i + 1) * h)),
-              k.jkr_contact);
-          if (was && !k.jkr_contact) work += a->jkr_loop;  /* pull-off closes the loop */
+          if (thermal) afm_cantilever_add_noise(&a->cant, x, a->seed, &ctr);
+          double cn = c * cf - sn * sf;
+          sn = sn * cf + c * sf;
+          c = cn;
+          if (a->force.model == AFM_FORCE_JKR) jkr_update(a, &k, x, t0 + (i + 1) * h, &work);
         }
       }
       /* contact integrator: the interval's thermal increment at its end, as for a coarse
@@ -488,6 +630,10 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
     demodulate(a, &dm, z, c, sn);
   }
   demod_store(a, st, &dm);
+  s[S_CPH_ON] = ph.on;
+  s[S_CPH_TON] = ph.on ? ph.t_on - dt : 0.0;
+  s[S_CPH_TGRID] = ph.on ? ph.t_grid - dt : 0.0;
+  s[S_CPH_HK] = ph.on ? ph.hk : 0.0;
   s[S_NOISE_CTR] = (double)ctr;
   s[S_JKR] = k.jkr_contact;
   s[S_FAVG] = impulse / dt;

@@ -293,6 +293,8 @@ static void step_one_mode(const afm_cantilever* c, double* x, double t, const af
 
   out->mean_force = (f1 + 2.0 * (f2 + f3) + f4) / 6.0;
   out->start_force = f1;
+  out->mid_force = 0.5 * (f2 + f3);
+  out->end_force = f4;
   double fmax = f1 > f2 ? f1 : f2;
   if (f3 > fmax) fmax = f3;
   if (f4 > fmax) fmax = f4;
@@ -369,6 +371,8 @@ void afm_cantilever_step(const afm_cantilever* c, double* x, double t, const afm
 #undef KICK
   out->mean_force = (f[0] + 2.0 * (f[1] + f[2]) + f[3]) / 6.0;
   out->start_force = f[0];
+  out->mid_force = 0.5 * (f[1] + f[2]);
+  out->end_force = f[3];
   double fmax = f[0], gmin = g[0];
   for (int i = 1; i < 4; i++) {
     if (f[i] > fmax) fmax = f[i];

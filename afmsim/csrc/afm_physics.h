@@ -208,6 +208,8 @@ typedef struct {
   double start_force;    /* force at the first stage (the step's start), N */
   double power[3];  /* Kelvin-Voigt power at the start, the midpoint (the mean of its two
                        stages) and the end stage, W (set only with viscosity) */
+  double mid_force;  /* the mean of the two midpoint stages' forces, N */
+  double end_force;  /* the force at the last stage, N */
 } afm_substep_out;
 
 /* The driven steady state of the linear modes: z_n = zr_n cos(theta) - zi_n sin(theta). */

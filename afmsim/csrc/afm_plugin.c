@@ -335,7 +335,8 @@ int afmsim_probe_slot(const char* name) {
     "jkr_contact", "noise_counter", "ref_t0", "ref_noise", "acc_impulse", "acc_fmax",
     "acc_gmin", "acc_dissipated", "lat_fmean", "lat_fmax", "lat_gmin", "lat_edis", "force", "gap",
     "deflection", "velocity", "surface", "surface_rate", "lockin_amplitude", "lockin_phase",
-    "rms_amplitude", "burst_count", "burst_dt", "nscalar"};
+    "rms_amplitude", "burst_count", "burst_dt", "contact_on", "contact_onset",
+    "contact_grid", "contact_piece", "nscalar"};
   for (int i = 0; i <= S_NSCALAR; i++) if (!strcmp(names[i], name)) return i;
   return -1;
 }
@@ -377,6 +378,14 @@ static int check_probe(const afm_data* a, const mjtNum* st, char* msg, int n) {
     return afm_bad_state(msg, n,
                          "probe state: burst_dt = %g s and drive_omega = %g rad/s must be > 0, "
                          "theta = %g rad in [0, 2 pi)", s[S_BURST_DT], s[S_DRIVE_W], s[S_THETA]);
+  if (!afm_whole_in(s[S_CPH_ON], 0, 1) || !(s[S_CPH_TON] <= 0.0) ||
+      !(s[S_CPH_TGRID] <= 0.0) || !(s[S_CPH_HK] >= 0.0) || !(s[S_CPH_HK] <= a->cant.h) ||
+      (s[S_CPH_ON] == 1.0 && !(s[S_CPH_HK] > 0.0)))
+    return afm_bad_state(msg, n,
+                         "probe state: contact_on = %g must be 0 or 1, contact_onset = %g s "
+                         "and contact_grid = %g s <= 0, contact_piece = %g s in [0, %g] (> 0 "
+                         "in contact)", s[S_CPH_ON], s[S_CPH_TON], s[S_CPH_TGRID], s[S_CPH_HK],
+                         a->cant.h);
   const int rest = a->burst_adr + a->burst_n;
   for (int i = a->li_adr; i < rest; i++)
     if (!isfinite(st[i]))

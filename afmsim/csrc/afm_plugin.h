@@ -64,6 +64,11 @@ enum {
   S_LI_AMP, S_LI_PHASE, S_RMS_AMP,
   S_BURST_COUNT, /* deflection samples written to the burst ring so far */
   S_BURST_DT,    /* their spacing, s */
+  /* contact integrator: the contact the tip is in, laid out from its onset */
+  S_CPH_ON,      /* 1 while in it */
+  S_CPH_TON,     /* its onset, s after the start of the current MuJoCo step (<= 0) */
+  S_CPH_TGRID,   /* the origin of its pieces, likewise */
+  S_CPH_HK,      /* their length, s */
   S_NSCALAR
 };
 
@@ -71,6 +76,16 @@ enum {
  * stiffness needs it, to pieces of at most AFM_CONTACT_THETA rad of its rate */
 #define AFM_LEVELS 12
 #define AFM_CONTACT_THETA 0.3
+/* contact integrator: a contact is stepped in pieces of equal length laid out from its
+ * onset, at least AFM_CONTACT_PIECES of them over the time the free first mode takes to
+ * turn the tip */
+/* weights of the RK4 stages at the ends and the midpoint of a piece, exact for
+ * a + b s^3/2 + c s^5/2 with s from one end (NEAR): (29 - 16 sqrt 2) / 35, 16 sqrt 2 / 35
+ * and 6 / 35 */
+#define AFM_S32_NEAR 0.18207380005801371
+#define AFM_S32_MID 0.64649762851341487
+#define AFM_S32_FAR 0.17142857142857143
+#define AFM_CONTACT_PIECES 6
 /* contact integrator: an event's time is refined by up to AFM_EVENT_NEWTON Newton
  * steps on the stepped path until the end gap misses the event gap by at most
  * AFM_EVENT_TOL h times the gap's rate (the time to AFM_EVENT_TOL of a step) */
