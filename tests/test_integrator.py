@@ -162,3 +162,29 @@ def test_steady_tapping_with_three_modes_is_periodic(plant_cls, model):
         mujoco.mj_step(plant.model, plant.data)
         q.append(plant.data.plugin_state[plant._state_adr])
     assert np.ptp(q) < 1e-13
+
+
+def test_restore_inside_a_contact_continues_bit_for_bit(plant_cls):
+    """A state saved while the tip is inside a contact (a MuJoCo step ends there; driven
+    100 Hz below f0, the contact drifts across the step ends) carries the contact's
+    layout of pieces (its onset, origin and piece length): restored, the plant steps on
+    to the same bits."""
+    from afmsim import _native
+
+    plant = plant_cls(sample=flat(), probe={"force_model": "hertz", "drive_frequency": 349.9e3})
+    z = 10e-6 - 15e-9
+    settle(plant, z, ticks=20)
+    slot = plant._scalar + _native.state_slot("contact_on")
+    for _ in range(200):
+        mujoco.mj_step(plant.model, plant.data)
+        if plant.data.plugin_state[slot] == 1.0:
+            break
+    assert plant.data.plugin_state[slot] == 1.0
+    state = plant.get_state()
+    a = [plant.step(z) for _ in range(5)]
+    plant.set_state(state)
+    b = [plant.step(z) for _ in range(5)]
+    for ma, mb in zip(a, b, strict=True):
+        assert ma.peak_force_n == mb.peak_force_n
+        assert ma.min_gap_m == mb.min_gap_m
+        assert ma.lockin_amplitude_m == mb.lockin_amplitude_m
