@@ -248,11 +248,11 @@ typedef struct { afm_rotation r[AFM_LEVELS]; unsigned have; } level_rotations;
  * reach (then no piece is shortened for it). base (rotations base_rot): the propagators
  * of a piece as long as the span is meant to be; piece: a copy of a->cant, whose
  * propagators other pieces retime. onset: the span starts where the tip entered the
- * contact. */
+ * contact; events_ok: 0 where the caller has seen enough events in the interval. */
 static double located_span(
     const afm_data* a, afm_contact* k, double* x, double t, double span, double* cp,
     double* snp, const afm_cantilever* base, const afm_rotation* base_rot, double w,
-    double fd, const afm_drive_response* dr, double amax0, int stiff, int onset,
+    double fd, const afm_drive_response* dr, double amax0, int stiff, int onset, int events_ok,
     afm_cantilever* piece, level_rotations* rl, double* fprev, double* impulse, double* work,
     double* fmax, double* gmin) {
   const int nm = a->cant.nmodes;
@@ -289,7 +289,7 @@ static double located_span(
      * the event gap; the force at the start is then the step's first stage too */
     int event = 0, have_f = 0;
     double f = 0.0;
-    if (event_gap(a, k->jkr_contact, &ge)) {
+    if (events_ok && event_gap(a, k->jkr_contact, &ge)) {
       if (can_cross(e[0] - ge, e[1], tau, (amax + fnear * a->inv_mass_sum) * tau * tau)) {
         f = afm_force(&a->force, e[0], e[1], k->jkr_contact);
         have_f = 1;
@@ -552,6 +552,7 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
          * steps per cycle the peak force of a 15 nm Hertz tapping moved by 0.2 % with it) */
         double tl = t0;
         const double tend = t0 + hc;
+        int events_left = 4 * cr;  /* against a chatter of events (as 4 per fine step before) */
         while (tend - tl > 1e-9 * h) {
           double e[3], ge = 0.0;
           gap_state(a, x, tl, &k, 0.0, 0.0, 0, e);
@@ -598,8 +599,12 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
             sn = cs[5];
             tl += span;
           } else {
-            tl += located_span(a, &k, x, tl, span, &c, &sn, cb, rb, w, fd, &dr, amax0, stiff,
-                               first, &piece, &rotl, &fprev, &impulse, &work, &fmax, &gmin);
+            const double adv =
+                located_span(a, &k, x, tl, span, &c, &sn, cb, rb, w, fd, &dr, amax0, stiff,
+                             first, events_left > 0, &piece, &rotl, &fprev, &impulse, &work,
+                             &fmax, &gmin);
+            if (adv < span) events_left--;  /* it ended at an event */
+            tl += adv;
           }
           if (a->force.model == AFM_FORCE_JKR) jkr_update(a, &k, x, tl, &work);
         }
