@@ -384,9 +384,10 @@ typedef struct { int on; double t_on, t_grid, hk; } contact_phase;
 /* A contact begins at interval time t, the tip's modal state x, its gap closing at rate:
  * pieces of equal length, at least AFM_CONTACT_PIECES over the time the free first mode
  * would take to turn the tip and bring it back, 2 |rate| / (w1^2 A1) (A1 its amplitude;
- * a contact ends sooner, its repulsion turning the tip faster), and no longer than the
- * fine step; after twice that time, fine steps (a JKR contact lasts until pull-off).
- * cant_k, rot_k: the propagators and the drive's rotations over the pieces. */
+ * a contact ends sooner, its repulsion turning the tip faster), no longer than the fine
+ * step and no shorter than a sixteenth of it; after twice that time, fine steps (a JKR
+ * contact lasts until pull-off). cant_k, rot_k: the propagators and the drive's
+ * rotations over the pieces. */
 static void contact_begin(const afm_data* a, contact_phase* ph, double t, const double* x,
                           double rate, double w, afm_cantilever* cant_k, afm_rotation* rot_k) {
   const double h = a->cant.h, w1 = a->cant.omega[0];
@@ -396,6 +397,7 @@ static void contact_begin(const afm_data* a, contact_phase* ph, double t, const 
     const double turn = 2.0 * fabs(rate) / (w1 * w1 * amp);
     if (turn < AFM_CONTACT_PIECES * h) hk = turn / AFM_CONTACT_PIECES;
   }
+  if (hk < h / 16.0) hk = h / 16.0;  /* a tip that meets the sample at rest: no turn */
   ph->on = 1;
   ph->t_on = ph->t_grid = t;
   if (hk != cant_k->h) {
