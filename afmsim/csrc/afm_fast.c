@@ -377,6 +377,28 @@ static double located_span(
   return tt - t;
 }
 
+/* One RK4 step of cj's length from interval time t at drive phase (*c, *sn) (rot: its
+ * rotations over that length), with its impulse, dissipation and extrema; the phase
+ * advanced to its end. */
+static inline void plain_step(const afm_data* a, const afm_contact* k, double* x, double t,
+                              const afm_cantilever* cj, const afm_rotation* rot,
+                              const afm_drive_response* dr, double fd, double* c, double* sn,
+                              double* impulse, double* work, double* fmax, double* gmin,
+                              afm_substep_out* out) {
+  double cs[6], x0[2 * AFM_MAX_MODES];
+  const double c0 = *c, s0 = *sn;
+  cs[0] = c0; cs[1] = s0;
+  cs[2] = c0 * rot->ch - s0 * rot->sh; cs[3] = s0 * rot->ch + c0 * rot->sh;
+  cs[4] = c0 * rot->cf - s0 * rot->sf; cs[5] = s0 * rot->cf + c0 * rot->sf;
+  for (int n = 0; n < 2 * a->cant.nmodes; n++) x0[n] = x[n];
+  afm_cantilever_step(cj, x, t, k, dr, cs, NULL, out);
+  *impulse += out->mean_force * cj->h;
+  *work += out->work;
+  extrema(a, k, x0, t, fd * c0, out->start_force, x, fd * cs[4], cj->h, fmax, gmin);
+  *c = cs[4];
+  *sn = cs[5];
+}
+
 /* The contact integrator's contact: on while the tip is in it, t_on its onset, t_grid
  * the origin of its pieces (interval times of the current MuJoCo step), hk their length. */
 typedef struct { int on; double t_on, t_grid, hk; } contact_phase;
@@ -438,7 +460,6 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
   afm_rotation rot, rotc;  /* the drive's rotations over h and hc */
   rotation(w, h, &rot);
   rotation(w, hc, &rotc);
-  const double ch = rot.ch, sh = rot.sh, cf = rot.cf, sf = rot.sf;
   const double cch = rotc.ch, sch = rotc.sh, ccf = rotc.cf, scf = rotc.sf;
   double impulse = 0.0, work = 0.0, fmax = s[S_ACC_FMAX], gmin = s[S_ACC_GMIN];
   double fprev = fabs(s[S_F]);  /* contact integrator: |force| last seen, N */
@@ -587,18 +608,10 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
               !event_within(a, &k, x, tl, span, amax0, fprev)) {
             /* no event, no stiffness: rk4-fixed's step, of the fine step or of the
              * contact's piece */
-            cs[0] = c; cs[1] = sn;
-            cs[2] = c * rb->ch - sn * rb->sh; cs[3] = sn * rb->ch + c * rb->sh;
-            cs[4] = c * rb->cf - sn * rb->sf; cs[5] = sn * rb->cf + c * rb->sf;
-            for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
-            afm_cantilever_step(cb, x, tl, &k, &dr, cs, NULL, &out);
-            impulse += out.mean_force * span;
-            work += out.work;
-            extrema(a, &k, x0, tl, fd * c, out.start_force, x, fd * cs[4], span, &fmax, &gmin);
+            plain_step(a, &k, x, tl, cb, rb, &dr, fd, &c, &sn, &impulse, &work, &fmax, &gmin,
+                       &out);
             fprev = fabs(out.max_force) > fabs(out.start_force) ? fabs(out.max_force)
                                                                 : fabs(out.start_force);
-            c = cs[4];
-            sn = cs[5];
             tl += span;
           } else {
             const double adv =
@@ -612,19 +625,9 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
         }
       } else {
         for (int i = 0; i < cr; i++) {  /* rk4-fixed */
-          cs[0] = c; cs[1] = sn;
-          cs[2] = c * ch - sn * sh; cs[3] = sn * ch + c * sh;
-          cs[4] = c * cf - sn * sf; cs[5] = sn * cf + c * sf;
-          for (int n = 0; n < 2 * nm; n++) x0[n] = x[n];
-          afm_cantilever_step(&a->cant, x, t0 + i * h, &k, &dr, cs, NULL, &out);
-          impulse += out.mean_force * h;
-          work += out.work;
-          extrema(a, &k, x0, t0 + i * h, fd * c, out.start_force, x, fd * cs[4], h, &fmax,
-                  &gmin);
+          plain_step(a, &k, x, t0 + i * h, &a->cant, &rot, &dr, fd, &c, &sn, &impulse, &work,
+                     &fmax, &gmin, &out);
           if (thermal) afm_cantilever_add_noise(&a->cant, x, a->seed, &ctr);
-          double cn = c * cf - sn * sf;
-          sn = sn * cf + c * sf;
-          c = cn;
           if (a->force.model == AFM_FORCE_JKR) jkr_update(a, &k, x, t0 + (i + 1) * h, &work);
         }
       }

@@ -79,13 +79,13 @@ enum {
 /* contact integrator: a contact is stepped in pieces of equal length laid out from its
  * onset, at least AFM_CONTACT_PIECES of them over the time the free first mode takes to
  * turn the tip */
+#define AFM_CONTACT_PIECES 6
 /* weights of the RK4 stages at the ends and the midpoint of a piece, exact for
  * a + b s^3/2 + c s^5/2 with s from one end (NEAR): (29 - 16 sqrt 2) / 35, 16 sqrt 2 / 35
- * and 6 / 35 */
+ * and 6 / 35 (Hertz's onset and exit) */
 #define AFM_S32_NEAR 0.18207380005801371
 #define AFM_S32_MID 0.64649762851341487
 #define AFM_S32_FAR 0.17142857142857143
-#define AFM_CONTACT_PIECES 6
 /* contact integrator: an event's time is refined by up to AFM_EVENT_NEWTON Newton
  * steps on the stepped path until the end gap misses the event gap by at most
  * AFM_EVENT_TOL h times the gap's rate (the time to AFM_EVENT_TOL of a step) */
