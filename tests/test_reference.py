@@ -105,7 +105,8 @@ def test_viscous_dissipation_matches_scipy(plant_cls):
     contact. RK4's weights on the pieces that start or end there converge only as
     h^1.5 (measured: -1.8 %, -0.8 %, -0.3 % at 100, 200, 400 steps per cycle); the
     contact integrator weighs them by a rule exact for sqrt(s) (a + b s): -0.16 %,
-    -0.05 %, -0.01 %. The test allows 0.5 %."""
+    -0.05 %, -0.01 % on the grid of fine steps, -0.29 %, -0.33 %, -0.06 % with the
+    contact's pieces laid out from its onset. The test allows 0.5 %."""
     eta, gap0 = 20.0, 40e-9
     plant = plant_cls(sample=flat(), probe={"viscosity": eta})
     m = run(plant, 10e-6 - gap0, 35)
