@@ -232,6 +232,7 @@ def run(out: str | Path, mode: Mode = QUICK,
         results = data / "tune.jsonl"
         results.unlink(missing_ok=True)  # its results belong to the configuration saved
         o = tune.tune(d, sc, results=results, widen=mode.tune_span is None, **ranges,
+                      probe=probe,
                       progress=lambda r, done, planned: r and say(
                           f"  tune: {done}/{planned} scans (nq = {r.nq}, nb = {r.nb}, "
                           f"CSE {r.cse:.4g})"))
