@@ -78,6 +78,13 @@ class Store:
                 os.fsync(f.fileno())
 
 
+def check_workers(workers: int | None) -> None:
+    """A count of local processes: None (the machine's cores) or at least 1."""
+    if workers is not None and not (isinstance(workers, int) and workers >= 1):
+        raise ValueError(f"workers = {workers}: the local processes must be at least 1 "
+                         "(or left out for one per core)")
+
+
 def _ignore_interrupts() -> None:
     """Workers leave Ctrl-C to the parent, which stops the search and keeps the results."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -169,6 +176,7 @@ def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None 
     scans known to be needed so far (it grows when a sweep or a widening is planned).
     probe: overrides of the plant's probe configuration (afmsim.Plant's probe=), such as
     the tip's; the results file records them, and refuses results of another."""
+    check_workers(workers)
     if cfg.lines < 2:
         raise ValueError(f"tuning needs scans of at least 2 lines (got {cfg.lines}): the RC "
                          "acts from the second line on, so one line cannot tell advances apart")
@@ -249,7 +257,10 @@ def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None 
             notes.append(f"the best {name} = {v} lies on the {at} edge of the range "
                          f"{lo} .. {hi}" + (" (the widening limit)" if limit else
                                             "; a wider range may find a better one"))
-    return TuneOutcome(found, dict(store.results), path, (lo_q, hi_q), (lo_b, hi_b), notes)
+    # in (nq, nb) order, not in the order the parallel scans finished: the same outcome
+    # (and the arrays reproduce saves from it) whatever the workers
+    return TuneOutcome(found, dict(sorted(store.results.items())), path, (lo_q, hi_q),
+                       (lo_b, hi_b), notes)
 
 
 def check_ranges(nq_range: tuple[int, int], nb_range: tuple[int, int], ticks_per_line: int,
