@@ -2,16 +2,24 @@
 
 Each experiment saves its data under DATA/ (arrays in .npz, figures as .json) before
 the report is written, and is skipped when its data exist, so an interrupted run
-resumes where it stopped. The report (report.md) shows the figures (PNG), a table of
-the metrics for PI and PI + RC with the RC's improvement, the parameters used, the
-time of each experiment, and links to the recordings. Every number in the report is
-computed from the saved data by `report_numbers`, which a test reruns.
+resumes where it stopped. The scans and the images are independent runs, each on a
+fresh plant: they run on local processes (as many as the machine has cores, by default),
+with the same numbers as one after the other, and each is saved as it finishes. The
+report (report.md) shows the figures (PNG), a table of the metrics for PI and PI + RC
+with the RC's improvement, the parameters used, the time of each experiment, and links
+to the recordings. Every number in the report is computed from the saved data by
+`report_numbers`, which a test reruns.
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
+import queue
+import signal
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -20,6 +28,7 @@ import numpy as np
 
 from afmsim import control, experiments, figures, metrics, sysid
 from afmsim.plant import Plant, describe_tip
+from afmsim.samples import HeightMap, grating
 from afmsim.scan import ScanConfig, design_for_scan, scan
 
 
@@ -69,9 +78,15 @@ DATA_VERSION = 3
 
 
 def run(out: str | Path, mode: Mode = QUICK,
-        progress: Callable[[str], None] | None = None, probe: dict | None = None) -> Path:
+        progress: Callable[[str], None] | None = None, probe: dict | None = None,
+        workers: int | None = None) -> Path:
     """Run every experiment (skipping those already saved) and write out/report.md.
-    probe: overrides of the plant's probe configuration (the tip's, say)."""
+    probe: overrides of the plant's probe configuration (the tip's, say); workers: local
+    processes for the tuning, the scans and the images (default: the machine's cores;
+    the numbers do not depend on it)."""
+    from afmsim.tune import check_workers
+
+    check_workers(workers)
     out = Path(out)
     data = out / "data"
     data.mkdir(parents=True, exist_ok=True)
@@ -165,28 +180,41 @@ def run(out: str | Path, mode: Mode = QUICK,
         _save(data, "tracking", arrays, info, cfg)
         return sum(r.time_s.size for r in res.values()) * T
 
+    def runs(name: str, cfg: dict, jobs: list[ScanJob]) -> dict[str, tuple[dict, dict]]:
+        """The experiment's runs, by key in the jobs' order: those saved from an interrupted
+        attempt of the same configuration read back, the others run (in parallel) and
+        each saved as it finishes."""
+        done: dict[str, tuple[dict, dict]] = {}
+        todo = []
+        for job in jobs:
+            saved = _load_run(data, f"{name}_{job.key}", cfg | {"run": job.key})
+            if saved is None:
+                todo.append(job)
+            else:
+                say(f"  {name}: {job.key}: saved, skipped")
+                done[job.key] = saved
+
+        def finished(job: ScanJob, arrays: dict, info: dict) -> None:
+            _save(data, f"{name}_{job.key}", arrays, {"run": info}, cfg | {"run": job.key})
+            done[job.key] = (arrays, info)
+
+        run_jobs(todo, workers, say, finished)
+        return {job.key: done[job.key] for job in jobs}
+
+    def forget_runs(name: str, jobs: list[ScanJob]) -> None:
+        """The runs' own files, once the experiment's are written."""
+        for job in jobs:
+            for ext in (".json", ".npz"):
+                (data / f"{name}_{job.key}{ext}").unlink(missing_ok=True)
+
     def do_scans(cfg: dict) -> float:
-        sim = 0.0
-        arrays, info = {}, {}
-        for speed in (3e-6, 21e-6):
-            for rc in (False, True):
-                sc = ScanConfig(size_m=3e-6, lines=mode.scan_lines, pixels=128,
-                                speed_m_s=speed, rc=rc)
-                key = f"{'pirc' if rc else 'pi'}_{speed * 1e6:g}"
-                say(f"  scans: {key}")
-                r = _recorded_scan(plant, sc, scan_design(),
-                                   out / "recordings" / f"scan_{key}.rrd", say)
-                arrays[f"{key}_error"] = r.profile["error_m"]
-                arrays[f"{key}_force"] = r.profile["mean_force_n"]
-                arrays[f"{key}_peak_force"] = r.profile["peak_force_n"]
-                arrays[f"{key}_amplitude"] = r.profile["amplitude_m"]
-                arrays[f"{key}_indentation"] = r.profile["peak_indentation_m"]
-                arrays[f"{key}_height"] = -r.profile["stage_z_m"]
-                arrays[f"{key}_true"] = r.profile["true_height_m"]
-                arrays[f"{key}_x"] = r.profile["x_m"]
-                info[key] = {"summary": r.summary, "config": asdict(sc),
-                             "force_model": _force_constants(plant, sc)}
-                sim += sc.lines * r.meta["ticks_per_line"] * T
+        jobs = [ScanJob("scans", f"{'pirc' if rc else 'pi'}_{speed * 1e6:g}",
+                        ScanConfig(size_m=3e-6, lines=mode.scan_lines, pixels=128,
+                                   speed_m_s=speed, rc=rc), scan_design(), probe, out)
+                for speed in (3e-6, 21e-6) for rc in (False, True)]
+        res = runs("scans", cfg, jobs)
+        arrays = {k: v for a, _ in res.values() for k, v in a.items()}
+        info = {key: i for key, (_, i) in res.items()}
         fm = next(iter(info.values()))["force_model"]
         nominal = metrics.nominal_force(fm["free_amplitude_m"], fm["setpoint_m"], fm["k_n_m"],
                                         fm["q"])
@@ -194,30 +222,23 @@ def run(out: str | Path, mode: Mode = QUICK,
             k: {f: arrays[f"{k}_{f}"] for f in ("height", "error", "force", "true")}
             | {"x_m": arrays[f"{k}_x"]} for k in info}, nominal)
         _save(data, "scans", arrays, {"runs": info}, cfg)
-        return sim
+        forget_runs("scans", jobs)
+        return sum(job.scan.lines * res[job.key][1]["ticks_per_line"] for job in jobs) * T
 
     def do_images(cfg: dict) -> float:
-        from afmsim import grating
-
-        rot = Plant(sample=grating(angle_rad=np.pi / 4, half_x_m=4e-6, half_y_m=4e-6,
-                                   pixel_m=10e-9), probe=probe)
-        sim = 0.0
-        arrays, info = {}, {}
-        for speed in mode.image_speeds:
-            for rc in (False, True):
-                sc = ScanConfig(size_m=6e-6, height_m=6e-6, lines=mode.image_lines,
-                                pixels=128, speed_m_s=speed, rc=rc)
-                key = f"{'pirc' if rc else 'pi'}_{speed * 1e6:g}"
-                say(f"  images: {key} ({sc.lines} lines)")
-                r = _recorded_scan(rot, sc, scan_design(),
-                                   out / "recordings" / f"image_{key}.rrd", say)
-                arrays[f"{key}_height"] = r.trace["height_sensor_m"]
-                info[key] = {"summary": r.summary}
-                sim += sc.lines * r.meta["ticks_per_line"] * T
+        jobs = [ScanJob("images", f"{'pirc' if rc else 'pi'}_{speed * 1e6:g}",
+                        ScanConfig(size_m=6e-6, height_m=6e-6, lines=mode.image_lines,
+                                   pixels=128, speed_m_s=speed, rc=rc), scan_design(), probe,
+                        out)
+                for speed in mode.image_speeds for rc in (False, True)]
+        res = runs("images", cfg, jobs)
+        arrays = {k: v for a, _ in res.values() for k, v in a.items()}
+        info = {key: {"summary": i["summary"]} for key, (_, i) in res.items()}
         figures.images(out / "fig_images.png",
                        {k: arrays[f"{k}_height"] for k in info}, 6.0)
         _save(data, "images", arrays, {"runs": info}, cfg)
-        return sim
+        forget_runs("images", jobs)
+        return sum(job.scan.lines * res[job.key][1]["ticks_per_line"] for job in jobs) * T
 
     def do_tune(cfg: dict) -> float:
         from afmsim import tune
@@ -232,7 +253,7 @@ def run(out: str | Path, mode: Mode = QUICK,
         results = data / "tune.jsonl"
         results.unlink(missing_ok=True)  # its results belong to the configuration saved
         o = tune.tune(d, sc, results=results, widen=mode.tune_span is None, **ranges,
-                      probe=probe,
+                      workers=workers, probe=probe,
                       progress=lambda r, done, planned: r and say(
                           f"  tune: {done}/{planned} scans (nq = {r.nq}, nb = {r.nb}, "
                           f"CSE {r.cse:.4g})"))
@@ -251,6 +272,119 @@ def run(out: str | Path, mode: Mode = QUICK,
         step(name, fn)
     write_report(out, mode, timing)
     return out / "report.md"
+
+
+def image_sample() -> HeightMap:
+    """The images' sample: the default grating rotated by 45 degrees."""
+    return grating(angle_rad=np.pi / 4, half_x_m=4e-6, half_y_m=4e-6, pixel_m=10e-9)
+
+
+@dataclass(frozen=True)
+class ScanJob:
+    """One recorded scan of the scans (the default grating) or of the images (the
+    rotated one), on a plant of its own: its results depend on nothing run before it."""
+    experiment: str  # "scans" or "images"
+    key: str         # its controller and speed, "pi_3"
+    scan: ScanConfig
+    design: experiments.StageDesign
+    probe: dict
+    out: Path        # the report folder (its recording goes to out/recordings)
+
+    def run(self, say: Callable[[str], None] | None = None) -> tuple[dict, dict]:
+        """Its arrays (named key_...) and its info (summary, ticks per line; for the
+        scans also the scan's configuration and the force figures' constants)."""
+        plant = Plant(sample=image_sample() if self.experiment == "images" else None,
+                      probe=self.probe)
+        if say:
+            say(f"  {self.experiment}: {self.key} ({self.scan.lines} lines)")
+        r = _recorded_scan(plant, self.scan, self.design, self.out / "recordings" /
+                           f"{self.experiment[:-1]}_{self.key}.rrd", say)
+        k = self.key
+        info = {"summary": r.summary, "ticks_per_line": r.meta["ticks_per_line"]}
+        if self.experiment == "images":
+            return {f"{k}_height": r.trace["height_sensor_m"]}, info
+        p = r.profile
+        arrays = {f"{k}_error": p["error_m"], f"{k}_force": p["mean_force_n"],
+                  f"{k}_peak_force": p["peak_force_n"], f"{k}_amplitude": p["amplitude_m"],
+                  f"{k}_indentation": p["peak_indentation_m"], f"{k}_height": -p["stage_z_m"],
+                  f"{k}_true": p["true_height_m"], f"{k}_x": p["x_m"]}
+        return arrays, info | {"config": asdict(self.scan),
+                               "force_model": _force_constants(plant, self.scan)}
+
+
+_progress: queue.Queue | None = None  # a worker's line to the parent's progress
+
+
+def _worker_init(q) -> None:
+    """Workers leave Ctrl-C to the parent, which stops them and keeps what finished."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    global _progress
+    _progress = q
+
+
+def _run_remote(job: ScanJob) -> tuple[tuple[dict, dict], list[tuple[str, type]]]:
+    """job.run() in a worker: its progress lines sent to the parent, its warnings
+    returned for the parent to give (in its own format)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = job.run(_progress.put if _progress is not None else None)
+    return res, [(str(w.message), w.category) for w in caught]
+
+
+def run_jobs(jobs: list[ScanJob], workers: int | None,
+             say: Callable[[str], None] | None,
+             finished: Callable[[ScanJob, dict, dict], None]) -> None:
+    """Run jobs on up to `workers` local processes (default: the machine's cores; 1: one
+    after the other in this process), calling finished(job, arrays, info) as each ends.
+    An interruption stops the workers; what finished before it has been handed on."""
+    workers = min(workers or os.cpu_count() or 1, len(jobs))
+    if workers <= 1:
+        for job in jobs:
+            finished(job, *job.run(say))
+        return
+    ctx = multiprocessing.get_context("spawn")  # no fork of this process's threads
+    q = ctx.Queue()
+    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(q,))
+    try:
+        pending = {pool.apply_async(_run_remote, (job,)): job for job in jobs}
+
+        def relay(timeout_s: float) -> None:
+            """The workers' progress lines so far, waiting up to timeout_s for the first."""
+            try:
+                line = q.get(timeout=timeout_s)
+                while True:
+                    if say:
+                        say(line)
+                    line = q.get_nowait()
+            except queue.Empty:
+                return
+
+        while pending:
+            relay(0.2)
+            for res in [r for r in pending if r.ready()]:
+                job = pending.pop(res)
+                (arrays, info), caught = res.get()
+                for message, category in caught:
+                    warnings.warn(message, category, stacklevel=2)
+                finished(job, arrays, info)
+        pool.close()
+        pool.join()
+        relay(0.0)
+    except BaseException:
+        pool.terminate()
+        raise
+
+
+def _load_run(data: Path, name: str, config: dict) -> tuple[dict, dict] | None:
+    """A run saved by an interrupted attempt of the same configuration, or None."""
+    if _saved_config(data, name) != json.loads(json.dumps(config, default=float)):
+        return None
+    try:
+        with np.load(data / f"{name}.npz") as z:
+            arrays = {k: z[k] for k in z.files}
+        return arrays, json.loads((data / f"{name}.json").read_text())["run"]
+    except (OSError, ValueError, KeyError):
+        return None
 
 
 def _recorded_scan(plant: Plant, cfg: ScanConfig, design, path: Path,

@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import re
+import shutil
 
 import numpy as np
 import pytest
@@ -81,3 +82,93 @@ def test_another_mode_recomputes_what_it_changes_and_nothing_else(report):
     info = json.loads((out / "data" / "tracking.json").read_text())
     assert info["config"]["settings"] == {"periods": 2}
     assert info["r0"]["period"] * 2 == np.load(out / "data" / "tracking.npz")["r0_ref"].size
+
+
+def _rerun_scans_and_images(report, tmp_path, **kw):
+    """A copy of the report folder whose scans and images are run again."""
+    out, _ = report
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    for name in ("scans", "images"):
+        for ext in (".json", ".npz"):
+            (copy / "data" / f"{name}{ext}").unlink()
+    said = []
+    reproduce.run(copy, reproduce.QUICK, progress=said.append, **kw)
+    return copy, said
+
+
+def _same_arrays(a, b):
+    for name in ("scans", "images"):
+        x, y = np.load(a / "data" / f"{name}.npz"), np.load(b / "data" / f"{name}.npz")
+        assert sorted(x.files) == sorted(y.files)
+        for k in x.files:
+            np.testing.assert_array_equal(x[k], y[k], err_msg=f"{name}: {k}")
+
+
+def test_scans_and_images_do_not_depend_on_the_workers(report, tmp_path):
+    """The fixture ran them on the machine's cores (in parallel where it has two); one
+    after the other in this process they give the same numbers, bit for bit: each run
+    has a plant of its own."""
+    copy, said = _rerun_scans_and_images(report, tmp_path, workers=1)
+    assert {s.split(":")[0] for s in said if s.endswith("running")} == {"scans", "images"}
+    _same_arrays(report[0], copy)
+
+
+def test_an_interrupted_experiment_keeps_its_finished_runs(report, tmp_path, monkeypatch):
+    """Ctrl-C during the images' second run: the first run is saved, and the rerun reads
+    it back instead of running it again, with the same numbers as the uninterrupted."""
+    out, _ = report
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    for ext in (".json", ".npz"):
+        (copy / "data" / f"images{ext}").unlink()
+    real_run = reproduce.ScanJob.run
+    started = []
+
+    def interrupted(job, say=None):
+        started.append(job.key)
+        if len(started) == 2:
+            raise KeyboardInterrupt
+        return real_run(job, say)
+
+    monkeypatch.setattr(reproduce.ScanJob, "run", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        reproduce.run(copy, reproduce.QUICK, workers=1)
+    first = started[0]
+    assert (copy / "data" / f"images_{first}.json").is_file()
+    assert not (copy / "data" / "images.json").is_file()
+    monkeypatch.setattr(reproduce.ScanJob, "run", real_run)
+    said = []
+    reproduce.run(copy, reproduce.QUICK, progress=said.append, workers=1)
+    assert f"  images: {first}: saved, skipped" in said
+    assert not list((copy / "data").glob("images_*"))  # folded into images.npz
+    _same_arrays(out, copy)
+
+
+def test_a_bad_worker_count_is_refused_before_any_work(tmp_path):
+    with pytest.raises(ValueError, match="workers = 0"):
+        reproduce.run(tmp_path / "r", reproduce.QUICK, workers=0)
+    assert not (tmp_path / "r").exists()
+
+
+def test_the_tuning_step_tunes_the_given_tip(report, tmp_path, monkeypatch):
+    """The tip given to reproduce (here a 10 nm apex) is the one the advances are tuned
+    for, not the default."""
+    from afmsim import tune
+
+    out, _ = report
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def tune_spy(*args, **kw):
+        seen.update(kw)
+        raise Stop
+
+    monkeypatch.setattr(tune, "tune", tune_spy)
+    with pytest.raises(Stop):
+        reproduce.run(copy, reproduce.QUICK, probe={"tip_radius": 10e-9})
+    assert seen["probe"] == {"tip_radius": 10e-9}

@@ -247,7 +247,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     out = common.output_folder(args.out)
     common.kept[:] = [f"the finished experiments are in {out}/data; a rerun resumes from them"]
     path = reproduce.run(args.out, mode, progress=lambda s: print(f"  {s}", file=sys.stderr),
-                         probe=common.probe_overrides(args))
+                         probe=common.probe_overrides(args), workers=args.workers)
     print(f"report: {path}")
     return 0
 
@@ -331,4 +331,7 @@ def add_parsers(sub) -> None:
                                           "report (quick mode by default; resumable)")
     rp.add_argument("--full", action="store_true", help="the full mode (long)")
     rp.add_argument("--out", default="afmsim-out/report", help="report folder")
+    rp.add_argument("--workers", type=int, default=None,
+                    help="local processes for the tuning, the scans and the images (default: "
+                         "cores; the numbers do not depend on it)")
     common.add_tip_args(rp)
