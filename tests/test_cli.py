@@ -56,6 +56,8 @@ CASES = [
      "do not fit a line of 1429 servo ticks"),
     (["tune", "--grid", "--nq-range", "1", "100", "--nb-range", "0", "100", "--results",
       "{d}/t.jsonl"], "a grid of 10100 scans is more than 2000"),
+    (["tune", "--workers", "0", "--results", "{d}/w/t.jsonl"], "workers = 0"),
+    (["reproduce", "--workers", "-2", "--out", "{d}/r"], "workers = -2"),
 ]
 
 
@@ -70,6 +72,8 @@ def test_bad_input_is_one_line_before_any_work(files, argv, message, capsys, tmp
     assert len(err) == 1 and err[0].startswith("afmsim: error: "), err
     assert message in err[0]
     assert time.perf_counter() - t0 < 20  # refused up front, not after a run
+    if "workers" in message:  # nothing made either
+        assert not (files / "w").exists() and not (files / "r").exists()
 
 
 def test_no_scheduler_answers(tmp_path, capsys):

@@ -183,6 +183,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from afmsim.plant import Plant
     from afmsim.scan import ScanConfig, design_for_scan
 
+    tn.check_workers(args.workers)  # before any file is made
     results = common.output_file(args.results)
     rrd = None if args.rrd == "none" else common.output_file(
         args.rrd or results.with_suffix(".rrd"))
@@ -242,7 +243,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     """Every experiment of the reference paper, and a report folder."""
     from afmsim import reproduce
+    from afmsim.tune import check_workers
 
+    check_workers(args.workers)  # before the folder is made
     mode = reproduce.FULL if args.full else reproduce.QUICK
     out = common.output_folder(args.out)
     common.kept[:] = [f"the finished experiments are in {out}/data; a rerun resumes from them"]
