@@ -3,18 +3,17 @@
 Each experiment saves its data under DATA/ (arrays in .npz, figures as .json) before
 the report is written, and is skipped when its data exist, so an interrupted run
 resumes where it stopped. The scans and the images are independent runs, each on a
-fresh plant: they run on local processes (as many as the machine has cores, by default),
-with the same numbers as one after the other, and each is saved as it finishes. The
-report (report.md) shows the figures (PNG), a table of the metrics for PI and PI + RC
-with the RC's improvement, the parameters used, the time of each experiment, and links
-to the recordings. Every number in the report is computed from the saved data by
-`report_numbers`, which a test reruns.
+fresh plant: they run on local processes (afmsim.parallel; by default as many as the
+machine has cores), with the same numbers as one after the other, and each is saved as
+it finishes. The report (report.md) shows the figures (PNG), a table of the metrics for
+PI and PI + RC with the RC's improvement, the parameters used, the time of each
+experiment, and links to the recordings. Every number in the report is computed from
+the saved data by `report_numbers`, which a test reruns.
 """
 
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import queue
 import signal
@@ -26,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from afmsim import control, experiments, figures, metrics, sysid
+from afmsim import control, experiments, figures, metrics, parallel, sysid
 from afmsim.plant import Plant, describe_tip
 from afmsim.samples import HeightMap, grating
 from afmsim.scan import ScanConfig, design_for_scan, scan
@@ -316,7 +315,8 @@ _progress: queue.Queue | None = None  # a worker's line to the parent's progress
 
 
 def _worker_init(q) -> None:
-    """Workers leave Ctrl-C to the parent, which stops them and keeps what finished."""
+    """Workers leave Ctrl-C to the parent, which stops them and keeps what finished
+    (ignored from their start, afmsim.parallel; and here, should SIGINT be set again)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     global _progress
     _progress = q
@@ -342,9 +342,8 @@ def run_jobs(jobs: list[ScanJob], workers: int | None,
         for job in jobs:
             finished(job, *job.run(say))
         return
-    ctx = multiprocessing.get_context("spawn")  # no fork of this process's threads
-    q = ctx.Queue()
-    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(q,))
+    q = parallel.CONTEXT.Queue()
+    pool = parallel.spawn_pool(workers, _worker_init, (q,))
     try:
         pending = {pool.apply_async(_run_remote, (job,)): job for job in jobs}
 

@@ -122,3 +122,48 @@ def test_ctrl_c_keeps_the_scanned_lines(tmp_path):
     v = subprocess.run([str(rerun), "rrd", "verify", str(out / "scan.rrd")],
                        capture_output=True, text=True, timeout=120)
     assert v.returncode == 0, v.stderr
+
+
+def test_compare_on_two_processes_matches_one_after_the_other(tmp_path, monkeypatch, capsys):
+    """scan --compare runs long PI and PI + RC scans at once where the machine has two
+    cores (each on a plant of its own): the same table and images, bit for bit, as on
+    one (here short ones, the threshold lowered)."""
+    from afmsim.cli import scanning
+
+    monkeypatch.setattr(scanning, "COMPARE_PARALLEL_TICKS", 0)
+    argv = ["scan", "--compare", "--lines", "2", "--pixels", "32"]
+    assert cli.main(argv + ["--out", str(tmp_path / "two")]) == 0
+    two = capsys.readouterr().out
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert cli.main(argv + ["--out", str(tmp_path / "one")]) == 0
+    assert capsys.readouterr().out == two
+    for sub in ("pi", "pirc"):
+        files = sorted((tmp_path / "one" / sub).glob("*.npy"))
+        assert files
+        for f in files:
+            np.testing.assert_array_equal(np.load(f), np.load(tmp_path / "two" / sub / f.name))
+
+
+def test_ctrl_c_during_compare_keeps_both_scans_lines(tmp_path):
+    """SIGINT while both scans of --compare run on their processes: each stops at the end
+    of its line and keeps what it scanned (summary.json marked partial); one line, 130."""
+    import json
+
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("--compare runs its scans one after the other on one core")
+    out = tmp_path / "cmp"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-m", "afmsim.cli", "scan", "--compare", "--lines",
+                          "400", "--out", str(out)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+    for line in p.stderr:  # the first progress line of a scan
+        if line.startswith(("PI:", "PI+RC:")):
+            break
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert err.strip().splitlines()[-1].startswith("afmsim: interrupted; the finished lines")
+    assert "Traceback" not in err
+    for sub in ("pi", "pirc"):
+        summary = json.loads((out / sub / "summary.json").read_text())["summary"]
+        assert summary["partial"] is True and 0 < summary["lines_done"] < 400

@@ -120,13 +120,14 @@ class Progress:
     time left. update(n), total, n and set_postfix as tqdm's."""
 
     def __init__(self, total: int, desc: str, unit: str, every: float = 0.05,
-                 seconds: float = 10.0) -> None:
+                 seconds: float = 10.0, position: int | None = None) -> None:
         self.total, self.desc, self.unit, self.n = total, desc, unit, 0
         self._bar = None
         if sys.stderr.isatty():
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, desc=desc, unit=unit)
+            # position: the bar's line, for bars that run at once
+            self._bar = tqdm(total=total, desc=desc, unit=unit, position=position)
         self._every, self._seconds = every, seconds
         self._t0 = self._last_t = time.perf_counter()
         self._last_n = 0

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import queue
+import signal
 import sys
+import warnings
 
 import numpy as np
 
@@ -44,32 +48,117 @@ def _sample(args: argparse.Namespace):
                                    max_pixels=args.max_pixels, channel=args.channel)
 
 
+# --compare runs its two scans on two processes from this many servo ticks each: the
+# processes take seconds to start (their imports), and the default 4-line scans (5 700
+# ticks, about 2.5 s each on one core) ran 1 s slower on two than on one, 16-line ones
+# (22 900 ticks) 1.3x faster, 32-line ones 1.5x
+COMPARE_PARALLEL_TICKS = 10_000
+_compare_progress = None  # a --compare worker's (rc, ticks) for the parent's bars
+_compare_stop = None      # set by the parent on Ctrl-C: the workers stop at a line's end
+
+
+def _compare_init(q, stop) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent's to handle
+    global _compare_progress, _compare_stop
+    _compare_progress, _compare_stop = q, stop
+
+
+def _compare_run(job: tuple) -> tuple[bool, dict | None, list[tuple[str, type]]]:
+    """One scan of --compare in a worker process, on a plant of its own: its rc, its
+    summary (None where the parent stopped it) and its warnings, for the parent to give."""
+    from afmsim.plant import Plant
+    from afmsim.scan import scan
+
+    rc, model, sample, probe, cfg, design, folder = job
+    plant = Plant(model, sample=sample, probe=probe)
+
+    def progress(n: int) -> None:
+        _compare_progress.put((rc, n))
+        if _compare_stop.is_set():
+            raise KeyboardInterrupt  # scan() keeps the finished lines, marked partial
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            summary = scan(plant, cfg, design=design, out=folder, progress=progress).summary
+        except KeyboardInterrupt:
+            summary = None
+    return rc, summary, [(str(w.message), w.category) for w in caught]
+
+
+def _compare_in_parallel(jobs: list[tuple], bars: dict) -> dict[bool, dict]:
+    """The scans of --compare on two processes, their progress on the bars. A Ctrl-C
+    stops both at the end of their current line, which they keep, then goes on up."""
+    from afmsim import parallel
+
+    q, stop = parallel.CONTEXT.Queue(), parallel.CONTEXT.Event()
+    summaries = {}
+    with parallel.spawn_pool(len(jobs), _compare_init, (q, stop)) as pool:
+        pending = [pool.apply_async(_compare_run, (job,)) for job in jobs]
+
+        def wait() -> None:
+            done = False
+            while True:
+                try:  # after the last result, what the workers' queues still carry
+                    rc, n = q.get(timeout=0.1 if done else 0.2)
+                    bars[rc].update(n)
+                except queue.Empty:
+                    if done:
+                        return
+                    done = all(p.ready() for p in pending)
+
+        try:
+            wait()
+        except KeyboardInterrupt:
+            stop.set()
+            wait()  # (a second Ctrl-C terminates them)
+            raise
+        for p in pending:
+            rc, summary, caught = p.get()
+            for message, category in caught:
+                warnings.warn(message, category, stacklevel=2)
+            summaries[rc] = summary
+    return summaries
+
+
 def _scan_compare(args: argparse.Namespace) -> int:
-    """PI against PI + RC on the same scan, with the RC's improvement."""
+    """PI against PI + RC on the same scan, with the RC's improvement: long scans on two
+    processes where the machine has two cores, the same numbers as one after the other."""
     from dataclasses import replace
 
     from afmsim.plant import Plant
     from afmsim.scan import ScanConfig, design_for_scan, scan
 
     common.output_folder(args.out)
-    plant = Plant(args.model, sample=_sample(args), probe=common.probe_overrides(args))
+    sample = _sample(args)
+    probe = common.probe_overrides(args)
+    plant = Plant(args.model, sample=sample, probe=probe)
     cfg0 = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
                       speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint,
                       indentation_limit_ratio=args.indentation_limit)
     cfg0.validate(plant)
     design = design_for_scan(plant, cfg0, **common.design_kwargs(args))
     common.print_design(design)
+    n = int(round(2 * cfg0.size_m / cfg0.speed_m_s / plant.servo_period_s))
+    folder = {rc: f"{args.out}/{'pirc' if rc else 'pi'}" for rc in (False, True)}
     results = {}
-    for rc in (False, True):
-        cfg = replace(cfg0, rc=rc)
-        n = int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
-        folder = f"{args.out}/{'pirc' if rc else 'pi'}"
-        common.kept[:] = [f"the finished lines are in {folder}/ (images *.npy, summary.json "
-                          "marked partial)"]
-        if rc:
-            common.kept.append(f"the PI scan in {args.out}/pi is complete")
-        with common.Progress(cfg.lines * n, "PI+RC" if rc else "PI", "tick") as bar:
-            results[rc] = scan(plant, cfg, design=design, out=folder, progress=bar.update)
+    if (os.cpu_count() or 1) >= 2 and cfg0.lines * n >= COMPARE_PARALLEL_TICKS:
+        common.kept[:] = [f"the finished lines are in {folder[False]}/ and {folder[True]}/ "
+                          "(images *.npy; summary.json marked partial where a scan stopped)"]
+        jobs = [(rc, args.model, sample, probe, replace(cfg0, rc=rc), design, folder[rc])
+                for rc in (False, True)]
+        with common.Progress(cfg0.lines * n, "PI", "tick", position=0) as bar_pi, \
+                common.Progress(cfg0.lines * n, "PI+RC", "tick", position=1) as bar_rc:
+            results = _compare_in_parallel(jobs, {False: bar_pi, True: bar_rc})
+    else:
+        for rc in (False, True):
+            common.kept[:] = [f"the finished lines are in {folder[rc]}/ (images *.npy, "
+                              "summary.json marked partial)"]
+            if rc:
+                common.kept.append(f"the PI scan in {folder[False]} is complete")
+            with common.Progress(cfg0.lines * n, "PI+RC" if rc else "PI", "tick") as bar:
+                results[rc] = scan(plant, replace(cfg0, rc=rc), design=design,
+                                   out=folder[rc], progress=bar.update).summary
     print(f"grating scan, {args.lines} lines of {args.size * 1e6:g} um at "
           f"{args.speed * 1e6:g} um/s: PI against PI + RC (nq = {design.nq}, "
           f"nb = {design.nb})")
@@ -77,7 +166,7 @@ def _scan_compare(args: argparse.Namespace) -> int:
     for key, label, scale in (("cse", "CSE", 1), ("error_rms_m", "error RMS (nm)", 1e9),
                               ("profile_error_m", "profile error (nm)", 1e9),
                               *common.FORCE_ROWS):
-        a, b = results[False].summary[key], results[True].summary[key]
+        a, b = results[False][key], results[True][key]
         print(f"  {label:28s} {a * scale:12.4g} {b * scale:12.4g} {100 * (1 - b / a):+8.1f} %")
     return 0
 
@@ -301,7 +390,8 @@ def add_parsers(sub) -> None:
     _add_sample_args(sc)
     common.add_tip_args(sc)
     sc.add_argument("--compare", action="store_true",
-                    help="scan with PI and with PI + RC and print the RC's improvement")
+                    help="scan with PI and with PI + RC and print the RC's improvement (long "
+                         "scans on two processes at once, where there are two cores)")
     sc.add_argument("--out", default="afmsim-out/scan", help="output folder")
     sc.add_argument("--rrd", default="", help="recording path (default OUT/scan.rrd; 'none': off)")
     sc.add_argument("--spawn", action="store_true", help="also open a live rerun viewer")

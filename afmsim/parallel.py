@@ -1,0 +1,29 @@
+"""Worker processes for runs that do not depend on each other (reproduce's scans and
+images, scan --compare): spawned, not forked, since the parent may hold threads (rerun's)
+that a fork would copy in whatever state they are in; and deaf to Ctrl-C from birth, so
+that the parent alone decides what an interruption keeps."""
+
+from __future__ import annotations
+
+import multiprocessing
+import signal
+import threading
+from collections.abc import Callable
+from multiprocessing.pool import Pool
+
+CONTEXT = multiprocessing.get_context("spawn")  # for the workers' queues and events too
+
+
+def spawn_pool(workers: int, initializer: Callable | None = None,
+               initargs: tuple = ()) -> Pool:
+    """A pool of `workers` spawned processes. SIGINT is ignored while they start: an
+    ignored signal stays ignored across exec, and Python leaves it so, whereas a handler
+    set by the initializer comes only after the worker's imports (a Ctrl-C in between
+    would print its traceback)."""
+    if threading.current_thread() is not threading.main_thread():
+        return CONTEXT.Pool(workers, initializer=initializer, initargs=initargs)
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        return CONTEXT.Pool(workers, initializer=initializer, initargs=initargs)
+    finally:
+        signal.signal(signal.SIGINT, previous)
