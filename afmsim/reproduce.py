@@ -179,10 +179,12 @@ def run(out: str | Path, mode: Mode = QUICK,
         _save(data, "tracking", arrays, info, cfg)
         return sum(r.time_s.size for r in res.values()) * T
 
-    def runs(name: str, cfg: dict, jobs: list[ScanJob]) -> dict[str, tuple[dict, dict]]:
+    def runs(name: str, cfg: dict, jobs: list[ScanJob]
+             ) -> tuple[dict[str, tuple[dict, dict]], float]:
         """The experiment's runs, by key in the jobs' order: those saved from an interrupted
         attempt of the same configuration read back, the others run (in parallel) and
-        each saved as it finishes."""
+        each saved as it finishes; and the simulated time of those run now, s (the
+        timing table's, beside their wall time)."""
         done: dict[str, tuple[dict, dict]] = {}
         todo = []
         for job in jobs:
@@ -198,7 +200,8 @@ def run(out: str | Path, mode: Mode = QUICK,
             done[job.key] = (arrays, info)
 
         run_jobs(todo, workers, say, finished)
-        return {job.key: done[job.key] for job in jobs}
+        sim_s = sum(job.scan.lines * done[job.key][1]["ticks_per_line"] for job in todo) * T
+        return {job.key: done[job.key] for job in jobs}, sim_s
 
     def forget_runs(name: str, jobs: list[ScanJob]) -> None:
         """The runs' own files, once the experiment's are written."""
@@ -211,7 +214,7 @@ def run(out: str | Path, mode: Mode = QUICK,
                         ScanConfig(size_m=3e-6, lines=mode.scan_lines, pixels=128,
                                    speed_m_s=speed, rc=rc), scan_design(), probe, out)
                 for speed in (3e-6, 21e-6) for rc in (False, True)]
-        res = runs("scans", cfg, jobs)
+        res, sim_s = runs("scans", cfg, jobs)
         arrays = {k: v for a, _ in res.values() for k, v in a.items()}
         info = {key: i for key, (_, i) in res.items()}
         fm = next(iter(info.values()))["force_model"]
@@ -222,7 +225,7 @@ def run(out: str | Path, mode: Mode = QUICK,
             | {"x_m": arrays[f"{k}_x"]} for k in info}, nominal)
         _save(data, "scans", arrays, {"runs": info}, cfg)
         forget_runs("scans", jobs)
-        return sum(job.scan.lines * res[job.key][1]["ticks_per_line"] for job in jobs) * T
+        return sim_s
 
     def do_images(cfg: dict) -> float:
         jobs = [ScanJob("images", f"{'pirc' if rc else 'pi'}_{speed * 1e6:g}",
@@ -230,14 +233,14 @@ def run(out: str | Path, mode: Mode = QUICK,
                                    pixels=128, speed_m_s=speed, rc=rc), scan_design(), probe,
                         out)
                 for speed in mode.image_speeds for rc in (False, True)]
-        res = runs("images", cfg, jobs)
+        res, sim_s = runs("images", cfg, jobs)
         arrays = {k: v for a, _ in res.values() for k, v in a.items()}
         info = {key: {"summary": i["summary"]} for key, (_, i) in res.items()}
         figures.images(out / "fig_images.png",
                        {k: arrays[f"{k}_height"] for k in info}, 6.0)
         _save(data, "images", arrays, {"runs": info}, cfg)
         forget_runs("images", jobs)
-        return sum(job.scan.lines * res[job.key][1]["ticks_per_line"] for job in jobs) * T
+        return sim_s
 
     def do_tune(cfg: dict) -> float:
         from afmsim import tune

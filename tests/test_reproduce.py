@@ -143,6 +143,10 @@ def test_an_interrupted_experiment_keeps_its_finished_runs(report, tmp_path, mon
     assert f"  images: {first}: saved, skipped" in said
     assert not list((copy / "data").glob("images_*"))  # folded into images.npz
     _same_arrays(out, copy)
+    # the timing table counts the simulated time of the run made now, not of the one read
+    timing = [t for t in json.loads((copy / "data" / "timing.json").read_text())
+              if t["experiment"] == "images"]
+    assert timing[-1]["sim_s"] == pytest.approx(timing[0]["sim_s"] / 2)
 
 
 def test_a_bad_worker_count_is_refused_before_any_work(tmp_path):
