@@ -8,8 +8,12 @@ from __future__ import annotations
 import multiprocessing
 import signal
 import threading
+import warnings
 from collections.abc import Callable
 from multiprocessing.pool import Pool
+from typing import TypeVar
+
+T = TypeVar("T")
 
 CONTEXT = multiprocessing.get_context("spawn")  # for the workers' queues and events too
 
@@ -27,3 +31,19 @@ def spawn_pool(workers: int, initializer: Callable | None = None,
         return CONTEXT.Pool(workers, initializer=initializer, initargs=initargs)
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def with_warnings(fn: Callable[[], T]) -> tuple[T, list[tuple[str, type]]]:
+    """fn() in a worker, its warnings recorded rather than shown (a worker would print
+    them raw, with its file and line), as (message, category) for the parent to give."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = fn()
+    return result, [(str(w.message), w.category) for w in caught]
+
+
+def warn_again(caught: list[tuple[str, type]]) -> None:
+    """The warnings a worker recorded (with_warnings), given in the parent: each in the
+    parent's own form, as its caller's."""
+    for message, category in caught:
+        warnings.warn(message, category, stacklevel=3)

@@ -18,7 +18,6 @@ import os
 import queue
 import signal
 import time
-import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -328,10 +327,8 @@ def _worker_init(q) -> None:
 def _run_remote(job: ScanJob) -> tuple[tuple[dict, dict], list[tuple[str, type]]]:
     """job.run() in a worker: its progress lines sent to the parent, its warnings
     returned for the parent to give (in its own format)."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        res = job.run(_progress.put if _progress is not None else None)
-    return res, [(str(w.message), w.category) for w in caught]
+    return parallel.with_warnings(
+        lambda: job.run(_progress.put if _progress is not None else None))
 
 
 def run_jobs(jobs: list[ScanJob], workers: int | None,
@@ -366,8 +363,7 @@ def run_jobs(jobs: list[ScanJob], workers: int | None,
             for res in [r for r in pending if r.ready()]:
                 job = pending.pop(res)
                 (arrays, info), caught = res.get()
-                for message, category in caught:
-                    warnings.warn(message, category, stacklevel=2)
+                parallel.warn_again(caught)
                 finished(job, arrays, info)
         pool.close()
         pool.join()

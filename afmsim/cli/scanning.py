@@ -8,7 +8,6 @@ import os
 import queue
 import signal
 import sys
-import warnings
 
 import numpy as np
 
@@ -66,6 +65,7 @@ def _compare_init(q, stop) -> None:
 def _compare_run(job: tuple) -> tuple[bool, dict | None, list[tuple[str, type]]]:
     """One scan of --compare in a worker process, on a plant of its own: its rc, its
     summary (None where the parent stopped it) and its warnings, for the parent to give."""
+    from afmsim import parallel
     from afmsim.plant import Plant
     from afmsim.scan import scan
 
@@ -77,13 +77,14 @@ def _compare_run(job: tuple) -> tuple[bool, dict | None, list[tuple[str, type]]]
         if _compare_stop.is_set():
             raise KeyboardInterrupt  # scan() keeps the finished lines, marked partial
 
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
+    def run() -> dict | None:
         try:
-            summary = scan(plant, cfg, design=design, out=folder, progress=progress).summary
+            return scan(plant, cfg, design=design, out=folder, progress=progress).summary
         except KeyboardInterrupt:
-            summary = None
-    return rc, summary, [(str(w.message), w.category) for w in caught]
+            return None
+
+    summary, caught = parallel.with_warnings(run)
+    return rc, summary, caught
 
 
 def _compare_in_parallel(jobs: list[tuple], bars: dict) -> dict[bool, dict]:
@@ -115,8 +116,7 @@ def _compare_in_parallel(jobs: list[tuple], bars: dict) -> dict[bool, dict]:
             raise
         for p in pending:
             rc, summary, caught = p.get()
-            for message, category in caught:
-                warnings.warn(message, category, stacklevel=2)
+            parallel.warn_again(caught)
             summaries[rc] = summary
     return summaries
 
