@@ -246,12 +246,14 @@ typedef struct { afm_rotation r[AFM_LEVELS]; unsigned have; } level_rotations;
  * needs no pieces but those of the events; the stiff repulsion of LJ does. stiff: 0
  * where the caller found w_c h <= theta at the smallest gap the whole interval can
  * reach (then no piece is shortened for it). base (rotations base_rot): the propagators
- * of a piece as long as the span is meant to be; piece: a copy of a->cant, whose
+ * of a piece as long as the span is meant to be; rot_h: the rotations over the fine
+ * step (a->cant's); piece: a copy of a->cant, whose
  * propagators other pieces retime. onset: the span starts where the tip entered the
  * contact; events_ok: 0 where the caller has seen enough events in the interval. */
 static double located_span(
     const afm_data* a, afm_contact* k, double* x, double t, double span, double* cp,
-    double* snp, const afm_cantilever* base, const afm_rotation* base_rot, double w,
+    double* snp, const afm_cantilever* base, const afm_rotation* base_rot,
+    const afm_rotation* rot_h, double w,
     double fd, const afm_drive_response* dr, double amax0, int stiff, int onset, int events_ok,
     afm_cantilever* piece, level_rotations* rl, double* fprev, double* impulse, double* work,
     double* fmax, double* gmin) {
@@ -329,6 +331,8 @@ static double located_span(
             rl->have |= 1u << level;
           }
           rp = rl->r[level - 1];
+        } else if (cj == &a->cant) {
+          rp = *rot_h;
         } else {
           rotation(w, tau, &rp);
         }
@@ -615,7 +619,7 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
             tl += span;
           } else {
             const double adv =
-                located_span(a, &k, x, tl, span, &c, &sn, cb, rb, w, fd, &dr, amax0, stiff,
+                located_span(a, &k, x, tl, span, &c, &sn, cb, rb, &rot, w, fd, &dr, amax0, stiff,
                              first, events_left > 0, &piece, &rotl, &fprev, &impulse, &work,
                              &fmax, &gmin);
             if (adv < span) events_left--;  /* it ended at an event */
