@@ -89,6 +89,13 @@ def test_closed_pipe_is_quiet():
     assert r.stderr == "" and r.stdout.startswith("model:")
 
 
+def _ctrl_c_as_on_a_terminal() -> None:
+    """In the child before it starts: SIGINT's default action, as a shell gives a command
+    it runs in the foreground (a background job, pytest started with &, gets it ignored,
+    and the child would inherit that and never see the test's Ctrl-C)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_keeps_the_scanned_lines(tmp_path):
     """SIGINT in the middle of a long scan: one line naming what was kept, status 130;
     the finished lines are in the images, summary.json says partial, and the recording
@@ -99,7 +106,8 @@ def test_ctrl_c_keeps_the_scanned_lines(tmp_path):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     p = subprocess.Popen([sys.executable, "-m", "afmsim.cli", "scan", "--lines", "400",
                           "--out", str(out)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+                         stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
+                         preexec_fn=_ctrl_c_as_on_a_terminal)
     # wait for the first progress line of the scan itself (the design comes first)
     for line in p.stderr:
         if line.startswith("scanning:"):
@@ -155,7 +163,8 @@ def test_ctrl_c_during_compare_keeps_both_scans_lines(tmp_path):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     p = subprocess.Popen([sys.executable, "-m", "afmsim.cli", "scan", "--compare", "--lines",
                           "400", "--out", str(out)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+                         stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
+                         preexec_fn=_ctrl_c_as_on_a_terminal)
     for line in p.stderr:  # the first progress line of a scan
         if line.startswith(("PI:", "PI+RC:")):
             break
