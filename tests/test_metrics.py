@@ -86,3 +86,37 @@ def test_scan_warns_once_with_the_count(plant_cls):
     n = loud.summary["contact_guard_periods"]
     assert n > 0 and f"in {n} of " in str(rec[0].message)
     assert loud.summary["contact_guard_worst_indentation_m"] > 1e-3 * 7e-9
+
+
+@pytest.mark.parametrize("model", ["hertz", "dmt"])
+@pytest.mark.parametrize("gap_m", [40e-9, 20e-9])
+def test_the_nominal_force_is_the_first_harmonic_twice_the_mean(plant_cls, model, gap_m):
+    """What the paper's estimate sqrt(A_free^2 - A^2) k/Q measures: with the drive at
+    resonance and a conservative force, the balance of the first harmonic (amplitude and
+    phase, A/A_free = sin(phi)) makes it the amplitude |F1| of the tip force's first
+    harmonic, exactly. A tap short against the cycle is nearly an impulse train, whose
+    first harmonic is twice its mean: the true mean force is half the estimate, raised by
+    the pulse's width, 0.935 (tau/T)^2 for a half-sine pulse of width tau (its mean
+    (2/pi) F_peak tau/T gives tau/T). For a force >= 0, |F1| <= 2 mean (Hertz), so it can
+    only be raised; DMT's attraction is a few per cent of its cycle's impulse. Bounds:
+    from half the estimate up to twice the half-sine's correction. This ties the plant's
+    mean force to its lock-in amplitude, k and Q: a mean force, an amplitude or a Q off
+    by 1 % would miss."""
+    plant = plant_cls(probe={"force_model": model}, sample=flat())
+    a_free = float(plant.config["free_amplitude"])
+    z = 10e-6 - gap_m  # the flat sample's surface is at 10 um
+    plant.reset(z)
+    mean_force, amplitude, peak = [], [], []
+    for i in range(300):
+        m = plant.step(z)
+        if i >= 200:  # settled: the cantilever's and the lock-in's transients are < 1 ms
+            mean_force.append(m.mean_force_n)
+            amplitude.append(m.lockin_amplitude_m)
+            peak.append(m.peak_force_n)
+    f_mean, a = float(np.mean(mean_force)), float(np.mean(amplitude))
+    assert 0.3 < a / a_free < 0.9  # tapping, not touching the free amplitude or stuck
+    tau_over_t = 0.5 * math.pi * f_mean / float(np.mean(peak))
+    width = (math.pi**2 / 2 - 4) * tau_over_t**2  # = 0.935 (tau/T)^2
+    raised = f_mean / (0.5 * metrics.nominal_force(a_free, a, float(plant.config["k"]),
+                                                   float(plant.config["q"]))) - 1.0
+    assert 0.0 <= raised <= 2.0 * width, (raised, width)
