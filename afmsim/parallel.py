@@ -23,27 +23,14 @@ def spawn_pool(workers: int, initializer: Callable | None = None,
     """A pool of `workers` spawned processes. SIGINT is ignored while they start: an
     ignored signal stays ignored across exec, and Python leaves it so, whereas a handler
     set by the initializer comes only after the worker's imports (a Ctrl-C in between
-    would print its traceback). The parent's SIGINT is blocked meanwhile, so that a Ctrl-C
-    in those milliseconds is held (Linux keeps a blocked signal pending even while it is
-    ignored) and raised once the pool stands, which is then terminated: not lost."""
+    would print its traceback)."""
     if threading.current_thread() is not threading.main_thread():
         return CONTEXT.Pool(workers, initializer=initializer, initargs=initargs)
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        try:
-            pool = CONTEXT.Pool(workers, initializer=initializer, initargs=initargs)
-        finally:
-            signal.signal(signal.SIGINT, previous)
-    except BaseException:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-        raise
-    try:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # (a held Ctrl-C: here)
-    except BaseException:
-        pool.terminate()
-        raise
-    return pool
+        return CONTEXT.Pool(workers, initializer=initializer, initargs=initargs)
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def with_warnings(fn: Callable[[], T]) -> tuple[T, list[tuple[str, type]]]:
