@@ -19,4 +19,3 @@ def test_a_workers_warnings_come_back_to_the_parent_once():
     with pytest.warns(RuntimeWarning, match="tip worn") as given:
         parallel.warn_again(caught)
     assert len(given) == 1
-

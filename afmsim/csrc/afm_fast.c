@@ -247,9 +247,9 @@ typedef struct { afm_rotation r[AFM_LEVELS]; unsigned have; } level_rotations;
  * where the caller found w_c h <= theta at the smallest gap the whole interval can
  * reach (then no piece is shortened for it). base (rotations base_rot): the propagators
  * of a piece as long as the span is meant to be; rot_h: the rotations over the fine
- * step (a->cant's); piece: a copy of a->cant, whose
- * propagators other pieces retime. onset: the span starts where the tip entered the
- * contact; events_ok: 0 where the caller has seen enough events in the interval. */
+ * step (a->cant's); piece: a copy of a->cant, whose propagators other pieces retime.
+ * onset: the span starts where the tip entered the contact; events_ok: 0 where the
+ * caller has seen enough events in the interval. */
 static double located_span(
     const afm_data* a, afm_contact* k, double* x, double t, double span, double* cp,
     double* snp, const afm_cantilever* base, const afm_rotation* base_rot,
