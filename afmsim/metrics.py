@@ -17,7 +17,9 @@ def cse(error_m: np.ndarray, sample_time_s: float, speed_m_s: float, step_height
 
 
 def nominal_force(free_amplitude_m: float, setpoint_m: float, k_n_m: float, q: float) -> float:
-    """The usual estimate of the mean tapping force, sqrt(A_free^2 - A_set^2) k / Q (N)."""
+    """The usual estimate of the mean tapping force, sqrt(A_free^2 - A_set^2) k / Q (N):
+    with the drive at resonance and a conservative force, the amplitude of the tip force's
+    first harmonic, which for a tap short against the cycle is twice its true mean."""
     return float(np.sqrt(max(free_amplitude_m**2 - setpoint_m**2, 0.0)) * k_n_m / q)
 
 
