@@ -2,6 +2,7 @@
 
 import ctypes
 import math
+from decimal import Decimal, localcontext
 
 import numpy as np
 import pytest
@@ -152,6 +153,56 @@ def test_thermal_normals_are_a_function_of_seed_and_counter():
     assert np.array_equal(z, np.concatenate([head, tail])) and end == ctr
     other, _ = _normals(4, 100, 1000)
     assert not np.any(other == z)
+
+
+def _sin_cos_exp_50_digits(x: float) -> tuple[Decimal, Decimal, Decimal]:
+    """sin, cos and exp of the double x to 50 digits (their Taylor series, |x| < 0.1)."""
+    with localcontext() as ctx:
+        ctx.prec = 50
+        d = Decimal(x)
+        s, c, term, n = Decimal(0), Decimal(0), Decimal(1), 0
+        while n < 40:  # term = x^n / n!: 40 terms reach far below 1e-50 at |x| < 0.1
+            if n % 2:
+                s += term if n % 4 == 1 else -term
+            else:
+                c += term if n % 4 == 0 else -term
+            n += 1
+            term = term * d / n
+        return s, c, d.exp()
+
+
+def test_small_angle_sin_cos_and_exp_are_rounded_as_libm():
+    """The propagators' sin, cos and exp (afm_sincos, afm_exp: Taylor polynomials for
+    |x| <= 0.06 and 0.01, libm beyond) against 50-digit values: within 0.52 ulp, as a
+    correctly rounded result (0.5) with the polynomial's own rounding, which enters
+    only through its correction to the leading 1 or x (at most x^2 / 2 = 1.8e-3 of it),
+    and truncation below 1e-19; libm's own exactly beyond."""
+    lib = _native.load_plugin()
+    sincos, exp_ = lib.afm_sincos, lib.afm_exp
+    sincos.restype = None
+    sincos.argtypes = [ctypes.c_double, ctypes.POINTER(ctypes.c_double),
+                       ctypes.POINTER(ctypes.c_double)]
+    exp_.restype = ctypes.c_double
+    exp_.argtypes = [ctypes.c_double]
+    s, c = ctypes.c_double(), ctypes.c_double()
+
+    def ulps(got: float, want: Decimal) -> float:
+        return float(abs(Decimal(got) - want)) / math.ulp(float(want))
+
+    worst = [0.0, 0.0, 0.0]
+    for x in np.r_[np.linspace(-0.06, 0.06, 2001), np.linspace(-0.01, 0.01, 2000)]:
+        x = float(x)
+        ws, wc, we = _sin_cos_exp_50_digits(x)
+        sincos(x, ctypes.byref(s), ctypes.byref(c))
+        errs = (ulps(s.value, ws) if x else float(s.value != 0.0), ulps(c.value, wc),
+                ulps(exp_(x), we) if abs(x) <= 0.01 else 0.0)
+        worst = [max(w, e) for w, e in zip(worst, errs, strict=True)]
+    assert max(worst) <= 0.52, worst
+    for x in (0.0601, -0.2, 1.3, 3.0):
+        sincos(x, ctypes.byref(s), ctypes.byref(c))
+        assert (s.value, c.value) == (math.sin(x), math.cos(x))
+    for x in (0.0101, -0.5, 3.0):
+        assert exp_(x) == math.exp(x)
 
 
 def test_deflection_burst_is_the_raw_motion(plant_cls):

@@ -183,11 +183,34 @@ double afm_lowpass_alpha(int order, double bandwidth_hz, double h) {
 /* ------------------------------------------------------------------------ */
 /* cantilever                                                                */
 
+void afm_sincos(double x, double* s, double* c) {
+  if (fabs(x) <= AFM_SMALL_ANGLE) {
+    /* to x^9 and x^10: the first terms left out are below 1.6e-20 and 5e-24 of the
+     * results */
+    const double x2 = x * x;
+    *s = x - x * x2 * (1.0 / 6.0 - x2 * (1.0 / 120.0 - x2 * (1.0 / 5040.0
+                                                            - x2 * (1.0 / 362880.0))));
+    *c = 1.0 - x2 * (0.5 - x2 * (1.0 / 24.0 - x2 * (1.0 / 720.0 - x2 * (1.0 / 40320.0
+                                                                     - x2 / 3628800.0))));
+  } else {
+    *s = sin(x);
+    *c = cos(x);
+  }
+}
+
+double afm_exp(double x) {
+  if (fabs(x) <= AFM_SMALL_EXP)  /* to x^7: the first term left out is below 2.6e-21 */
+    return 1.0 + x * (1.0 + x * (1.0 / 2.0 + x * (1.0 / 6.0 + x * (1.0 / 24.0
+               + x * (1.0 / 120.0 + x * (1.0 / 720.0 + x * (1.0 / 5040.0)))))));
+  return exp(x);
+}
+
 static void damped_propagator(double w, double q, double t, double e[4]) {
   /* exact flow of x'' + (w/Q) x' + w^2 x = 0 over t (underdamped, Q > 1/2) */
   double sigma = 0.5 * w / q;
   double wd = w * sqrt(1.0 - 0.25 / (q * q));
-  double ex = exp(-sigma * t), cs = cos(wd * t), sn = sin(wd * t);
+  double ex = afm_exp(-sigma * t), cs, sn;
+  afm_sincos(wd * t, &sn, &cs);
   e[0] = ex * (cs + sigma / wd * sn);
   e[1] = ex * sn / wd;
   e[2] = -ex * w * w / wd * sn;

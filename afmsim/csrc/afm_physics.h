@@ -135,6 +135,20 @@ void afm_hfield_nblocks(const afm_hfield* hf, int block, int* nbrow, int* nbcol)
 int afm_hfield_block_max(const afm_hfield* hf, int block, float* out);
 
 /* ------------------------------------------------------------------------ */
+/* elementary functions of the propagators                                   */
+
+/* sin and cos of x (rad), and exp(x): libm's, but for the small arguments of the
+ * contact integrator's pieces and their retimes (|x| <= AFM_SMALL_ANGLE, a piece's
+ * half-step angle is at most pi/100 for the first mode; |x| <= AFM_SMALL_EXP for the
+ * damping), where a Taylor polynomial, whose next term is below 1e-19 of the result,
+ * is rounded within 0.52 ulp, as libm's are (tests/test_cantilever.py), at a third of
+ * their cost: libm's were 5 % of a tapping tick. */
+#define AFM_SMALL_ANGLE 0.06
+#define AFM_SMALL_EXP 0.01
+void afm_sincos(double x, double* s, double* c);
+double afm_exp(double x);
+
+/* ------------------------------------------------------------------------ */
 /* low-pass cascades (lock-in and RMS-to-DC converter)                       */
 
 /* Per-section smoothing factor for a cascade of `order` equal first-order

@@ -102,8 +102,7 @@ enum {
 typedef struct { double ch, sh, cf, sf; } afm_rotation;
 
 static inline void rotation(double w, double h, afm_rotation* r) {
-  r->ch = cos(0.5 * w * h);
-  r->sh = sin(0.5 * w * h);
+  afm_sincos(0.5 * w * h, &r->sh, &r->ch);
   r->cf = r->ch * r->ch - r->sh * r->sh;
   r->sf = 2.0 * r->sh * r->ch;
 }
