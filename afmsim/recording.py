@@ -8,6 +8,7 @@ sequence), the topography, error and force images as they build line by line
 
 from __future__ import annotations
 
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -101,16 +102,41 @@ def display_name(name: str) -> tuple[str, float]:
     return name, 1.0
 
 
+MAX_DRAWN = 2048  # rows or columns of an image as drawn
+
+
+def display_repeats(lines: int, pixels: int,
+                    scan_size_m: tuple[float, float] | None) -> tuple[int, int]:
+    """Rows drawn per line and columns per pixel that show a lines x pixels image of
+    the scanned rectangle scan_size_m (along x, along y) at its aspect: the viewer's
+    pixels are square, so their ratio is the line pitch over the pixel pitch, as the
+    nearest fraction of denominator up to 8 (the image at most MAX_DRAWN rows tall or
+    columns wide). Without an extent along y (the same line again), rows enough to make
+    it at least half as tall as it is wide."""
+    if scan_size_m is None or not scan_size_m[1] > 0:
+        return max(1, pixels // (2 * lines)), 1
+    ratio = Fraction((scan_size_m[1] / lines) / (scan_size_m[0] / pixels))
+    f = ratio.limit_denominator(8)
+    if f == 0:
+        f = Fraction(1, 8)
+    return (max(1, min(f.numerator, MAX_DRAWN // lines)),
+            max(1, min(f.denominator, MAX_DRAWN // pixels)))
+
+
 class ScanRecorder:
     """Writes one .rrd file for one scan; use as a context manager."""
 
     def __init__(self, path: str | Path, parameters: dict,
                  height_range_m: tuple[float, float] | float,
                  force_range_n: tuple[float, float], error_range_m: tuple[float, float],
-                 spawn: bool = False, max_points: int = 2000):
+                 spawn: bool = False, max_points: int = 2000,
+                 scan_size_m: tuple[float, float] | None = None):
         """height_range_m: (lo, hi) in m, or a span in m placed at the first line's
         lowest point (the absolute height depends on where the engage ends).
-        max_points: per-tick signals kept per line (decimated beyond)."""
+        max_points: per-tick signals kept per line (decimated beyond).
+        scan_size_m: the scanned rectangle (along x, along y), so that the images are
+        drawn at its aspect; None, or 0 along y (the same line again), draws each line
+        as rows enough to make the image at least half as tall as it is wide."""
         import rerun as rr
 
         self._rr = rr
@@ -120,6 +146,7 @@ class ScanRecorder:
         self.rec.send_blueprint(scan_blueprint(self.ranges))
         self._tick = 0
         self.max_points = max(2, int(max_points))
+        self.scan_size_m = scan_size_m
 
     def model3d(self, model) -> None:
         """The plant's geometry from the MjModel, in body frames (static)."""
@@ -176,10 +203,8 @@ class ScanRecorder:
                 self.ranges[key] = (low, low + float(self.ranges[key]))
             lo, hi = self.ranges[key]
             img = np.where(np.isfinite(img), img - lo, 0.0).astype(np.float32)
-            # few lines of many pixels: each line drawn as several rows, so that the
-            # image is at least half as tall as it is wide
-            rows = max(1, img.shape[1] // (2 * img.shape[0]))
-            img = np.repeat(img, rows, axis=0)
+            rows, cols = display_repeats(img.shape[0], img.shape[1], self.scan_size_m)
+            img = np.repeat(np.repeat(img, rows, axis=0), cols, axis=1)
             self.rec.log(f"images/{name}", rr.DepthImage(img, meter=1.0,
                                                          depth_range=[0.0, hi - lo]))
 

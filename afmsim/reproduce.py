@@ -394,7 +394,7 @@ def _recorded_scan(plant: Plant, cfg: ScanConfig, design, path: Path,
     with ScanRecorder(path, {"scan": asdict(cfg), "probe": dict(plant.config),
                              "tip": describe_tip(plant.config)},
                       2.5 * cfg.step_height_m, (0.0, 5e-8),
-                      (-2e-8, 2e-8)) as rec:
+                      (-2e-8, 2e-8), scan_size_m=(cfg.size_m, cfg.height_m)) as rec:
         rec.model3d(plant.model)
 
         t0 = last = time.perf_counter()

@@ -90,3 +90,36 @@ def test_model_geometry_is_in_the_recording(recorded):
     entities = {str(c.entity_path) for c in store}
     assert "/model/stage/sample" in entities and "/model/cantilever_base/chip" in entities
     assert "/model/stage" in entities                   # poses over time
+
+
+def test_images_are_drawn_at_the_scanned_rectangles_aspect():
+    """The viewer's pixels are square: a 64-line image of 128 pixels over 3 x 3 um is
+    drawn with each line as 2 rows (square, not 2:1 wide), over 3 x 1 um as 2 rows per
+    line and 3 columns per pixel (3:1 as scanned); more lines than pixels over a square
+    widen the pixels instead. A pitch ratio of no small fraction (4 lines over 0.2 um:
+    32/15) is drawn at the nearest of denominator up to 8 (17/8, 0.4 % off). The same
+    line again (no extent along y) keeps rows enough for an image half as tall as it is
+    wide."""
+    from afmsim.recording import display_repeats
+
+    for lines, pixels, size, rel in ((64, 128, (3e-6, 3e-6), 1e-12),
+                                     (64, 128, (3e-6, 1e-6), 1e-12),
+                                     (256, 128, (3e-6, 3e-6), 1e-12),
+                                     (4, 128, (3e-6, 0.2e-6), 0.005)):
+        rows, cols = display_repeats(lines, pixels, size)
+        drawn = (lines * rows) / (pixels * cols)  # height over width, as drawn
+        assert drawn == pytest.approx(size[1] / size[0], rel=rel), (lines, pixels, size)
+    assert display_repeats(4, 128, (3e-6, 0.0)) == display_repeats(4, 128, None) == (16, 1)
+
+
+def test_scan_command_draws_its_image_square_over_a_square(tmp_path):
+    """afmsim scan over 1.5 x 1.5 um in 2 lines of 16 pixels records its images 16 x 16
+    (each line drawn as 8 rows), as the rectangle it scanned."""
+    out = tmp_path / "scan"
+    subprocess.run([sys.executable, "-m", "afmsim.cli", "scan", "--lines", "2", "--pixels",
+                    "16", "--size", "1.5e-6", "--height", "1.5e-6", "--out", str(out)],
+                   check=True, capture_output=True, cwd=tmp_path)
+    for name in ("height_m", "error_m", "mean_force_n"):
+        fmt = [f for b in batches(out / "scan.rrd", f"/images/{name}")
+               for f in b.column(b.schema.get_field_index("DepthImage:format")).to_pylist()]
+        assert fmt and all(f[0]["width"] == 16 and f[0]["height"] == 16 for f in fmt), fmt

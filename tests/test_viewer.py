@@ -31,12 +31,12 @@ def _panels(png: Path) -> dict[str, np.ndarray]:
 def _check_rendering(png: Path) -> None:
     """What a person would look for: the 3D panel shows the plant (many colours, not an
     empty frame), and the topography panel the grating's two levels (two colours other
-    than the background, each over a tenth of the panel)."""
+    than the viewer's backdrop, each over a tenth of the panel)."""
     p = _panels(png)
     assert len(np.unique(p["plant"].reshape(-1, 3) // 8, axis=0)) > 40
     top = p["topography"].reshape(-1, 3) // 16
     cols, counts = np.unique(top, axis=0, return_counts=True)
-    background = cols[np.argmin(cols.sum(axis=1))]  # the darkest: the panel's backdrop
+    background = np.array([0, 0, 0])  # the viewer's backdrop, RGB (13, 13, 13)
     big = [c for c, k in zip(cols, counts, strict=True)
            if k > 0.1 * top.shape[0] and not np.array_equal(c, background)]
     assert len(big) >= 2, (cols, counts)

@@ -210,7 +210,8 @@ def cmd_scan(args: argparse.Namespace) -> int:
                                 height_range_m=2.5 * cfg.step_height_m,
                                 force_range_n=(0.0, 50e-9),
                                 error_range_m=(-0.3 * a_free, 0.3 * a_free),
-                                spawn=args.spawn)
+                                spawn=args.spawn,
+                                scan_size_m=(cfg.size_m, cfg.height_m))
         recorder.model3d(plant.model)
         common.kept.append(f"the recording {rrd} holds them")
     T = plant.servo_period_s
