@@ -175,8 +175,9 @@ def test_small_angle_sin_cos_and_exp_are_rounded_as_libm():
     """The propagators' sin, cos and exp (afm_sincos, afm_exp: Taylor polynomials for
     |x| <= 0.06 and 0.01, libm beyond) against 50-digit values: within 0.52 ulp, as a
     correctly rounded result (0.5) with the polynomial's own rounding, which enters
-    only through its correction to the leading 1 or x (at most x^2 / 2 = 1.8e-3 of it),
-    and truncation below 1e-19; libm's own exactly beyond."""
+    only through its correction to the leading 1 or x (at most 1.8e-3 of it for sin and
+    cos, 1e-2 for exp: a few ulp of it are below 0.02 ulp of the result), and truncation
+    below 1e-19; libm's own exactly beyond."""
     lib = _native.load_plugin()
     sincos, exp_ = lib.afm_sincos, lib.afm_exp
     sincos.restype = None
