@@ -82,6 +82,7 @@ foreach(model plant controller)
     NO_SONAME TRUE PREFIX "" LIBRARY_OUTPUT_DIRECTORY "${CMAKE_BINARY_DIR}/fmu"
     BUILD_WITH_INSTALL_RPATH TRUE INSTALL_RPATH "$ORIGIN")
 endforeach()
+target_sources(afmsim_plant PRIVATE fmu/fmu_plant_vars.c)
 target_include_directories(afmsim_plant PRIVATE "${MUJOCO_DIR}/include")
 target_link_libraries(afmsim_plant PRIVATE afmsim_probe_fmu "${MUJOCO_LIBRARY}" m ${CMAKE_DL_LIBS})
 target_sources(afmsim_controller PRIVATE afmsim/csrc/afm_control.c)

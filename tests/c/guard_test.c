@@ -1,9 +1,11 @@
-/* Unit test of the plant FMU's MuJoCo error guard (fmu/fmu_plant.c, included so that
- * its static guard() can be called): a mju_error raised inside a guarded call comes
- * back as AFM_ERROR with the message logged and the host's handlers restored, and
- * the process goes on to build and step a plant. argv[1]: a resources folder. */
+/* Unit test of the plant FMU's MuJoCo error guard (fmu/fmu_plant.c, included with the
+ * rest of the plant's sources so that its static guard() can be called): a mju_error
+ * raised inside a guarded call comes back as AFM_ERROR with the message logged and the
+ * host's handlers restored, and the process goes on to build and step a plant.
+ * argv[1]: a resources folder. */
 #include "../../fmu/afm_fmu_common.c"
 #include "../../fmu/fmu_plant.c"
+#include "../../fmu/fmu_plant_vars.c"
 
 static char logged[2048];
 

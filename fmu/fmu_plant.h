@@ -1,0 +1,63 @@
+/* afmsim plant FMU, inside: the value references, the instance and its settings, shared
+ * by fmu_plant.c (building, stepping, state) and fmu_plant_vars.c (the variable table
+ * and its getters and setters). */
+#ifndef AFMSIM_FMU_PLANT_H_
+#define AFMSIM_FMU_PLANT_H_
+
+#include <mujoco/mujoco.h>
+
+#include "afm_fmu.h"
+
+/* value references */
+enum {
+  VR_TIME = 0,
+  /* inputs */
+  VR_Z = 1, VR_X = 2, VR_Y = 3, VR_DRIVE = 4,
+  /* outputs: the sensors stage_z, scanner_x, scanner_y, then the probe's 13 */
+  VR_STAGE_Z = 10, VR_XPOS, VR_YPOS, VR_AMP, VR_PHASE, VR_RMS, VR_DEFL, VR_VEL, VR_GAP,
+  VR_FORCE, VR_MEAN_F, VR_PEAK_F, VR_MIN_GAP, VR_INDENT, VR_EDIS, VR_SURFACE,
+  VR_OUT_END,
+  /* Float64 parameters (probe config keys, see kKeys) */
+  VR_PAR0 = 100,
+  VR_FORCE_MODEL = 200, VR_SAMPLE = 201, VR_SEED = 202, VR_TIP_SHAPE = 203,
+};
+
+/* probe config keys of the Float64 parameters, in vr order from VR_PAR0 */
+#define NPAR 14
+/* (hidden: tables of this library, not symbols for the host process) */
+extern const char* const kKeys[NPAR] __attribute__((visibility("hidden")));
+/* the actuators, joints and sensors of z, x, y */
+extern const char* const kAxes[3] __attribute__((visibility("hidden")));
+
+typedef struct {
+  double par[NPAR];
+  char force_model[16];
+  char sample[16];
+  char tip_shape[16];
+  int seed;
+  double in[4];           /* z, x, y commands, drive amplitude */
+} settings;
+
+struct afm_model {
+  afm_log_fn log;
+  void* env;
+  char* resdir;           /* with a trailing '/' */
+  char* xml;              /* resources/afm.xml */
+  settings defaults, cur;
+  double lo[3], hi[3];    /* command ranges of z, x, y (from the MJCF) */
+  mjModel* m;
+  mjData* d;
+  int initialized;
+  int preloaded;  /* 1: built before initialization to size a state; 2: given one there */
+  long long nstep;        /* MuJoCo steps since initialization */
+  double start_time, timestep;
+  double drive_applied;   /* drive amplitude in the plugin state */
+  double k_cfg, q_cfg;    /* the compiled cantilever k and Q */
+  int act[3], qadr[3], sens[3], probe_adr, scalar_adr, nstate;
+  int servo_adr, servo_n;
+  double servo_ki, stage_k;
+};
+
+#define logf_(p, status, ...) afm_logf((p)->log, (p)->env, status, __VA_ARGS__)
+
+#endif  /* AFMSIM_FMU_PLANT_H_ */
