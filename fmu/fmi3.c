@@ -96,7 +96,7 @@ fmi3Instance fmi3InstantiateCoSimulation(
     fmi3LogMessageCallback logMessage, fmi3IntermediateUpdateCallback intermediateUpdate) {
   (void)visible; (void)earlyReturnAllowed; (void)requiredIntermediateVariables;
   (void)nRequiredIntermediateVariables; (void)intermediateUpdate;
-  Instance tmp = {NULL, NULL, env, logMessage, loggingOn, M_INSTANTIATED, 0.0};
+  Instance tmp = {NULL, NULL, env, logMessage, loggingOn, M_INSTANTIATED, 0.0, 0, NULL};
   if (token && strcmp(token, afm_model_token())) {
     fail(&tmp, "instantiation token %s does not match this binary's %s", token,
          afm_model_token());

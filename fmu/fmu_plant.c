@@ -14,7 +14,9 @@
  *
  * The variable table and its getters and setters are in fmu_plant_vars.c.
  */
+#ifndef _GNU_SOURCE  /* (CMake defines it too) */
 #define _GNU_SOURCE /* dladdr, RTLD_NODELETE */
+#endif
 #include <dlfcn.h>
 #include <math.h>
 #include <pthread.h>
