@@ -409,7 +409,7 @@ def tune_pi_conservative(g: DiscreteFilter, crossover: float = 15.0) -> PITuning
     """tune_pi's rule at a fixed integral crossover (15 Hz by default): large margins."""
     kp, ki = tune_pi(g, crossover)
     pi = pi_filter(kp, ki, g.dt)
-    gm, pm = margins(g, pi)
+    gm, pm = margins((g, pi))
     return PITuning(kp, ki, crossover_hz(g, pi), gm, pm, f"conservative, {crossover:g} Hz")
 
 
@@ -435,7 +435,7 @@ def tune_pi_performance(g: DiscreteFilter, gain_margin_min: float = 2.0,
     step = np.ones(half)
 
     def admissible(kp: float, ki: float) -> bool:
-        gm, pm = margins_of_response(f, gz * ((kp + ki * dt) - kp / z) / (1 - 1 / z))
+        gm, pm = margins(gz * ((kp + ki * dt) - kp / z) / (1 - 1 / z), f)
         return gm >= gain_margin_min and math.isfinite(pm) and pm >= phase_margin_min_deg
 
     def cost(kp: float, ki: float) -> float:
@@ -461,7 +461,7 @@ def tune_pi_performance(g: DiscreteFilter, gain_margin_min: float = 2.0,
     best = search(kp0 * np.geomspace(0.8, 1.25, 15), ki0 * np.geomspace(0.8, 1.25, 15), best)
     _, kp, ki = best
     pi = pi_filter(kp, ki, dt)
-    gm, pm = margins(g, pi)
+    gm, pm = margins((g, pi))
     return PITuning(float(kp), float(ki), crossover_hz(g, pi), gm, pm,
                     f"performance: least mean |e| on a {square_wave_hz:g} Hz square wave "
                     f"with gm >= {gain_margin_min:g}, pm >= {phase_margin_min_deg:g} deg")
@@ -543,13 +543,28 @@ def analyze(g: DiscreteFilter, pi: DiscreteFilter, q: DiscreteFilter, b: Discret
     loop_rc = gz * (1 + rc) * piz
     tpi = loop_pi / (1 + loop_pi)
     regeneration = np.abs(qz * z**nq * (1 - z**nb * bz * tpi))
-    gm, pm = margins(g, pi)
+    gm, pm = margins((g, pi))
     return LoopAnalysis(f, loop_pi, loop_rc, regeneration, gm, pm)
 
 
-def margins_of_response(f_hz: np.ndarray, loop: np.ndarray) -> tuple[float, float]:
-    """Gain margin (ratio) and phase margin (deg) of a loop given by its frequency
-    response on an increasing grid f_hz (inf where there is no crossing)."""
+#: points of the dense grid, up to Nyquist, on which margins() reads a loop's crossings
+MARGIN_GRID_POINTS = 200000
+
+
+def margins(loop: DiscreteFilter | tuple[DiscreteFilter, ...] | np.ndarray,
+            f_hz: np.ndarray | None = None) -> tuple[float, float]:
+    """Gain margin (ratio) and phase margin (deg) of a loop, inf where there is no crossing.
+
+    loop: a filter, or filters in series (PI and G, say), read on a dense grid up to
+    Nyquist; or, with f_hz (Hz, increasing), the loop's frequency response on f_hz.
+    """
+    if f_hz is None:
+        filters = loop if isinstance(loop, tuple) else (loop,)
+        dt = filters[0].dt
+        f_hz = np.geomspace(1e-3 / dt, 0.5 / dt * (1 - 1e-9), MARGIN_GRID_POINTS)
+        loop = filters[0].frequency_response(f_hz)
+        for x in filters[1:]:
+            loop = loop * x.frequency_response(f_hz)
     mag = np.abs(loop)
     phase = np.unwrap(np.angle(loop))
     gm = math.inf
@@ -563,15 +578,6 @@ def margins_of_response(f_hz: np.ndarray, loop: np.ndarray) -> tuple[float, floa
         if pm > 180:
             pm -= 360
     return gm, pm
-
-
-def margins(g: DiscreteFilter, pi: DiscreteFilter, npoints: int = 200000
-            ) -> tuple[float, float]:
-    """Gain margin (ratio) and phase margin (deg) of the loop PI G, read off its
-    frequency response on a dense grid up to Nyquist (inf where there is no
-    crossing)."""
-    f = np.geomspace(1e-3 / g.dt, 0.5 / g.dt * (1 - 1e-9), npoints)
-    return margins_of_response(f, g.frequency_response(f) * pi.frequency_response(f))
 
 
 # ---------------------------------------------------------------------- controllers

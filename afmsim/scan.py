@@ -187,7 +187,7 @@ def design_for_scan(plant: Plant, cfg: ScanConfig, **kwargs) -> StageDesign:
     fr = identify_scan_loop(plant, cfg, d)
     pi = control.pi_filter(d.kp, d.ki, d.g.dt).frequency_response(fr.f_hz)
     loop = pi * fr.response
-    gm, pm = control.margins_of_response(fr.f_hz, loop)
+    gm, pm = control.margins(loop, fr.f_hz)
     reading = read_nb(d.b, fr.f_hz, loop / (1 + loop), d.q_design.cutoff_hz,
                       "scan: stage, probe and lock-in, identified")
     notes = [f"PI on the scan loop (identified): gain margin {gm:.3g}, phase margin "

@@ -18,8 +18,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import control
 import numpy as np
+
+from afmsim.control import DiscreteFilter, margins
 
 
 def _check_data(u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -43,46 +44,15 @@ def _check_dt(dt: float) -> float:
 
 
 @dataclass(frozen=True)
-class IdentifiedModel:
-    """A discrete transfer function G(z) = num(z) / den(z) at sample time dt (s).
+class IdentifiedModel(DiscreteFilter):
+    """An identified G(z) = num(z) / den(z) at sample time dt (s): a control.DiscreteFilter
+    (coefficients in descending powers of z, den monic) with the stage's figures.
 
-    num, den: coefficients in descending powers of z (den monic).
     fit_error: RMS one-step prediction error relative to the RMS of y (0 for exact).
     """
 
-    num: np.ndarray
-    den: np.ndarray
-    dt: float
+    name: str = "G"
     fit_error: float = 0.0
-
-    @property
-    def tf(self) -> control.TransferFunction:
-        return control.tf(self.num, self.den, self.dt)
-
-    def to_control(self) -> control.TransferFunction:
-        """G(z) as a python-control TransferFunction with its sample time dt (s)."""
-        return control.tf(self.num, self.den, self.dt, name="G")
-
-    def frequency_response(self, f_hz: np.ndarray) -> np.ndarray:
-        """Complex G(e^{j 2 pi f dt}) at the frequencies f_hz."""
-        z = np.exp(2j * np.pi * np.asarray(f_hz, dtype=float) * self.dt)
-        return np.polyval(self.num, z) / np.polyval(self.den, z)
-
-    @property
-    def dc_gain(self) -> float:
-        return float(np.sum(self.num) / np.sum(self.den))
-
-    @property
-    def poles(self) -> np.ndarray:
-        return np.roots(self.den)
-
-    @property
-    def zeros(self) -> np.ndarray:
-        return np.roots(self.num)
-
-    @property
-    def is_stable(self) -> bool:
-        return bool(np.all(np.abs(self.poles) < 1))
 
     @property
     def zeros_outside_unit_circle(self) -> np.ndarray:
@@ -120,8 +90,7 @@ class IdentifiedModel:
 
     def margins(self) -> tuple[float, float]:
         """Gain margin (ratio) and phase margin (deg) of the unity-feedback loop."""
-        gm, pm, _, _ = control.margin(self.tf)
-        return float(gm), float(pm)
+        return margins(self)
 
     def summary(self) -> dict[str, float]:
         gm, pm = self.margins()
@@ -161,7 +130,7 @@ def arx(u: np.ndarray, y: np.ndarray, dt: float, na: int = 7, nb: int = 3) -> Id
     fit = float(np.sqrt(np.mean(resid**2)) / scale) if scale > 0 else 0.0
     den = np.concatenate([[1.0], theta[:na]])
     num = theta[na:]
-    return IdentifiedModel(num, den, dt, fit)
+    return IdentifiedModel(num, den, dt, fit_error=fit)
 
 
 @dataclass(frozen=True)

@@ -63,7 +63,7 @@ def test_margins_in_python_control_agree_with_afmsim(design):
     d = design
     pi = control.pi_filter(d.kp, d.ki, d.g.dt)
     gm, pm, _, _ = pyc.margin(control.loop_to_control(d.g, pi)["L_pi"])
-    gm_a, pm_a = control.margins(d.g, pi)
+    gm_a, pm_a = control.margins((d.g, pi))
     assert abs(gm / gm_a - 1) < 1e-4 and abs(pm - pm_a) < 0.01
 
 
