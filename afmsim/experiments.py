@@ -118,11 +118,18 @@ def read_nb(b: control.DiscreteFilter, f_hz: np.ndarray, t_response: np.ndarray,
     return NbReading(loop, f_hz, np.degrees(phase), delay, float(band_hz), nb)
 
 
-def identify_stage(plant: Plant, seed: int = 0) -> control.DiscreteFilter:
-    """ARX 3/7 of the stage on a PRBS, as the paper, the probe far from the sample."""
+def identify_stage_data(plant: Plant, seed: int = 0
+                        ) -> tuple[np.ndarray, np.ndarray, sysid.IdentifiedModel]:
+    """The paper's identification (Section IV): a PRBS u on the stage, the probe far from
+    the sample, its response y (m) and their ARX 3/7 fit."""
     u = sysid.prbs(3000, 50e-9, seed=seed, hold=4)
     y = sysid.run_stage(plant, u, Z0_M)
-    m = sysid.arx(u, y, plant.servo_period_s, na=7, nb=3)
+    return u, y, sysid.arx(u, y, plant.servo_period_s, na=7, nb=3)
+
+
+def identify_stage(plant: Plant, seed: int = 0) -> control.DiscreteFilter:
+    """ARX 3/7 of the stage on a PRBS, as the paper, the probe far from the sample."""
+    m = identify_stage_data(plant, seed)[2]
     return control.DiscreteFilter(m.num, m.den, plant.servo_period_s, name="G (identified)")
 
 

@@ -85,70 +85,85 @@ def run(out: str | Path, mode: Mode = QUICK,
     from afmsim.tune import check_workers
 
     check_workers(workers)
-    out = Path(out)
-    data = out / "data"
-    data.mkdir(parents=True, exist_ok=True)
-    say = progress or (lambda s: None)
-    timing_path = data / "timing.json"
-    timing = json.loads(timing_path.read_text()) if timing_path.is_file() else []
-    if not isinstance(timing, list):  # the one-entry-per-experiment form of older runs
-        timing = []
-    probe = dict(probe or {})
-    plant = Plant(probe=probe)
-    T = plant.servo_period_s
-    state: dict = {}
+    r = _Reproduction(Path(out), mode, progress or (lambda s: None), dict(probe or {}),
+                      workers)
+    for name, fn in (("sysid", r.do_sysid), ("design", r.do_design),
+                     ("tracking", r.do_tracking), ("tune", r.do_tune), ("scans", r.do_scans),
+                     ("images", r.do_images)):
+        r.step(name, fn)
+    write_report(r.out, mode, r.timing)
+    return r.out / "report.md"
 
-    def config(name: str) -> dict:
+
+class _Reproduction:
+    """One run of the experiments into a report folder: each experiment's step saves its
+    data with the configuration it depends on, which a rerun compares to skip it."""
+
+    def __init__(self, out: Path, mode: Mode, say: Callable[[str], None], probe: dict,
+                 workers: int | None) -> None:
+        self.out, self.mode, self.say, self.probe, self.workers = out, mode, say, probe, workers
+        self.data = out / "data"
+        self.data.mkdir(parents=True, exist_ok=True)
+        self.timing_path = self.data / "timing.json"
+        timing = (json.loads(self.timing_path.read_text()) if self.timing_path.is_file()
+                  else [])
+        # (the one-entry-per-experiment form of older runs is dropped)
+        self.timing: list[dict] = timing if isinstance(timing, list) else []
+        self.plant = Plant(probe=probe)
+        self.T = self.plant.servo_period_s
+        self._designs: dict[str, experiments.StageDesign] = {}
+
+    def config(self, name: str) -> dict:
         """What an experiment's results depend on: the mode's settings that it reads and
         the designs (so results of one mode or design are never reused for another)."""
-        m = asdict(mode)
+        m = asdict(self.mode)
         c = {"experiment": name, "settings": {k: m[k] for k in READS[name]},
              "data_version": DATA_VERSION}
         if name in ("tune", "scans", "images"):
-            c["probe"] = dict(plant.config)  # the tip and the probe as simulated
+            c["probe"] = dict(self.plant.config)  # the tip and the probe as simulated
         if name not in ("sysid",):
-            c["stage_design"] = stage_design().as_dict()
+            c["stage_design"] = self.stage_design().as_dict()
         if name in ("tune", "scans", "images"):
-            c["scan_design"] = scan_design().as_dict()
+            c["scan_design"] = self.scan_design().as_dict()
         return json.loads(json.dumps(c, default=float))
 
-    def step(name: str, fn: Callable[[dict], float]) -> None:
-        cfg = config(name)
-        if _saved_config(data, name) == cfg:
-            say(f"{name}: saved, skipped")
+    def step(self, name: str, fn: Callable[[dict], float]) -> None:
+        """Run one experiment unless saved with the same configuration; time it."""
+        cfg = self.config(name)
+        if _saved_config(self.data, name) == cfg:
+            self.say(f"{name}: saved, skipped")
             return
-        say(f"{name}: running" + (" (saved results of another configuration are "
-                                  "recomputed)" if (data / f"{name}.json").is_file() else ""))
+        again = (self.data / f"{name}.json").is_file()
+        self.say(f"{name}: running" + (" (saved results of another configuration are "
+                                       "recomputed)" if again else ""))
         t0 = time.perf_counter()
         sim_s = fn(cfg)
-        timing.append({"experiment": name, "mode": mode.name,
-                       "wall_s": time.perf_counter() - t0, "sim_s": sim_s})
-        timing_path.write_text(json.dumps(timing, indent=2))
+        self.timing.append({"experiment": name, "mode": self.mode.name,
+                            "wall_s": time.perf_counter() - t0, "sim_s": sim_s})
+        self.timing_path.write_text(json.dumps(self.timing, indent=2))
 
-    def stage_design() -> experiments.StageDesign:
-        if "stage" not in state:
-            state["stage"] = experiments.design_for_stage(plant)
-        return state["stage"]
+    def stage_design(self) -> experiments.StageDesign:
+        if "stage" not in self._designs:
+            self._designs["stage"] = experiments.design_for_stage(self.plant)
+        return self._designs["stage"]
 
-    def scan_design() -> experiments.StageDesign:
-        if "scan" not in state:
-            state["scan"] = design_for_scan(plant, ScanConfig())
-        return state["scan"]
+    def scan_design(self) -> experiments.StageDesign:
+        if "scan" not in self._designs:
+            self._designs["scan"] = design_for_scan(self.plant, ScanConfig())
+        return self._designs["scan"]
 
-    def do_sysid(cfg: dict) -> float:
-        u = sysid.prbs(3000, 50e-9, seed=0, hold=4)
-        y = sysid.run_stage(plant, u, experiments.Z0_M)
-        m = sysid.arx(u, y, T)
-        figures.step_response(out / "fig_step.png", m, _published())
-        figures.bode(out / "fig_bode.png", m, _published(),
-                     sysid.empirical_frequency_response(u, y, T, 0.05))
-        _save(data, "sysid", {"u": u, "y": y}, {"num": m.num.tolist(), "den": m.den.tolist()},
-              cfg)
-        return u.size * T
+    def do_sysid(self, cfg: dict) -> float:
+        u, y, m = experiments.identify_stage_data(self.plant)
+        figures.step_response(self.out / "fig_step.png", m, _published())
+        figures.bode(self.out / "fig_bode.png", m, _published(),
+                     sysid.empirical_frequency_response(u, y, self.T, 0.05))
+        _save(self.data, "sysid", {"u": u, "y": y},
+              {"num": m.num.tolist(), "den": m.den.tolist()}, cfg)
+        return u.size * self.T
 
-    def do_design(cfg: dict) -> float:
-        info = {}
-        for key, d in (("stage", stage_design()), ("scan", scan_design())):
+    def do_design(self, cfg: dict) -> float:
+        T, info = self.T, {}
+        for key, d in (("stage", self.stage_design()), ("scan", self.scan_design())):
             a = control.analyze(d.g, control.pi_filter(d.kp, d.ki, T), d.q, d.b,
                                 int(round(1 / T)), d.nq, d.nb)
             info[key] = d.as_dict() | {"describe": d.describe(),
@@ -156,18 +171,21 @@ def run(out: str | Path, mode: Mode = QUICK,
                                        "phase_margin_pi_deg": a.phase_margin_pi_deg,
                                        "max_regeneration": a.max_regeneration}
             if key == "stage":
-                figures.loop_analysis(out / "fig_loop.png", a)
-                figures.rc_filters(out / "fig_filters.png", d.q, d.b, d.nq, d.nb, T)
-            figures.nb_phase(out / f"fig_nb_{key}.png", d.nb_reading, T)
-        _save(data, "design", {"f_hz": a.f_hz, "regeneration": a.regeneration}, info, cfg)
+                figures.loop_analysis(self.out / "fig_loop.png", a)
+                figures.rc_filters(self.out / "fig_filters.png", d.q, d.b, d.nq, d.nb, T)
+            figures.nb_phase(self.out / f"fig_nb_{key}.png", d.nb_reading, T)
+        _save(self.data, "design", {"f_hz": a.f_hz, "regeneration": a.regeneration}, info,
+              cfg)
         return 0.0
 
-    def do_tracking(cfg: dict) -> float:
+    def do_tracking(self, cfg: dict) -> float:
         from afmsim.recording import TrackRecorder
 
-        res = experiments.tracking_experiments(plant, stage_design(), periods=mode.periods)
-        figures.tracking(out / "fig_tracking.png", res)
-        with TrackRecorder(out / "recordings" / "tracking.rrd", {"mode": asdict(mode)}) as rec:
+        res = experiments.tracking_experiments(self.plant, self.stage_design(),
+                                               periods=self.mode.periods)
+        figures.tracking(self.out / "fig_tracking.png", res)
+        with TrackRecorder(self.out / "recordings" / "tracking.rrd",
+                           {"mode": asdict(self.mode)}) as rec:
             for r in res.values():
                 rec.run(r)
         arrays, info = {}, {}
@@ -175,10 +193,10 @@ def run(out: str | Path, mode: Mode = QUICK,
             arrays[f"r{i}_ref"] = r.reference_m
             arrays[f"r{i}_pos"] = r.position_m
             info[f"r{i}"] = {"name": name, "period": r.period}
-        _save(data, "tracking", arrays, info, cfg)
-        return sum(r.time_s.size for r in res.values()) * T
+        _save(self.data, "tracking", arrays, info, cfg)
+        return sum(r.time_s.size for r in res.values()) * self.T
 
-    def runs(name: str, cfg: dict, jobs: list[ScanJob]
+    def runs(self, name: str, cfg: dict, jobs: list[ScanJob]
              ) -> tuple[dict[str, tuple[dict, dict]], float]:
         """The experiment's runs, by key in the jobs' order: those saved from an interrupted
         attempt of the same configuration read back, the others run (in parallel) and
@@ -187,92 +205,88 @@ def run(out: str | Path, mode: Mode = QUICK,
         done: dict[str, tuple[dict, dict]] = {}
         todo = []
         for job in jobs:
-            saved = _load_run(data, f"{name}_{job.key}", cfg | {"run": job.key})
+            saved = _load_run(self.data, f"{name}_{job.key}", cfg | {"run": job.key})
             if saved is None:
                 todo.append(job)
             else:
-                say(f"  {name}: {job.key}: saved, skipped")
+                self.say(f"  {name}: {job.key}: saved, skipped")
                 done[job.key] = saved
 
         def finished(job: ScanJob, arrays: dict, info: dict) -> None:
-            _save(data, f"{name}_{job.key}", arrays, {"run": info}, cfg | {"run": job.key})
+            _save(self.data, f"{name}_{job.key}", arrays, {"run": info},
+                  cfg | {"run": job.key})
             done[job.key] = (arrays, info)
 
-        run_jobs(todo, workers, say, finished)
-        sim_s = sum(job.scan.lines * done[job.key][1]["ticks_per_line"] for job in todo) * T
-        return {job.key: done[job.key] for job in jobs}, sim_s
+        run_jobs(todo, self.workers, self.say, finished)
+        sim_s = sum(job.scan.lines * done[job.key][1]["ticks_per_line"] for job in todo)
+        return {job.key: done[job.key] for job in jobs}, sim_s * self.T
 
-    def forget_runs(name: str, jobs: list[ScanJob]) -> None:
+    def forget_runs(self, name: str, jobs: list[ScanJob]) -> None:
         """The runs' own files, once the experiment's are written."""
         for job in jobs:
             for ext in (".json", ".npz"):
-                (data / f"{name}_{job.key}{ext}").unlink(missing_ok=True)
+                (self.data / f"{name}_{job.key}{ext}").unlink(missing_ok=True)
 
-    def do_scans(cfg: dict) -> float:
+    def do_scans(self, cfg: dict) -> float:
         jobs = [ScanJob("scans", f"{'pirc' if rc else 'pi'}_{speed * 1e6:g}",
-                        ScanConfig(size_m=3e-6, lines=mode.scan_lines, pixels=128,
-                                   speed_m_s=speed, rc=rc), scan_design(), probe, out)
+                        ScanConfig(size_m=3e-6, lines=self.mode.scan_lines, pixels=128,
+                                   speed_m_s=speed, rc=rc), self.scan_design(), self.probe,
+                        self.out)
                 for speed in (3e-6, 21e-6) for rc in (False, True)]
-        res, sim_s = runs("scans", cfg, jobs)
+        res, sim_s = self.runs("scans", cfg, jobs)
         arrays = {k: v for a, _ in res.values() for k, v in a.items()}
         info = {key: i for key, (_, i) in res.items()}
         fm = next(iter(info.values()))["force_model"]
         nominal = metrics.nominal_force(fm["free_amplitude_m"], fm["setpoint_m"], fm["k_n_m"],
                                         fm["q"])
-        figures.scan_profiles(out / "fig_scans.png", {
+        figures.scan_profiles(self.out / "fig_scans.png", {
             k: {f: arrays[f"{k}_{f}"] for f in ("height", "error", "force", "true")}
             | {"x_m": arrays[f"{k}_x"]} for k in info}, nominal)
-        _save(data, "scans", arrays, {"runs": info}, cfg)
-        forget_runs("scans", jobs)
+        _save(self.data, "scans", arrays, {"runs": info}, cfg)
+        self.forget_runs("scans", jobs)
         return sim_s
 
-    def do_images(cfg: dict) -> float:
+    def do_images(self, cfg: dict) -> float:
         jobs = [ScanJob("images", f"{'pirc' if rc else 'pi'}_{speed * 1e6:g}",
-                        ScanConfig(size_m=6e-6, height_m=6e-6, lines=mode.image_lines,
-                                   pixels=128, speed_m_s=speed, rc=rc), scan_design(), probe,
-                        out)
-                for speed in mode.image_speeds for rc in (False, True)]
-        res, sim_s = runs("images", cfg, jobs)
+                        ScanConfig(size_m=6e-6, height_m=6e-6, lines=self.mode.image_lines,
+                                   pixels=128, speed_m_s=speed, rc=rc), self.scan_design(),
+                        self.probe, self.out)
+                for speed in self.mode.image_speeds for rc in (False, True)]
+        res, sim_s = self.runs("images", cfg, jobs)
         arrays = {k: v for a, _ in res.values() for k, v in a.items()}
         info = {key: {"summary": i["summary"]} for key, (_, i) in res.items()}
-        figures.images(out / "fig_images.png",
+        figures.images(self.out / "fig_images.png",
                        {k: arrays[f"{k}_height"] for k in info}, 6.0)
-        _save(data, "images", arrays, {"runs": info}, cfg)
-        forget_runs("images", jobs)
+        _save(self.data, "images", arrays, {"runs": info}, cfg)
+        self.forget_runs("images", jobs)
         return sim_s
 
-    def do_tune(cfg: dict) -> float:
+    def do_tune(self, cfg: dict) -> float:
         from afmsim import tune
 
-        sc = ScanConfig(size_m=3e-6, lines=mode.tune_lines, pixels=32, speed_m_s=21e-6)
-        d = scan_design()
+        sc = ScanConfig(size_m=3e-6, lines=self.mode.tune_lines, pixels=32, speed_m_s=21e-6)
+        d = self.scan_design()
         ranges = {}
-        if mode.tune_span is not None:
-            w = mode.tune_span
+        if self.mode.tune_span is not None:
+            w = self.mode.tune_span
             ranges = {"nq_range": (max(1, d.nq - w), d.nq + w),
                       "nb_range": (max(0, d.nb - w), d.nb + w)}
-        results = data / "tune.jsonl"
+        results = self.data / "tune.jsonl"
         results.unlink(missing_ok=True)  # its results belong to the configuration saved
-        o = tune.tune(d, sc, results=results, widen=mode.tune_span is None, **ranges,
-                      workers=workers, probe=probe,
-                      progress=lambda r, done, planned: r and say(
+        o = tune.tune(d, sc, results=results, widen=self.mode.tune_span is None, **ranges,
+                      workers=self.workers, probe=self.probe,
+                      progress=lambda r, done, planned: r and self.say(
                           f"  tune: {done}/{planned} scans (nq = {r.nq}, nb = {r.nb}, "
                           f"CSE {r.cse:.4g})"))
-        figures.tune_map(out / "fig_tune.png", o.results, o.best, o.path)
-        n = int(round(2 * sc.size_m / sc.speed_m_s / T))
-        _save(data, "tune", {"nq": np.array([p[0] for p in o.results]),
-                             "nb": np.array([p[1] for p in o.results]),
-                             "cse": np.array([r.cse for r in o.results.values()])},
+        figures.tune_map(self.out / "fig_tune.png", o.results, o.best, o.path)
+        n = int(round(2 * sc.size_m / sc.speed_m_s / self.T))
+        _save(self.data, "tune", {"nq": np.array([p[0] for p in o.results]),
+                                  "nb": np.array([p[1] for p in o.results]),
+                                  "cse": np.array([r.cse for r in o.results.values()])},
               {"best": list(o.best), "nq_range": list(o.nq_range),
                "nb_range": list(o.nb_range), "edge_notes": o.edge_notes,
                "path": [list(p) for p in o.path]}, cfg)
-        return len(o.results) * sc.lines * n * T
-
-    for name, fn in (("sysid", do_sysid), ("design", do_design), ("tracking", do_tracking),
-                     ("tune", do_tune), ("scans", do_scans), ("images", do_images)):
-        step(name, fn)
-    write_report(out, mode, timing)
-    return out / "report.md"
+        return len(o.results) * sc.lines * n * self.T
 
 
 def image_sample() -> HeightMap:
