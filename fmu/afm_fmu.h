@@ -81,8 +81,13 @@ int afm_model_step(afm_model* m, double t, double h);
 double afm_model_time(const afm_model* m);
 /* back to the state after afm_model_new */
 int afm_model_reset(afm_model* m);
+/* 1 when an error inside the model (a failed step) stopped it: it steps again only after
+ * a state retrieved before is restored (afm_model_load) or after a reset; else 0 */
+int afm_model_failed(const afm_model* m);
 
-/* The complete state (after initialization) as a self-describing byte string. */
+/* The complete state (after initialization) as a self-describing byte string. Its size
+ * is known (and a state may be loaded) after an error stopped the model, as FMI's
+ * restore after an Error needs; it is saved only while the model runs. */
 size_t afm_model_state_size(afm_model* m);
 int afm_model_save(afm_model* m, void* buffer, size_t size);
 int afm_model_load(afm_model* m, const void* buffer, size_t size);
@@ -98,10 +103,29 @@ typedef struct afm_state {
   size_t size;
   unsigned char data[];
 } afm_state;
-int afm_state_owned(const afm_state* list, const afm_state* s);
-afm_state* afm_state_new(afm_state** list, size_t size);  /* NULL when out of memory */
-void afm_state_free(afm_state** list, afm_state* s);      /* s must be owned */
 void afm_state_free_all(afm_state** list);
+
+/* What the FMI 2.0 and 3.0 state functions share: each checks the handles it is given
+ * against the instance's list, logs why it refuses (fn: the function's name in the
+ * layer's spelling) and returns AFM_OK or AFM_ERROR. A handle's address (FMUState*)
+ * that lies inside a state of the list is a state passed by value where its address is
+ * expected: refused, touching no state. stopped: the instance is in FMI's error state,
+ * where no state is saved (one retrieved before may be restored). */
+typedef struct {
+  afm_model* model;
+  afm_state** list;
+  afm_log_fn log;
+  void* env;
+} afm_states;
+int afm_states_get(const afm_states* st, void** handle, int stopped, const char* fn);
+int afm_states_set(const afm_states* st, void* handle, const char* fn);
+int afm_states_free(const afm_states* st, void** handle, const char* fn);
+int afm_states_size(const afm_states* st, void* handle, size_t* size, const char* fn);
+int afm_states_serialize(const afm_states* st, void* handle, void* out, size_t size,
+                         const char* fn);
+/* reuse: an owned state of the right size at *handle is overwritten (FMI 2.0) */
+int afm_states_deserialize(const afm_states* st, const void* in, size_t size, void** handle,
+                           int reuse, const char* fn);
 /* 0 if a get (set = 0) or a set of vr as type is allowed in the current state
  * (initialized: initialization has ended; stopped: terminated or failed), else -1 with
  * the reason in why */

@@ -285,36 +285,23 @@ fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
 
 /* ---------------------------------------------------------------- FMU state */
 
-static int owned(Instance* in, const afm_state* s) { return afm_state_owned(in->states, s); }
-
-static afm_state* new_state(Instance* in, size_t n) { return afm_state_new(&in->states, n); }
+#define STATES(in) {(in)->model, &(in)->states, model_log, (in)}
+#define STATUS(rc) ((rc) == AFM_OK ? fmi2OK : fmi2Error)
 
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate* FMUstate) {
   INSTANCE(c);
-  if (!FMUstate) return fail(in, "GetFMUstate: NULL pointer");
-  size_t n = afm_model_state_size(in->model);
-  if (n == 0) return fail(in, "GetFMUstate: no state before initialization ends");
-  /* a pointer this instance did not hand out is treated as NULL (some importers pass
-   * an uninitialised one) */
-  afm_state* s = (afm_state*)*FMUstate;
-  if (s && (!owned(in, s) || s->size != n)) {
-    if (owned(in, s)) {
-      afm_state_free(&in->states, s);
-    }
-    s = NULL;
-  }
-  if (!s) s = new_state(in, n);
-  if (!s) return fail(in, "GetFMUstate: out of memory");
-  *FMUstate = s;
-  return afm_model_save(in->model, s->data, n) == AFM_OK ? fmi2OK : fmi2Error;
+  const afm_states st = STATES(in);
+  return STATUS(afm_states_get(&st, FMUstate, in->mode == M_ERROR, "GetFMUstate"));
 }
 
+/* allowed after an Error too (FMI 2.0, 2.1.3: "it can be tried to restart the simulation
+ * from a formerly stored FMU state by calling fmi2SetFMUstate"); the instance then steps
+ * again */
 fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
   INSTANCE(c);
-  afm_state* s = (afm_state*)FMUstate;
-  if (!s || !owned(in, s)) return fail(in, "SetFMUstate: not a state of this instance");
+  const afm_states st = STATES(in);
   const int before = in->mode == M_INSTANTIATED || in->mode == M_INIT;
-  if (afm_model_load(in->model, s->data, s->size) != AFM_OK) return fmi2Error;
+  if (afm_states_set(&st, FMUstate, "SetFMUstate") != AFM_OK) return fmi2Error;
   if (before) in->preset = 1;
   in->mode = M_STEP;
   return fmi2OK;
@@ -322,46 +309,29 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
 
 fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate* FMUstate) {
   INSTANCE(c);
-  if (!FMUstate || !*FMUstate) return fmi2OK;
-  afm_state* s = (afm_state*)*FMUstate;
-  if (!owned(in, s)) return fail(in, "FreeFMUstate: not a state of this instance");
-  afm_state_free(&in->states, s);
-  *FMUstate = NULL;
-  return fmi2OK;
+  const afm_states st = STATES(in);
+  return STATUS(afm_states_free(&st, FMUstate, "FreeFMUstate"));
 }
 
 fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t* size) {
   INSTANCE(c);
-  afm_state* s = (afm_state*)FMUstate;
-  if (!s || !owned(in, s)) return fail(in, "SerializedFMUstateSize: not a state of this instance");
-  *size = s->size;
-  return fmi2OK;
+  const afm_states st = STATES(in);
+  return STATUS(afm_states_size(&st, FMUstate, size, "SerializedFMUstateSize"));
 }
 
 fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serialized[],
                                  size_t size) {
   INSTANCE(c);
-  afm_state* s = (afm_state*)FMUstate;
-  if (!s || !owned(in, s)) return fail(in, "SerializeFMUstate: not a state of this instance");
-  if (size < s->size) return fail(in, "SerializeFMUstate: %zu bytes, %zu needed", size, s->size);
-  memcpy(serialized, s->data, s->size);
-  return fmi2OK;
+  const afm_states st = STATES(in);
+  return STATUS(afm_states_serialize(&st, FMUstate, serialized, size, "SerializeFMUstate"));
 }
 
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serialized[], size_t size,
                                    fmi2FMUstate* FMUstate) {
   INSTANCE(c);
-  if (!FMUstate || !serialized) return fail(in, "DeSerializeFMUstate: NULL pointer");
-  size_t n = afm_model_state_size(in->model);
-  if (size != n)
-    return fail(in, "DeSerializeFMUstate: %zu bytes is not a state of this instance (%zu)", size,
-                n);
-  afm_state* s = (afm_state*)*FMUstate;
-  if (!s || !owned(in, s) || s->size != size) s = new_state(in, size);
-  if (!s) return fail(in, "DeSerializeFMUstate: out of memory");
-  memcpy(s->data, serialized, size);
-  *FMUstate = s;
-  return fmi2OK;
+  const afm_states st = STATES(in);
+  return STATUS(afm_states_deserialize(&st, serialized, size, FMUstate, 1,
+                                       "DeSerializeFMUstate"));
 }
 
 fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference u[],
@@ -393,10 +363,12 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint,
   INSTANCE(c);
   (void)noSetFMUStatePriorToCurrentPoint;
   if (in->mode != M_STEP) return fail(in, "DoStep: not in step mode");
-  /* a refused step leaves the instance as it was; a failure inside the physics
-   * stops the model itself (it refuses further steps until reset) */
-  if (afm_model_step(in->model, currentCommunicationPoint, communicationStepSize) != AFM_OK)
+  /* a refused step leaves the instance as it was; a failure inside the model stops it:
+   * the error state, left by restoring a state retrieved before, or by a reset */
+  if (afm_model_step(in->model, currentCommunicationPoint, communicationStepSize) != AFM_OK) {
+    if (afm_model_failed(in->model)) in->mode = M_ERROR;
     return fmi2Error;
+  }
   return fmi2OK;
 }
 

@@ -345,36 +345,22 @@ fmi3Status fmi3GetVariableDependencies(fmi3Instance instance, fmi3ValueReference
 
 /* ---------------------------------------------------------------- FMU state */
 
-static int owned(Instance* in, const afm_state* s) { return afm_state_owned(in->states, s); }
-
-static afm_state* new_state(Instance* in, size_t n) { return afm_state_new(&in->states, n); }
+#define STATES(in) {(in)->model, &(in)->states, model_log, (in)}
+#define STATUS(rc) ((rc) == AFM_OK ? fmi3OK : fmi3Error)
 
 fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
   INSTANCE(instance);
-  if (!FMUState) return fail(in, "GetFMUState: NULL pointer");
-  size_t n = afm_model_state_size(in->model);
-  if (n == 0) return fail(in, "GetFMUState: no state: the model cannot be built with these "
-                             "parameters");
-  /* a pointer this instance did not hand out is treated as NULL (never written to) */
-  afm_state* s = (afm_state*)*FMUState;
-  if (s && (!owned(in, s) || s->size != n)) {
-    if (owned(in, s)) {
-      afm_state_free(&in->states, s);
-    }
-    s = NULL;
-  }
-  if (!s) s = new_state(in, n);
-  if (!s) return fail(in, "GetFMUState: out of memory");
-  *FMUState = s;
-  return afm_model_save(in->model, s->data, n) == AFM_OK ? fmi3OK : fmi3Error;
+  const afm_states st = STATES(in);
+  return STATUS(afm_states_get(&st, FMUState, in->mode == M_ERROR, "GetFMUState"));
 }
 
+/* allowed after an Error too (FMI 3.0, fmi3Error: "it is possible to restore a previously
+ * retrieved FMU state by calling fmi3SetFMUState"); the instance then steps again */
 fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
   INSTANCE(instance);
-  afm_state* s = (afm_state*)FMUState;
-  if (!s || !owned(in, s)) return fail(in, "SetFMUState: not a state of this instance");
+  const afm_states st = STATES(in);
   const int before = in->mode == M_INSTANTIATED || in->mode == M_INIT;
-  if (afm_model_load(in->model, s->data, s->size) != AFM_OK) return fmi3Error;
+  if (afm_states_set(&st, FMUState, "SetFMUState") != AFM_OK) return fmi3Error;
   if (before) in->preset = 1;
   in->mode = M_STEP;
   return fmi3OK;
@@ -382,49 +368,31 @@ fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
 
 fmi3Status fmi3FreeFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
   INSTANCE(instance);
-  if (!FMUState || !*FMUState) return fmi3OK;
-  afm_state* s = (afm_state*)*FMUState;
-  if (!owned(in, s)) return fail(in, "FreeFMUState: not a state of this instance");
-  afm_state_free(&in->states, s);
-  *FMUState = NULL;
-  return fmi3OK;
+  const afm_states st = STATES(in);
+  return STATUS(afm_states_free(&st, FMUState, "FreeFMUState"));
 }
 
 fmi3Status fmi3SerializedFMUStateSize(fmi3Instance instance, fmi3FMUState FMUState,
                                       size_t* size) {
   INSTANCE(instance);
-  afm_state* s = (afm_state*)FMUState;
-  if (!s || !owned(in, s) || !size)
-    return fail(in, "SerializedFMUStateSize: not a state of this instance");
-  *size = s->size;
-  return fmi3OK;
+  const afm_states st = STATES(in);
+  return STATUS(afm_states_size(&st, FMUState, size, "SerializedFMUStateSize"));
 }
 
 fmi3Status fmi3SerializeFMUState(fmi3Instance instance, fmi3FMUState FMUState,
                                  fmi3Byte serializedState[], size_t size) {
   INSTANCE(instance);
-  afm_state* s = (afm_state*)FMUState;
-  if (!s || !owned(in, s)) return fail(in, "SerializeFMUState: not a state of this instance");
-  if (!serializedState) return fail(in, "SerializeFMUState: NULL buffer");
-  if (size < s->size) return fail(in, "SerializeFMUState: %zu bytes, %zu needed", size, s->size);
-  memcpy(serializedState, s->data, s->size);
-  return fmi3OK;
+  const afm_states st = STATES(in);
+  return STATUS(afm_states_serialize(&st, FMUState, serializedState, size,
+                                     "SerializeFMUState"));
 }
 
 fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte serializedState[],
                                    size_t size, fmi3FMUState* FMUState) {
   INSTANCE(instance);
-  if (!FMUState || !serializedState) return fail(in, "DeserializeFMUState: NULL pointer");
-  /* checked against this instance's layout here, and in full by afm_model_load on use */
-  size_t n = afm_model_state_size(in->model);
-  if (size != n)
-    return fail(in, "DeserializeFMUState: %zu bytes is not a state of this instance (%zu)",
-                size, n);
-  afm_state* s = new_state(in, size);
-  if (!s) return fail(in, "DeserializeFMUState: out of memory");
-  memcpy(s->data, serializedState, size);
-  *FMUState = s;
-  return fmi3OK;
+  const afm_states st = STATES(in);
+  return STATUS(afm_states_deserialize(&st, serializedState, size, FMUState, 0,
+                                       "DeserializeFMUState"));
 }
 
 /* ---------------------------------------------------------------- unsupported */
@@ -523,10 +491,12 @@ fmi3Status fmi3DoStep(fmi3Instance instance, fmi3Float64 currentCommunicationPoi
   if (earlyReturn) *earlyReturn = fmi3False;
   if (lastSuccessfulTime) *lastSuccessfulTime = afm_model_time(in->model);
   if (in->mode != M_STEP) return fail(in, "DoStep: not in step mode");
-  /* a refused step leaves the instance as it was; a failure inside the physics
-   * stops the model itself (it refuses further steps until reset) */
-  if (afm_model_step(in->model, currentCommunicationPoint, communicationStepSize) != AFM_OK)
+  /* a refused step leaves the instance as it was; a failure inside the model stops it:
+   * the error state, left by restoring a state retrieved before, or by a reset */
+  if (afm_model_step(in->model, currentCommunicationPoint, communicationStepSize) != AFM_OK) {
+    if (afm_model_failed(in->model)) in->mode = M_ERROR;
     return fmi3Error;
+  }
   if (lastSuccessfulTime) *lastSuccessfulTime = afm_model_time(in->model);
   return fmi3OK;
 }

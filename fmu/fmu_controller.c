@@ -298,8 +298,18 @@ int afm_model_step(afm_model* p, double t, double h) {
   p->e = p->cur.real[0] - p->cur.amplitude;
   p->z = p->cur.real[VR_ZOFF - VR_SETPOINT] - afm_pirc_step(p->c, p->e, &p->v);
   p->nstep++;
+  /* no step returns with an output that is not finite (gains or a restored memory so
+   * large that the sums overflow): the controller stops, as the plant does */
+  if (!isfinite(p->z) || !isfinite(p->e) || !isfinite(p->v)) {
+    logf_(p, AFM_ERROR, "the controller diverged at t = %.17g s: z_command_m = %g, error_m = "
+          "%g, rc_output_m = %g", afm_model_time(p), p->z, p->e, p->v);
+    p->initialized = -1;
+    return AFM_ERROR;
+  }
   return AFM_OK;
 }
+
+int afm_model_failed(const afm_model* p) { return p->initialized == -1; }
 
 int afm_model_reset(afm_model* p) {
   afm_pirc_free(p->c);
@@ -312,11 +322,13 @@ int afm_model_reset(afm_model* p) {
 }
 
 int afm_model_get_float64(afm_model* p, unsigned vr, double* v) {
-  if (vr == VR_TIME) *v = p->initialized == 1 ? afm_model_time(p) : p->start_time;
+  /* after an error stopped it, the values it stopped at (for diagnosis) */
+  const int built = p->initialized != 0 && p->c;
+  if (vr == VR_TIME) *v = built ? afm_model_time(p) : p->start_time;
   else if (vr == VR_AMP) *v = p->cur.amplitude;
-  else if (vr == VR_Z) *v = p->initialized == 1 ? p->z : p->cur.real[VR_ZOFF - VR_SETPOINT];
-  else if (vr == VR_ERR) *v = p->initialized == 1 ? p->e : 0.0;
-  else if (vr == VR_V) *v = p->initialized == 1 ? p->v : 0.0;
+  else if (vr == VR_Z) *v = built ? p->z : p->cur.real[VR_ZOFF - VR_SETPOINT];
+  else if (vr == VR_ERR) *v = built ? p->e : 0.0;
+  else if (vr == VR_V) *v = built ? p->v : 0.0;
   else if (vr >= VR_SETPOINT && vr <= VR_PERIOD) *v = p->cur.real[vr - VR_SETPOINT];
   else return AFM_ERROR;
   return AFM_OK;
@@ -419,7 +431,8 @@ size_t afm_model_state_size(afm_model* p) {
   /* before initialization, the state of the controller the parameters set so far make */
   if (p->initialized == 0 && afm_model_initialize(p, p->start_time) == AFM_OK)
     p->preloaded = 1;
-  if (p->initialized != 1) return 0;
+  /* after an error stopped it, the controller built at initialization is still there */
+  if (p->initialized == 0 || !p->c) return 0;
   return sizeof(state_header) + sizeof(double) * (size_t)afm_pirc_state_size(p->c);
 }
 
@@ -444,9 +457,16 @@ int afm_model_load(afm_model* p, const void* buffer, size_t size) {
   state_header h;
   const int before_init = p->initialized == 0;
   if (before_init) afm_model_state_size(p);  /* builds the controller of these parameters */
-  if (p->initialized != 1 || size < sizeof(h)) {
-    logf_(p, AFM_ERROR, "cannot restore a state: the controller cannot be built or the "
-          "state is truncated (%zu bytes)", size);
+  /* after an error stopped the controller (initialized -1) it is still there: a state
+   * retrieved before may be restored (FMI's restore after an Error) */
+  if (p->initialized == 0 || !p->c) {
+    logf_(p, AFM_ERROR, "cannot restore a state: the controller could not be built with "
+          "these parameters");
+    return AFM_ERROR;
+  }
+  if (size < sizeof(h)) {
+    logf_(p, AFM_ERROR, "cannot restore a state: %zu bytes is shorter than a state's header "
+          "(%zu)", size, sizeof(h));
     return AFM_ERROR;
   }
   memcpy(&h, buffer, sizeof(h));
@@ -483,6 +503,7 @@ int afm_model_load(afm_model* p, const void* buffer, size_t size) {
   p->v = h.v;
   p->cur.rc_on = h.rc_on;
   p->rc_applied = h.rc_applied;
+  p->initialized = 1;
   if (before_init || p->preloaded) p->preloaded = 2;  /* initialization keeps it */
   return AFM_OK;
 }

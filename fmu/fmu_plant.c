@@ -516,6 +516,8 @@ int afm_model_step(afm_model* p, double t, double h) {
   return guard(p, do_step, &a);
 }
 
+int afm_model_failed(const afm_model* p) { return p->initialized == -1; }
+
 int afm_model_reset(afm_model* p) {
   free_sim(p);
   p->cur = p->defaults;
@@ -549,13 +551,15 @@ size_t afm_model_state_size(afm_model* p) {
       free_sim(p);
     }
   }
-  if (p->initialized != 1) return 0;
+  /* after an error stopped it, the plant built at initialization is still there */
+  if (p->initialized == 0 || !p->m || !p->d) return 0;
   return sizeof(state_header) + sizeof(double) * (size_t)p->nstate;
 }
 
 int afm_model_save(afm_model* p, void* buffer, size_t size) {
   if (p->initialized != 1 || size != afm_model_state_size(p)) {
-    logf_(p, AFM_ERROR, "no state to save (the plant is not initialized)");
+    logf_(p, AFM_ERROR, "no state to save (the plant is not initialized, or an error "
+          "stopped it)");
     return AFM_ERROR;
   }
   state_header h = {STATE_MAGIC, (uint64_t)p->nstate, p->nstep, p->start_time,
@@ -577,6 +581,9 @@ static int do_load(afm_model* p, void* arg) {
   if (!st) return AFM_ERROR;
   double* before = st + p->nstate;
   memcpy(st, buffer + sizeof(state_header), n);
+  /* after an error the data may have been left mid-computation (a MuJoCo error jumps
+   * out of it): cleared first; the restored state then sets all that a step reads */
+  if (p->initialized == -1) mj_resetData(p->m, p->d);
   mj_getState(p->m, p->d, before, mjSTATE_INTEGRATION);
   mj_setState(p->m, p->d, st, mjSTATE_INTEGRATION);
   char why[256];
@@ -595,9 +602,16 @@ int afm_model_load(afm_model* p, const void* buffer, size_t size) {
   state_header h;
   const int before_init = p->initialized == 0;
   if (before_init) afm_model_state_size(p);  /* builds the plant of these parameters */
-  if (!p->m || !p->d || p->initialized != 1 || size < sizeof(h)) {
-    logf_(p, AFM_ERROR, "cannot restore a state: the plant is not initialized or the state "
-                        "is truncated (%zu bytes)", size);
+  /* after an error stopped the plant (initialized -1) its model and data are still
+   * there: a state retrieved before may be restored (FMI's restore after an Error) */
+  if (!p->m || !p->d || p->initialized == 0) {
+    logf_(p, AFM_ERROR, "cannot restore a state: the plant could not be built with these "
+          "parameters");
+    return AFM_ERROR;
+  }
+  if (size < sizeof(h)) {
+    logf_(p, AFM_ERROR, "cannot restore a state: %zu bytes is shorter than a state's "
+          "header (%zu)", size, sizeof(h));
     return AFM_ERROR;
   }
   memcpy(&h, buffer, sizeof(h));
