@@ -117,6 +117,8 @@ def control_lib() -> ctypes.CDLL:
     lib.afm_pirc_enable_rc.argtypes = [ctypes.c_void_p, ctypes.c_int]
     lib.afm_pirc_step.restype = ctypes.c_double
     lib.afm_pirc_step.argtypes = [ctypes.c_void_p, ctypes.c_double, dp]
+    lib.afm_rc_max_period.restype = ctypes.c_int
+    lib.afm_rc_max_period.argtypes = []
     return lib
 
 

@@ -620,6 +620,11 @@ class PIRC:
                     and self.nq + self.nb < self.period):
                 raise ValueError(f"advances nq={self.nq}, nb={self.nb} must be >= 0 with "
                                  f"nq + nb < period={self.period}")
+            limit = lib.afm_rc_max_period()  # the C code's, which refuses beyond it too
+            if self.period > limit:
+                raise ValueError(f"period={self.period} samples is beyond the limit of "
+                                 f"{limit} (2^25: a memory of 256 MiB, a scan line of 671 s "
+                                 "at the plant's shortest servo period)")
             qs = np.ascontiguousarray(self.q.sos(), dtype=float)
             bs = np.ascontiguousarray(self.b.sos(), dtype=float)
             for f, sos in ((self.q, qs), (self.b, bs)):

@@ -236,9 +236,24 @@ int afm_model_initialize(afm_model* p, double start_time) {
     logf_(p, AFM_ERROR, "z_min_m = %g m must be < z_max_m = %g m", zmin, zmax);
     return AFM_ERROR;
   }
-  if (s->n < 0 || (s->n > 0 && !(s->nq >= 0 && s->nb >= 0 && s->nq + s->nb < s->n))) {
-    logf_(p, AFM_ERROR, "rc_period = %d with rc_nq = %d, rc_nb = %d: need rc_period >= 0 and "
-          "0 <= nq, nb with nq + nb < rc_period", s->n, s->nq, s->nb);
+  if (s->n < 0 || s->n > AFM_RC_MAX_PERIOD) {
+    logf_(p, AFM_ERROR, "rc_period = %d samples is beyond the limit of %d (2^25: a memory of "
+          "256 MiB, a scan line of 671 s at the plant's shortest servo period)", s->n,
+          AFM_RC_MAX_PERIOD);
+    return AFM_ERROR;
+  }
+  /* nq + nb < n, written so that no sum can wrap */
+  if (s->n > 0 && !(s->nq >= 0 && s->nb >= 0 && s->nq < s->n && s->nb < s->n - s->nq)) {
+    logf_(p, AFM_ERROR, "rc_period = %d with rc_nq = %d, rc_nb = %d: need 0 <= rc_nq, rc_nb "
+          "with rc_nq + rc_nb < rc_period", s->n, s->nq, s->nb);
+    return AFM_ERROR;
+  }
+  /* the limits of u = z0 - z, as afmsim.scan gives them to afmsim.control.PIRC */
+  const double umin = z0 - zmax, umax = z0 - zmin;
+  if (!(umin < umax)) {
+    logf_(p, AFM_ERROR, "z_offset_m = %g m is too large next to z_max_m - z_min_m = %g m: the "
+          "output limits z_offset_m - z_max_m and z_offset_m - z_min_m round to one value "
+          "(%.17g m)", z0, zmax - zmin, umin);
     return AFM_ERROR;
   }
   double q[6 * AFM_MAX_SECTIONS], b[6 * AFM_MAX_SECTIONS];
@@ -248,9 +263,8 @@ int afm_model_initialize(afm_model* p, double start_time) {
     nb_sec = parse_sos(p, "b_sos", s->b, b, AFM_MAX_SECTIONS);
     if (nq_sec < 0 || nb_sec < 0) return AFM_ERROR;
   }
-  /* the limits of u = z0 - z, as afmsim.scan gives them to afmsim.control.PIRC */
   p->c = afm_pirc_new(s->real[VR_KP - VR_SETPOINT], s->real[VR_KI - VR_SETPOINT] * dt,
-                      z0 - zmax, z0 - zmin, s->n, s->nq, s->nb, nq_sec, q, nb_sec, b);
+                      umin, umax, s->n, s->nq, s->nb, nq_sec, q, nb_sec, b);
   if (!p->c) {
     logf_(p, AFM_ERROR, "cannot create the controller (out of memory)");
     return AFM_ERROR;

@@ -47,9 +47,13 @@ double afm_pi_step(afm_pi* c, double e) {
   return u;
 }
 
+int afm_rc_max_period(void) { return AFM_RC_MAX_PERIOD; }
+
 int afm_rc_init(afm_rc* r, int n, int nq, int nb, double* buffer, const afm_sos* q,
                 const afm_sos* b) {
-  if (n < 1 || nq < 0 || nb < 0 || nq + nb > n - 1) return -1;
+  /* nq + nb <= n - 1, written so that no sum can wrap */
+  if (n < 1 || n > AFM_RC_MAX_PERIOD || nq < 0 || nb < 0 || nq > n - 1 || nb > n - 1 - nq)
+    return -1;
   r->n = n;
   r->nq = nq;
   r->nb = nb;

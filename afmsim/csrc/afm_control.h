@@ -51,7 +51,16 @@ typedef struct {
   afm_sos q_loop, q_out, b;
 } afm_rc;
 
-/* Returns 0, or -1 if the advances do not fit the period (nq + nb > n, or < 0). */
+/* The longest RC period, samples: 2^25, a memory of 256 MiB (and a saved state as large).
+ * One period is one scan line, trace and retrace; at the plant's shortest servo period (one
+ * 20 us MuJoCo step) this is a line of 671 s, 0.3 um/s over the scanner's whole 2 x 100 um:
+ * slower than any scan the plant makes, and far from where n + nq + nb, the state's size in
+ * doubles or in bytes could overflow. */
+#define AFM_RC_MAX_PERIOD (1 << 25)
+int afm_rc_max_period(void);  /* AFM_RC_MAX_PERIOD, for hosts */
+
+/* Returns 0, or -1 if the advances do not fit the period (nq + nb > n - 1, or < 0) or the
+ * period is not in [1, AFM_RC_MAX_PERIOD]. Computed without overflow at any int. */
 int afm_rc_init(afm_rc* r, int n, int nq, int nb, double* buffer, const afm_sos* q,
                 const afm_sos* b);
 void afm_rc_reset(afm_rc* r);
