@@ -471,8 +471,11 @@ class Plant:
         # sensors at the new state (mj_step leaves them one MuJoCo step behind)
         mujoco.mj_fwdPosition(self.model, self.data)
         mujoco.mj_sensorPos(self.model, self.data)
-        m = self.measure()
-        if not math.isfinite(m.deflection_m + m.stage_z_m + m.scanner_x_m + m.scanner_y_m):
+        v = self.data.sensordata[self._measure_idx].tolist()
+        m = Measurement(float(self.data.time), *v)
+        # every output, not only the sums that diverge first: a restored state with
+        # absurd (finite) values can make one output overflow alone
+        if not all(map(math.isfinite, v)):
             raise diverged_error(m.time_s)
         if self.data.time < t_end:
             # MuJoCo found a NaN, an infinity or a huge value and reset the state to the
@@ -530,15 +533,18 @@ class Plant:
         return t, ring[idx].copy()
 
     def get_state(self) -> np.ndarray:
-        """Full integration state (mjSTATE_INTEGRATION, including the plugin's)."""
+        """Full integration state (mjSTATE_INTEGRATION, including the plugin's), every
+        value finite: the servo period's running extrema start at -DBL_MAX (peak force)
+        and DBL_MAX (smallest gap), not at infinities."""
         out = np.empty(self._nstate)
         mujoco.mj_getState(self.model, self.data, out, mujoco.mjtState.mjSTATE_INTEGRATION)
         return out
 
     def set_state(self, state: np.ndarray) -> None:
         """Restore a state from get_state; the continuation is bit-identical. A state the
-        plugins cannot run from (a counter or index out of range, a value not finite) is
-        refused with a ValueError, and the plant keeps its state."""
+        plugins cannot run from (a counter or index out of range, a value not finite, a
+        demodulator value beyond any cantilever's deflection, 1 m) is refused with a
+        ValueError, and the plant keeps its state."""
         state = np.asarray(state, dtype=float)
         if state.shape != (self._nstate,):
             raise ValueError(f"state must have shape ({self._nstate},), got {state.shape}")

@@ -479,12 +479,17 @@ static int do_step(afm_model* p, void* arg) {
   mj_fwdPosition(m, d);
   mj_sensorPos(m, d);
   p->nstep += n;
+  /* no step returns with an output that is not finite (a state restored with absurd
+   * values can make one so while the stepping itself stays finite) */
   const double* sd = d->sensordata;
-  double check = sd[p->probe_adr + 3] + sd[p->sens[0]] + sd[p->sens[1]] + sd[p->sens[2]];
-  if (!isfinite(check)) {
-    logf_(p, AFM_ERROR, "the simulation diverged at t = %.17g s", afm_model_time(p));
-    p->initialized = -1;
-    return AFM_ERROR;
+  for (unsigned vr = VR_STAGE_Z; vr < VR_OUT_END; vr++) {
+    double v = vr <= VR_YPOS ? sd[p->sens[vr - VR_STAGE_Z]] : sd[p->probe_adr + (vr - VR_AMP)];
+    if (!isfinite(v)) {
+      logf_(p, AFM_ERROR, "the simulation diverged at t = %.17g s: %s = %g",
+            afm_model_time(p), afm_var_name(vr), v);
+      p->initialized = -1;
+      return AFM_ERROR;
+    }
   }
   return AFM_OK;
 }

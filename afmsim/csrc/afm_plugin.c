@@ -99,9 +99,9 @@ static void afm_reset(const mjModel* m, mjtNum* state, void* pdata, int inst) {
   s[S_BURST_DT] = a->timestep / a->ncoarse;
   s[S_DRIVE_F] = a->k1 * a->free_amplitude / a->q1;  /* A = F Q / k at resonance */
   s[S_DRIVE_W] = 2.0 * M_PI * a->drive_frequency;
-  s[S_ACC_FMAX] = -INFINITY;
-  s[S_ACC_GMIN] = INFINITY;
-  s[S_LAT_GMIN] = INFINITY;
+  s[S_ACC_FMAX] = AFM_NO_FMAX;
+  s[S_ACC_GMIN] = AFM_NO_GMIN;
+  s[S_LAT_GMIN] = AFM_NO_GMIN;
 }
 
 static int afm_init(const mjModel* m, mjData* d, int inst) {
@@ -244,8 +244,8 @@ void afm_probe_servo_tick(const afm_data* a, mjtNum* s) {
   s[S_STEP] = 0.0;
   s[S_ACC_IMPULSE] = 0.0;
   s[S_ACC_DIS] = 0.0;
-  s[S_ACC_FMAX] = -INFINITY;
-  s[S_ACC_GMIN] = INFINITY;
+  s[S_ACC_FMAX] = AFM_NO_FMAX;
+  s[S_ACC_GMIN] = AFM_NO_GMIN;
 }
 
 static void advance_reference(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st) {
@@ -346,17 +346,43 @@ int afmsim_probe_nsensor(void) { return AFM_NSENSOR; }
 /* ------------------------------------------------------------------------ */
 /* restored states                                                           */
 
+/* The demodulators' stages are low-passes of unit DC gain (each a convex combination of
+ * its input and its past), so the lock-in's never exceed the largest |deflection| they
+ * were fed, the RMS cascade's lie between 0 and the largest squared deflection, and the
+ * burst ring holds deflections; their outputs follow: amplitude 2 |(X, Y)| and sqrt(2 R).
+ * Beyond AFM_MAX_DEFLECTION none is a cantilever's (and a value like 1e300 would make
+ * the amplitude overflow). */
+static int check_demodulators(const afm_data* a, const mjtNum* st, char* msg, int n) {
+  const double zmax = AFM_MAX_DEFLECTION;
+  const mjtNum* s = st + a->nscalar_adr;
+  for (int i = a->li_adr; i < a->li_adr + 2 * a->lockin_order; i++)
+    if (!(fabs(st[i]) <= zmax))
+      return afm_bad_state(msg, n, "probe state: lock-in filter value %d = %g is not finite "
+                           "within +-%g m (no cantilever deflects so far)", i, st[i], zmax);
+  for (int i = a->rms_adr; i < a->rms_adr + a->rms_order; i++)
+    if (!(st[i] >= 0.0 && st[i] <= zmax * zmax))
+      return afm_bad_state(msg, n, "probe state: RMS filter value %d = %g is not a mean "
+                           "square in [0, %g] m^2", i, st[i], zmax * zmax);
+  for (int i = a->burst_adr; i < a->burst_adr + a->burst_n; i++)
+    if (!(fabs(st[i]) <= zmax))
+      return afm_bad_state(msg, n, "probe state: burst sample %d = %g is not finite within "
+                           "+-%g m", i, st[i], zmax);
+  if (!(s[S_LI_AMP] >= 0.0 && s[S_LI_AMP] <= 2.0 * sqrt(2.0) * zmax) ||
+      !(s[S_RMS_AMP] >= 0.0 && s[S_RMS_AMP] <= sqrt(2.0) * zmax))
+    return afm_bad_state(msg, n, "probe state: lockin_amplitude = %g m must be in [0, %g], "
+                         "rms_amplitude = %g m in [0, %g]", s[S_LI_AMP],
+                         2.0 * sqrt(2.0) * zmax, s[S_RMS_AMP], sqrt(2.0) * zmax);
+  return 0;
+}
+
 static int check_probe(const afm_data* a, const mjtNum* st, char* msg, int n) {
   const mjtNum* s = st + a->nscalar_adr;
   for (int i = 0; i < a->nscalar_adr; i++)
     if (!isfinite(st[i]))
       return afm_bad_state(msg, n, "modal coordinate %d = %g is not finite", i, st[i]);
-  for (int i = 0; i < S_NSCALAR; i++) {
-    const int may_be_infinite = i == S_ACC_FMAX || i == S_ACC_GMIN || i == S_LAT_FMAX ||
-                                i == S_LAT_GMIN || i == S_GAP;
-    if (isnan(s[i]) || (!may_be_infinite && !isfinite(s[i])))
+  for (int i = 0; i < S_NSCALAR; i++)
+    if (!isfinite(s[i]))
       return afm_bad_state(msg, n, "probe state slot %d = %g is not finite", i, s[i]);
-  }
   const double max_count = 9007199254740992.0;  /* 2^53: counters stay exact */
   if (!afm_whole_in(s[S_STEP], 0, a->steps_per_servo - 1))
     return afm_bad_state(msg, n, "probe state: step = %g is not a whole number in [0, %d]",
@@ -386,12 +412,7 @@ static int check_probe(const afm_data* a, const mjtNum* st, char* msg, int n) {
                          "and contact_grid = %g s <= 0, contact_piece = %g s in [0, %g] (> 0 "
                          "in contact)", s[S_CPH_ON], s[S_CPH_TON], s[S_CPH_TGRID], s[S_CPH_HK],
                          a->cant.h);
-  const int rest = a->burst_adr + a->burst_n;
-  for (int i = a->li_adr; i < rest; i++)
-    if (!isfinite(st[i]))
-      return afm_bad_state(msg, n, "probe state: filter or burst value %d = %g is not finite",
-                           i, st[i]);
-  return 0;
+  return check_demodulators(a, st, msg, n);
 }
 
 /* 0 if every afmsim plugin state in d is one its instance can run from (finite where it

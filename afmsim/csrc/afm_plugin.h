@@ -10,6 +10,7 @@
 #ifndef AFMSIM_AFM_PLUGIN_H_
 #define AFMSIM_AFM_PLUGIN_H_
 
+#include <float.h>
 #include <math.h>
 #include <stdarg.h>
 #include <stdint.h>
@@ -26,6 +27,18 @@
 #endif
 
 #define AFM_BOLTZMANN 1.380649e-23 /* J/K, exact (SI 2019) */
+
+/* The servo period's running extrema start at these (no force, no gap seen yet): finite,
+ * so that every state slot is, and replaced by any finite force or gap as infinities
+ * would be (the same results bit for bit). min_gap_m reads AFM_NO_GMIN (DBL_MAX) until
+ * the first servo period ends. */
+#define AFM_NO_FMAX (-DBL_MAX)
+#define AFM_NO_GMIN DBL_MAX
+
+/* No cantilever deflects by 1 m (they are at most millimetres long): the bound of a
+ * restored state's demodulator stages and burst samples, which hold deflections and
+ * their squares (afm_plugin.c, check_probe). */
+#define AFM_MAX_DEFLECTION 1.0 /* m */
 
 /* sensor layout: one plugin sensor of AFM_NSENSOR values */
 enum {
