@@ -4,7 +4,8 @@ host is then a failed test, not the end of the run).
     python fmu_tamper.py FMU CASE [ARG]
 
 Prints one line: 'refused' (an Error status came back), 'ok' (accepted, and the next
-steps ran with finite outputs) or 'nan' (accepted, outputs not finite).
+steps ran with finite outputs), 'step-error' (accepted, and a step after it returned
+Error) or 'nan' (accepted, a step returned OK with an output not finite: never allowed).
 CASE: slot OFFSET VALUE (the double at byte OFFSET of the serialized state set to
 VALUE), bytes HEX (a whole serialized state), foreign-get, foreign-free, foreign-set,
 preinit (a state set right after instantiation, then initialization and steps).
@@ -17,6 +18,7 @@ import math
 import struct
 import sys
 
+from fmpy import read_model_description
 from fmu_runner import FmpyFMU
 
 
@@ -32,15 +34,20 @@ def main() -> int:
     set_ = a.fmu.setFMUState if a.fmi3 else a.fmu.setFMUstate
     ser = a.fmu.serializeFMUState if a.fmi3 else a.fmu.serializeFMUstate
     des = a.fmu.deserializeFMUState if a.fmi3 else a.fmu.deSerializeFMUstate
-    out = "z_command_m" if not plant else "amplitude_m"
+    outputs = [v.name for v in read_model_description(path).modelVariables
+               if v.causality == "output"]
 
     def run(n: int, k0: int = 0) -> str:
         for k in range(k0, k0 + n):
             if not plant:
                 a.set("amplitude_m", 36e-9)
-            a.step(k)
-        v = a.get(out)[0]
-        return "ok" if math.isfinite(v) else "nan"
+            try:
+                a.step(k)
+            except Exception:
+                return "step-error"
+            if not all(math.isfinite(v) for v in a.get(*outputs)):
+                return "nan"
+        return "ok"
 
     if case == "preinit":
         b = FmpyFMU(path, "source")
