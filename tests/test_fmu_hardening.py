@@ -158,13 +158,19 @@ def test_restored_absurd_demodulator_values_are_refused(fmus, fmi, layout):
 
 @pytest.mark.parametrize("fmi", afmfmu.FMI_VERSIONS)
 def test_no_step_returns_ok_with_an_output_not_finite(fmus, fmi, layout):
-    """A finite modal coordinate passes the state check (any finite displacement can
-    run), but one of 1.7e308 makes the deflection overflow: the step after it returns
-    Error, naming the output, and never OK with an output not finite."""
-    off = str(HEADER + 8 * layout["modal"])
-    verdict, log = _script("fmu_tamper.py", fmus["plant", fmi], "slot", off, "1.7e308")
+    """Finite values pass the state check where no clear bound exists, and some overflow
+    an output: the servo period's impulse of 1.7e308 N s gives a mean force of
+    1.7e308 / 0.2 ms = inf (the step returned OK with it), a modal coordinate of 1.7e308
+    a deflection MuJoCo finds unstable. The step after such a state returns Error,
+    naming the output, never OK with an output not finite."""
+    path = fmus["plant", fmi]
+    impulse = str(HEADER + 8 * (layout["scalars"] + _native.state_slot("acc_impulse")))
+    verdict, log = _script("fmu_tamper.py", path, "slot", impulse, "1.7e308")
+    assert verdict == "step-error", log[-1500:]
+    assert "diverged" in log and "mean_force_n = inf" in log
+    modal = str(HEADER + 8 * layout["modal"])
+    verdict, log = _script("fmu_tamper.py", path, "slot", modal, "1.7e308")
     assert verdict in ("refused", "step-error"), log[-1500:]
-    assert "diverged" in log or "unstable" in log or "not one this plant" in log
 
 
 def test_python_plant_refuses_absurd_states_and_diverging_steps(layout):
@@ -181,9 +187,9 @@ def test_python_plant_refuses_absurd_states_and_diverging_steps(layout):
         plant.set_state(bad)
     np.testing.assert_array_equal(plant.get_state(), good)
     bad = good.copy()
-    bad[layout["modal"]] = 1.7e308
-    plant.set_state(bad)  # finite: taken, and the step fails, naming no inf as a result
-    with pytest.raises(FloatingPointError, match="diverged|unstable"):
+    bad[layout["scalars"] + _native.state_slot("acc_impulse")] = 1.7e308
+    plant.set_state(bad)  # finite: taken, but its mean force overflows
+    with pytest.raises(FloatingPointError, match="diverged"):
         plant.step(Z_TAP)
 
 
