@@ -41,10 +41,7 @@ class _LoopPlant(ctypes.Structure):
                 ("z_lo", ctypes.c_double), ("z_hi", ctypes.c_double),
                 ("x_lo", ctypes.c_double), ("x_hi", ctypes.c_double),
                 ("y_lo", ctypes.c_double), ("y_hi", ctypes.c_double),
-                ("nmeas", ctypes.c_int), ("meas", ctypes.POINTER(ctypes.c_int)),
-                ("deflection", ctypes.c_int),
-                ("stage_z", ctypes.c_int), ("scanner_x", ctypes.c_int),
-                ("scanner_y", ctypes.c_int)]
+                ("nmeas", ctypes.c_int), ("meas", ctypes.POINTER(ctypes.c_int))]
 
 
 @dataclass
@@ -84,14 +81,11 @@ def _library() -> ctypes.CDLL:
 
 def _layout(plant: Plant) -> tuple[_LoopPlant, np.ndarray]:
     meas = np.ascontiguousarray(plant._measure_idx, dtype=np.intc)
-    names = MEASUREMENT_FIELDS[1:]
     (z_lo, z_hi), (x_lo, x_hi), (y_lo, y_hi) = (plant.travel_m[n] for n in
                                                 ("stage_z", "scanner_x", "scanner_y"))
     layout = _LoopPlant(plant.steps_per_tick, plant._act["stage_z"], plant._act["scanner_x"],
                         plant._act["scanner_y"], z_lo, z_hi, x_lo, x_hi, y_lo, y_hi,
-                        len(meas), meas.ctypes.data_as(ctypes.POINTER(ctypes.c_int)),
-                        *(names.index(n) for n in ("deflection_m", "stage_z_m", "scanner_x_m",
-                                                   "scanner_y_m")))
+                        len(meas), meas.ctypes.data_as(ctypes.POINTER(ctypes.c_int)))
     return layout, meas
 
 

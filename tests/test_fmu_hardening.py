@@ -215,3 +215,34 @@ def test_get_state_is_finite_and_the_extrema_start_at_dbl_max(layout):
         assert np.isfinite(plant.get_state()).all()
     assert abs(m.min_gap_m) < 1e-6 and math.isfinite(m.peak_force_n)  # a gap, or an indentation
     plant.set_state(s)  # the sentinels pass the (finite) check
+
+
+def test_compiled_and_python_loops_stop_at_the_same_overflowing_tick(layout):
+    """The compiled loop (afm_loop.c) checked only the deflection and the three sensors,
+    as Plant.step did: from a state whose impulse overflows the mean force, Plant.step now
+    raises, and the compiled line must raise the same error at the same tick, with the
+    plant where the Python loop left it."""
+    from afmsim import loop
+    from afmsim.control import PIRC
+
+    states, errors = [], []
+    for compiled in (False, True):
+        plant = Plant()
+        plant.reset(Z_TAP)
+        for _ in range(3):
+            plant.step(Z_TAP)
+        s = plant.get_state()
+        s[layout["scalars"] + _native.state_slot("acc_impulse")] = 1.7e308
+        plant.set_state(s)
+        ctrl = PIRC(0.0, 0.0, plant.servo_period_s)  # holds z: the loop's own arithmetic
+        x = np.zeros(5)
+        with pytest.raises(FloatingPointError, match="diverged") as err:
+            if compiled:
+                loop.run_line(plant, ctrl, 0.0, Z_TAP, 0.0, x, x)
+            else:
+                for xi in x:
+                    plant.step(Z_TAP - ctrl.update(0.0), xi, xi)
+        errors.append(str(err.value))
+        states.append(plant.get_state())
+    assert errors[0] == errors[1]
+    np.testing.assert_array_equal(states[0], states[1])

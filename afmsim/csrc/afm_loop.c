@@ -43,9 +43,9 @@ int afm_loop_run(const mjModel* m, mjData* d, const afm_loop_plant* p, afm_ctrl_
     double* row = meas_out + (ptrdiff_t)i * nm;
     row[0] = d->time;
     for (int j = 0; j < p->nmeas; j++) row[j + 1] = d->sensordata[p->meas[j]];
-    if (!isfinite(row[1 + p->deflection] + row[1 + p->stage_z] + row[1 + p->scanner_x] +
-                  row[1 + p->scanner_y]))
-      return AFM_LOOP_DIVERGED;
+    /* every field, as Plant.step checks them (one may overflow alone) */
+    for (int j = 1; j < nm; j++)
+      if (!isfinite(row[j])) return AFM_LOOP_DIVERGED;
     if (d->time < t_end) return AFM_LOOP_RESET;
     y = row[1 + law->field] - law->offset;
   }

@@ -12,15 +12,14 @@ extern "C" {
 typedef double (*afm_ctrl_step_fn)(void* ctrl, double e, double* rc_out);
 
 /* The plant's layout: actuators, travels (m), the MuJoCo steps of one servo period and
- * the sensordata index of each Measurement field after its time (nmeas of them), with
- * the places among them of the fields the divergence check reads. */
+ * the sensordata index of each Measurement field after its time (nmeas of them; every
+ * one must come out finite). */
 typedef struct {
   int steps_per_tick;
   int z_act, x_act, y_act;
   double z_lo, z_hi, x_lo, x_hi, y_lo, y_hi;
   int nmeas;
   const int* meas;
-  int deflection, stage_z, scanner_x, scanner_y;
 } afm_loop_plant;
 
 enum {
