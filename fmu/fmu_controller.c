@@ -236,9 +236,24 @@ int afm_model_initialize(afm_model* p, double start_time) {
     logf_(p, AFM_ERROR, "z_min_m = %g m must be < z_max_m = %g m", zmin, zmax);
     return AFM_ERROR;
   }
-  if (s->n < 0 || (s->n > 0 && !(s->nq >= 0 && s->nb >= 0 && s->nq + s->nb < s->n))) {
-    logf_(p, AFM_ERROR, "rc_period = %d with rc_nq = %d, rc_nb = %d: need rc_period >= 0 and "
-          "0 <= nq, nb with nq + nb < rc_period", s->n, s->nq, s->nb);
+  if (s->n < 0 || s->n > AFM_RC_MAX_PERIOD) {
+    logf_(p, AFM_ERROR, "rc_period = %d samples is beyond the limit of %d (2^25: a memory of "
+          "256 MiB, a scan line of 671 s at the plant's shortest servo period)", s->n,
+          AFM_RC_MAX_PERIOD);
+    return AFM_ERROR;
+  }
+  /* nq + nb < n, written so that no sum can wrap */
+  if (s->n > 0 && !(s->nq >= 0 && s->nb >= 0 && s->nq < s->n && s->nb < s->n - s->nq)) {
+    logf_(p, AFM_ERROR, "rc_period = %d with rc_nq = %d, rc_nb = %d: need 0 <= rc_nq, rc_nb "
+          "with rc_nq + rc_nb < rc_period", s->n, s->nq, s->nb);
+    return AFM_ERROR;
+  }
+  /* the limits of u = z0 - z, as afmsim.scan gives them to afmsim.control.PIRC */
+  const double umin = z0 - zmax, umax = z0 - zmin;
+  if (!(umin < umax)) {
+    logf_(p, AFM_ERROR, "z_offset_m = %g m is too large next to z_max_m - z_min_m = %g m: the "
+          "output limits z_offset_m - z_max_m and z_offset_m - z_min_m round to one value "
+          "(%.17g m)", z0, zmax - zmin, umin);
     return AFM_ERROR;
   }
   double q[6 * AFM_MAX_SECTIONS], b[6 * AFM_MAX_SECTIONS];
@@ -248,9 +263,8 @@ int afm_model_initialize(afm_model* p, double start_time) {
     nb_sec = parse_sos(p, "b_sos", s->b, b, AFM_MAX_SECTIONS);
     if (nq_sec < 0 || nb_sec < 0) return AFM_ERROR;
   }
-  /* the limits of u = z0 - z, as afmsim.scan gives them to afmsim.control.PIRC */
   p->c = afm_pirc_new(s->real[VR_KP - VR_SETPOINT], s->real[VR_KI - VR_SETPOINT] * dt,
-                      z0 - zmax, z0 - zmin, s->n, s->nq, s->nb, nq_sec, q, nb_sec, b);
+                      umin, umax, s->n, s->nq, s->nb, nq_sec, q, nb_sec, b);
   if (!p->c) {
     logf_(p, AFM_ERROR, "cannot create the controller (out of memory)");
     return AFM_ERROR;
@@ -298,8 +312,18 @@ int afm_model_step(afm_model* p, double t, double h) {
   p->e = p->cur.real[0] - p->cur.amplitude;
   p->z = p->cur.real[VR_ZOFF - VR_SETPOINT] - afm_pirc_step(p->c, p->e, &p->v);
   p->nstep++;
+  /* no step returns with an output that is not finite (gains or a restored memory so
+   * large that the sums overflow): the controller stops, as the plant does */
+  if (!isfinite(p->z) || !isfinite(p->e) || !isfinite(p->v)) {
+    logf_(p, AFM_ERROR, "the controller diverged at t = %.17g s: z_command_m = %g, error_m = "
+          "%g, rc_output_m = %g", afm_model_time(p), p->z, p->e, p->v);
+    p->initialized = -1;
+    return AFM_ERROR;
+  }
   return AFM_OK;
 }
+
+int afm_model_failed(const afm_model* p) { return p->initialized == -1; }
 
 int afm_model_reset(afm_model* p) {
   afm_pirc_free(p->c);
@@ -312,11 +336,13 @@ int afm_model_reset(afm_model* p) {
 }
 
 int afm_model_get_float64(afm_model* p, unsigned vr, double* v) {
-  if (vr == VR_TIME) *v = p->initialized == 1 ? afm_model_time(p) : p->start_time;
+  /* after an error stopped it, the values it stopped at (for diagnosis) */
+  const int built = p->initialized != 0 && p->c;
+  if (vr == VR_TIME) *v = built ? afm_model_time(p) : p->start_time;
   else if (vr == VR_AMP) *v = p->cur.amplitude;
-  else if (vr == VR_Z) *v = p->initialized == 1 ? p->z : p->cur.real[VR_ZOFF - VR_SETPOINT];
-  else if (vr == VR_ERR) *v = p->initialized == 1 ? p->e : 0.0;
-  else if (vr == VR_V) *v = p->initialized == 1 ? p->v : 0.0;
+  else if (vr == VR_Z) *v = built ? p->z : p->cur.real[VR_ZOFF - VR_SETPOINT];
+  else if (vr == VR_ERR) *v = built ? p->e : 0.0;
+  else if (vr == VR_V) *v = built ? p->v : 0.0;
   else if (vr >= VR_SETPOINT && vr <= VR_PERIOD) *v = p->cur.real[vr - VR_SETPOINT];
   else return AFM_ERROR;
   return AFM_OK;
@@ -419,7 +445,8 @@ size_t afm_model_state_size(afm_model* p) {
   /* before initialization, the state of the controller the parameters set so far make */
   if (p->initialized == 0 && afm_model_initialize(p, p->start_time) == AFM_OK)
     p->preloaded = 1;
-  if (p->initialized != 1) return 0;
+  /* after an error stopped it, the controller built at initialization is still there */
+  if (p->initialized == 0 || !p->c) return 0;
   return sizeof(state_header) + sizeof(double) * (size_t)afm_pirc_state_size(p->c);
 }
 
@@ -444,9 +471,16 @@ int afm_model_load(afm_model* p, const void* buffer, size_t size) {
   state_header h;
   const int before_init = p->initialized == 0;
   if (before_init) afm_model_state_size(p);  /* builds the controller of these parameters */
-  if (p->initialized != 1 || size < sizeof(h)) {
-    logf_(p, AFM_ERROR, "cannot restore a state: the controller cannot be built or the "
-          "state is truncated (%zu bytes)", size);
+  /* after an error stopped the controller (initialized -1) it is still there: a state
+   * retrieved before may be restored (FMI's restore after an Error) */
+  if (p->initialized == 0 || !p->c) {
+    logf_(p, AFM_ERROR, "cannot restore a state: the controller could not be built with "
+          "these parameters");
+    return AFM_ERROR;
+  }
+  if (size < sizeof(h)) {
+    logf_(p, AFM_ERROR, "cannot restore a state: %zu bytes is shorter than a state's header "
+          "(%zu)", size, sizeof(h));
     return AFM_ERROR;
   }
   memcpy(&h, buffer, sizeof(h));
@@ -483,6 +517,7 @@ int afm_model_load(afm_model* p, const void* buffer, size_t size) {
   p->v = h.v;
   p->cur.rc_on = h.rc_on;
   p->rc_applied = h.rc_applied;
+  p->initialized = 1;
   if (before_init || p->preloaded) p->preloaded = 2;  /* initialization keeps it */
   return AFM_OK;
 }
