@@ -10,7 +10,9 @@ clipped silently): a controller is expected to limit its own output.
 
 from __future__ import annotations
 
+import errno
 import math
+import numbers
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -96,6 +98,8 @@ class Parameter:
 # an error message or None. The defaults live in models/afm.xml.
 def _num(lo=None, hi=None, lo_open=False, hi_open=False, integer=False):
     def check(v: Any) -> str | None:
+        if isinstance(v, bool):  # float(True) is 1: a flag is not a quantity
+            return f"{v!r} is not a number"
         try:
             x = float(v)
         except (TypeError, ValueError):
@@ -136,7 +140,8 @@ PROBE_KEYS: dict[str, tuple[str, str, Any]] = {
     "mode": ("", "fast (plugin-integrated cantilever) or reference (MuJoCo joint)",
              _choice("fast", "reference")),
     "force_model": ("", "tip-sample force model", _choice("dmt", "hertz", "lj", "jkr")),
-    "tip_radius": ("m", "tip radius R (the apex sphere)", _num(0)),
+    "tip_radius": ("m", "tip radius R (the apex sphere; at most the sample heightfield's "
+                   "half width)", _num(0, lo_open=True)),
     "tip_shape": ("", "sphere, or cone (capped by the apex sphere, tangent to it)",
                   _choice("sphere", "cone")),
     "cone_half_angle": ("rad", "the cone's half-angle from its axis (tip_shape cone)",
@@ -191,6 +196,14 @@ PROBE_KEYS: dict[str, tuple[str, str, Any]] = {
 }
 
 
+def probe_defaults(model: str | Path | None = None) -> dict[str, str]:
+    """The probe configuration an MJCF gives (default: the package's model), uncompiled;
+    keys it leaves out take the plugin's defaults (PROBE_KEYS' descriptions say which)."""
+    _native.load_plugin()
+    path = Path(model) if model is not None else default_model_path()
+    return dict(Plant._probe_plugin(mujoco.MjSpec.from_file(str(path))).config)
+
+
 def diverged_error(time_s: float) -> FloatingPointError:
     """What a step raises when a measurement is not finite."""
     return FloatingPointError(f"the simulation diverged at t = {time_s!r} s")
@@ -230,17 +243,52 @@ def validate_probe_config(config: Mapping[str, Any]) -> dict[str, str]:
         if key not in PROBE_KEYS:
             known = ", ".join(sorted(PROBE_KEYS))
             raise ValueError(f"unknown probe parameter {key!r}; known: {known}")
-        # numbers are checked as numbers, lists as the config string they become
-        checked = value if isinstance(value, (str, int, float)) else _format(value)
-        msg = PROBE_KEYS[key][2](checked)
+        if isinstance(value, (str, numbers.Real)):  # numbers are checked as numbers
+            msg = PROBE_KEYS[key][2](value)
+        elif isinstance(value, (list, tuple)):  # lists as the config string they become
+            msg = next((f"{x!r} is not a number" for x in value
+                        if isinstance(x, bool) or not isinstance(x, (numbers.Real, str))), None)
+            msg = msg or PROBE_KEYS[key][2](_format(value))
+        else:
+            msg = f"{value!r} is not a number, a string or a list"
         if msg:
-            raise ValueError(f"probe parameter {key}={value!r}: {msg}")
+            raise ProbeParameterError(key, value, msg)
         out[key] = _format(value)
     return out
 
 
+class ProbeParameterError(ValueError):
+    """A probe parameter refused: its key, the value given and why (the message names all
+    three; the command line names the option the user typed instead)."""
+
+    def __init__(self, key: str, value: Any, reason: str) -> None:
+        super().__init__(f"probe parameter {key}={value!r}: {reason}")
+        self.probe_key, self.value, self.reason = key, value, reason
+
+    def __reduce__(self):  # across processes as it was raised
+        return type(self), (self.probe_key, self.value, self.reason)
+
+
+def check_tip_fits(tip_radius: Any, half_x_m: float, half_y_m: float) -> None:
+    """Refuse an apex sphere (radius, m, as given) wider than the sample's heightfield
+    (half extents, m): its footprint would lie beyond the sample, and each contact search
+    would cover all of it."""
+    limit = min(half_x_m, half_y_m)
+    if float(tip_radius) > limit:
+        raise ProbeParameterError(
+            "tip_radius", tip_radius,
+            f"the apex sphere must fit on the sample: at most {limit:g} m, the half width of "
+            f"its heightfield ({2 * half_x_m:g} x {2 * half_y_m:g} m)")
+
+
 def _finite(name: str, v: float) -> float:
-    x = float(v)
+    if isinstance(v, (str, bytes, bool)):  # float("9e-6") would take a string silently
+        raise TypeError(f"{name} command {v!r} is a {type(v).__name__}; give a number in m")
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} command {v!r} is a {type(v).__name__}; give a number "
+                        "in m") from None
     if not math.isfinite(x):
         raise ValueError(f"{name} command {v!r} is not finite")
     return x
@@ -276,7 +324,7 @@ class Plant:
         _native.load_plugin()
         path = Path(model) if model is not None else default_model_path()
         if not path.is_file():
-            raise FileNotFoundError(f"model file not found: {path}")
+            raise FileNotFoundError(errno.ENOENT, "model file not found", str(path))
         try:
             spec = mujoco.MjSpec.from_file(str(path))
         except Exception as e:  # MuJoCo raises ValueError with its parser message
@@ -301,6 +349,10 @@ class Plant:
         self.config: dict[str, str] = config
         if sample is not None:
             self._set_sample_spec(spec, sample)
+        hf = spec.hfield("sample")
+        if hf is not None and "tip_radius" in config:
+            check_tip_fits(dict(probe or {}).get("tip_radius", config["tip_radius"]),
+                           float(hf.size[0]), float(hf.size[1]))
         try:
             self.model = spec.compile()
         except Exception as e:
@@ -459,7 +511,11 @@ class Plant:
         Scanner commands left as None keep their previous values.
         """
         zlo, zhi = self._z_travel
-        if not (zlo <= z_m <= zhi):  # also refuses NaN
+        try:
+            inside = zlo <= z_m <= zhi  # also refuses NaN
+        except TypeError:
+            inside = False
+        if not inside:
             self._commands(z_m, x_m, y_m)  # raises the specific error
         ctrl = self.data.ctrl
         ctrl[self._z_ctrl] = z_m
@@ -571,6 +627,18 @@ class Plant:
         return out
 
 
+def batch_values(name: str, v: Any, n: int, unit: str) -> np.ndarray:
+    """v as n floats: a number for every simulation, or one per simulation (shape (n,));
+    anything else (strings, flags, other shapes) is refused naming `name`."""
+    a = np.asarray(v)
+    if a.dtype.kind not in "iuf":
+        raise TypeError(f"{name} {v!r} must be numbers in {unit}, got {a.dtype} values")
+    if a.shape not in ((), (n,)):
+        raise ValueError(f"{name} have shape {a.shape}; give one number or one per "
+                         f"simulation, shape ({n},)")
+    return np.broadcast_to(a.astype(float), (n,))
+
+
 class PlantBatch:
     """Many copies of one plant stepped together through mujoco.batch (for sweeps).
 
@@ -581,8 +649,12 @@ class PlantBatch:
     def __init__(self, plant: Plant, nsim: int, nthread: int = 0) -> None:
         from mujoco import batch as mjbatch
 
-        if nsim < 1:
-            raise ValueError(f"nsim={nsim} must be >= 1")
+        for name, v, least in (("nsim", nsim, 1), ("nthread", nthread, 0)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+                raise TypeError(f"{name}={v!r} must be a whole number, not a "
+                                f"{type(v).__name__}")
+            if v < least:
+                raise ValueError(f"{name}={v!r} must be >= {least}")
         self.plant = plant
         self.batch = mjbatch.Batch(plant.model, nsim=nsim, nthread=nthread)
         state = plant.get_state()
@@ -598,7 +670,7 @@ class PlantBatch:
         for name, cmd in (("stage_z", z_m), ("scanner_x", x_m), ("scanner_y", y_m)):
             if cmd is None:
                 continue
-            c = np.broadcast_to(np.asarray(cmd, dtype=float), (n,))
+            c = batch_values(f"{name} commands", cmd, n, "m")
             if not np.isfinite(c).all():
                 raise ValueError(f"{name} commands contain NaN or infinite values")
             lo, hi = p.travel_m[name]
@@ -621,7 +693,7 @@ class PlantBatch:
 
     def set_drive_frequency(self, frequency_hz: np.ndarray) -> None:
         """Per-simulation drive frequency, Hz."""
-        f = np.broadcast_to(np.asarray(frequency_hz, dtype=float), (self.batch.nsim,))
+        f = batch_values("drive frequencies", frequency_hz, self.batch.nsim, "Hz")
         if not (np.isfinite(f).all() and (f > 0).all()):
             raise ValueError("drive frequencies must be finite and > 0 Hz")
         ps = self.batch.bind("plugin_state")
