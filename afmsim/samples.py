@@ -198,21 +198,31 @@ def sinusoid(amplitude_m: float = 20e-9, period_m: float = 1e-6, angle_rad: floa
 MAX_PIXELS = 25_000_000
 
 
+#: how the loader's messages name its parameters (the command line passes its flags)
+PARAMETER_NAMES = {"pixel_m": "pixel_m", "height_scale_m": "height_scale_m",
+                   "max_pixels": "max_pixels"}
+
+
 def load_height_map(path: str | Path, pixel_m: float, height_scale_m: float | None = None,
-                    max_pixels: int = MAX_PIXELS, channel: str | int = 0) -> HeightMap:
-    """A user's height map: .npy (real heights in metres), a 16-bit grey PNG or TIFF
+                    max_pixels: int = MAX_PIXELS, channel: str | int = 0,
+                    names: dict[str, str] | None = None) -> HeightMap:
+    """A user's height map: .npy of real heights in metres (not booleans), a float32 TIFF
+    of heights in metres (times height_scale_m where given), a 16-bit grey PNG or TIFF
     whose counts times height_scale_m (m per count) are the heights, or a channel of a
-    Gwyddion .gwy file (by title or index; heights in m, its own pixel size). Pixel size
-    pixel_m (m, .npy and images); the map is centred on the sample holder, row 0 at -y.
-    Maps of more than max_pixels pixels are refused before they are decoded."""
+    Gwyddion .gwy file (by title or index; heights in m, its own pixel size). 8-bit and
+    colour images are refused. Pixel size pixel_m (m, .npy and images); the map is centred
+    on the sample holder, row 0 at -y. Maps of more than max_pixels pixels are refused
+    before they are decoded. names: what the messages call the parameters."""
+    name = PARAMETER_NAMES | (names or {})
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"height map not found: {path}")
     if not (math.isfinite(pixel_m) and pixel_m > 0):
-        raise ValueError(f"pixel_m={pixel_m!r} must be > 0")
+        raise ValueError(f"{name['pixel_m']} {pixel_m!r} m must be > 0")
     if height_scale_m is not None and not (math.isfinite(height_scale_m)
                                            and height_scale_m > 0):
-        raise ValueError(f"height_scale_m={height_scale_m!r} must be > 0 (m per count)")
+        raise ValueError(f"{name['height_scale_m']} {height_scale_m!r} must be > 0 "
+                         "(m per count)")
     suffix = path.suffix.lower()
     pixel_y_m = pixel_m
     try:
@@ -222,13 +232,15 @@ def load_height_map(path: str | Path, pixel_m: float, height_scale_m: float | No
             h, pixel_m, pixel_y_m, unit = gwy.read_channel(path, channel)
             if unit != "m":
                 raise ValueError(f"channel {channel!r} is in {unit!r}, not heights in m")
-            _check_shape(h.shape, max_pixels)
+            _check_shape(h.shape, max_pixels, name)
         elif suffix == ".npy":
-            h = _read_npy(path, max_pixels)
+            h = _read_npy(path, max_pixels, name)
         elif suffix in (".png", ".tif", ".tiff"):
-            if height_scale_m is None:
-                raise ValueError("a PNG or TIFF height map needs height_scale_m (m per count)")
-            h = _read_image(path, max_pixels) * height_scale_m
+            h, counts = _read_image(path, max_pixels, name)
+            if counts and height_scale_m is None:
+                raise ValueError(f"its pixels are counts: give {name['height_scale_m']} "
+                                 "(m per count)")
+            h = h * height_scale_m if height_scale_m is not None else h
         else:
             raise ValueError("unknown height map format (use .npy, .png, .tif or .gwy)")
     except (OSError, ValueError, EOFError, SyntaxError, struct.error) as e:
@@ -241,17 +253,17 @@ def load_height_map(path: str | Path, pixel_m: float, height_scale_m: float | No
         raise ValueError(f"height map {path}: {e}") from None
 
 
-def _check_shape(shape: tuple, max_pixels: int) -> None:
+def _check_shape(shape: tuple, max_pixels: int, name: dict[str, str]) -> None:
     if len(shape) != 2:
         raise ValueError(f"a height map is 2-D, this one has shape {shape}")
     if shape[0] < 2 or shape[1] < 2:
         raise ValueError(f"a height map needs at least 2 x 2 pixels, got {shape}")
     if shape[0] * shape[1] > max_pixels:
         raise ValueError(f"{shape[1]} x {shape[0]} pixels exceed the limit of {max_pixels} "
-                         "(raise it with max_pixels / --max-pixels)")
+                         f"(raise it with {name['max_pixels']})")
 
 
-def _read_npy(path: Path, max_pixels: int) -> np.ndarray:
+def _read_npy(path: Path, max_pixels: int, name: dict[str, str]) -> np.ndarray:
     """A .npy of real numbers, its header checked before the data are read."""
     with open(path, "rb") as f:
         try:
@@ -263,14 +275,21 @@ def _read_npy(path: Path, max_pixels: int) -> np.ndarray:
             raise ValueError(f"not a .npy file ({e})") from None
         if dtype.hasobject:
             raise ValueError("the .npy holds Python objects, not numbers")
-        if dtype.kind not in "biuf":
+        if dtype.kind == "b":
+            raise ValueError("the .npy holds booleans (a mask?), not heights in m")
+        if dtype.kind not in "iuf":
             raise ValueError(f"heights must be real numbers, the .npy holds {dtype}")
-        _check_shape(tuple(shape), max_pixels)
+        _check_shape(tuple(shape), max_pixels, name)
     h = np.load(path, allow_pickle=False)
     return h.astype(float)
 
 
-def _read_image(path: Path, max_pixels: int) -> np.ndarray:
+#: image modes read as heights: float (m) and integer counts (m per count given)
+_FLOAT_MODES, _COUNT_MODES = ("F",), ("I;16", "I;16B", "I;16L", "I")
+
+
+def _read_image(path: Path, max_pixels: int, name: dict[str, str]) -> tuple[np.ndarray, bool]:
+    """The pixels as floats, and whether they are counts (16-bit) rather than metres."""
     from PIL import Image
 
     # PIL's own guard against decompression bombs is replaced by max_pixels, checked
@@ -279,10 +298,12 @@ def _read_image(path: Path, max_pixels: int) -> np.ndarray:
     Image.MAX_IMAGE_PIXELS = None
     try:
         with Image.open(path) as im:  # reads the header only
-            _check_shape((im.size[1], im.size[0]), max_pixels)
-            if im.mode not in ("I;16", "I;16B", "I;16L", "I", "L"):
-                raise ValueError(f"expected a grey-scale image, got mode {im.mode}")
-            return np.asarray(im, dtype=float)
+            _check_shape((im.size[1], im.size[0]), max_pixels, name)
+            if im.mode not in _FLOAT_MODES + _COUNT_MODES:
+                raise ValueError(f"an image of mode {im.mode} holds no heights: give 16-bit grey "
+                                 f"counts (with {name['height_scale_m']}) or a float32 TIFF "
+                                 "of heights in m")
+            return np.asarray(im, dtype=float), im.mode in _COUNT_MODES
     finally:
         Image.MAX_IMAGE_PIXELS = guard
 
