@@ -80,14 +80,31 @@ def _open(path: Path, spawn: bool, parameters: dict | None = None):
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream("afmsim", make_default=False)
-    if spawn and _spawn_viewer(rec):
-        rec.set_sinks(rr.GrpcSink(), rr.FileSink(str(path)))  # the viewer and the file
-    else:
-        rec.save(str(path))
+    try:
+        if spawn and _spawn_viewer(rec):
+            rec.set_sinks(rr.GrpcSink(), rr.FileSink(str(path)))  # the viewer and the file
+        else:
+            rec.save(str(path))
+    except RuntimeError as e:
+        raise _write_error(path, e) from None
     if parameters is not None:
         rec.log("run/parameters", rr.TextDocument(markdown_table(parameters),
                                                   media_type="text/markdown"), static=True)
     return rec
+
+
+def _write_error(path: Path, e: RuntimeError) -> RuntimeError:
+    """rerun's failure to write a recording (its words name no file), said with the path."""
+    why = str(e).rpartition("Failed to write: ")[2]
+    return RuntimeError(f"the recording could not be written to {path}: {why}")
+
+
+def _close(rec, path: Path) -> None:
+    """Finish a recording: what rerun still holds is written, or the path and why not said."""
+    try:
+        rec.disconnect()
+    except RuntimeError as e:
+        raise _write_error(path, e) from None
 
 
 def display_name(name: str) -> tuple[str, float]:
@@ -220,7 +237,7 @@ class ScanRecorder:
                      static=True)
 
     def close(self) -> None:
-        self.rec.disconnect()
+        _close(self.rec, self.path)
 
 
 def record_curves(path: str | Path, title: str, f_hz: np.ndarray,
@@ -240,7 +257,7 @@ def record_curves(path: str | Path, title: str, f_hz: np.ndarray,
                          columns=rr.Scalars.columns(scalars=np.asarray(v, float)))
     for name, png in (images or {}).items():
         rec.log(f"figures/{name}", rr.EncodedImage(path=str(png)), static=True)
-    rec.disconnect()
+    _close(rec, path)
     return path
 
 
@@ -259,7 +276,7 @@ class TrackRecorder:
         return self
 
     def __exit__(self, *exc) -> None:
-        self.rec.disconnect()
+        _close(self.rec, self.path)
 
     def run(self, r) -> None:
         rr = self._rr
@@ -411,5 +428,5 @@ def record_series(path: str | Path, t_s: np.ndarray, signals: dict[str, np.ndarr
         rec.send_columns("signals/deflection_burst_nm",
                          indexes=[rr.TimeColumn("sim_time", duration=bt)],
                          columns=rr.Scalars.columns(scalars=np.asarray(burst[1], float) * 1e9))
-    rec.disconnect()
+    _close(rec, path)
     return path
