@@ -24,7 +24,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="afmsim",
         description="Physics-based tapping-mode AFM simulator for z-axis controller design.",
     )
-    p.add_argument("--model", default=None, help="MJCF of the plant (default: the built-in one)")
+    p.add_argument("--model", default=None, metavar="MJCF",
+                   help="MJCF of the plant (default: the built-in one); also accepted after "
+                        "the command")
     sub = p.add_subparsers(dest="command", required=True)
     for group in (probe, stage, scanning, fmu):
         group.add_parsers(sub)
@@ -45,6 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     with warnings.catch_warnings():
         warnings.showwarning = _one_line_warning
         try:
+            common.settle_model(args)
+            common.check_effective_options(args)  # before any work
             return COMMANDS[args.command](args)
         except KeyboardInterrupt:
             kept = "; ".join(common.kept) if common.kept else "nothing was written yet"
@@ -60,5 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"afmsim: error: cannot use{where}: {e.strerror or e}", file=sys.stderr)
             return 2
         except (ValueError, FMUBuildError, RuntimeError, FloatingPointError) as e:
-            print(f"afmsim: error: {e}", file=sys.stderr)
+            # a probe parameter the plant refused: named by the option that set it
+            why = common.probe_error(args, e) if hasattr(e, "probe_key") else e
+            print(f"afmsim: error: {why}", file=sys.stderr)
             return 2

@@ -7,6 +7,7 @@ import importlib.metadata
 import math
 import os
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -24,6 +25,10 @@ def versions() -> list[tuple[str, str]]:
     return out
 
 
+#: the q filter's kind and order when not given (an order given with fir has no effect)
+Q_KIND, Q_ORDER = "fir", 4
+
+
 def add_design_args(p: argparse.ArgumentParser) -> None:
     """The controller design options shared by track, scan and tune."""
     g = p.add_argument_group("controller design")
@@ -32,9 +37,9 @@ def add_design_args(p: argparse.ArgumentParser) -> None:
                         "gain margin >= 2, phase margin >= 45 deg; default) or conservative "
                         "(integral crossover 15 Hz)")
     g.add_argument("--q", dest="q_kind", choices=("fir", "allpole", "butterworth"),
-                   default="fir", help="q filter: fir (linear phase, delay exactly nq; "
+                   default=Q_KIND, help="q filter: fir (linear phase, delay exactly nq; "
                    "default), allpole (the paper's form) or butterworth")
-    g.add_argument("--q-order", type=int, default=4, help="poles of an allpole/butterworth q "
+    g.add_argument("--q-order", type=int, default=Q_ORDER, help="poles of an allpole/butterworth q "
                    "(default 4)")
     g.add_argument("--q-cutoff", type=float, default=None,
                    help="q cut-off, Hz (default 80, or chosen from --nq)")
@@ -55,42 +60,143 @@ def print_design(d) -> None:
         print(f"  {line}")
 
 
-def add_tip_args(p: argparse.ArgumentParser) -> None:
-    """The tip's shape and size, over the model's (a 20 deg cone on a 7 nm sphere)."""
-    g = p.add_argument_group("tip")
+def add_tip_args(p: argparse.ArgumentParser, model: bool = True) -> None:
+    """The probe options of a command that builds a plant: the model file (where the
+    command takes one), every probe parameter (--probe KEY=VALUE, each key listed in the
+    command's help with its unit and the model's value) and the tip's shape and size."""
+    g = p.add_argument_group("probe (every parameter of the table below: --probe KEY=VALUE)")
+    if model:
+        g.add_argument("--model", dest="model_after", default=None, metavar="MJCF",
+                       help="MJCF of the plant (default: the built-in one); also accepted "
+                            "before the command")
+    g.add_argument("--probe", action="append", default=[], metavar="KEY=VALUE",
+                   help="set one probe parameter (repeatable), e.g. --probe force_model=hertz "
+                        "--probe k=40 --probe q=300 (the cantilever's Q; --q is the q "
+                        "filter's kind)")
     g.add_argument("--tip-shape", choices=("cone", "sphere"), default=None,
                    help="cone (capped by the apex sphere, tangent to it) or sphere (the apex "
                         "sphere alone); default: the model's (cone)")
     g.add_argument("--cone-angle", type=float, default=None, metavar="DEG",
                    help="the cone's half-angle, degrees, in (0, 90) (default: the model's, 20)")
     g.add_argument("--tip-radius", type=float, default=None, metavar="M",
-                   help="the apex sphere's radius, m (default: the model's, 7e-9)")
+                   help="the apex sphere's radius, m, > 0 and at most the sample "
+                        "heightfield's half width (default: the model's, 7e-9)")
+    p.formatter_class = argparse.RawDescriptionHelpFormatter  # the table as laid out
+    p.epilog = probe_table()
+
+
+def probe_table() -> str:
+    """The probe's parameters (afmsim.plant.PROBE_KEYS) with unit and the built-in
+    model's value, for --help."""
+    from afmsim.plant import PROBE_KEYS, probe_defaults
+
+    model = probe_defaults()
+    rows = []
+    for key, (unit, text, _) in PROBE_KEYS.items():
+        lines = textwrap.wrap(text, 44) or [""]
+        rows.append(f"  {key:22s} {unit or '-':6s} {model.get(key, '(plugin)'):>19s}  "
+                    f"{lines[0]}")
+        rows += [f"{'':53s}{line}" for line in lines[1:]]
+    return "\n".join(["probe parameters (--probe KEY=VALUE; VALUE in the unit shown; "
+                      "lists space-separated, quoted):",
+                      f"  {'key':22s} {'unit':6s} {'built-in model':>19s}  meaning", *rows])
 
 
 def describe_tip(config: dict) -> str:
-    """afmsim.plant.describe_tip, imported when needed (the CLI starts without MuJoCo)."""
+    """afmsim.plant.describe_tip, imported when needed."""
     from afmsim.plant import describe_tip
 
     return describe_tip(config)
 
 
-def probe_overrides(args: argparse.Namespace) -> dict:
-    """The probe configuration the tip options ask for (afmsim.Plant's probe=)."""
-    out: dict = {}
-    if args.tip_shape is not None:
-        out["tip_shape"] = args.tip_shape
-    if args.cone_angle is not None:
-        if not (math.isfinite(args.cone_angle) and 0 < args.cone_angle < 90):
-            raise ValueError(f"--cone-angle {args.cone_angle!r} deg must be in (0, 90)")
-        if args.tip_shape == "sphere":
-            raise ValueError("--cone-angle applies to the cone; it was given with "
-                             "--tip-shape sphere")
-        out["cone_half_angle"] = math.radians(args.cone_angle)
-    if args.tip_radius is not None:
-        if not (math.isfinite(args.tip_radius) and args.tip_radius >= 0):
-            raise ValueError(f"--tip-radius {args.tip_radius!r} m must be >= 0")
-        out["tip_radius"] = args.tip_radius
+def _probe_settings(args: argparse.Namespace) -> list[tuple[str, object, str]]:
+    """(key, value, the option as typed) of each probe parameter the options set."""
+    out: list[tuple[str, object, str]] = []
+    for item in getattr(args, "probe", None) or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--probe {item!r}: give KEY=VALUE (the keys: afmsim "
+                             f"{args.command} --help)")
+        out.append((key.strip(), value.strip(), f"--probe {item}"))
+    if getattr(args, "tip_shape", None) is not None:
+        out.append(("tip_shape", args.tip_shape, f"--tip-shape {args.tip_shape}"))
+    if getattr(args, "cone_angle", None) is not None:
+        deg = args.cone_angle
+        if not (math.isfinite(deg) and 0 < deg < 90):
+            raise ValueError(f"--cone-angle {deg!r} deg must be in (0, 90)")
+        out.append(("cone_half_angle", math.radians(deg), f"--cone-angle {deg:g}"))
+    if getattr(args, "tip_radius", None) is not None:
+        out.append(("tip_radius", args.tip_radius, f"--tip-radius {args.tip_radius:g}"))
     return out
+
+
+def probe_overrides(args: argparse.Namespace) -> dict:
+    """The probe configuration the options ask for (afmsim.Plant's probe=), each value
+    checked against PROBE_KEYS' limits; a refusal names the option as typed."""
+    from afmsim.plant import ProbeParameterError, validate_probe_config
+
+    out: dict = {}
+    typed: dict[str, str] = {}
+    for key, value, option in _probe_settings(args):
+        if key in typed:
+            raise ValueError(f"{option}: {key} is already set by {typed[key]}")
+        try:
+            validate_probe_config({key: value})
+        except ProbeParameterError as e:
+            raise ValueError(f"{option}: {e.reason}") from None
+        except ValueError as e:  # an unknown key
+            raise ValueError(f"{option}: {e}") from None
+        out[key], typed[key] = value, option
+    if "cone_half_angle" in out and out.get("tip_shape") == "sphere":
+        raise ValueError(f"{typed['cone_half_angle']} applies to the cone; the tip is a "
+                         f"sphere ({typed['tip_shape']})")
+    return out
+
+
+def probe_error(args: argparse.Namespace, e: ValueError) -> str:
+    """A probe parameter the plant refused (afmsim.plant.ProbeParameterError), named by
+    the option that set it (the model's own value: by the model)."""
+    for key, _, option in _probe_settings(args):
+        if key == e.probe_key:
+            return f"{option}: {e.reason}"
+    return f"the model's {e.probe_key} {e.value}: {e.reason}"
+
+
+def settle_model(args: argparse.Namespace) -> None:
+    """--model before the command or after it (once) into args.model."""
+    after = getattr(args, "model_after", None)
+    if after is not None:
+        if args.model is not None and args.model != after:
+            raise ValueError(f"--model given twice ({args.model} and {after}); give one")
+        args.model = after
+
+
+#: commands whose plant is not built from --model
+_BUILT_IN_ONLY = {"stagefit": "fits a stage of its own", "reproduce": "runs the built-in model"}
+
+
+def check_effective_options(args: argparse.Namespace) -> None:
+    """Refuse, in one line saying why, an option that would have no effect on this run."""
+    if args.model is not None and args.command in _BUILT_IN_ONLY:
+        raise ValueError(f"--model has no effect: afmsim {args.command} "
+                         f"{_BUILT_IN_ONLY[args.command]}")
+    if getattr(args, "spawn", False):
+        if getattr(args, "rrd", None) in (None, "none"):
+            raise ValueError("--spawn shows the recording, and this run writes none "
+                             f"(--rrd {args.rrd or 'not given'})")
+        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                     or os.environ.get("WAYLAND_DISPLAY")):
+            raise ValueError("--spawn opens a viewer window, and there is no display "
+                             "(DISPLAY and WAYLAND_DISPLAY are unset)")
+    if getattr(args, "q_kind", None) == "fir" and args.q_order != Q_ORDER:
+        raise ValueError(f"--q-order {args.q_order} sets the poles of an allpole or "
+                         "butterworth q; the fir q (--q fir, the default) has none")
+    if args.command == "scan" and args.controller == "pi" and not args.compare:
+        rc_only = [f for f, v in (("--nq", args.nq), ("--nb", args.nb),
+                                  ("--q-cutoff", args.q_cutoff)) if v is not None]
+        if rc_only:
+            raise ValueError(f"{', '.join(rc_only)}: no effect with --controller pi (options "
+                             "of the repetitive add-on, which it leaves out)")
 
 
 # the force figures of a scan, true (simulated) and estimated (the paper's amplitude
@@ -197,6 +303,8 @@ def output_file(path: str | Path) -> Path:
     output_folder(str(p.parent) if str(p.parent) else ".")
     if p.is_dir():
         raise ValueError(f"{p} is a folder; give a file name")
+    if p.exists() and not p.is_file():  # /dev/full, a pipe: what is written there is lost
+        raise ValueError(f"{p} is not a regular file (a device or a pipe); give a file name")
     existed = p.exists()
     try:
         with open(p, "ab"):

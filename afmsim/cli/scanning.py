@@ -13,38 +13,95 @@ import numpy as np
 
 from afmsim.cli import common
 
+#: the options each kind of sample uses (any other sample option has no effect on it)
+_SAMPLE_OPTIONS = {"grating": ("angle", "pitch", "sidewall_angle", "edge_radius"),
+                   ".npy": ("pixel_size", "max_pixels"),
+                   ".png": ("pixel_size", "height_scale", "max_pixels"),
+                   ".gwy": ("channel", "max_pixels"), "flat": ()}
+#: what each sample option does, for the refusal of one that has no effect
+_SAMPLE_ROLE = {"angle": "shape the grating", "pitch": "shape the grating",
+                "sidewall_angle": "shape the grating", "edge_radius": "shape the grating",
+                "pixel_size": "set a .npy or image height map's pixel size",
+                "height_scale": "scale a PNG or TIFF height map's values",
+                "channel": "pick a .gwy height map's channel",
+                "max_pixels": "bound a height map's size"}
+#: the grating's heightfield: pixel (m) and half width (m), unrotated and rotated
+_GRATING_GRID = {False: (2e-9, 6e-6), True: (10e-9, 4e-6)}
+#: pixels a pitch must span for its lines and gaps to be resolved (two each)
+MIN_PITCH_PIXELS = 4
+
+
+def _sample_kind(sample: str) -> str:
+    if sample in ("grating", "flat"):
+        return sample
+    suffix = os.path.splitext(sample)[1].lower()
+    return {".tif": ".png", ".tiff": ".png"}.get(suffix, suffix)
+
+
+def _check_sample_options(args: argparse.Namespace) -> None:
+    """Refuse sample options the chosen sample does not use, and values it cannot."""
+    kind = _sample_kind(args.sample)
+    used = _SAMPLE_OPTIONS.get(kind, _SAMPLE_ROLE)  # an unknown format: the loader's to say
+    idle: dict[str, list[str]] = {}
+    for name, role in _SAMPLE_ROLE.items():
+        if getattr(args, name) is not None and name not in used:
+            idle.setdefault(role, []).append(f"--{name.replace('_', '-')}")
+    if idle:
+        what = {"grating": "the grating", "flat": "the flat sample"}.get(kind, args.sample)
+        flags = ", ".join(f for fl in idle.values() for f in fl)
+        raise ValueError(f"{flags}: no effect on {what} (options that "
+                         f"{'; that '.join(idle)})")
+    for name in ("angle", "sidewall_angle", "edge_radius", "pixel_size", "height_scale"):
+        v = getattr(args, name)
+        if v is not None and not math.isfinite(v):
+            raise ValueError(f"--{name.replace('_', '-')} {v!r} is not a number")
+    for name in ("pixel_size", "height_scale", "max_pixels"):
+        v = getattr(args, name)
+        if v is not None and not v > 0:
+            raise ValueError(f"--{name.replace('_', '-')} {v!r} must be > 0")
+    if args.sidewall_angle is not None and not 0 <= args.sidewall_angle < 90:
+        raise ValueError(f"--sidewall-angle {args.sidewall_angle!r} deg must be in [0, 90) "
+                         "(from the vertical)")
+    if args.pitch is not None:
+        pixel, half = _GRATING_GRID[bool(args.angle)]
+        if not (math.isfinite(args.pitch) and args.pitch > 0):
+            raise ValueError(f"--pitch {args.pitch!r} m must be > 0")
+        if args.pitch < MIN_PITCH_PIXELS * pixel:
+            raise ValueError(f"--pitch {args.pitch:g} m is not resolved by the grating's "
+                             f"{pixel:g} m pixels: give at least {MIN_PITCH_PIXELS * pixel:g} "
+                             f"m ({MIN_PITCH_PIXELS} pixels)")
+        if args.pitch > 2 * half:
+            raise ValueError(f"--pitch {args.pitch:g} m is wider than the grating's "
+                             f"heightfield ({2 * half:g} m): give at most {2 * half:g} m, so "
+                             "that a line and a gap lie on it")
+
 
 def _sample(args: argparse.Namespace):
     """The sample chosen on the command line (None: the model's own)."""
     from afmsim import samples
 
-    for name in ("angle", "sidewall_angle", "edge_radius"):
-        v = getattr(args, name)
-        if not math.isfinite(v):
-            raise ValueError(f"--{name.replace('_', '-')} {v!r} is not a number")
-    if args.pitch is not None and not (math.isfinite(args.pitch) and args.pitch > 0):
-        raise ValueError(f"--pitch {args.pitch!r} m must be > 0")
-    walls = math.radians(args.sidewall_angle)
-    if not math.isfinite(walls) or not 0 <= args.sidewall_angle < 90:
-        raise ValueError(f"--sidewall-angle {args.sidewall_angle!r} deg must be in [0, 90) "
-                         "(from the vertical)")
-    shaped = args.sidewall_angle != 0.0 or args.edge_radius != 0.0
-    if args.sample != "grating" and shaped:
-        raise ValueError("--sidewall-angle and --edge-radius shape the grating; the sample "
-                         f"is {args.sample!r}")
-    if args.sample == "grating" and args.angle == 0.0 and args.pitch is None and not shaped:
-        return None
-    if args.sample == "grating":
-        pitch = 3e-6 if args.pitch is None else args.pitch
-        kw = {"pitch_m": pitch, "sidewall_rad": walls, "edge_radius_m": args.edge_radius}
-        if args.angle == 0.0:
-            return samples.grating(**kw)
-        return samples.grating(angle_rad=math.radians(args.angle), half_x_m=4e-6,
-                               half_y_m=4e-6, pixel_m=10e-9, **kw)
+    _check_sample_options(args)
     if args.sample == "flat":
         return samples.flat()
-    return samples.load_height_map(args.sample, args.pixel_size, args.height_scale,
-                                   max_pixels=args.max_pixels, channel=args.channel)
+    if args.sample != "grating":
+        flags = {"pixel_m": "--pixel-size", "height_scale_m": "--height-scale",
+                 "max_pixels": "--max-pixels"}
+        return samples.load_height_map(
+            args.sample, args.pixel_size or PIXEL_SIZE_M, args.height_scale,
+            max_pixels=args.max_pixels or samples.MAX_PIXELS,
+            channel="0" if args.channel is None else args.channel, names=flags)
+    angle = args.angle or 0.0
+    shaped = bool(args.sidewall_angle or args.edge_radius)
+    if angle == 0.0 and args.pitch is None and not shaped:
+        return None
+    kw = {"pitch_m": 3e-6 if args.pitch is None else args.pitch,
+          "sidewall_rad": math.radians(args.sidewall_angle or 0.0),
+          "edge_radius_m": args.edge_radius or 0.0}
+    if angle == 0.0:
+        return samples.grating(**kw)
+    pixel, half = _GRATING_GRID[True]
+    return samples.grating(angle_rad=math.radians(angle), half_x_m=half, half_y_m=half,
+                           pixel_m=pixel, **kw)
 
 
 # --compare runs its two scans on two processes from this many servo ticks each: the
@@ -345,27 +402,39 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+#: a height map's pixel size when --pixel-size is not given, m
+PIXEL_SIZE_M = 10e-9
+
+
 def _add_sample_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("sample")
-    g.add_argument("--sample", default="grating",
-                   help="grating (default), flat, or a height map: .npy (m), 16-bit PNG/TIFF, "
-                        "or a Gwyddion .gwy file (see --channel)")
-    g.add_argument("--channel", default="0",
-                   help=".gwy height map: the channel, by title or index (default 0)")
-    g.add_argument("--angle", type=float, default=0.0, help="grating rotation, degrees")
-    g.add_argument("--pitch", type=float, default=None, help="grating pitch, m (default 3e-6)")
-    g.add_argument("--sidewall-angle", type=float, default=0.0, metavar="DEG",
-                   help="grating walls, degrees from the vertical (default 0: vertical, as "
-                        "the model's grating)")
-    g.add_argument("--edge-radius", type=float, default=0.0, metavar="M",
-                   help="radius of the grating's rounded edges, m (default 0: sharp)")
-    g.add_argument("--pixel-size", type=float, default=10e-9,
-                   help="height map pixel size, m (default 1e-8)")
-    g.add_argument("--height-scale", type=float, default=None,
-                   help="PNG/TIFF height map: metres per count")
     from afmsim.samples import MAX_PIXELS
 
-    g.add_argument("--max-pixels", type=int, default=MAX_PIXELS,
+    g = p.add_argument_group("sample (an option the chosen sample does not use is refused)")
+    g.add_argument("--sample", default="grating",
+                   help="grating (default), flat, or a height map: .npy of heights in m, a "
+                        "float32 TIFF of heights in m, a 16-bit grey PNG/TIFF of counts "
+                        "(with --height-scale), or a Gwyddion .gwy file (see --channel); "
+                        "8-bit and colour images and boolean arrays are refused")
+    g.add_argument("--channel", default=None,
+                   help=".gwy height map: the channel, by title or index (default 0)")
+    g.add_argument("--angle", type=float, default=None, metavar="DEG",
+                   help="grating rotation, degrees (default 0)")
+    g.add_argument("--pitch", type=float, default=None, metavar="M",
+                   help=f"grating pitch, m (default 3e-6; at least {MIN_PITCH_PIXELS} of the "
+                        "grating's pixels, 2e-9 m or rotated 1e-8 m, and at most its width, "
+                        "1.2e-5 m or rotated 8e-6 m)")
+    g.add_argument("--sidewall-angle", type=float, default=None, metavar="DEG",
+                   help="grating walls, degrees from the vertical (default 0: vertical, as "
+                        "the model's grating)")
+    g.add_argument("--edge-radius", type=float, default=None, metavar="M",
+                   help="radius of the grating's rounded edges, m (default 0: sharp)")
+    g.add_argument("--pixel-size", type=float, default=None, metavar="M",
+                   help=f"height map pixel size, m (default {PIXEL_SIZE_M:g}; a .gwy file "
+                        "has its own)")
+    g.add_argument("--height-scale", type=float, default=None, metavar="M",
+                   help="PNG/TIFF height map: metres per count (a float TIFF: a factor to "
+                        "metres; default 1)")
+    g.add_argument("--max-pixels", type=int, default=None,
                    help=f"largest height map read, pixels (default {MAX_PIXELS}: 5000 x 5000, "
                         "100 MB as MuJoCo's heightfield)")
 
@@ -428,4 +497,4 @@ def add_parsers(sub) -> None:
     rp.add_argument("--workers", type=int, default=None,
                     help="local processes for the tuning, the scans and the images (default: "
                          "cores; the numbers do not depend on it)")
-    common.add_tip_args(rp)
+    common.add_tip_args(rp, model=False)  # reproduce runs the built-in model

@@ -44,7 +44,7 @@ def cmd_sysid(args: argparse.Namespace) -> int:
 
     out = common.output_folder(args.out)
     rrd = None if args.rrd == "none" else common.output_file(args.rrd or out / "sysid.rrd")
-    plant = Plant(args.model)
+    plant = Plant(args.model, probe=common.probe_overrides(args))
     T = plant.servo_period_s
     u = sysid.prbs(args.samples, args.amplitude, seed=args.seed, hold=4)
     y = sysid.run_stage(plant, u, args.z)
@@ -146,7 +146,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         raise ValueError(f"--periods {args.periods} must be >= 1")
     out = common.output_folder(args.out)
     rrd = None if args.rrd == "none" else common.output_file(args.rrd or out / "track.rrd")
-    plant = Plant(args.model)
+    plant = Plant(args.model, probe=common.probe_overrides(args))
     d = ex.design_for_stage(plant, **common.design_kwargs(args))
     if args.filters != "designed":
         d = _paper_design(d, args)
@@ -249,6 +249,8 @@ def add_parsers(sub) -> None:
     common.add_design_args(tr)
     tr.add_argument("--out", default="afmsim-out/track", help="output folder for figures")
     tr.add_argument("--rrd", default="", help="recording path (default OUT/track.rrd; 'none': off)")
+    for cmd in (si, tr):
+        common.add_tip_args(cmd)
     for cmd in (si, sf, tr):
         cmd.add_argument("--spawn", action="store_true",
                          help="also show the recording in a live rerun viewer (needs a display)")
