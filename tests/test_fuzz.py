@@ -60,7 +60,7 @@ def test_any_npy_array(tmp_path, a):
     try:
         hm = samples.load_height_map(path, 1e-8)
     except ValueError:
-        real = a.dtype.kind in "biuf"
+        real = a.dtype.kind in "iuf"  # booleans (a mask) are not heights
         ok_shape = a.ndim == 2 and min(a.shape) >= 2
         assert not (real and ok_shape and np.isfinite(a.astype(float)).all())
     else:
@@ -72,6 +72,7 @@ def test_any_npy_array(tmp_path, a):
 NUMBERS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10, 10**9),
                     st.sampled_from([0, -1, 1e-30, 1e30, 0.5, 4, 8, 1e-9]))
 VALUES = st.one_of(NUMBERS, st.text(max_size=8), st.lists(NUMBERS, max_size=4),
+                   st.none(), st.booleans(), st.lists(st.one_of(NUMBERS, st.none()), max_size=3),
                    st.sampled_from(["dmt", "jkr", "cone", "sphere", "fast", "reference"]))
 
 

@@ -64,6 +64,14 @@ def test_drive_is_settable_at_run_time(plant_cls):
     ({"stiffness": 1}, "unknown probe parameter"),
     ({"viscosity": 10, "force_model": "lj"}, "applies to dmt or hertz"),
     ({"integrator": "euler"}, "'euler' is not one of contact, rk4-fixed"),
+    ({"k": None}, "k=None: None is not a number"),
+    ({"k": True}, "k=True: True is not a number"),  # not k = 1
+    ({"mode_q": [800, None]}, "mode_q=.*None is not a number"),
+    ({"q": object}, "q=<class 'object'>: .* is not a number, a string or a list"),
+    ({"tip_radius": 0}, "tip_radius=0: 0.0 must be > 0"),  # no force: no engage
+    # the apex sphere wider than the model's 12 x 12 um heightfield
+    ({"tip_radius": 1.0}, "tip_radius=1.0: the apex sphere must fit on the sample: at most "
+                          "6e-06 m"),
 ])
 def test_bad_parameters_are_refused(plant_cls, probe, fragment):
     with pytest.raises(ValueError, match=fragment):
@@ -78,6 +86,31 @@ def test_bad_commands_are_refused(plant_cls):
         plant.step(25e-6)
     with pytest.raises(ValueError, match="travel"):
         plant.step(Z, x_m=60e-6)
+
+
+def test_commands_of_the_wrong_type_are_refused_naming_them(plant_cls):
+    from afmsim import PlantBatch
+
+    plant = plant_cls()
+    with pytest.raises(TypeError, match="z command '9e-6' is a str; give a number in m"):
+        plant.step("9e-6")
+    with pytest.raises(TypeError, match="x command '1e-6' is a str"):
+        plant.step(Z, x_m="1e-6")  # float() would have taken it
+    with pytest.raises(TypeError, match="z command None is a NoneType"):
+        plant.step(None)
+    with pytest.raises(TypeError, match="nsim=2.5 must be a whole number, not a float"):
+        PlantBatch(plant, 2.5)
+    with pytest.raises(TypeError, match="nthread='2' must be a whole number"):
+        PlantBatch(plant, 2, nthread="2")
+    batch = PlantBatch(plant, 2)
+    with pytest.raises(ValueError, match=r"stage_z commands have shape \(3,\); give one "
+                                         r"number or one per simulation, shape \(2,\)"):
+        batch.step(np.full(3, Z))
+    with pytest.raises(TypeError, match="scanner_x commands '1e-6' must be numbers in m"):
+        batch.step(Z, x_m="1e-6")
+    with pytest.raises(TypeError, match="drive frequencies .* must be numbers in Hz"):
+        batch.set_drive_frequency([True, False])
+    batch.step(Z)  # a number for every simulation still is one
 
 
 def test_bad_model_files(plant_cls, tmp_path):
