@@ -140,8 +140,8 @@ PROBE_KEYS: dict[str, tuple[str, str, Any]] = {
     "mode": ("", "fast (plugin-integrated cantilever) or reference (MuJoCo joint)",
              _choice("fast", "reference")),
     "force_model": ("", "tip-sample force model", _choice("dmt", "hertz", "lj", "jkr")),
-    "tip_radius": ("m", "tip radius R (the apex sphere; at most the sample heightfield's "
-                   "half width)", _num(0, lo_open=True)),
+    "tip_radius": ("m", "tip radius R (the apex sphere; at most half the sample "
+                   "heightfield's longer side)", _num(0, lo_open=True)),
     "tip_shape": ("", "sphere, or cone (capped by the apex sphere, tangent to it)",
                   _choice("sphere", "cone")),
     "cone_half_angle": ("rad", "the cone's half-angle from its axis (tip_shape cone)",
@@ -271,14 +271,15 @@ class ProbeParameterError(ValueError):
 
 def check_tip_fits(tip_radius: Any, half_x_m: float, half_y_m: float) -> None:
     """Refuse an apex sphere (radius, m, as given) wider than the sample's heightfield
-    (half extents, m): its footprint would lie beyond the sample, and each contact search
-    would cover all of it."""
-    limit = min(half_x_m, half_y_m)
+    (half extents, m; a map of a line's profile may be a few pixels deep, so its longer
+    side): its footprint would lie beyond the sample, and each contact search would cover
+    all of it."""
+    limit = max(half_x_m, half_y_m)
     if float(tip_radius) > limit:
         raise ProbeParameterError(
             "tip_radius", tip_radius,
-            f"the apex sphere must fit on the sample: at most {limit:g} m, the half width of "
-            f"its heightfield ({2 * half_x_m:g} x {2 * half_y_m:g} m)")
+            f"the apex sphere must fit on the sample: at most {limit:g} m, half the longer "
+            f"side of its heightfield ({2 * half_x_m:g} x {2 * half_y_m:g} m)")
 
 
 def _finite(name: str, v: float) -> float:

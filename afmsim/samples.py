@@ -6,6 +6,7 @@ the sample holder; row 0 is at -y, column 0 at -x (MuJoCo's heightfield order).
 
 from __future__ import annotations
 
+import errno
 import math
 import struct
 from dataclasses import dataclass
@@ -216,7 +217,7 @@ def load_height_map(path: str | Path, pixel_m: float, height_scale_m: float | No
     name = PARAMETER_NAMES | (names or {})
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"height map not found: {path}")
+        raise FileNotFoundError(errno.ENOENT, "height map not found", str(path))
     if not (math.isfinite(pixel_m) and pixel_m > 0):
         raise ValueError(f"{name['pixel_m']} {pixel_m!r} m must be > 0")
     if height_scale_m is not None and not (math.isfinite(height_scale_m)

@@ -56,7 +56,7 @@ CASES = [
     # what the physics cannot use
     (["scan", "--tip-radius", "0"], "--tip-radius 0: 0.0 must be > 0"),
     (["scan", "--tip-radius", "1"], "--tip-radius 1: the apex sphere must fit on the sample: "
-                                    "at most 6e-06 m, the half width of its heightfield"),
+                                    "at most 6e-06 m, half the longer side of its heightfield"),
     (["scan", "--probe", "tip_radius=1"], "--probe tip_radius=1: the apex sphere must fit"),
     (["scan", "--pitch", "1e-12"], "--pitch 1e-12 m is not resolved by the grating's 2e-09 m "
                                    "pixels: give at least 8e-09 m (4 pixels)"),

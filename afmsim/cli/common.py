@@ -80,7 +80,7 @@ def add_tip_args(p: argparse.ArgumentParser, model: bool = True) -> None:
                    help="the cone's half-angle, degrees, in (0, 90) (default: the model's, 20)")
     g.add_argument("--tip-radius", type=float, default=None, metavar="M",
                    help="the apex sphere's radius, m, > 0 and at most the sample "
-                        "heightfield's half width (default: the model's, 7e-9)")
+                        "heightfield's longer side's half (default: the model's, 7e-9)")
     p.formatter_class = argparse.RawDescriptionHelpFormatter  # the table as laid out
     p.epilog = probe_table()
 
