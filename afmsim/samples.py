@@ -130,7 +130,7 @@ def grating(
     narrow = min(duty, 1 - duty) * pitch_m
     if run >= narrow:
         raise ValueError(f"walls {math.degrees(sidewall_rad):g} deg from the vertical run "
-                         f"{run!r} m, more than the narrower of line and gap ({narrow!r} m)")
+                         f"{run:g} m, more than the narrower of line and gap ({narrow:g} m)")
     if not edge_radius_m >= 0:
         raise ValueError(f"edge_radius_m must be >= 0, got {edge_radius_m!r}")
     if edge_radius_m > 0:
@@ -138,9 +138,9 @@ def grating(
         d = edge_radius_m * math.tan(0.5 * turn)
         wall = step_height_m / math.cos(sidewall_rad)
         if 2 * d > wall or 2 * d > narrow - run:
-            raise ValueError(f"edge_radius_m={edge_radius_m!r} does not fit: its arcs need "
-                             f"{2 * d!r} m of each wall ({wall!r} m) and of each flat "
-                             f"({narrow - run!r} m)")
+            raise ValueError(f"edges rounded by {edge_radius_m:g} m do not fit: their arcs need "
+                             f"{2 * d:g} m of each wall ({wall:g} m) and of each flat "
+                             f"({narrow - run:g} m)")
     ncol = int(round(2 * half_x_m / pixel_m)) + 1
     x = np.linspace(-half_x_m, half_x_m, ncol)
     if angle_rad == 0.0:
