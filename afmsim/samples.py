@@ -207,8 +207,8 @@ PARAMETER_NAMES = {"pixel_m": "pixel_m", "height_scale_m": "height_scale_m",
 def load_height_map(path: str | Path, pixel_m: float, height_scale_m: float | None = None,
                     max_pixels: int = MAX_PIXELS, channel: str | int = 0,
                     names: dict[str, str] | None = None) -> HeightMap:
-    """A user's height map: .npy of real heights in metres (not booleans), a float32 TIFF
-    of heights in metres (times height_scale_m where given), a 16-bit grey PNG or TIFF
+    """A user's height map: .npy of real heights in metres (not booleans), a float32 or
+    float64 TIFF of heights in metres (times height_scale_m where given), a 16-bit grey PNG or TIFF
     whose counts times height_scale_m (m per count) are the heights, or a channel of a
     Gwyddion .gwy file (by title or index; heights in m, its own pixel size). 8-bit and
     colour images are refused. Pixel size pixel_m (m, .npy and images); the map is centred
@@ -298,15 +298,69 @@ def _read_image(path: Path, max_pixels: int, name: dict[str, str]) -> tuple[np.n
     guard = Image.MAX_IMAGE_PIXELS
     Image.MAX_IMAGE_PIXELS = None
     try:
-        with Image.open(path) as im:  # reads the header only
+        try:
+            im = Image.open(path)  # reads the header only
+        except Image.UnidentifiedImageError:
+            if path.suffix.lower() not in (".tif", ".tiff"):
+                raise
+            return _read_float64_tiff(path, max_pixels, name), False
+        with im:
             _check_shape((im.size[1], im.size[0]), max_pixels, name)
             if im.mode not in _FLOAT_MODES + _COUNT_MODES:
-                raise ValueError(f"an image of mode {im.mode} holds no heights: give 16-bit grey "
-                                 f"counts (with {name['height_scale_m']}) or a float32 TIFF "
-                                 "of heights in m")
+                raise ValueError(f"an image of mode {im.mode} holds no heights: give 16-bit "
+                                 f"grey counts (with {name['height_scale_m']}) or a float32 "
+                                 "or float64 TIFF of heights in m")
             return np.asarray(im, dtype=float), im.mode in _COUNT_MODES
     finally:
         Image.MAX_IMAGE_PIXELS = guard
+
+
+def _tiff_tags(f, order: str) -> dict[int, tuple]:
+    """The SHORT and LONG tags of a TIFF's first directory (those a strip layout uses)."""
+    f.seek(struct.unpack(order + "I", f.read(4))[0])
+    (n,) = struct.unpack(order + "H", f.read(2))
+    tags = {}
+    for _ in range(n):
+        tag, kind, count, value = struct.unpack(order + "HHI4s", f.read(12))
+        if kind not in (3, 4) or count > 1_000_000:
+            continue
+        item = "H" if kind == 3 else "I"
+        size = struct.calcsize(item) * count
+        if size > 4:  # the values lie elsewhere; the field holds their offset
+            here = f.tell()
+            f.seek(struct.unpack(order + "I", value)[0])
+            value = f.read(size)
+            f.seek(here)
+        tags[tag] = struct.unpack(order + item * count, value[:size])
+    return tags
+
+
+def _read_float64_tiff(path: Path, max_pixels: int, name: dict[str, str]) -> np.ndarray:
+    """An uncompressed grey float64 TIFF in strips (PIL reads float32 ones only), its
+    size checked before its pixels are read."""
+    with open(path, "rb") as f:
+        order = {b"II": "<", b"MM": ">"}.get(f.read(2))
+        if order is None or struct.unpack(order + "H", f.read(2))[0] != 42:
+            raise ValueError("not a TIFF file")
+        try:
+            tags = _tiff_tags(f, order)
+        except struct.error:
+            raise ValueError("the TIFF ends inside its directory") from None
+        one = {t: tags.get(t, (d,))[0] for t, d in ((256, None), (257, None), (258, 1),
+                                                     (259, 1), (277, 1), (339, 1))}
+        if (one[258], one[339], one[277], one[259]) != (64, 3, 1, 1) or None in one.values():
+            raise ValueError("not an image PIL reads nor an uncompressed grey float64 TIFF")
+        if 273 not in tags or 279 not in tags:
+            raise ValueError("a float64 TIFF in tiles, not strips")
+        width, height = one[256], one[257]
+        _check_shape((height, width), max_pixels, name)
+        need, data = width * height * 8, bytearray()
+        for offset, count in zip(tags[273], tags[279], strict=False):
+            f.seek(offset)
+            data += f.read(min(count, need - len(data)))
+        if len(data) < need:
+            raise ValueError(f"its strips hold {len(data)} bytes of the {need} its size needs")
+    return np.frombuffer(bytes(data), dtype=order + "f8").reshape(height, width).astype(float)
 
 
 def write_mujoco_bin(hm: HeightMap, path: str | Path) -> None:

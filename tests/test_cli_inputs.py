@@ -4,6 +4,7 @@ from every command that builds a plant; height maps are read as the README says.
 
 import math
 import os
+import struct
 import sys
 
 import numpy as np
@@ -88,7 +89,7 @@ CASES = [
     (["scan", "--sample", "{d}/m.npy", "--pixel-size", "0"], "--pixel-size 0.0 must be > 0"),
     (["scan", "--sample", "{d}/u8.png", "--height-scale", "1e-9"],
      "an image of mode L holds no heights: give 16-bit grey counts (with --height-scale) or "
-     "a float32 TIFF"),
+     "a float32 or float64 TIFF"),
     (["scan", "--sample", "{d}/mask.npy"], "the .npy holds booleans"),
     (["scan", "--rrd", "/dev/full"], "/dev/full is not a regular file"),
     (["scan", "--model", "{t}/none.xml"], "none.xml: model file not found"),
@@ -230,6 +231,32 @@ def test_float32_tiff_is_read_as_heights(maps, monkeypatch):
                   "none", "--out", str(d / "out")])
     assert seen["heights"].max() == pytest.approx(50e-9, rel=1e-7)
     assert seen["heights"].shape == h.shape
+
+
+def _float64_tiff(path, a: np.ndarray, order: str = "<") -> None:
+    """An uncompressed grey float64 TIFF of one strip, as AFM tools write (PIL cannot)."""
+    h, w = a.shape
+    data = a.astype(order + "f8").tobytes()
+    tags = [(256, w), (257, h), (258, 64), (259, 1), (262, 1), (273, 8), (277, 1), (278, h),
+            (279, len(data)), (339, 3)]
+    out = (b"II*\0" if order == "<" else b"MM\0*") + struct.pack(order + "I", 8 + len(data))
+    out += data + struct.pack(order + "H", len(tags))
+    for tag, v in tags:
+        out += struct.pack(order + "HHII", tag, 4, 1, v)
+    path.write_bytes(out + struct.pack(order + "I", 0))
+
+
+@pytest.mark.parametrize("order", ["<", ">"])
+def test_float64_tiff_is_read_as_heights(tmp_path, order):
+    h = np.random.default_rng(1).random((7, 9)) * 80e-9
+    _float64_tiff(tmp_path / "f64.tif", h, order)
+    hm = samples.load_height_map(tmp_path / "f64.tif", 10e-9)
+    assert np.array_equal(hm.heights_m, np.flipud(h) - h.min())  # to the last bit
+    with pytest.raises(ValueError, match="exceed the limit of 50"):
+        samples.load_height_map(tmp_path / "f64.tif", 10e-9, max_pixels=50)
+    (tmp_path / "cut.tif").write_bytes((tmp_path / "f64.tif").read_bytes()[:200])
+    with pytest.raises(ValueError, match="cut.tif: the TIFF ends inside its directory"):
+        samples.load_height_map(tmp_path / "cut.tif", 10e-9)
 
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="no /dev/full here")

@@ -412,7 +412,7 @@ def _add_sample_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("sample (an option the chosen sample does not use is refused)")
     g.add_argument("--sample", default="grating",
                    help="grating (default), flat, or a height map: .npy of heights in m, a "
-                        "float32 TIFF of heights in m, a 16-bit grey PNG/TIFF of counts "
+                        "float32 or float64 TIFF of heights in m, a 16-bit grey PNG/TIFF of counts "
                         "(with --height-scale), or a Gwyddion .gwy file (see --channel); "
                         "8-bit and colour images and boolean arrays are refused")
     g.add_argument("--channel", default=None,
