@@ -337,7 +337,7 @@ class Plant:
         plugin = self._probe_plugin(spec)
         config = dict(plugin.config)
         config.update(overrides)
-        if reference:
+        if reference or overrides.get("mode") == "reference":  # probe={"mode": ...} too
             if int(float(config.get("nmodes", "1"))) != 1:
                 raise ValueError("the reference configuration supports nmodes=1 only")
             if reference_steps_per_cycle < 48:

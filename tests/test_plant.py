@@ -113,6 +113,14 @@ def test_commands_of_the_wrong_type_are_refused_naming_them(plant_cls):
     batch.step(Z)  # a number for every simulation still is one
 
 
+def test_reference_mode_from_the_probe_table(plant_cls):
+    """probe={"mode": "reference"} (as --probe mode=reference gives) builds the MuJoCo-joint
+    cantilever, as reference=True does, not a plugin looking for a joint that is not there."""
+    plant = plant_cls(probe={"mode": "reference"})
+    assert plant.config["mode"] == "reference"
+    assert plant.model.joint(plant.config["cantilever_joint"]).type[0] == 2  # mjJNT_SLIDE
+
+
 def test_bad_model_files(plant_cls, tmp_path):
     with pytest.raises(FileNotFoundError):
         plant_cls(tmp_path / "missing.xml")
