@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.metadata
 import math
 import os
@@ -85,6 +86,7 @@ def add_tip_args(p: argparse.ArgumentParser, model: bool = True) -> None:
     p.epilog = probe_table()
 
 
+@functools.cache  # one table for the seven commands' parsers
 def probe_table() -> str:
     """The probe's parameters (afmsim.plant.PROBE_KEYS) with unit and the built-in
     model's value, for --help."""
