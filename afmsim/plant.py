@@ -270,10 +270,8 @@ class ProbeParameterError(ValueError):
 
 
 def check_tip_fits(tip_radius: Any, half_x_m: float, half_y_m: float) -> None:
-    """Refuse an apex sphere (radius, m, as given) wider than the sample's heightfield
-    (half extents, m; a map of a line's profile may be a few pixels deep, so its longer
-    side): its footprint would lie beyond the sample, and each contact search would cover
-    all of it."""
+    """Refuse an apex sphere (radius, m) wider than half the heightfield's longer side (a
+    line's profile may be 2 pixels deep): contact searches would cover all of it."""
     limit = max(half_x_m, half_y_m)
     if float(tip_radius) > limit:
         raise ProbeParameterError(
