@@ -6,6 +6,7 @@ the sample holder; row 0 is at -y, column 0 at -x (MuJoCo's heightfield order).
 
 from __future__ import annotations
 
+import errno
 import math
 import struct
 from dataclasses import dataclass
@@ -129,7 +130,7 @@ def grating(
     narrow = min(duty, 1 - duty) * pitch_m
     if run >= narrow:
         raise ValueError(f"walls {math.degrees(sidewall_rad):g} deg from the vertical run "
-                         f"{run!r} m, more than the narrower of line and gap ({narrow!r} m)")
+                         f"{run:g} m, more than the narrower of line and gap ({narrow:g} m)")
     if not edge_radius_m >= 0:
         raise ValueError(f"edge_radius_m must be >= 0, got {edge_radius_m!r}")
     if edge_radius_m > 0:
@@ -137,9 +138,9 @@ def grating(
         d = edge_radius_m * math.tan(0.5 * turn)
         wall = step_height_m / math.cos(sidewall_rad)
         if 2 * d > wall or 2 * d > narrow - run:
-            raise ValueError(f"edge_radius_m={edge_radius_m!r} does not fit: its arcs need "
-                             f"{2 * d!r} m of each wall ({wall!r} m) and of each flat "
-                             f"({narrow - run!r} m)")
+            raise ValueError(f"edges rounded by {edge_radius_m:g} m do not fit: their arcs need "
+                             f"{2 * d:g} m of each wall ({wall:g} m) and of each flat "
+                             f"({narrow - run:g} m)")
     ncol = int(round(2 * half_x_m / pixel_m)) + 1
     x = np.linspace(-half_x_m, half_x_m, ncol)
     if angle_rad == 0.0:
@@ -198,21 +199,31 @@ def sinusoid(amplitude_m: float = 20e-9, period_m: float = 1e-6, angle_rad: floa
 MAX_PIXELS = 25_000_000
 
 
+#: how the loader's messages name its parameters (the command line passes its flags)
+PARAMETER_NAMES = {"pixel_m": "pixel_m", "height_scale_m": "height_scale_m",
+                   "max_pixels": "max_pixels"}
+
+
 def load_height_map(path: str | Path, pixel_m: float, height_scale_m: float | None = None,
-                    max_pixels: int = MAX_PIXELS, channel: str | int = 0) -> HeightMap:
-    """A user's height map: .npy (real heights in metres), a 16-bit grey PNG or TIFF
+                    max_pixels: int = MAX_PIXELS, channel: str | int = 0,
+                    names: dict[str, str] | None = None) -> HeightMap:
+    """A user's height map: .npy of real heights in metres (not booleans), a float32 or
+    float64 TIFF of heights in metres (times height_scale_m where given), a 16-bit grey PNG or TIFF
     whose counts times height_scale_m (m per count) are the heights, or a channel of a
-    Gwyddion .gwy file (by title or index; heights in m, its own pixel size). Pixel size
-    pixel_m (m, .npy and images); the map is centred on the sample holder, row 0 at -y.
-    Maps of more than max_pixels pixels are refused before they are decoded."""
+    Gwyddion .gwy file (by title or index; heights in m, its own pixel size). 8-bit and
+    colour images are refused. Pixel size pixel_m (m, .npy and images); the map is centred
+    on the sample holder, row 0 at -y. Maps of more than max_pixels pixels are refused
+    before they are decoded. names: what the messages call the parameters."""
+    name = PARAMETER_NAMES | (names or {})
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"height map not found: {path}")
+        raise FileNotFoundError(errno.ENOENT, "height map not found", str(path))
     if not (math.isfinite(pixel_m) and pixel_m > 0):
-        raise ValueError(f"pixel_m={pixel_m!r} must be > 0")
+        raise ValueError(f"{name['pixel_m']} {pixel_m!r} m must be > 0")
     if height_scale_m is not None and not (math.isfinite(height_scale_m)
                                            and height_scale_m > 0):
-        raise ValueError(f"height_scale_m={height_scale_m!r} must be > 0 (m per count)")
+        raise ValueError(f"{name['height_scale_m']} {height_scale_m!r} must be > 0 "
+                         "(m per count)")
     suffix = path.suffix.lower()
     pixel_y_m = pixel_m
     try:
@@ -222,13 +233,15 @@ def load_height_map(path: str | Path, pixel_m: float, height_scale_m: float | No
             h, pixel_m, pixel_y_m, unit = gwy.read_channel(path, channel)
             if unit != "m":
                 raise ValueError(f"channel {channel!r} is in {unit!r}, not heights in m")
-            _check_shape(h.shape, max_pixels)
+            _check_shape(h.shape, max_pixels, name)
         elif suffix == ".npy":
-            h = _read_npy(path, max_pixels)
+            h = _read_npy(path, max_pixels, name)
         elif suffix in (".png", ".tif", ".tiff"):
-            if height_scale_m is None:
-                raise ValueError("a PNG or TIFF height map needs height_scale_m (m per count)")
-            h = _read_image(path, max_pixels) * height_scale_m
+            h, counts = _read_image(path, max_pixels, name)
+            if counts and height_scale_m is None:
+                raise ValueError(f"its pixels are counts: give {name['height_scale_m']} "
+                                 "(m per count)")
+            h = h * height_scale_m if height_scale_m is not None else h
         else:
             raise ValueError("unknown height map format (use .npy, .png, .tif or .gwy)")
     except (OSError, ValueError, EOFError, SyntaxError, struct.error) as e:
@@ -241,17 +254,17 @@ def load_height_map(path: str | Path, pixel_m: float, height_scale_m: float | No
         raise ValueError(f"height map {path}: {e}") from None
 
 
-def _check_shape(shape: tuple, max_pixels: int) -> None:
+def _check_shape(shape: tuple, max_pixels: int, name: dict[str, str]) -> None:
     if len(shape) != 2:
         raise ValueError(f"a height map is 2-D, this one has shape {shape}")
     if shape[0] < 2 or shape[1] < 2:
         raise ValueError(f"a height map needs at least 2 x 2 pixels, got {shape}")
     if shape[0] * shape[1] > max_pixels:
         raise ValueError(f"{shape[1]} x {shape[0]} pixels exceed the limit of {max_pixels} "
-                         "(raise it with max_pixels / --max-pixels)")
+                         f"(raise it with {name['max_pixels']})")
 
 
-def _read_npy(path: Path, max_pixels: int) -> np.ndarray:
+def _read_npy(path: Path, max_pixels: int, name: dict[str, str]) -> np.ndarray:
     """A .npy of real numbers, its header checked before the data are read."""
     with open(path, "rb") as f:
         try:
@@ -263,14 +276,21 @@ def _read_npy(path: Path, max_pixels: int) -> np.ndarray:
             raise ValueError(f"not a .npy file ({e})") from None
         if dtype.hasobject:
             raise ValueError("the .npy holds Python objects, not numbers")
-        if dtype.kind not in "biuf":
+        if dtype.kind == "b":
+            raise ValueError("the .npy holds booleans (a mask?), not heights in m")
+        if dtype.kind not in "iuf":
             raise ValueError(f"heights must be real numbers, the .npy holds {dtype}")
-        _check_shape(tuple(shape), max_pixels)
+        _check_shape(tuple(shape), max_pixels, name)
     h = np.load(path, allow_pickle=False)
     return h.astype(float)
 
 
-def _read_image(path: Path, max_pixels: int) -> np.ndarray:
+#: image modes read as heights: float (m) and integer counts (m per count given)
+_FLOAT_MODES, _COUNT_MODES = ("F",), ("I;16", "I;16B", "I;16L", "I")
+
+
+def _read_image(path: Path, max_pixels: int, name: dict[str, str]) -> tuple[np.ndarray, bool]:
+    """The pixels as floats, and whether they are counts (16-bit) rather than metres."""
     from PIL import Image
 
     # PIL's own guard against decompression bombs is replaced by max_pixels, checked
@@ -278,13 +298,69 @@ def _read_image(path: Path, max_pixels: int) -> np.ndarray:
     guard = Image.MAX_IMAGE_PIXELS
     Image.MAX_IMAGE_PIXELS = None
     try:
-        with Image.open(path) as im:  # reads the header only
-            _check_shape((im.size[1], im.size[0]), max_pixels)
-            if im.mode not in ("I;16", "I;16B", "I;16L", "I", "L"):
-                raise ValueError(f"expected a grey-scale image, got mode {im.mode}")
-            return np.asarray(im, dtype=float)
+        try:
+            im = Image.open(path)  # reads the header only
+        except Image.UnidentifiedImageError:
+            if path.suffix.lower() not in (".tif", ".tiff"):
+                raise
+            return _read_float64_tiff(path, max_pixels, name), False
+        with im:
+            _check_shape((im.size[1], im.size[0]), max_pixels, name)
+            if im.mode not in _FLOAT_MODES + _COUNT_MODES:
+                raise ValueError(f"an image of mode {im.mode} holds no heights: give 16-bit "
+                                 f"grey counts (with {name['height_scale_m']}) or a float32 "
+                                 "or float64 TIFF of heights in m")
+            return np.asarray(im, dtype=float), im.mode in _COUNT_MODES
     finally:
         Image.MAX_IMAGE_PIXELS = guard
+
+
+def _tiff_tags(f, order: str) -> dict[int, tuple]:
+    """The SHORT and LONG tags of a TIFF's first directory (those a strip layout uses)."""
+    f.seek(struct.unpack(order + "I", f.read(4))[0])
+    (n,) = struct.unpack(order + "H", f.read(2))
+    tags = {}
+    for _ in range(n):
+        tag, kind, count, value = struct.unpack(order + "HHI4s", f.read(12))
+        if kind not in (3, 4) or count > 1_000_000:
+            continue
+        item = "H" if kind == 3 else "I"
+        size = struct.calcsize(item) * count
+        if size > 4:  # the values lie elsewhere; the field holds their offset
+            here = f.tell()
+            f.seek(struct.unpack(order + "I", value)[0])
+            value = f.read(size)
+            f.seek(here)
+        tags[tag] = struct.unpack(order + item * count, value[:size])
+    return tags
+
+
+def _read_float64_tiff(path: Path, max_pixels: int, name: dict[str, str]) -> np.ndarray:
+    """An uncompressed grey float64 TIFF in strips (PIL reads float32 ones only), its
+    size checked before its pixels are read."""
+    with open(path, "rb") as f:
+        order = {b"II": "<", b"MM": ">"}.get(f.read(2))
+        if order is None or struct.unpack(order + "H", f.read(2))[0] != 42:
+            raise ValueError("not a TIFF file")
+        try:
+            tags = _tiff_tags(f, order)
+        except struct.error:
+            raise ValueError("the TIFF ends inside its directory") from None
+        one = {t: tags.get(t, (d,))[0] for t, d in ((256, None), (257, None), (258, 1),
+                                                     (259, 1), (277, 1), (339, 1))}
+        if (one[258], one[339], one[277], one[259]) != (64, 3, 1, 1) or None in one.values():
+            raise ValueError("not an image PIL reads nor an uncompressed grey float64 TIFF")
+        if 273 not in tags or 279 not in tags:
+            raise ValueError("a float64 TIFF in tiles, not strips")
+        width, height = one[256], one[257]
+        _check_shape((height, width), max_pixels, name)
+        need, data = width * height * 8, bytearray()
+        for offset, count in zip(tags[273], tags[279], strict=False):
+            f.seek(offset)
+            data += f.read(min(count, need - len(data)))
+        if len(data) < need:
+            raise ValueError(f"its strips hold {len(data)} bytes of the {need} its size needs")
+    return np.frombuffer(bytes(data), dtype=order + "f8").reshape(height, width).astype(float)
 
 
 def write_mujoco_bin(hm: HeightMap, path: str | Path) -> None:
