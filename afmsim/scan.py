@@ -124,6 +124,23 @@ def _line_path(cfg: ScanConfig, n: int) -> np.ndarray:
     return np.concatenate([trace, trace[::-1], np.full(n - 2 * half, x0)])
 
 
+def _line_y(cfg: ScanConfig, line: int) -> float:
+    """y (m) of the tip over the sample on line `line`: np.linspace(-h/2, h/2, lines)[line]
+    + the centre's y, bit for bit, computed alone so that no array of every line is made."""
+    if cfg.lines == 1:
+        return cfg.center_m[1]
+    lo, hi, div = -cfg.height_m / 2, cfg.height_m / 2, cfg.lines - 1
+    delta = hi - lo
+    step = delta / div
+    if line == div:
+        y = hi
+    elif step == 0:  # as numpy's linspace: a subnormal step is applied as line / div * delta
+        y = line / div * delta + lo
+    else:
+        y = line * step + lo
+    return y + cfg.center_m[1]
+
+
 def operating_point(plant: Plant, cfg: ScanConfig) -> tuple[int, float, float]:
     """Servo ticks per line (trace and retrace: the RC period), the amplitude setpoint
     (m) and the engage height z0 (m, the z command at zero controller output: the
@@ -265,10 +282,8 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     # the controller's output u moves z the other way: z = z0 - u
     ctrl = design.controller(n, False, z0 - travel[1], z0 - travel[0])
     x_path = _line_path(cfg, n)
-    y_of_line = (np.linspace(-cfg.height_m / 2, cfg.height_m / 2, cfg.lines) + cfg.center_m[1]
-                 if cfg.lines > 1 else np.array([cfg.center_m[1]]))
 
-    m, engage = _engage(plant, ctrl, cfg, a_set, z0, -x_path[0], -y_of_line[0])
+    m, engage = _engage(plant, ctrl, cfg, a_set, z0, -x_path[0], -_line_y(cfg, 0))
     if cfg.rc:
         ctrl.set_rc(True)
 
@@ -277,9 +292,12 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     if out is not None:
         folder = Path(out)
         folder.mkdir(parents=True, exist_ok=True)
+        rows = max(1, 2 ** 17 // cfg.pixels)  # 1 MB of lines at a time
+
         def mk(name):
             a = np.lib.format.open_memmap(folder / f"{name}.npy", "w+", float, shape)
-            a[:] = np.nan  # lines not scanned yet
+            for i in range(0, cfg.lines, rows):  # lines not scanned yet; Ctrl-C seen between
+                a[i:i + rows] = np.nan
             a.flush()
             return a
     else:
@@ -300,7 +318,7 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     lines_done = 0
     try:
         for line in range(cfg.lines):
-            yv = y_of_line[line]
+            yv = _line_y(cfg, line)
             if compiled:  # the line in one call of afm_loop.c: the same numbers
                 run = loop.run_line(plant, ctrl, a_set, z0, m.lockin_amplitude_m, -x_path,
                                     np.full(n, -yv))
@@ -329,8 +347,6 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
                     sig["peak_force_n"][i] = m.peak_force_n
                     sig["peak_indentation_m"][i] = m.peak_indentation_m
                     sig["true_height_m"][i] = m.surface_height_m - m.stage_z_m
-            if progress:
-                progress(n)
             abs_err_sum += float(np.sum(np.abs(sig["error_m"])))
             for k_, v in traces.items():
                 v.append(sig[k_].copy())
@@ -351,6 +367,8 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
             if on_line:
                 on_line(line, sig, trace)
             lines_done = line + 1
+            if progress:  # after the line is kept: an interrupt raised in it loses nothing shown
+                progress(n)
     except KeyboardInterrupt:
         if out is not None:  # what was scanned is kept: its images and their summary
             _save_partial(Path(out), cfg, engage, lines_done, abs_err_sum * T * cfg.speed_m_s
