@@ -14,6 +14,7 @@ the saved data by `report_numbers`, which a test reruns.
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import signal
@@ -477,6 +478,18 @@ def report_numbers(out: str | Path) -> dict[str, float]:
     return nums
 
 
+def rc_gain_text(pi: float, pirc: float) -> str:
+    """The RC's improvement on a metric where lower is better, as the tables print it:
+    "+12.3 %" (1 - PI+RC / PI); "- (PI: 0)" where the PI's value is 0 (no relative change
+    from zero: a force never above nominal, no period beyond the contact law); and where
+    PI+RC is more than ten times the PI (a PI at its rounding floor, as on a flat),
+    the ratio ("x 5.7e+06 of PI"), which a percentage of millions would hide."""
+    if pi == 0 or not (math.isfinite(pi) and math.isfinite(pirc)):
+        return "- (PI: 0)" if pi == 0 else "- (not finite)"
+    ratio = pirc / pi
+    return f"x {ratio:.3g} of PI" if ratio > 10 else f"{100 * (1 - ratio):+.1f} %"
+
+
 def write_report(out: Path, mode: Mode, timing: list[dict]) -> None:
     data = out / "data"
     nums = report_numbers(out)
@@ -514,10 +527,8 @@ def write_report(out: Path, mode: Mode, timing: list[dict]) -> None:
         pairs.setdefault(label, {})[ctrl.rstrip("]")] = v
     for label, v in pairs.items():
         if "PI" in v and "PI+RC" in v:
-            # no relative change from zero (a force never above nominal, no period beyond
-            # the contact law): the column says so instead of a NaN
-            gain = f"{100 * (1 - v['PI+RC'] / v['PI']):+.1f} %" if v["PI"] else "- (PI: 0)"
-            lines.append(f"| {label} | {v['PI']:.4g} | {v['PI+RC']:.4g} | {gain} |")
+            lines.append(f"| {label} | {v['PI']:.4g} | {v['PI+RC']:.4g} | "
+                         f"{rc_gain_text(v['PI'], v['PI+RC'])} |")
     recs = sorted((out / "recordings").glob("*.rrd")) if (out / "recordings").is_dir() else []
     lines += ["", "## Recordings", "", "Open with `rerun FILE`:", ""]
     lines += [f"- [`{p.relative_to(out)}`]({p.relative_to(out)})" for p in recs]

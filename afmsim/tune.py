@@ -85,6 +85,38 @@ def check_workers(workers: int | None) -> None:
                          "(or left out for one per core)")
 
 
+def check_lines(lines: int) -> None:
+    """Tuning compares scans of at least 2 lines: the RC acts from the second line on."""
+    if lines < 2:
+        raise ValueError(f"tuning needs scans of at least 2 lines (got {lines}): the RC "
+                         "acts from the second line on, so one line cannot tell advances apart")
+
+
+def _dask_client():
+    """dask.distributed's Client, or a clear error naming the extra that installs it."""
+    try:
+        from dask.distributed import Client
+    except ImportError:
+        raise ValueError("a Dask scheduler needs the cluster extra: pip install "
+                         "'afmsim[cluster]'") from None
+    return Client
+
+
+def _connect(scheduler: str, timeout_s: float):
+    try:
+        return _dask_client()(scheduler, timeout=timeout_s)
+    except (OSError, TimeoutError) as e:
+        raise ValueError(f"no Dask scheduler answers at {scheduler} (waited "
+                         f"{timeout_s:g} s: {e})") from None
+
+
+def check_scheduler(scheduler: str | None, timeout_s: float = 10.0) -> None:
+    """A Dask scheduler's address that answers (None: local processes, nothing to check),
+    checked before any work: Dask installed, and a client connects and closes."""
+    if scheduler:
+        _connect(scheduler, timeout_s).close()
+
+
 def _ignore_interrupts() -> None:
     """Workers leave Ctrl-C to the parent, which stops the search and keeps the results."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -102,13 +134,7 @@ class _Runner:
 
     def __enter__(self) -> _Runner:
         if self.scheduler:
-            from dask.distributed import Client
-
-            try:
-                self._client = Client(self.scheduler, timeout=self.timeout_s)
-            except (OSError, TimeoutError) as e:
-                raise ValueError(f"no Dask scheduler answers at {self.scheduler} (waited "
-                                 f"{self.timeout_s:g} s: {e})") from None
+            self._client = _connect(self.scheduler, self.timeout_s)
         else:
             self._pool = ProcessPoolExecutor(max_workers=self.workers,
                                              initializer=_ignore_interrupts)
@@ -177,9 +203,7 @@ def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None 
     probe: overrides of the plant's probe configuration (afmsim.Plant's probe=), such as
     the tip's; the results file records them, and refuses results of another."""
     check_workers(workers)
-    if cfg.lines < 2:
-        raise ValueError(f"tuning needs scans of at least 2 lines (got {cfg.lines}): the RC "
-                         "acts from the second line on, so one line cannot tell advances apart")
+    check_lines(cfg.lines)
     if ticks_per_line is None:
         ticks_per_line = int(round(2 * cfg.size_m / cfg.speed_m_s / design.g.dt))
     nq_max, nb_max = advance_limits(design, ticks_per_line)

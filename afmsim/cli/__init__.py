@@ -35,13 +35,56 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
     print(f"afmsim: warning: {message}", file=sys.stderr)
 
 
+class _Stdout:
+    """sys.stdout that outlives its reader: once the pipe is closed (afmsim scan | head -1)
+    what is printed goes nowhere and the command goes on to write its results on disk.
+    Everything else is the stream's."""
+
+    def __init__(self, stream) -> None:
+        self._stream, self._gone = stream, False
+
+    def write(self, text: str) -> int:
+        if not self._gone:
+            try:
+                return self._stream.write(text)
+            except BrokenPipeError:
+                self._drop()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self._gone:
+            try:
+                self._stream.flush()
+            except BrokenPipeError:
+                self._drop()
+
+    def _drop(self) -> None:
+        # what the stream still holds, and Python's flush at exit, go to /dev/null
+        self._gone = True
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, self._stream.fileno())
+        os.close(devnull)
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command; errors end in one line on stderr (exit status 2), Ctrl-C in one
-    line saying what was kept (130), a closed pipe quietly."""
+    line saying what was kept (130); a closed stdout is left quietly, the command going
+    on to its end (its results on disk complete)."""
+    common.kept.clear()
+    stdout = sys.stdout
+    sys.stdout = _Stdout(stdout)
+    try:
+        return _run(build_parser().parse_args(argv))
+    finally:
+        sys.stdout = stdout
+
+
+def _run(args: argparse.Namespace) -> int:
     from afmsim.fmu import FMUBuildError
 
-    args = build_parser().parse_args(argv)
-    common.kept.clear()
     with warnings.catch_warnings():
         warnings.showwarning = _one_line_warning
         try:

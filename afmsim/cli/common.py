@@ -6,6 +6,7 @@ import argparse
 import importlib.metadata
 import math
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -172,6 +173,59 @@ class Progress:
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
+
+
+#: servo ticks a wall second, for the estimate of a run's time (not measured, so the same
+#: on every machine): a scan's compiled lines ran about 2300 a second on one core of the
+#: developers' machines (the default scan, 5716 ticks, in 2.5 s), tap's Python loop 1900
+NOMINAL_TICKS_PER_S = 2000
+#: the most servo ticks a run starts with without --force: a day at the nominal rate
+MAX_TICKS = 86_400 * NOMINAL_TICKS_PER_S
+#: runs estimated at this or longer are announced, s
+ANNOUNCE_S = 60.0
+
+
+def _duration(s: float) -> str:
+    for unit, size in (("years", 365.25 * 86400), ("days", 86400), ("h", 3600), ("min", 60)):
+        if s >= 2 * size:
+            return f"{s / size:.3g} {unit}"
+    return f"{s:.0f} s"
+
+
+def _bytes(n: float) -> str:
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{n / 1e3:.3g} kB"
+
+
+def machine_memory_bytes() -> int:
+    """The machine's physical memory, bytes."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_run_size(what: str, ticks: int, memory_bytes: float, force: bool,
+                   disk_bytes: float = 0.0, folder: Path | None = None) -> None:
+    """Before a run of `ticks` servo ticks (what: the options that set it, as typed):
+    refuse it beyond MAX_TICKS unless force, and always where it needs more memory than
+    the machine has or more disk than folder's file system has free; a run estimated at
+    ANNOUNCE_S or more is announced in one line on stderr (ticks, time, memory)."""
+    t = ticks / NOMINAL_TICKS_PER_S
+    size = (f"{ticks:.4g} servo ticks, about {_duration(t)} at a nominal {NOMINAL_TICKS_PER_S} "
+            f"ticks/s, {_bytes(memory_bytes)} of memory")
+    if disk_bytes:
+        size += f", {_bytes(disk_bytes)} on disk"
+    if ticks > MAX_TICKS and not force:
+        raise ValueError(f"{what}: {size}, beyond the limit of a day ({MAX_TICKS:.4g} "
+                         "ticks); give --force to run it anyway")
+    if memory_bytes > machine_memory_bytes():
+        raise ValueError(f"{what}: {size}, more memory than this machine's "
+                         f"{_bytes(machine_memory_bytes())}")
+    if disk_bytes and folder is not None and disk_bytes > shutil.disk_usage(folder).free:
+        raise ValueError(f"{what}: {size}, more than the {_bytes(shutil.disk_usage(folder).free)}"
+                         f" free in {folder}")
+    if t >= ANNOUNCE_S:
+        print(f"afmsim: {what}: {size}", file=sys.stderr, flush=True)
 
 
 def output_folder(path: str) -> Path:

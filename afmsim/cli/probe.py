@@ -34,25 +34,26 @@ def cmd_tap(args: argparse.Namespace) -> int:
     from afmsim.plant import Plant
 
     if not (math.isfinite(args.duration) and args.duration > 0):
-        raise ValueError(f"--duration {args.duration!r} s must be > 0")
+        raise ValueError(f"--duration {args.duration:g} s must be > 0")
     rrd = common.output_file(args.rrd) if args.rrd else None
     plant = Plant(args.model, probe=common.probe_overrides(args))
-    m = plant.reset(args.z, args.x, 0.0)
     n = int(round(args.duration / plant.servo_period_s))
     if n < 1:
-        raise ValueError(f"--duration {args.duration!r} s is shorter than one servo period "
+        raise ValueError(f"--duration {args.duration:g} s is shorter than one servo period "
                          f"({plant.servo_period_s:g} s)")
-    rows = []
-    series = {k: [] for k in ("time_s", "lockin_amplitude_m", "lockin_phase_rad",
-                              "mean_force_n", "peak_force_n", "deflection_m")}
+    names = ("time_s", "lockin_amplitude_m", "lockin_phase_rad", "mean_force_n",
+             "peak_force_n", "deflection_m")
+    common.check_run_size(f"--duration {args.duration:g}", n, 8 * len(names) * n, args.force)
+    m = plant.reset(args.z, args.x, 0.0)
+    series = {k: np.empty(n) for k in names}  # allocated once: nothing grows per tick
     with common.Progress(n, "tapping", "tick") as bar:
-        for _ in range(n):
+        for i in range(n):
             m = plant.step(args.z, args.x, 0.0)
-            rows.append((m.lockin_amplitude_m, m.mean_force_n, m.peak_force_n))
             for k, v in series.items():
-                v.append(getattr(m, k))
+                v[i] = getattr(m, k)
             bar.update(1)
-    tail = np.array(rows[len(rows) // 2:])
+    tail = np.column_stack([series[k][n // 2:] for k in ("lockin_amplitude_m", "mean_force_n",
+                                                          "peak_force_n")])
     free = float(plant.config["free_amplitude"])
     print(f"stage z {args.z:g} m, x {args.x:g} m, {args.duration:g} s simulated")
     print(common.describe_tip(plant.config))
@@ -67,8 +68,8 @@ def cmd_tap(args: argparse.Namespace) -> int:
     if args.rrd:
         from afmsim.recording import record_series
 
-        t = np.array(series.pop("time_s"))
-        path = record_series(rrd, t, {k: np.array(v) for k, v in series.items()},
+        t = series.pop("time_s")
+        path = record_series(rrd, t, series,
                              vars(args), burst=plant.deflection_burst(), spawn=args.spawn)
         print(f"recording: {path}")
     return 0
@@ -88,4 +89,7 @@ def add_parsers(sub) -> None:
     t.add_argument("--rrd", default=None, help="write a rerun recording to this path")
     t.add_argument("--spawn", action="store_true",
                    help="also show the recording in a live rerun viewer (needs a display)")
+    t.add_argument("--force", action="store_true",
+                   help="run even beyond a day's estimated time (at a nominal "
+                        f"{common.NOMINAL_TICKS_PER_S} servo ticks/s)")
     common.add_tip_args(t)

@@ -47,6 +47,134 @@ def _sample(args: argparse.Namespace):
                                    max_pixels=args.max_pixels, channel=args.channel)
 
 
+def _check_scan_flags(args: argparse.Namespace) -> None:
+    """The scan's own options, each checked under the flag the user typed."""
+    for flag, v, unit in (("--speed", args.speed, " m/s"), ("--size", args.size, " m")):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{flag} {v:g}{unit} must be > 0")
+    height = getattr(args, "height", 0.0)
+    if not (math.isfinite(height) and height >= 0):
+        raise ValueError(f"--height {height:g} m must be >= 0")
+    if not 0 < args.setpoint < 1:
+        raise ValueError(f"--setpoint {args.setpoint:g} must be in (0, 1) of the free "
+                         "amplitude")
+    limit = getattr(args, "indentation_limit", None)
+    if limit is not None and not (math.isfinite(limit) and limit > 0):
+        raise ValueError(f"--indentation-limit {limit:g} must be > 0 (of the tip radius)")
+    if args.lines < 1:
+        raise ValueError(f"--lines {args.lines} must be >= 1")
+    if args.pixels < 2:
+        raise ValueError(f"--pixels {args.pixels} must be >= 2")
+
+
+def _scan_config(args: argparse.Namespace, plant, **extra):
+    """The ScanConfig the options ask for, checked against the plant under their flags
+    (the scanner's travel, the sample's extent, two servo ticks a pixel), then by
+    ScanConfig.validate for what is left (the relief against the z travel)."""
+    from afmsim.scan import ScanConfig
+
+    _check_scan_flags(args)
+    height = getattr(args, "height", 0.0)
+    for flag, v, axis in (("--size", args.size, "scanner_x"), ("--height", height, "scanner_y")):
+        lo, hi = plant.travel_m[axis]
+        if not (lo <= -v / 2 and v / 2 <= hi):
+            raise ValueError(f"{flag} {v:g} m exceeds the scanner's {axis[-1]} travel "
+                             f"[{lo:g}, {hi:g}] m")
+    hx, hy = (float(v) for v in plant.model.hfield("sample").size[:2])
+    if args.size / 2 > hx or height / 2 > hy:
+        raise ValueError(f"--size {args.size:g} m by --height {height:g} m leaves the "
+                         f"sample ({2 * hx:g} x {2 * hy:g} m)")
+    ticks = 2 * args.size / args.speed / plant.servo_period_s
+    if not math.isfinite(ticks):
+        raise ValueError(f"--speed {args.speed:g} m/s: a line of --size {args.size:g} m "
+                         "would never end")
+    if round(ticks) < 2 * args.pixels:
+        raise ValueError(f"--speed {args.speed:g} m/s over --size {args.size:g} m gives "
+                         f"{round(ticks)} servo ticks a line, fewer than 2 per pixel of "
+                         f"--pixels {args.pixels}: lower the speed or the pixel count")
+    kw = {"indentation_limit_ratio": args.indentation_limit} if hasattr(
+        args, "indentation_limit") else {}
+    cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
+                     speed_m_s=args.speed, height_m=height, setpoint=args.setpoint,
+                     **kw, **extra)
+    cfg.validate(plant)
+    return cfg
+
+
+def _ticks_per_line(plant, cfg) -> int:
+    return int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
+
+
+# what a scan holds per servo tick (its four force traces, concatenated once more for the
+# force figures at the end) and per pixel of its 18 images (on disk, memory-mapped), bytes
+SCAN_BYTES_PER_TICK = 2 * 4 * 8
+SCAN_BYTES_PER_PIXEL = 2 * 9 * 8
+
+
+def _check_scan_size(args: argparse.Namespace, plant, cfg, out, scans: int = 1,
+                     at_once: int = 1, which: str = "") -> None:
+    """common.check_run_size for `scans` scans of cfg (which: the words that say so),
+    `at_once` of them at a time, their images on disk in the folder out (None: in memory,
+    each scan's own, as tune's)."""
+    ticks = scans * cfg.lines * _ticks_per_line(plant, cfg)
+    image_bytes = cfg.lines * cfg.pixels * SCAN_BYTES_PER_PIXEL
+    per_scan = ticks // scans * SCAN_BYTES_PER_TICK + (image_bytes if out is None else 0)
+    common.check_run_size(f"--lines {args.lines}{which}", ticks, at_once * per_scan,
+                          args.force, scans * image_bytes if out is not None else 0.0, out)
+
+
+def _recorded_scan(plant, cfg, design, out, rrd, spawn: bool, options: dict, progress):
+    """scan() into the folder out, recorded to rrd (None: not recorded) as the scan goes:
+    each line's signals, images and poses, about 16 line profiles, then the metrics.
+    options: the command's options, for the recording's parameters."""
+    from afmsim import figures, metrics
+    from afmsim.scan import scan
+
+    if rrd is None:
+        return scan(plant, cfg, design=design, out=out, progress=progress)
+    from afmsim.recording import ScanRecorder
+
+    a_free = float(plant.config["free_amplitude"])
+    recorder = ScanRecorder(rrd, {"scan": options | {"command": "scan"},
+                                  "probe": dict(plant.config),
+                                  "tip": common.describe_tip(plant.config)},
+                            height_range_m=2.5 * cfg.step_height_m, force_range_n=(0.0, 50e-9),
+                            error_range_m=(-0.3 * a_free, 0.3 * a_free), spawn=spawn,
+                            scan_size_m=(cfg.size_m, cfg.height_m))
+    recorder.model3d(plant.model)
+    T, n = plant.servo_period_s, _ticks_per_line(plant, cfg)
+    every = max(1, -(-cfg.lines // 16))
+    nominal = metrics.nominal_force(a_free, cfg.setpoint * a_free, float(plant.config["k"]),
+                                    float(plant.config["q"]))
+
+    def on_line(line, sig, images):
+        recorder.line(line, line * n * T, T,
+                      {k: sig[k] for k in ("amplitude_m", "error_m", "z_command_m",
+                                           "stage_z_m", "mean_force_n", "peak_force_n")},
+                      {"height_m": images["height_sensor_m"],
+                       "mean_force_n": images["mean_force_n"], "error_m": images["error_m"]},
+                      burst=plant.deflection_burst())
+        recorder.poses(plant.model, plant.data)
+        if line % every == 0 or line == cfg.lines - 1:  # at most about 16 figures
+            recorder.profile(line, figures.line_profile(sig, line, nominal))
+
+    try:
+        r = scan(plant, cfg, design=design, out=out, progress=progress, on_line=on_line)
+        recorder.metrics(r.summary)
+    finally:
+        recorder.close()
+    return r
+
+
+def _kept_lines(label: str, folder, done: int, lines: int, rrd) -> str:
+    """What an interrupted scan kept, from the lines its progress showed finished."""
+    if done == 0:
+        return f"{label}no line was finished"
+    state = "complete" if done >= lines else "summary.json marked partial"
+    return (f"{label}{done} of {lines} lines in {folder}/ (images *.npy and images.gwy, "
+            f"{state}" + (f"; the recording {rrd}" if rrd is not None else "") + ")")
+
+
 # --compare runs its two scans on two processes from this many servo ticks each: the
 # processes take seconds to start (their imports), and the default 4-line scans (5 700
 # ticks, about 2.5 s each on one core) ran 1 s slower on two than on one, 16-line ones
@@ -67,9 +195,8 @@ def _compare_run(job: tuple) -> tuple[bool, dict | None, list[tuple[str, type]]]
     summary (None where the parent stopped it) and its warnings, for the parent to give."""
     from afmsim import parallel
     from afmsim.plant import Plant
-    from afmsim.scan import scan
 
-    rc, model, sample, probe, cfg, design, folder = job
+    rc, model, sample, probe, cfg, design, folder, rrd, options = job
     plant = Plant(model, sample=sample, probe=probe)
 
     def progress(n: int) -> None:
@@ -79,7 +206,8 @@ def _compare_run(job: tuple) -> tuple[bool, dict | None, list[tuple[str, type]]]
 
     def run() -> dict | None:
         try:
-            return scan(plant, cfg, design=design, out=folder, progress=progress).summary
+            return _recorded_scan(plant, cfg, design, folder, rrd, False, options,
+                                  progress).summary
         except KeyboardInterrupt:
             return None
 
@@ -121,53 +249,76 @@ def _compare_in_parallel(jobs: list[tuple], bars: dict) -> dict[bool, dict]:
     return summaries
 
 
+def _check_compare_options(args: argparse.Namespace) -> None:
+    """What --compare cannot honour, refused before any work: it runs both controllers,
+    and records each scan in its own folder."""
+    if args.controller is not None:
+        raise ValueError(f"--controller {args.controller} with --compare: --compare scans "
+                         "with both pi and pirc; give one or the other")
+    if args.rrd not in ("", "none"):
+        raise ValueError(f"--rrd {args.rrd} with --compare: each scan is recorded in its own "
+                         "folder (OUT/pi/scan.rrd, OUT/pirc/scan.rrd); leave --rrd out, or "
+                         "give --rrd none")
+    if args.spawn:
+        raise ValueError("--spawn with --compare: a live viewer shows one scan; open the two "
+                         "recordings (OUT/pi/scan.rrd, OUT/pirc/scan.rrd) with rerun")
+
+
 def _scan_compare(args: argparse.Namespace) -> int:
     """PI against PI + RC on the same scan, with the RC's improvement: long scans on two
     processes where the machine has two cores, the same numbers as one after the other."""
     from dataclasses import replace
 
     from afmsim.plant import Plant
-    from afmsim.scan import ScanConfig, design_for_scan, scan
+    from afmsim.reproduce import rc_gain_text
+    from afmsim.scan import design_for_scan
 
-    common.output_folder(args.out)
+    _check_compare_options(args)
+    out = common.output_folder(args.out)
+    folder = {rc: out / ("pirc" if rc else "pi") for rc in (False, True)}
+    rrd = {rc: None if args.rrd == "none" else common.output_file(folder[rc] / "scan.rrd")
+           for rc in (False, True)}
     sample = _sample(args)
     probe = common.probe_overrides(args)
     plant = Plant(args.model, sample=sample, probe=probe)
-    cfg0 = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
-                      speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint,
-                      indentation_limit_ratio=args.indentation_limit)
-    cfg0.validate(plant)
+    cfg0 = _scan_config(args, plant)
+    n = _ticks_per_line(plant, cfg0)
+    parallel = (os.cpu_count() or 1) >= 2 and cfg0.lines * n >= COMPARE_PARALLEL_TICKS
+    _check_scan_size(args, plant, cfg0, out, scans=2, at_once=2 if parallel else 1,
+                     which=" (two scans)")
     design = design_for_scan(plant, cfg0, **common.design_kwargs(args))
     common.print_design(design)
-    n = int(round(2 * cfg0.size_m / cfg0.speed_m_s / plant.servo_period_s))
-    folder = {rc: f"{args.out}/{'pirc' if rc else 'pi'}" for rc in (False, True)}
-    results = {}
-    if (os.cpu_count() or 1) >= 2 and cfg0.lines * n >= COMPARE_PARALLEL_TICKS:
-        common.kept[:] = [f"the finished lines are in {folder[False]}/ and {folder[True]}/ "
-                          "(images *.npy; summary.json marked partial where a scan stopped)"]
-        jobs = [(rc, args.model, sample, probe, replace(cfg0, rc=rc), design, folder[rc])
-                for rc in (False, True)]
-        with common.Progress(cfg0.lines * n, "PI", "tick", position=0) as bar_pi, \
-                common.Progress(cfg0.lines * n, "PI+RC", "tick", position=1) as bar_rc:
-            results = _compare_in_parallel(jobs, {False: bar_pi, True: bar_rc})
-    else:
-        for rc in (False, True):
-            common.kept[:] = [f"the finished lines are in {folder[rc]}/ (images *.npy, "
-                              "summary.json marked partial)"]
-            if rc:
-                common.kept.append(f"the PI scan in {folder[False]} is complete")
-            with common.Progress(cfg0.lines * n, "PI+RC" if rc else "PI", "tick") as bar:
-                results[rc] = scan(plant, replace(cfg0, rc=rc), design=design,
-                                   out=folder[rc], progress=bar.update).summary
-    print(f"grating scan, {args.lines} lines of {args.size * 1e6:g} um at "
+    results, options = {}, vars(args)
+    bars = {rc: common.Progress(cfg0.lines * n, "PI+RC" if rc else "PI", "tick",
+                                position=int(rc) if parallel else None) for rc in (False, True)}
+    try:
+        if parallel:
+            jobs = [(rc, args.model, sample, probe, replace(cfg0, rc=rc), design, folder[rc],
+                     rrd[rc], options) for rc in (False, True)]
+            results = _compare_in_parallel(jobs, bars)
+        else:
+            for rc in (False, True):
+                results[rc] = _recorded_scan(plant, replace(cfg0, rc=rc), design, folder[rc],
+                                             rrd[rc], False, options, bars[rc].update).summary
+    except KeyboardInterrupt:
+        common.kept[:] = [_kept_lines(f"{'PI+RC' if rc else 'PI'}: ", folder[rc],
+                                      bars[rc].n // n, cfg0.lines, rrd[rc]) for rc in bars]
+        raise
+    finally:
+        for bar in bars.values():
+            bar.close()
+    what = plant.sample.name if plant.sample is not None else "the default grating"
+    print(f"scan of {what}, {args.lines} lines of {args.size * 1e6:g} um at "
           f"{args.speed * 1e6:g} um/s: PI against PI + RC (nq = {design.nq}, "
           f"nb = {design.nb})")
-    print(f"  {'metric':28s} {'PI':>12s} {'PI+RC':>12s} {'RC gain':>9s}")
+    print(f"  {'metric':28s} {'PI':>12s} {'PI+RC':>12s}  RC gain")
     for key, label, scale in (("cse", "CSE", 1), ("error_rms_m", "error RMS (nm)", 1e9),
                               ("profile_error_m", "profile error (nm)", 1e9),
                               *common.FORCE_ROWS):
         a, b = results[False][key], results[True][key]
-        print(f"  {label:28s} {a * scale:12.4g} {b * scale:12.4g} {100 * (1 - b / a):+8.1f} %")
+        print(f"  {label:28s} {a * scale:12.4g} {b * scale:12.4g}  {rc_gain_text(a, b)}")
+    print(f"results: {folder[False]}/ and {folder[True]}/" + (
+        f", recordings: {rrd[False]}, {rrd[True]}" if rrd[False] else ""))
     return 0
 
 
@@ -176,18 +327,16 @@ def cmd_scan(args: argparse.Namespace) -> int:
     import json
 
     from afmsim.plant import Plant
-    from afmsim.scan import ScanConfig, design_for_scan, scan
+    from afmsim.scan import design_for_scan
 
     if args.compare:
         return _scan_compare(args)
     out = common.output_folder(args.out)
     rrd = None if args.rrd == "none" else common.output_file(args.rrd or out / "scan.rrd")
     plant = Plant(args.model, sample=_sample(args), probe=common.probe_overrides(args))
-    cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
-                     speed_m_s=args.speed, height_m=args.height, setpoint=args.setpoint,
-                     rc=args.controller == "pirc",
-                     indentation_limit_ratio=args.indentation_limit)
-    cfg.validate(plant)
+    controller = args.controller or "pirc"
+    cfg = _scan_config(args, plant, rc=controller == "pirc")
+    _check_scan_size(args, plant, cfg, out)
     design = design_for_scan(plant, cfg, **common.design_kwargs(args))
     common.print_design(design)
     if design.nb_reading is not None:
@@ -195,54 +344,15 @@ def cmd_scan(args: argparse.Namespace) -> int:
 
         png = figures.nb_phase(out / "nb_phase.png", design.nb_reading, design.g.dt)
         print(f"  nb phase plot: {png}")
-    n = int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
-    recorder = None
-    common.kept[:] = [f"the finished lines are in {out}/ (images *.npy, summary.json marked "
-                      "partial)"]
-    if rrd is not None:
-        from afmsim.recording import ScanRecorder
-
-        a_free = float(plant.config["free_amplitude"])
-        recorder = ScanRecorder(rrd,
-                                {"scan": vars(args) | {"command": "scan"},
-                                 "probe": dict(plant.config),
-                                 "tip": common.describe_tip(plant.config)},
-                                height_range_m=2.5 * cfg.step_height_m,
-                                force_range_n=(0.0, 50e-9),
-                                error_range_m=(-0.3 * a_free, 0.3 * a_free),
-                                spawn=args.spawn,
-                                scan_size_m=(cfg.size_m, cfg.height_m))
-        recorder.model3d(plant.model)
-        common.kept.append(f"the recording {rrd} holds them")
-    T = plant.servo_period_s
-    from afmsim import figures, metrics
-
-    every = max(1, -(-cfg.lines // 16))
-    a_free = float(plant.config["free_amplitude"])
-    nominal = metrics.nominal_force(a_free, cfg.setpoint * a_free, float(plant.config["k"]),
-                                    float(plant.config["q"]))
+        common.kept[:] = [f"the nb phase plot {png}"]
+    n = _ticks_per_line(plant, cfg)
     with common.Progress(cfg.lines * n, "scanning", "tick") as bar:
-        def on_line(line, sig, images):
-            if recorder is not None:
-                recorder.line(line, line * n * T, T,
-                              {k: sig[k] for k in ("amplitude_m", "error_m", "z_command_m",
-                                                   "stage_z_m", "mean_force_n",
-                                                   "peak_force_n")},
-                              {"height_m": images["height_sensor_m"],
-                               "mean_force_n": images["mean_force_n"],
-                               "error_m": images["error_m"]},
-                              burst=plant.deflection_burst())
-                recorder.poses(plant.model, plant.data)
-                if line % every == 0 or line == cfg.lines - 1:  # at most about 16 figures
-                    recorder.profile(line, figures.line_profile(sig, line, nominal))
-
         try:
-            r = scan(plant, cfg, design=design, out=out, progress=bar.update, on_line=on_line)
-            if recorder is not None:
-                recorder.metrics(r.summary)
-        finally:
-            if recorder is not None:
-                recorder.close()
+            r = _recorded_scan(plant, cfg, design, out, rrd, args.spawn, vars(args),
+                               bar.update)
+        except KeyboardInterrupt:
+            common.kept.insert(0, _kept_lines("", out, bar.n // n, cfg.lines, rrd))
+            raise
     s = r.summary
     name = "PI+RC" if cfg.rc else "PI"
     what = plant.sample.name if plant.sample is not None else "the default grating"
@@ -258,10 +368,29 @@ def cmd_scan(args: argparse.Namespace) -> int:
     for label, v, unit in rows:
         print(f"  {label:36s} {v:12.4g} {unit}")
     common.print_forces(s)
-    print(f"results: {out}/" + (f", recording: {recorder.path}" if recorder else ""))
+    print(f"results: {out}/" + (f", recording: {rrd}" if rrd else ""))
     (out / "summary.json").write_text(json.dumps({"summary": s, "engage": r.engage},
                                                  indent=2, default=float))
     return 0
+
+
+def _check_tune_args(args: argparse.Namespace, ticks_per_line: int) -> None:
+    """What tune can check before its design, under the flags typed: the lines, each range
+    given (in order; within the line) and, both given, the pair's fit and the grid's size
+    (a range left out comes from the design and is checked after it)."""
+    from afmsim import tune as tn
+
+    if args.lines < 2:
+        raise ValueError(f"--lines {args.lines}: tuning needs scans of at least 2 lines (the "
+                         "RC acts from the second line on)")
+    for flag, r, low in (("--nq-range", args.nq_range, 1), ("--nb-range", args.nb_range, 0)):
+        if r is not None and not low <= r[0] <= r[1]:
+            raise ValueError(f"{flag} {r[0]} {r[1]} must run low to high, from {low}")
+        if r is not None and r[1] >= ticks_per_line:
+            raise ValueError(f"{flag} {r[0]} {r[1]}: an advance of {r[1]} does not fit a line "
+                             f"of {ticks_per_line} servo ticks")
+    if args.nq_range and args.nb_range:
+        tn.check_ranges(tuple(args.nq_range), tuple(args.nb_range), ticks_per_line, args.grid)
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
@@ -271,16 +400,18 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from afmsim import figures
     from afmsim import tune as tn
     from afmsim.plant import Plant
-    from afmsim.scan import ScanConfig, design_for_scan
+    from afmsim.scan import design_for_scan
 
     tn.check_workers(args.workers)  # before any file is made
+    plant = Plant(args.model, probe=common.probe_overrides(args))
+    cfg = _scan_config(args, plant)
+    _check_tune_args(args, _ticks_per_line(plant, cfg))
+    _check_scan_size(args, plant, cfg, None, at_once=args.workers or os.cpu_count() or 1,
+                     which=" (each scan)")
+    tn.check_scheduler(args.scheduler)
     results = common.output_file(args.results)
     rrd = None if args.rrd == "none" else common.output_file(
         args.rrd or results.with_suffix(".rrd"))
-    plant = Plant(args.model, probe=common.probe_overrides(args))
-    cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
-                     speed_m_s=args.speed, setpoint=args.setpoint)
-    cfg.validate(plant)
     design = design_for_scan(plant, cfg, **common.design_kwargs(args))
     common.print_design(design)
     nq_range = tuple(args.nq_range) if args.nq_range else None
@@ -382,7 +513,7 @@ def add_parsers(sub) -> None:
     sc.add_argument("--pixels", type=int, default=128, help="pixels per trace (default 128)")
     sc.add_argument("--setpoint", type=float, default=0.7,
                     help="amplitude setpoint, fraction of the free amplitude (default 0.7)")
-    sc.add_argument("--controller", choices=("pi", "pirc"), default="pirc",
+    sc.add_argument("--controller", choices=("pi", "pirc"), default=None,
                     help="z controller (default pirc: PI + repetitive)")
     sc.add_argument("--indentation-limit", type=float, default=0.5, metavar="RATIO",
                     help="the contact-law guard: count servo periods whose peak indentation "
@@ -393,6 +524,9 @@ def add_parsers(sub) -> None:
     sc.add_argument("--compare", action="store_true",
                     help="scan with PI and with PI + RC and print the RC's improvement (long "
                          "scans on two processes at once, where there are two cores)")
+    sc.add_argument("--force", action="store_true",
+                    help="run even beyond a day's estimated time (at a nominal "
+                         f"{common.NOMINAL_TICKS_PER_S} servo ticks/s)")
     sc.add_argument("--out", default="afmsim-out/scan", help="output folder")
     sc.add_argument("--rrd", default="", help="recording path (default OUT/scan.rrd; 'none': off)")
     sc.add_argument("--spawn", action="store_true", help="also open a live rerun viewer")
@@ -421,6 +555,8 @@ def add_parsers(sub) -> None:
                          "of local processes")
     tu.add_argument("--spawn", action="store_true",
                     help="also show the recording in a live rerun viewer (needs a display)")
+    tu.add_argument("--force", action="store_true",
+                    help="run scans even beyond a day's estimated time each")
     rp = sub.add_parser("reproduce", help="the whole reference paper in simulation, with a "
                                           "report (quick mode by default; resumable)")
     rp.add_argument("--full", action="store_true", help="the full mode (long)")
