@@ -48,12 +48,35 @@ CASES = [
     (["scan", "--cone-angle", "95"], "--cone-angle 95.0 deg must be in (0, 90)"),
     (["scan", "--sidewall-angle", "-5"], "--sidewall-angle -5.0 deg"),
     (["scan", "--sample", "flat", "--sidewall-angle", "10"], "shape the grating"),
-    (["scan", "--indentation-limit", "0"], "indentation_limit_ratio 0.0"),
-    (["tap", "--duration", "-1"], "--duration -1.0 s must be > 0"),
+    (["scan", "--indentation-limit", "0"], "--indentation-limit 0 must be > 0"),
+    (["scan", "--setpoint", "1.9999999999999998"], "--setpoint 2 must be in (0, 1)"),
+    (["scan", "--speed", "-0"], "--speed -0 m/s must be > 0"),
+    (["scan", "--size", "2"], "--size 2 m exceeds the scanner's x travel"),
+    (["scan", "--pixels", "1000"], "fewer than 2 per pixel of --pixels 1000"),
+    (["scan", "--lines", "0"], "--lines 0 must be >= 1"),
+    (["scan", "--lines", "1000000000"], "--lines 1000000000: 1.429e+12 servo ticks, about "
+     "22.6 years at a nominal 2000 ticks/s, 91.5 TB of memory, 18.4 TB on disk, beyond the "
+     "limit of a day (1.728e+08 ticks); give --force"),
+    (["scan", "--lines", "1000000000", "--force"], "more memory than this machine's"),
+    (["scan", "--compare", "--lines", "1000000000"], "(two scans): 2.858e+12 servo ticks"),
+    (["scan", "--compare", "--controller", "pi"], "--controller pi with --compare"),
+    (["scan", "--compare", "--rrd", "{d}/one.rrd"], "one.rrd with --compare: each scan is "
+     "recorded in its own folder"),
+    (["scan", "--compare", "--spawn"], "--spawn with --compare"),
+    (["tap", "--duration", "-1"], "--duration -1 s must be > 0"),
+    (["tap", "--duration", "1e9"], "--duration 1e+09: 5e+12 servo ticks, about 79.2 years"),
     (["track", "--periods", "0"], "--periods 0 must be >= 1"),
     (["stagefit", "--target", "{d}/garbage.json"], "garbage.json: not a JSON file"),
     (["tune", "--nb-range", "1", "100000", "--results", "{d}/t.jsonl"],
-     "do not fit a line of 1429 servo ticks"),
+     "--nb-range 1 100000: an advance of 100000 does not fit a line of 1429 servo ticks"),
+    (["tune", "--nq-range", "20", "30", "--nb-range", "1", "1400", "--results",
+      "{d}/t.jsonl"], "nq up to 30 and nb up to 1400 do not fit a line of 1429 servo ticks"),
+    (["tune", "--nq-range", "5", "1", "--results", "{d}/t.jsonl"],
+     "--nq-range 5 1 must run low to high, from 1"),
+    (["tune", "--lines", "1", "--results", "{d}/t.jsonl"],
+     "--lines 1: tuning needs scans of at least 2 lines"),
+    (["tune", "--lines", "1000000", "--results", "{d}/t.jsonl"],
+     "--lines 1000000 (each scan): 1.429e+09 servo ticks"),
     (["tune", "--grid", "--nq-range", "1", "100", "--nb-range", "0", "100", "--results",
       "{d}/t.jsonl"], "a grid of 10100 scans is more than 2000"),
     (["tune", "--workers", "0", "--results", "{d}/w/t.jsonl"], "workers = 0"),
@@ -61,25 +84,70 @@ CASES = [
 ]
 
 
+@pytest.fixture
+def no_work(monkeypatch):
+    """Any design, scan or servo tick fails the test: a refusal must come before them."""
+    import afmsim.scan
+    from afmsim.plant import Plant
+
+    def work(*args, **kwargs):
+        raise AssertionError("work started before the refusal")
+
+    for name in ("design_for_scan", "scan"):
+        monkeypatch.setattr(afmsim.scan, name, work)
+    monkeypatch.setattr(Plant, "step", work)
+
+
 @pytest.mark.parametrize("argv,message", CASES, ids=[" ".join(c[0][:3]) for c in CASES])
-def test_bad_input_is_one_line_before_any_work(files, argv, message, capsys, tmp_path):
+def test_bad_input_is_one_line_before_any_work(files, argv, message, capsys, tmp_path,
+                                               no_work):
     argv = [a.format(d=files) for a in argv]
     if argv[0] == "scan" and "--out" not in argv:
         argv += ["--out", str(tmp_path / "out")]
-    t0 = time.perf_counter()
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("afmsim: error: "), err
     assert message in err[0]
-    assert time.perf_counter() - t0 < 20  # refused up front, not after a run
     if "workers" in message:  # nothing made either
         assert not (files / "w").exists() and not (files / "r").exists()
 
 
-def test_no_scheduler_answers(tmp_path, capsys):
+def test_no_scheduler_answers(tmp_path, capsys, no_work):
     argv = ["tune", "--scheduler", "tcp://127.0.0.1:1", "--results", str(tmp_path / "t.jsonl")]
     assert cli.main(argv) == 2
     assert "no Dask scheduler answers at tcp://127.0.0.1:1" in capsys.readouterr().err
+
+
+def test_scheduler_without_dask_names_the_extra(tmp_path, capsys, monkeypatch, no_work):
+    """Dask not installed (its import fails as a missing module's would): one line naming
+    the extra to install, before any design."""
+    for name in ("dask", "dask.distributed"):
+        monkeypatch.setitem(sys.modules, name, None)  # import then raises ImportError
+    argv = ["tune", "--scheduler", "tcp://127.0.0.1:1", "--results", str(tmp_path / "t.jsonl")]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["afmsim: error: a Dask scheduler needs the cluster extra: pip install "
+                   "'afmsim[cluster]'"]
+
+
+def test_a_long_run_is_announced_and_a_longer_one_forced():
+    """The size of a run from its tick count at the nominal rate, not from a measurement:
+    a day's ticks run (announced in one line); one more needs --force."""
+    import contextlib
+    import io
+
+    from afmsim.cli import common
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        common.check_run_size("--lines 5", common.MAX_TICKS, 1e6, force=False)
+        common.check_run_size("--lines 6", 1000, 1e3, force=False)  # 0.5 s: not announced
+    assert err.getvalue() == ("afmsim: --lines 5: 1.728e+08 servo ticks, about 24 h at a "
+                              "nominal 2000 ticks/s, 1 MB of memory\n")
+    with pytest.raises(ValueError, match="beyond the limit of a day .* give --force"):
+        common.check_run_size("--lines 7", common.MAX_TICKS + 1, 1e6, force=False)
+    with contextlib.redirect_stderr(io.StringIO()):
+        common.check_run_size("--lines 7", common.MAX_TICKS + 1, 1e6, force=True)
 
 
 def test_closed_pipe_is_quiet():
