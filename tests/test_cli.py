@@ -5,7 +5,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -164,33 +163,116 @@ def _ctrl_c_as_on_a_terminal() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def test_ctrl_c_keeps_the_scanned_lines(tmp_path):
-    """SIGINT in the middle of a long scan: one line naming what was kept, status 130;
-    the finished lines are in the images, summary.json says partial, and the recording
-    reads back."""
+def test_closed_stdout_finishes_the_scan(tmp_path):
+    """afmsim scan | head -1: the reader goes after the first line, the scan goes on to
+    its end and writes its results (only what it prints is lost), status 0."""
     import json
 
     out = tmp_path / "scan"
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    p = subprocess.Popen([sys.executable, "-m", "afmsim.cli", "scan", "--lines", "400",
-                          "--out", str(out)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
-                         preexec_fn=_ctrl_c_as_on_a_terminal)
-    # wait for the first progress line of the scan itself (the design comes first)
-    for line in p.stderr:
-        if line.startswith("scanning:"):
-            break
-    time.sleep(1.0)
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=60)
-    assert p.returncode == 130
-    last = err.strip().splitlines()[-1]
-    assert last.startswith("afmsim: interrupted; the finished lines are in")
-    assert "Traceback" not in err
+    r = subprocess.run(f"{sys.executable} -m afmsim.cli scan --lines 1 --pixels 16 --rrd none "
+                       f"--out {out} | head -1; exit ${{PIPESTATUS[0]}}", shell=True,
+                       executable="/bin/bash", capture_output=True, text=True, timeout=300,
+                       cwd="/")
+    assert r.returncode == 0 and r.stdout == "controller design:\n", r.stderr
+    assert "Traceback" not in r.stderr
     summary = json.loads((out / "summary.json").read_text())["summary"]
-    assert summary["partial"] is True and 0 < summary["lines_done"] < 400
-    img = np.load(out / "trace_height_sensor_m.npy")
+    assert "partial" not in summary and summary["cse"] > 0
+    assert np.isfinite(np.load(out / "trace_height_sensor_m.npy")).all()
+    assert (out / "images.gwy").is_file()
+
+
+def test_compare_on_a_flat_answers_with_honest_gains(tmp_path, capsys):
+    """On a flat the PI's error sits at its rounding floor (1e-20 m) and its force never
+    exceeds the nominal: no division by zero, no gain of millions of percent; the title
+    names the flat; each scan is recorded in its own folder."""
+    import re
+
+    out = tmp_path / "cmp"
+    assert cli.main(["scan", "--compare", "--sample", "flat", "--lines", "2", "--pixels", "16",
+                     "--out", str(out)]) == 0
+    table = capsys.readouterr().out.split("RC gain\n")
+    assert table[0].splitlines()[-2].startswith("scan of flat, 2 lines")
+    rows = {r[:38].strip(): r[38:] for r in table[1].splitlines() if not r.startswith("res")}
+    assert rows["true force above nominal (nN)"].split()[-3:] == ["-", "(PI:", "0)"]
+    for label, row in rows.items():
+        gain = row.split()[2:]
+        if gain[-1] == "%":  # a percentage only where it is a readable one
+            assert abs(float(gain[0])) <= 1000, (label, row)
+        else:
+            assert gain[0] == "x" and gain[-2:] == ["of", "PI"] or gain[0] == "-", (label, row)
+    assert re.search(r"error RMS \(nm\) .* x [0-9.e+]+ of PI", table[1])
+    for sub in ("pi", "pirc"):
+        assert (out / sub / "scan.rrd").stat().st_size > 0
+
+
+def test_ctrl_c_before_the_first_line_says_nothing_was_scanned(tmp_path, monkeypatch,
+                                                             capsys):
+    """A Ctrl-C during the first line (here raised from its compiled run): one line that
+    says no line was finished, not that images were kept."""
+    import json
+
+    import afmsim.loop
+    import afmsim.scan
+    from afmsim import experiments
+    from afmsim.plant import Plant
+
+    design = experiments.design_for_stage(Plant())  # the scan's identification not needed
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(afmsim.scan, "design_for_scan", lambda *a, **k: design)
+    monkeypatch.setattr(afmsim.loop, "run_line", interrupted)
+    out = tmp_path / "scan"
+    assert cli.main(["scan", "--lines", "2", "--rrd", "none", "--out", str(out)]) == 130
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last == f"afmsim: interrupted; no line was finished; the nb phase plot " \
+                   f"{out / 'nb_phase.png'}"
+    assert json.loads((out / "summary.json").read_text())["summary"]["lines_done"] == 0
+
+
+def _ticks_shown(err: str, label: str) -> int:
+    """The most servo ticks a progress line of `label` showed (0: none)."""
+    import re
+
+    found = re.findall(rf"^{re.escape(label)}: .*\((\d+)/\d+ tick\)", err, re.M)
+    return max(map(int, found), default=0)
+
+
+def _interrupt_after_a_line(argv: list[str], cwd, labels: tuple[str, ...]):
+    """Run the CLI, wait until its progress shows a finished line (a progress line of one
+    of labels with ticks done), send SIGINT; its status and stderr."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-m", "afmsim.cli", *argv], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True, env=env, cwd=cwd,
+                         preexec_fn=_ctrl_c_as_on_a_terminal)
+    seen = []
+    for line in p.stderr:
+        seen.append(line)
+        if any(_ticks_shown(line, label) for label in labels):
+            break
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=300)
+    return p.returncode, "".join(seen) + err
+
+
+def test_ctrl_c_keeps_the_scanned_lines(tmp_path):
+    """SIGINT in the middle of a long scan: one line naming what was kept, status 130;
+    every line the progress showed finished is in the images, summary.json says partial,
+    and the recording reads back."""
+    import json
+
+    out = tmp_path / "scan"
+    rc, err = _interrupt_after_a_line(["scan", "--lines", "400", "--out", str(out)], tmp_path,
+                                      ("scanning",))
+    assert rc == 130, err
+    summary = json.loads((out / "summary.json").read_text())["summary"]
     done = summary["lines_done"]
+    assert summary["partial"] is True and _ticks_shown(err, "scanning") // 1429 <= done < 400
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"afmsim: interrupted; {done} of 400 lines in {out}/")
+    assert "Traceback" not in err
+    img = np.load(out / "trace_height_sensor_m.npy")
     assert np.isfinite(img[:done]).all() and np.isnan(img[done + 1:]).all()
     from pathlib import Path
 
@@ -207,12 +289,12 @@ def test_compare_on_two_processes_matches_one_after_the_other(tmp_path, monkeypa
     from afmsim.cli import scanning
 
     monkeypatch.setattr(scanning, "COMPARE_PARALLEL_TICKS", 0)
-    argv = ["scan", "--compare", "--lines", "2", "--pixels", "32"]
+    argv = ["scan", "--compare", "--lines", "2", "--pixels", "32", "--rrd", "none"]
     assert cli.main(argv + ["--out", str(tmp_path / "two")]) == 0
-    two = capsys.readouterr().out
+    two = capsys.readouterr().out.split("results:")[0]
     monkeypatch.setattr(os, "cpu_count", lambda: 1)
     assert cli.main(argv + ["--out", str(tmp_path / "one")]) == 0
-    assert capsys.readouterr().out == two
+    assert capsys.readouterr().out.split("results:")[0] == two
     for sub in ("pi", "pirc"):
         files = sorted((tmp_path / "one" / sub).glob("*.npy"))
         assert files
@@ -221,26 +303,22 @@ def test_compare_on_two_processes_matches_one_after_the_other(tmp_path, monkeypa
 
 
 def test_ctrl_c_during_compare_keeps_both_scans_lines(tmp_path):
-    """SIGINT while both scans of --compare run on their processes: each stops at the end
-    of its line and keeps what it scanned (summary.json marked partial); one line, 130."""
+    """SIGINT while both scans of --compare run on their processes, once a line shows
+    finished: each stops at the end of its line and keeps at least every line its
+    progress showed (summary.json marked partial), and the one line says how many."""
     import json
 
     if (os.cpu_count() or 1) < 2:
         pytest.skip("--compare runs its scans one after the other on one core")
     out = tmp_path / "cmp"
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    p = subprocess.Popen([sys.executable, "-m", "afmsim.cli", "scan", "--compare", "--lines",
-                          "400", "--out", str(out)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
-                         preexec_fn=_ctrl_c_as_on_a_terminal)
-    for line in p.stderr:  # the first progress line of a scan
-        if line.startswith(("PI:", "PI+RC:")):
-            break
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=120)
-    assert p.returncode == 130, err
-    assert err.strip().splitlines()[-1].startswith("afmsim: interrupted; the finished lines")
-    assert "Traceback" not in err
-    for sub in ("pi", "pirc"):
+    rc, err = _interrupt_after_a_line(["scan", "--compare", "--lines", "40", "--pixels", "32",
+                                       "--out", str(out)], tmp_path, ("PI", "PI+RC"))
+    assert rc == 130, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("afmsim: interrupted; PI: ") and "Traceback" not in err
+    for sub, label in (("pi", "PI"), ("pirc", "PI+RC")):
         summary = json.loads((out / sub / "summary.json").read_text())["summary"]
-        assert summary["partial"] is True and 0 < summary["lines_done"] < 400
+        done = summary["lines_done"]
+        assert summary["partial"] is True and done < 40
+        assert done >= _ticks_shown(err, label) // 1429  # no line shown finished is lost
+        assert f"{label}: {done} of 40 lines in {out / sub}/" in last
