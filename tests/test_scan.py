@@ -72,6 +72,28 @@ def test_interrupted_scan_keeps_finished_lines(plant_design, tmp_path):
     assert np.isfinite(img[:2]).all() and np.isnan(img[2:]).all()
 
 
+def test_an_interrupt_from_progress_keeps_the_line_it_reported(plant_design, tmp_path):
+    """progress(n) comes after the line is kept: an interrupt raised in it (as --compare's
+    workers raise theirs) loses none of the lines it reported."""
+    import json
+
+    plant, d = plant_design
+    reported = []
+
+    def progress(n):
+        reported.append(n)
+        if len(reported) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        scan(plant, ScanConfig(lines=4, size_m=0.5e-6, pixels=16), design=d, out=tmp_path,
+             progress=progress)
+    summary = json.loads((tmp_path / "summary.json").read_text())["summary"]
+    assert summary["lines_done"] == 2 and np.isfinite(summary["cse"])
+    img = np.load(tmp_path / "trace_height_sensor_m.npy")
+    assert np.isfinite(img[:2]).all() and np.isnan(img[2:]).all()
+
+
 @pytest.mark.parametrize("kwargs,fragment", [
     ({"speed_m_s": 0.0}, "speed"),
     ({"speed_m_s": -1e-6}, "speed"),

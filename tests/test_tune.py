@@ -74,3 +74,19 @@ def test_best_on_an_edge_widens_the_range_or_says_so(design):
     w = tune(design, CFG, nq_range=(2, 3), nb_range=(4, 4), start=(3, 4), workers=2,
              max_rounds=2)
     assert w.nq_range[1] > 3 and w.best[0] > 3
+
+
+def test_a_scheduler_without_dask_names_the_extra(design, monkeypatch):
+    """Dask missing (its import fails as a missing module's does): a ValueError naming the
+    extra that installs it, from the up-front check and from tune alike."""
+    import sys
+
+    from afmsim.tune import check_scheduler
+
+    for name in ("dask", "dask.distributed"):
+        monkeypatch.setitem(sys.modules, name, None)
+    with pytest.raises(ValueError, match=r"pip install 'afmsim\[cluster\]'"):
+        check_scheduler("tcp://127.0.0.1:1")
+    with pytest.raises(ValueError, match=r"pip install 'afmsim\[cluster\]'"):
+        tune(design, CFG, nq_range=(7, 7), nb_range=(4, 4), scheduler="tcp://127.0.0.1:1")
+    check_scheduler(None)  # local processes: nothing to check
