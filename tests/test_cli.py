@@ -53,11 +53,13 @@ CASES = [
     (["scan", "--size", "2"], "--size 2 m exceeds the scanner's x travel"),
     (["scan", "--pixels", "1000"], "fewer than 2 per pixel of --pixels 1000"),
     (["scan", "--lines", "0"], "--lines 0 must be >= 1"),
-    (["scan", "--lines", "1000000000"], "--lines 1000000000: 1.429e+12 servo ticks, about "
+    (["scan", "--lines", "1000000000"], "--lines 1000000000 of 1429 servo ticks (--size 3e-06 "
+     "m at --speed 2.1e-05 m/s): 1.429e+12 servo ticks, about "
      "22.6 years at a nominal 2000 ticks/s, 91.5 TB of memory, 18.4 TB on disk, beyond the "
      "limit of a day (1.728e+08 ticks); give --force"),
     (["scan", "--lines", "1000000000", "--force"], "more memory than this machine's"),
-    (["scan", "--compare", "--lines", "1000000000"], "(two scans): 2.858e+12 servo ticks"),
+    (["scan", "--compare", "--lines", "1000000000"],
+     "--lines 1000000000 (two scans) of 1429 servo ticks"),
     (["scan", "--compare", "--controller", "pi"], "--controller pi with --compare"),
     (["scan", "--compare", "--rrd", "{d}/one.rrd"], "one.rrd with --compare: each scan is "
      "recorded in its own folder"),
@@ -75,7 +77,10 @@ CASES = [
     (["tune", "--lines", "1", "--results", "{d}/t.jsonl"],
      "--lines 1: tuning needs scans of at least 2 lines"),
     (["tune", "--lines", "1000000", "--results", "{d}/t.jsonl"],
-     "--lines 1000000 (each scan): 1.429e+09 servo ticks"),
+     "--lines 1000000 (each scan) of 1429 servo ticks (--size 3e-06 m at --speed 2.1e-05 "
+     "m/s): 1.429e+09 servo ticks"),
+    (["tune", "--speed", "1e-300", "--results", "{d}/t.jsonl"],
+     "--lines 3 (each scan) of 3e+298 servo ticks (--size 3e-06 m at --speed 1e-300 m/s)"),
     (["tune", "--grid", "--nq-range", "1", "100", "--nb-range", "0", "100", "--results",
       "{d}/t.jsonl"], "a grid of 10100 scans is more than 2000"),
     (["tune", "--workers", "0", "--results", "{d}/w/t.jsonl"], "workers = 0"),

@@ -116,11 +116,15 @@ def _check_scan_size(args: argparse.Namespace, plant, cfg, out, scans: int = 1,
     """common.check_run_size for `scans` scans of cfg (which: the words that say so),
     `at_once` of them at a time, their images on disk in the folder out (None: in memory,
     each scan's own, as tune's)."""
-    ticks = scans * cfg.lines * _ticks_per_line(plant, cfg)
+    n = _ticks_per_line(plant, cfg)
+    ticks = scans * cfg.lines * n
     image_bytes = cfg.lines * cfg.pixels * SCAN_BYTES_PER_PIXEL
     per_scan = ticks // scans * SCAN_BYTES_PER_TICK + (image_bytes if out is None else 0)
-    common.check_run_size(f"--lines {args.lines}{which}", ticks, at_once * per_scan,
-                          args.force, scans * image_bytes if out is not None else 0.0, out)
+    per_line = str(n) if n < 1e6 else f"{n:.4g}"
+    what = (f"--lines {args.lines}{which} of {per_line} servo ticks (--size {args.size:g} m at "
+            f"--speed {args.speed:g} m/s)")
+    common.check_run_size(what, ticks, at_once * per_scan, args.force,
+                          scans * image_bytes if out is not None else 0.0, out)
 
 
 def _recorded_scan(plant, cfg, design, out, rrd, spawn: bool, options: dict, progress):
@@ -406,12 +410,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
     plant = Plant(args.model, probe=common.probe_overrides(args))
     cfg = _scan_config(args, plant)
     _check_tune_args(args, _ticks_per_line(plant, cfg))
-    _check_scan_size(args, plant, cfg, None, at_once=args.workers or os.cpu_count() or 1,
-                     which=" (each scan)")
     tn.check_scheduler(args.scheduler)
     results = common.output_file(args.results)
     rrd = None if args.rrd == "none" else common.output_file(
         args.rrd or results.with_suffix(".rrd"))
+    _check_scan_size(args, plant, cfg, None, at_once=args.workers or os.cpu_count() or 1,
+                     which=" (each scan)")
     design = design_for_scan(plant, cfg, **common.design_kwargs(args))
     common.print_design(design)
     nq_range = tuple(args.nq_range) if args.nq_range else None
