@@ -532,7 +532,8 @@ def add_parsers(sub) -> None:
                     help="run even beyond a day's estimated time (at a nominal "
                          f"{common.NOMINAL_TICKS_PER_S} servo ticks/s)")
     sc.add_argument("--out", default="afmsim-out/scan", help="output folder")
-    sc.add_argument("--rrd", default="", help="recording path (default OUT/scan.rrd; 'none': off)")
+    sc.add_argument("--rrd", default="", help="recording path (default OUT/scan.rrd, with "
+                    "--compare OUT/pi/scan.rrd and OUT/pirc/scan.rrd; 'none': off)")
     sc.add_argument("--spawn", action="store_true", help="also open a live rerun viewer")
     tu = sub.add_parser("tune", help="search the RC advances nb, nq minimising the CSE "
                                      "(iterative as the paper, or --grid), scans in parallel")
