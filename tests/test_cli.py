@@ -268,14 +268,14 @@ def test_ctrl_c_keeps_the_scanned_lines(tmp_path):
     import json
 
     out = tmp_path / "scan"
-    rc, err = _interrupt_after_a_line(["scan", "--lines", "400", "--out", str(out)], tmp_path,
-                                      ("scanning",))
+    rc, err = _interrupt_after_a_line(["scan", "--lines", "40", "--out", str(out)], tmp_path,
+                                      ("scanning",))  # (a progress line every 2 lines)
     assert rc == 130, err
     summary = json.loads((out / "summary.json").read_text())["summary"]
     done = summary["lines_done"]
-    assert summary["partial"] is True and _ticks_shown(err, "scanning") // 1429 <= done < 400
+    assert summary["partial"] is True and 1 <= _ticks_shown(err, "scanning") // 1429 <= done < 40
     last = err.strip().splitlines()[-1]
-    assert last.startswith(f"afmsim: interrupted; {done} of 400 lines in {out}/")
+    assert last.startswith(f"afmsim: interrupted; {done} of 40 lines in {out}/")
     assert "Traceback" not in err
     img = np.load(out / "trace_height_sensor_m.npy")
     assert np.isfinite(img[:done]).all() and np.isnan(img[done + 1:]).all()
