@@ -26,7 +26,7 @@ from gymnasium import spaces
 from afmsim import experiments, samples
 from afmsim.plant import Plant
 from afmsim.samples import HeightMap
-from afmsim.scan import ScanConfig, _engage, _line_path, operating_point
+from afmsim.scan import ScanConfig, engage_probe, line_path, operating_point
 
 ENV_ID = "afmsim/ZScan-v0"
 
@@ -41,8 +41,7 @@ def _named_sample(name: str) -> HeightMap | None:
     if name == "grating":
         return None  # the model's default grating
     if name == "rotated":
-        return samples.grating(angle_rad=math.pi / 4, half_x_m=4e-6, half_y_m=4e-6,
-                               pixel_m=10e-9)
+        return samples.rotated_grating()
     if name == "step":
         return samples.step(82.5e-9, half_x_m=3e-6, pixel_m=5e-9)
     raise ValueError(f"sample {name!r} is not one of {', '.join(SAMPLE_NAMES)}")
@@ -99,9 +98,8 @@ class ZScanEnv(gym.Env):
         self.plant = self._plant(self.samples[0])
         p = self.plant
         self.n, self.setpoint_m, _ = operating_point(p, self.config)
-        a_free = float(p.config["free_amplitude"])
-        k, q = float(p.config["k"]), float(p.config["q"])
-        self.nominal_force_n = math.sqrt(a_free**2 - self.setpoint_m**2) * k / q
+        a_free = p.probe_constants.free_amplitude_m
+        self.nominal_force_n = p.probe_constants.nominal_force_n(self.setpoint_m)
         zlo, zhi = p.travel_m["stage_z"]
         reach = max(abs(v) for ax in ("scanner_x", "scanner_y") for v in p.travel_m[ax])
         self.action_space = spaces.Box(zlo, zhi, shape=(1,), dtype=np.float64)
@@ -109,7 +107,7 @@ class ZScanEnv(gym.Env):
             np.array([self.setpoint_m - 4 * a_free, -math.pi, zlo, -reach, -reach]),
             np.array([self.setpoint_m, math.pi, zhi, reach, reach]), dtype=np.float64)
         self._tick = 0
-        self._x = _line_path(self.config, self.n)
+        self._x = line_path(self.config, self.n)
         cfg = self.config
         self._y = (np.linspace(-cfg.height_m / 2, cfg.height_m / 2, cfg.lines) + cfg.center_m[1]
                    if cfg.lines > 1 else np.array([cfg.center_m[1]]))
@@ -145,7 +143,7 @@ class ZScanEnv(gym.Env):
         self.n, self.setpoint_m, self.z0_m = operating_point(p, cfg)
         lo, hi = p.travel_m["stage_z"]
         self.controller = d.controller(self.n, False, self.z0_m - hi, self.z0_m - lo)
-        m, self.engage = _engage(p, self.controller, cfg, self.setpoint_m, self.z0_m,
+        m, self.engage = engage_probe(p, self.controller, cfg, self.setpoint_m, self.z0_m,
                                  -self._x[0], -self._y[0])
         self._tick = 0
         self._last = m

@@ -389,6 +389,14 @@ _SSC = "http://ssp-standard.org/SSP1/SystemStructureCommon"
 _SSD = "http://ssp-standard.org/SSP1/SystemStructureDescription"
 
 
+def _servo_period_s() -> float:
+    """The closed loop's communication step: the plant FMU's servo period, the built-in
+    model's (its MJCF)."""
+    from afmsim.plant import probe_defaults
+
+    return float(probe_defaults()["servo_period"])
+
+
 def system_description(fmus: dict[str, Path], step_s: float, stop_s: float) -> str:
     """SystemStructure.ssd (SSP 1.0) of the closed loop: a Component per FMU (fmus:
     {"plant": path, "controller": path}, FMI 2.0) with the connected inputs and every
@@ -439,7 +447,7 @@ def build_ssp(out_dir: str | Path, fmus: dict[str, Path] | None = None,
     out.mkdir(parents=True, exist_ok=True)
     if fmus is None:
         fmus = {m: build_fmu(m, "2.0", out) for m in ("plant", "controller")}
-    ssd = system_description(fmus, 2e-4, stop_s)
+    ssd = system_description(fmus, _servo_period_s(), stop_s)
     path = out / SSP_NAME
     part = path.with_suffix(".ssp.part")
     with zipfile.ZipFile(part, "w", zipfile.ZIP_DEFLATED) as z:
@@ -483,7 +491,7 @@ def build_container(out_dir: str | Path, fmus: dict[str, Path] | None = None) ->
         fmus = {m: build_fmu(m, "2.0", out) for m in ("plant", "controller")}
     names = {m: Path(fmus[m]).name for m in ("plant", "controller")}
     desc = {
-        "name": CONTAINER_NAME, "step_size": 2e-4, "mt": False, "sequential": False,
+        "name": CONTAINER_NAME, "step_size": _servo_period_s(), "mt": False, "sequential": False,
         "auto_link": False, "auto_input": False, "auto_output": False,
         "fmu": [names["controller"], names["plant"]],
         "link": [[names[a], ac, names[b], bc] for a, ac, b, bc in SSP_CONNECTIONS],

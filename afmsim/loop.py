@@ -80,11 +80,12 @@ def _library() -> ctypes.CDLL:
 
 
 def _layout(plant: Plant) -> tuple[_LoopPlant, np.ndarray]:
-    meas = np.ascontiguousarray(plant._measure_idx, dtype=np.intc)
+    meas = np.ascontiguousarray(plant.measurement_index, dtype=np.intc)
     (z_lo, z_hi), (x_lo, x_hi), (y_lo, y_hi) = (plant.travel_m[n] for n in
                                                 ("stage_z", "scanner_x", "scanner_y"))
-    layout = _LoopPlant(plant.steps_per_tick, plant._act["stage_z"], plant._act["scanner_x"],
-                        plant._act["scanner_y"], z_lo, z_hi, x_lo, x_hi, y_lo, y_hi,
+    act = plant.actuators
+    layout = _LoopPlant(plant.steps_per_tick, act["stage_z"], act["scanner_x"],
+                        act["scanner_y"], z_lo, z_hi, x_lo, x_hi, y_lo, y_hi,
                         len(meas), meas.ctypes.data_as(ctypes.POINTER(ctypes.c_int)))
     return layout, meas
 
@@ -129,7 +130,7 @@ def run(plant: Plant, ctrl: PIRC, reference_m: np.ndarray, field: str, offset_m:
     i = fail.value
     if code == _COMMAND:
         xs, ys = (None if c is None else float(c[i]) for c in cmds)
-        plant._commands(float(z[i]), xs, ys)  # raises its own error
+        plant.check_commands(float(z[i]), xs, ys)  # raises its own error
         raise RuntimeError(f"afm_loop_run refused tick {i} with commands in range")
     if code == _DIVERGED:
         raise diverged_error(float(rows[i, 0]))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -12,8 +13,26 @@ def cse(error_m: np.ndarray, sample_time_s: float, speed_m_s: float, step_height
     """Cumulative scan error, Eq. 11: sum(|e| Ts v) / (h w) (dimensionless)."""
     if not (step_height_m > 0 and step_width_m > 0):
         raise ValueError("step height and width must be > 0 m")
-    return float(np.sum(np.abs(error_m)) * sample_time_s * speed_m_s
-                 / (step_height_m * step_width_m))
+    return cse_of_sum(float(np.sum(np.abs(error_m))), sample_time_s, speed_m_s, step_height_m,
+                      step_width_m)
+
+
+def cse_of_sum(abs_error_sum_m: float, sample_time_s: float, speed_m_s: float,
+               step_height_m: float, step_width_m: float) -> float:
+    """Eq. 11 from the sum of |e| (m) over the scan's ticks, as a scan accumulates it."""
+    return abs_error_sum_m * sample_time_s * speed_m_s / (step_height_m * step_width_m)
+
+
+def rc_gain_text(pi: float, pirc: float) -> str:
+    """The RC's improvement on a metric where lower is better, as the tables print it:
+    "+12.3 %" (1 - PI+RC / PI); "- (PI: 0)" where the PI's value is 0 (no relative change
+    from zero: a force never above nominal, no period beyond the contact law); and where
+    PI+RC is more than ten times the PI (a PI at its rounding floor, as on a flat),
+    the ratio ("x 5.7e+06 of PI"), which a percentage of millions would hide."""
+    if pi == 0 or not (math.isfinite(pi) and math.isfinite(pirc)):
+        return "- (PI: 0)" if pi == 0 else "- (not finite)"
+    ratio = pirc / pi
+    return f"x {ratio:.3g} of PI" if ratio > 10 else f"{100 * (1 - ratio):+.1f} %"
 
 
 def nominal_force(free_amplitude_m: float, setpoint_m: float, k_n_m: float, q: float) -> float:

@@ -1,7 +1,8 @@
-"""Worker processes for runs that do not depend on each other (reproduce's scans and
-images, scan --compare): spawned, not forked, since the parent may hold threads (rerun's)
-that a fork would copy in whatever state they are in; and deaf to Ctrl-C from birth, so
-that the parent alone decides what an interruption keeps."""
+"""Worker processes for runs that do not depend on each other (tune's scans, reproduce's
+scans and images, scan --compare), one kind of pool for all three: spawned, not forked,
+since the parent may hold threads (rerun's) that a fork would copy in whatever state they
+are in; and deaf to Ctrl-C from birth, so that the parent alone decides what an
+interruption keeps."""
 
 from __future__ import annotations
 

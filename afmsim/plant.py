@@ -21,7 +21,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from afmsim import _native
+from afmsim import _native, metrics
+from afmsim.parameters import PROBE_KEYS, check_tip_fits, validate_probe_config
 from afmsim.samples import HeightMap
 
 #: Values of the probe sensor, in the plugin's order (afm_plugin.h, OUT_*).
@@ -85,6 +86,20 @@ MEASUREMENT_FIELDS = tuple(f.name for f in fields(Measurement))
 
 
 @dataclass(frozen=True)
+class ProbeConstants:
+    """The probe's constants that the scan's figures use, read once from Plant.config."""
+
+    free_amplitude_m: float
+    k_n_m: float
+    q: float
+    tip_radius_m: float
+
+    def nominal_force_n(self, setpoint_m: float) -> float:
+        """metrics.nominal_force of this probe at the amplitude setpoint (m), N."""
+        return metrics.nominal_force(self.free_amplitude_m, setpoint_m, self.k_n_m, self.q)
+
+
+@dataclass(frozen=True)
 class Parameter:
     """One physical parameter of the plant, with its unit and where it comes from."""
 
@@ -92,108 +107,6 @@ class Parameter:
     value: Any
     unit: str
     description: str
-
-
-# Probe plugin configuration: key -> (unit, description, check). check(value) returns
-# an error message or None. The defaults live in models/afm.xml.
-def _num(lo=None, hi=None, lo_open=False, hi_open=False, integer=False):
-    def check(v: Any) -> str | None:
-        if isinstance(v, bool):  # float(True) is 1: a flag is not a quantity
-            return f"{v!r} is not a number"
-        try:
-            x = float(v)
-        except (TypeError, ValueError):
-            return f"{v!r} is not a number"
-        if not math.isfinite(x):
-            return f"{v!r} is not finite"
-        if integer and x != int(x):
-            return f"{v!r} is not a whole number"
-        if lo is not None and (x <= lo if lo_open else x < lo):
-            return f"{x!r} must be {'>' if lo_open else '>='} {lo!r}"
-        if hi is not None and (x >= hi if hi_open else x > hi):
-            return f"{x!r} must be {'<' if hi_open else '<='} {hi!r}"
-        return None
-
-    return check
-
-
-def _choice(*options: str):
-    def check(v: Any) -> str | None:
-        return None if v in options else f"{v!r} is not one of {', '.join(options)}"
-
-    return check
-
-
-def _list(check_item):
-    def check(v: Any) -> str | None:
-        items = str(v).split()
-        for it in items:
-            msg = check_item(it)
-            if msg:
-                return msg
-        return None
-
-    return check
-
-
-PROBE_KEYS: dict[str, tuple[str, str, Any]] = {
-    "mode": ("", "fast (plugin-integrated cantilever) or reference (MuJoCo joint)",
-             _choice("fast", "reference")),
-    "force_model": ("", "tip-sample force model", _choice("dmt", "hertz", "lj", "jkr")),
-    "tip_radius": ("m", "tip radius R (the apex sphere; at most half the sample "
-                   "heightfield's longer side)", _num(0, lo_open=True)),
-    "tip_shape": ("", "sphere, or cone (capped by the apex sphere, tangent to it)",
-                  _choice("sphere", "cone")),
-    "cone_half_angle": ("rad", "the cone's half-angle from its axis (tip_shape cone)",
-                        _num(0, math.pi / 2, True, True)),
-    "tip_youngs_modulus": ("Pa", "tip Young's modulus", _num(0, lo_open=True)),
-    "tip_poisson_ratio": ("", "tip Poisson ratio", _num(-1, 0.5, True, True)),
-    "sample_youngs_modulus": ("Pa", "sample Young's modulus", _num(0, lo_open=True)),
-    "sample_poisson_ratio": ("", "sample Poisson ratio", _num(-1, 0.5, True, True)),
-    "hamaker": ("J", "Hamaker constant H", _num(0)),
-    "a0": ("m", "intermolecular distance a0", _num(0, lo_open=True)),
-    "viscosity": ("Pa s", "Kelvin-Voigt viscosity (dmt, hertz)", _num(0)),
-    "work_of_adhesion": ("J/m^2", "JKR work of adhesion (default H / (12 pi a0^2))",
-                         _num(0, lo_open=True)),
-    "f0": ("Hz", "first resonance frequency", _num(0, lo_open=True)),
-    "k": ("N/m", "first-mode stiffness", _num(0, lo_open=True)),
-    "q": ("", "first-mode quality factor", _num(0.5, lo_open=True)),
-    "nmodes": ("", "number of eigenmodes", _num(1, 4, integer=True)),
-    "mode_frequency_ratios": ("", "f_n / f_1 for modes 2.. (Euler-Bernoulli default)",
-                              _list(_num(0, lo_open=True))),
-    "mode_stiffness_ratios": ("", "k_n / k_1 for modes 2.. (default (f_n/f_1)^2)",
-                              _list(_num(0, lo_open=True))),
-    "mode_q": ("", "Q of modes 2.. (default Q_1 f_n / f_1)", _list(_num(0.5, lo_open=True))),
-    "mode_drive_ratios": ("", "drive force on modes 2.. relative to mode 1 (default 0)",
-                          _list(_num())),
-    "free_amplitude": ("m", "free amplitude the drive gives at resonance", _num(0)),
-    "drive_frequency": ("Hz", "drive frequency (default f0)", _num(0, lo_open=True)),
-    "burst_samples": ("", "raw deflection samples kept (at the demodulator rate)",
-                      _num(0, 1e7, integer=True)),
-    "lockin_order": ("", "lock-in low-pass order", _num(1, 8, integer=True)),
-    "lockin_bandwidth": ("Hz", "lock-in low-pass -3 dB bandwidth", _num(0, lo_open=True)),
-    "rms_order": ("", "RMS-to-DC converter low-pass order", _num(1, 8, integer=True)),
-    "rms_bandwidth": ("Hz", "RMS-to-DC converter -3 dB bandwidth", _num(0, lo_open=True)),
-    "temperature": ("K", "thermal noise temperature (0: off)", _num(0)),
-    "seed": ("", "thermal noise seed", _num(0, 2**53, integer=True)),
-    "servo_period": ("s", "servo period T (at most 0.1 s: one step of the plant)",
-                     _num(0, 0.1, lo_open=True)),
-    "substeps_per_cycle": ("", "fine sub-steps per cycle of the drive or the fastest driven "
-                           "mode (integrator contact), of the highest mode (rk4-fixed)",
-                           _num(8)),
-    "coarse_ratio": ("", "fine sub-steps per coarse (free-flight) sub-step, at most (the "
-                     "contact integrator lowers it to sample the highest mode 2.5 times per "
-                     "cycle)",
-                     _num(1, integer=True)),
-    "fine_gap": ("m", "gap below which fine sub-steps are used", _num(0)),
-    "far_gap": ("m", "gap beyond which coarse sub-steps use the two-stage scheme", _num(0)),
-    "integrator": ("", "fast mode's sub-step rule: contact (per cycle of the tip's motion, "
-                   "undriven modes carried exactly) or rk4-fixed (per cycle of the highest "
-                   "mode)", _choice("contact", "rk4-fixed")),
-    "sample_geom": ("", "heightfield geom of the sample", lambda v: None),
-    "tip_site": ("", "site at the tip apex", lambda v: None),
-    "cantilever_joint": ("", "reference mode: the cantilever's slide joint", lambda v: None),
-}
 
 
 def probe_defaults(model: str | Path | None = None) -> dict[str, str]:
@@ -214,70 +127,6 @@ def reset_error(time_s: float) -> FloatingPointError:
     return FloatingPointError(f"the simulation became unstable near t = {time_s!r} s "
                               "(MuJoCo reset it); check the model's stiffness, damping "
                               "and timestep")
-
-
-def describe_tip(config: Mapping[str, str]) -> str:
-    """One line on the tip of a probe configuration (Plant.config)."""
-    r = float(config.get("tip_radius", "7e-9")) * 1e9
-    if config.get("tip_shape", "sphere") == "cone":
-        deg = math.degrees(float(config.get("cone_half_angle", "0.3490658503988659")))
-        return f"tip: cone of {deg:.4g} deg half-angle on an apex sphere of R = {r:g} nm"
-    return f"tip: sphere of R = {r:g} nm"
-
-
-def _format(v: Any) -> str:
-    if isinstance(v, str):
-        return v
-    if isinstance(v, (list, tuple)):
-        return " ".join(_format(x) for x in v)
-    return repr(float(v)) if not isinstance(v, bool) else str(int(v))
-
-
-def validate_probe_config(config: Mapping[str, Any]) -> dict[str, str]:
-    """Check probe overrides and return them as plugin config strings.
-
-    Raises ValueError naming the key, the value and the limit.
-    """
-    out: dict[str, str] = {}
-    for key, value in config.items():
-        if key not in PROBE_KEYS:
-            known = ", ".join(sorted(PROBE_KEYS))
-            raise ValueError(f"unknown probe parameter {key!r}; known: {known}")
-        if isinstance(value, (str, numbers.Real)):  # numbers are checked as numbers
-            msg = PROBE_KEYS[key][2](value)
-        elif isinstance(value, (list, tuple)):  # lists as the config string they become
-            msg = next((f"{x!r} is not a number" for x in value
-                        if isinstance(x, bool) or not isinstance(x, (numbers.Real, str))), None)
-            msg = msg or PROBE_KEYS[key][2](_format(value))
-        else:
-            msg = f"{value!r} is not a number, a string or a list"
-        if msg:
-            raise ProbeParameterError(key, value, msg)
-        out[key] = _format(value)
-    return out
-
-
-class ProbeParameterError(ValueError):
-    """A probe parameter refused: its key, the value given and why (the message names all
-    three; the command line names the option the user typed instead)."""
-
-    def __init__(self, key: str, value: Any, reason: str) -> None:
-        super().__init__(f"probe parameter {key}={value!r}: {reason}")
-        self.probe_key, self.value, self.reason = key, value, reason
-
-    def __reduce__(self):  # across processes as it was raised
-        return type(self), (self.probe_key, self.value, self.reason)
-
-
-def check_tip_fits(tip_radius: Any, half_x_m: float, half_y_m: float) -> None:
-    """Refuse an apex sphere (radius, m) wider than half the heightfield's longer side (a
-    line's profile may be 2 pixels deep): contact searches would cover all of it."""
-    limit = max(half_x_m, half_y_m)
-    if float(tip_radius) > limit:
-        raise ProbeParameterError(
-            "tip_radius", tip_radius,
-            f"the apex sphere must fit on the sample: at most {limit:g} m, half the longer "
-            f"side of its heightfield ({2 * half_x_m:g} x {2 * half_y_m:g} m)")
 
 
 def _finite(name: str, v: float) -> float:
@@ -421,16 +270,18 @@ class Plant:
 
     def _index(self) -> None:
         m = self.model
-        self._act = {n: m.actuator(n).id for n in ("scanner_x", "scanner_y", "stage_z")}
+        #: actuator ids by axis, and the sensordata index of each Measurement field after
+        #: its time (what the compiled loop steps the plant with)
+        self.actuators = {n: m.actuator(n).id for n in ("scanner_x", "scanner_y", "stage_z")}
         self.travel_m = {n: tuple(float(v) for v in m.actuator_ctrlrange[i])
-                         for n, i in self._act.items()}
+                         for n, i in self.actuators.items()}
         self._z_travel = self.travel_m["stage_z"]
-        self._z_ctrl = self._act["stage_z"]
+        self._z_ctrl = self.actuators["stage_z"]
         self._x_travel = self.travel_m["scanner_x"]
         self._y_travel = self.travel_m["scanner_y"]
-        self._stage_act = int(m.actuator_actadr[self._act["stage_z"]])
+        self._stage_act = int(m.actuator_actadr[self.actuators["stage_z"]])
         self._servo = None
-        inst = int(m.actuator_plugin[self._act["stage_z"]])
+        inst = int(m.actuator_plugin[self.actuators["stage_z"]])
         if inst >= 0:
             adr = int(m.plugin_stateadr[inst])
             n = int(m.plugin_statenum[inst])
@@ -439,7 +290,7 @@ class Plant:
         self._jnt = {n: m.joint(n) for n in ("scanner_x", "scanner_y", "stage_z")}
         self._sens = {n: m.sensor(n).adr[0] for n in ("stage_z", "scanner_x", "scanner_y")}
         self._probe_adr = m.sensor("probe").adr[0]
-        self._measure_idx = np.array(
+        self.measurement_index = np.array(
             [self._sens[n] for n in ("stage_z", "scanner_x", "scanner_y")]
             + list(range(self._probe_adr, self._probe_adr + len(PROBE_OUTPUTS))))
         if m.sensor("probe").dim[0] != len(PROBE_OUTPUTS):
@@ -465,11 +316,11 @@ class Plant:
         """Reset to rest: the stage and scanner held still at the given positions,
         the cantilever at rest, the demodulators empty, time zero."""
         mujoco.mj_resetData(self.model, self.data)
-        cmds = self._commands(stage_z_m, x_m, y_m)
+        cmds = self.check_commands(stage_z_m, x_m, y_m)
         for name, value in cmds.items():
             j = self._jnt[name]
             self.data.qpos[j.qposadr[0]] = value
-            self.data.ctrl[self._act[name]] = value
+            self.data.ctrl[self.actuators[name]] = value
         self._hold_stage(cmds["stage_z"])
         mujoco.mj_forward(self.model, self.data)
         return self.measure()
@@ -490,7 +341,10 @@ class Plant:
         s[adr + 2] = 0.0
         s[adr + 3:adr + n] = z
 
-    def _commands(self, z_m: float, x_m: float | None, y_m: float | None) -> dict[str, float]:
+    def check_commands(self, z_m: float, x_m: float | None, y_m: float | None
+                       ) -> dict[str, float]:
+        """The commands (m) by axis, each refused (ValueError, TypeError) where it is not a
+        finite number within its axis' travel; x_m, y_m of None are left out."""
         out = {"stage_z": _finite("z", z_m)}
         if x_m is not None:
             out["scanner_x"] = _finite("x", x_m)
@@ -515,18 +369,18 @@ class Plant:
         except TypeError:
             inside = False
         if not inside:
-            self._commands(z_m, x_m, y_m)  # raises the specific error
+            self.check_commands(z_m, x_m, y_m)  # raises the specific error
         ctrl = self.data.ctrl
         ctrl[self._z_ctrl] = z_m
         if x_m is not None or y_m is not None:
-            for name, value in self._commands(z_m, x_m, y_m).items():
-                ctrl[self._act[name]] = value
+            for name, value in self.check_commands(z_m, x_m, y_m).items():
+                ctrl[self.actuators[name]] = value
         t_end = self.data.time + (self.steps_per_tick - 0.5) * self.timestep_s
         mujoco.mj_step(self.model, self.data, nstep=self.steps_per_tick)
         # sensors at the new state (mj_step leaves them one MuJoCo step behind)
         mujoco.mj_fwdPosition(self.model, self.data)
         mujoco.mj_sensorPos(self.model, self.data)
-        v = self.data.sensordata[self._measure_idx].tolist()
+        v = self.data.sensordata[self.measurement_index].tolist()
         m = Measurement(float(self.data.time), *v)
         # every output, not only the sums that diverge first: a restored state with
         # absurd (finite) values can make one output overflow alone
@@ -540,7 +394,7 @@ class Plant:
 
     def measure(self) -> Measurement:
         """The current measurement (as returned by the last step)."""
-        v = self.data.sensordata[self._measure_idx].tolist()
+        v = self.data.sensordata[self.measurement_index].tolist()
         return Measurement(float(self.data.time), *v)
 
     # ------------------------------------------------------------------ drive, state
@@ -555,7 +409,8 @@ class Plant:
             a = _finite("free amplitude", free_amplitude_m)
             if a < 0:
                 raise ValueError(f"free_amplitude_m={a!r} must be >= 0")
-            force_n = float(self.config["k"]) * a / float(self.config["q"])
+            c = self.probe_constants
+            force_n = c.k_n_m * a / c.q
         if force_n is not None:
             f = _finite("drive force", force_n)
             s[self._scalar + _native.state_slot("drive_force")] = f
@@ -613,6 +468,13 @@ class Plant:
         mujoco.mj_forward(self.model, self.data)
 
     # ------------------------------------------------------------------ parameters
+    @property
+    def probe_constants(self) -> ProbeConstants:
+        """Free amplitude (m), k (N/m), Q and tip radius (m) of the probe as simulated."""
+        c = self.config
+        return ProbeConstants(float(c["free_amplitude"]), float(c["k"]), float(c["q"]),
+                              float(c["tip_radius"]))
+
     def parameters(self) -> list[Parameter]:
         """The plant's physical parameters with units (from the compiled model)."""
         m = self.model
@@ -684,7 +546,7 @@ class PlantBatch:
                 raise ValueError(
                     f"{name} command {c[bad][0]!r} m is beyond its travel [{lo!r}, {hi!r}] m"
                 )
-            self._ctrl[:, p._act[name]] = c
+            self._ctrl[:, p.actuators[name]] = c
         self.batch.step(nstep=p.steps_per_tick, stage=mujoco.mjtStage.mjSTAGE_ACC.value)
         sd = self._sensor
         out = {

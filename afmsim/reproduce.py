@@ -14,7 +14,6 @@ the saved data by `report_numbers`, which a test reruns.
 from __future__ import annotations
 
 import json
-import math
 import os
 import queue
 import signal
@@ -26,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from afmsim import control, experiments, figures, metrics, parallel, sysid
-from afmsim.plant import Plant, describe_tip
-from afmsim.samples import HeightMap, grating
+from afmsim.parameters import describe_tip
+from afmsim.plant import Plant
+from afmsim.samples import HeightMap, rotated_grating
 from afmsim.scan import ScanConfig, design_for_scan, scan
 
 
@@ -73,7 +73,7 @@ def _saved_config(data_dir: Path, name: str) -> dict | None:
 
 
 # the layout of the saved data; results saved in another layout are recomputed
-DATA_VERSION = 3
+DATA_VERSION = 4
 
 
 def run(out: str | Path, mode: Mode = QUICK,
@@ -280,7 +280,7 @@ class _Reproduction:
                           f"  tune: {done}/{planned} scans (nq = {r.nq}, nb = {r.nb}, "
                           f"CSE {r.cse:.4g})"))
         figures.tune_map(self.out / "fig_tune.png", o.results, o.best, o.path)
-        n = int(round(2 * sc.size_m / sc.speed_m_s / self.T))
+        n = sc.ticks_per_line(self.T)
         _save(self.data, "tune", {"nq": np.array([p[0] for p in o.results]),
                                   "nb": np.array([p[1] for p in o.results]),
                                   "cse": np.array([r.cse for r in o.results.values()])},
@@ -292,7 +292,7 @@ class _Reproduction:
 
 def image_sample() -> HeightMap:
     """The images' sample: the default grating rotated by 45 degrees."""
-    return grating(angle_rad=np.pi / 4, half_x_m=4e-6, half_y_m=4e-6, pixel_m=10e-9)
+    return rotated_grating()
 
 
 @dataclass(frozen=True)
@@ -316,7 +316,8 @@ class ScanJob:
         r = _recorded_scan(plant, self.scan, self.design, self.out / "recordings" /
                            f"{self.experiment[:-1]}_{self.key}.rrd", say)
         k = self.key
-        info = {"summary": r.summary, "ticks_per_line": r.meta["ticks_per_line"]}
+        info = {"summary": r.summary, "ticks_per_line": r.meta["ticks_per_line"],
+                "servo_period_s": plant.servo_period_s}
         if self.experiment == "images":
             return {f"{k}_height": r.trace["height_sensor_m"]}, info
         p = r.profile
@@ -405,7 +406,7 @@ def _recorded_scan(plant: Plant, cfg: ScanConfig, design, path: Path,
     from afmsim.recording import ScanRecorder
 
     T = plant.servo_period_s
-    n = int(round(2 * cfg.size_m / cfg.speed_m_s / T))
+    n = cfg.ticks_per_line(T)
     with ScanRecorder(path, {"scan": asdict(cfg), "probe": dict(plant.config),
                              "tip": describe_tip(plant.config)},
                       2.5 * cfg.step_height_m, (0.0, 5e-8),
@@ -441,10 +442,9 @@ def _published() -> sysid.IdentifiedModel:
 
 def _force_constants(plant: Plant, sc: ScanConfig) -> dict[str, float]:
     """What the force figures of a scan need besides its traces."""
-    a_free = float(plant.config["free_amplitude"])
-    return {"free_amplitude_m": a_free, "setpoint_m": sc.setpoint * a_free,
-            "k_n_m": float(plant.config["k"]), "q": float(plant.config["q"]),
-            "tip_radius_m": float(plant.config["tip_radius"]),
+    c = plant.probe_constants
+    return {"free_amplitude_m": c.free_amplitude_m, "setpoint_m": sc.setpoint * c.free_amplitude_m,
+            "k_n_m": c.k_n_m, "q": c.q, "tip_radius_m": c.tip_radius_m,
             "indentation_limit_ratio": sc.indentation_limit_ratio}
 
 
@@ -470,7 +470,7 @@ def report_numbers(out: str | Path) -> dict[str, float]:
         ctrl = "PI+RC" if key.startswith("pirc") else "PI"
         where = f"grating at {cfg['speed_m_s'] * 1e6:g} um/s"
         nums[f"{where}: CSE of the last line [{ctrl}]"] = metrics.cse(
-            sc[f"{key}_error"], 2e-4, cfg["speed_m_s"], cfg["step_height_m"],
+            sc[f"{key}_error"], v["servo_period_s"], cfg["speed_m_s"], cfg["step_height_m"],
             cfg["step_width_m"])
         forces, _ = metrics.force_summary(sc[f"{key}_force"], sc[f"{key}_peak_force"],
                                           sc[f"{key}_amplitude"], sc[f"{key}_indentation"],
@@ -490,18 +490,6 @@ def report_numbers(out: str | Path) -> dict[str, float]:
             sc[f"{key}_height"][:sc[f"{key}_height"].size // 2],
             sc[f"{key}_true"][:sc[f"{key}_true"].size // 2]) * 1e9
     return nums
-
-
-def rc_gain_text(pi: float, pirc: float) -> str:
-    """The RC's improvement on a metric where lower is better, as the tables print it:
-    "+12.3 %" (1 - PI+RC / PI); "- (PI: 0)" where the PI's value is 0 (no relative change
-    from zero: a force never above nominal, no period beyond the contact law); and where
-    PI+RC is more than ten times the PI (a PI at its rounding floor, as on a flat),
-    the ratio ("x 5.7e+06 of PI"), which a percentage of millions would hide."""
-    if pi == 0 or not (math.isfinite(pi) and math.isfinite(pirc)):
-        return "- (PI: 0)" if pi == 0 else "- (not finite)"
-    ratio = pirc / pi
-    return f"x {ratio:.3g} of PI" if ratio > 10 else f"{100 * (1 - ratio):+.1f} %"
 
 
 def write_report(out: Path, mode: Mode, timing: list[dict]) -> None:
@@ -542,7 +530,7 @@ def write_report(out: Path, mode: Mode, timing: list[dict]) -> None:
     for label, v in pairs.items():
         if "PI" in v and "PI+RC" in v:
             lines.append(f"| {label} | {v['PI']:.4g} | {v['PI+RC']:.4g} | "
-                         f"{rc_gain_text(v['PI'], v['PI+RC'])} |")
+                         f"{metrics.rc_gain_text(v['PI'], v['PI+RC'])} |")
     recs = sorted((out / "recordings").glob("*.rrd")) if (out / "recordings").is_dir() else []
     lines += ["", "## Recordings", "", "Open with `rerun FILE`:", ""]
     lines += [f"- [`{p.relative_to(out)}`]({p.relative_to(out)})" for p in recs]

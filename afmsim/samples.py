@@ -96,14 +96,20 @@ def line_profile(v_m: np.ndarray, height_m: float, half_width_m: float, sidewall
     return z
 
 
+#: grating()'s heightfield: pixel and half width (m)
+GRATING_PIXEL_M, GRATING_HALF_M = 2e-9, 6e-6
+#: rotated_grating()'s: coarser, on a smaller field (the rotated lines vary along y too)
+ROTATED_PIXEL_M, ROTATED_HALF_M = 10e-9, 4e-6
+
+
 def grating(
     pitch_m: float = 3.0e-6,
     step_height_m: float = 82.5e-9,
     duty: float = 0.5,
     angle_rad: float = 0.0,
-    half_x_m: float = 6e-6,
-    half_y_m: float = 6e-6,
-    pixel_m: float = 2e-9,
+    half_x_m: float = GRATING_HALF_M,
+    half_y_m: float = GRATING_HALF_M,
+    pixel_m: float = GRATING_PIXEL_M,
     sidewall_rad: float = 0.0,
     edge_radius_m: float = 0.0,
 ) -> HeightMap:
@@ -162,6 +168,13 @@ def grating(
     if edge_radius_m > 0:
         name += f", edges r {edge_radius_m * 1e9:g} nm"
     return HeightMap(h, half_x_m, half_y_m, name=name)
+
+
+def rotated_grating(angle_rad: float = math.pi / 4, **kw) -> HeightMap:
+    """grating(**kw) rotated by angle_rad (default 45 deg: the images' sample) on a
+    heightfield of ROTATED_HALF_M half width and ROTATED_PIXEL_M pixels."""
+    return grating(angle_rad=angle_rad, half_x_m=ROTATED_HALF_M, half_y_m=ROTATED_HALF_M,
+                   pixel_m=ROTATED_PIXEL_M, **kw)
 
 
 def flat(half_x_m: float = 6e-6, half_y_m: float = 6e-6) -> HeightMap:

@@ -56,6 +56,10 @@ class ScanConfig:
     step_width_m: float = 1.5e-6
     indentation_limit_ratio: float = 0.5  # the contact-law guard: peak indentation / R
 
+    def ticks_per_line(self, servo_period_s: float) -> int:
+        """Servo ticks of one line, trace and retrace (the RC's period)."""
+        return int(round(2 * self.size_m / self.speed_m_s / servo_period_s))
+
     def validate(self, plant: Plant) -> None:
         if not (math.isfinite(self.speed_m_s) and self.speed_m_s > 0):
             raise ValueError(f"scan speed {self.speed_m_s!r} m/s must be > 0")
@@ -116,7 +120,7 @@ class ScanResult:
         return folder
 
 
-def _line_path(cfg: ScanConfig, n: int) -> np.ndarray:
+def line_path(cfg: ScanConfig, n: int) -> np.ndarray:
     """x of the tip over the sample for the n ticks of one line: trace then retrace."""
     half = n // 2
     x0, x1 = cfg.center_m[0] - cfg.size_m / 2, cfg.center_m[0] + cfg.size_m / 2
@@ -145,15 +149,15 @@ def operating_point(plant: Plant, cfg: ScanConfig) -> tuple[int, float, float]:
     """Servo ticks per line (trace and retrace: the RC period), the amplitude setpoint
     (m) and the engage height z0 (m, the z command at zero controller output: the
     sample's highest point start_gap_m below the tip's lowest point)."""
-    n = int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
-    a_free = float(plant.config["free_amplitude"])
+    n = cfg.ticks_per_line(plant.servo_period_s)
+    a_free = plant.probe_constants.free_amplitude_m
     top = float(plant.model.hfield("sample").size[2])
     site_z = float(plant.model.body("cantilever_base").pos[2] + plant.model.site("tip").pos[2])
     return n, cfg.setpoint * a_free, site_z - a_free - cfg.start_gap_m - top
 
 
-def _engage(plant: Plant, ctrl: control.PIRC, cfg: ScanConfig, a_set: float, z0: float,
-            x: float, y: float):
+def engage_probe(plant: Plant, ctrl: control.PIRC, cfg: ScanConfig, a_set: float, z0: float,
+                 x: float, y: float):
     """Reset the plant start_gap_m above the sample at scanner position (x, y) and let
     the controller close the gap until the amplitude stays within 2 % of a_set for
     10 ms. Returns the last measurement and the engage figures."""
@@ -181,10 +185,10 @@ def identify_scan_loop(plant: Plant, cfg: ScanConfig, design: StageDesign,
     at its engaged value plus a PRBS of +-amplitude_m (two-sample levels) and the
     response is read off the FFT (stage, probe amplitude response and demodulator)."""
     n, a_set, z0 = operating_point(plant, cfg)
-    x, y = -_line_path(cfg, max(n, 2))[0], -cfg.center_m[1]
+    x, y = -line_path(cfg, max(n, 2))[0], -cfg.center_m[1]
     travel = plant.travel_m["stage_z"]
     ctrl = design.controller(0, False, z0 - travel[1], z0 - travel[0])
-    m, engage = _engage(plant, ctrl, cfg, a_set, z0, x, y)
+    m, engage = engage_probe(plant, ctrl, cfg, a_set, z0, x, y)
     u0 = z0 - engage["z_m"]
     w = sysid.prbs(samples, amplitude_m, seed=seed, hold=2)
     amp = np.empty(samples)
@@ -214,15 +218,20 @@ def design_for_scan(plant: Plant, cfg: ScanConfig, **kwargs) -> StageDesign:
                    notes=d.notes + notes)
 
 
+def _cse(cfg: ScanConfig, abs_err_sum_m: float, servo_period_s: float) -> float:
+    """metrics.cse_of_sum with the scan's speed and the grating's step (Eq. 11)."""
+    return metrics.cse_of_sum(abs_err_sum_m, servo_period_s, cfg.speed_m_s, cfg.step_height_m,
+                              cfg.step_width_m)
+
+
 def _force_figures(traces: dict[str, list[np.ndarray]], plant: Plant, a_set: float,
                    cfg: ScanConfig) -> tuple[dict[str, float], metrics.ContactGuard]:
     """metrics.force_summary of the per-period traces of the lines scanned."""
-    c = plant.config
+    c = plant.probe_constants
     return metrics.force_summary(
         *(np.concatenate(traces[n]) for n in ("mean_force_n", "peak_force_n", "amplitude_m",
                                               "peak_indentation_m")),
-        float(c["free_amplitude"]), a_set, float(c["k"]), float(c["q"]), float(c["tip_radius"]),
-        cfg.indentation_limit_ratio)
+        c.free_amplitude_m, a_set, c.k_n_m, c.q, c.tip_radius_m, cfg.indentation_limit_ratio)
 
 
 def write_gwy(path: str | Path, cfg: ScanConfig, trace: dict[str, np.ndarray],
@@ -281,9 +290,9 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     travel = plant.travel_m["stage_z"]
     # the controller's output u moves z the other way: z = z0 - u
     ctrl = design.controller(n, False, z0 - travel[1], z0 - travel[0])
-    x_path = _line_path(cfg, n)
+    x_path = line_path(cfg, n)
 
-    m, engage = _engage(plant, ctrl, cfg, a_set, z0, -x_path[0], -_line_y(cfg, 0))
+    m, engage = engage_probe(plant, ctrl, cfg, a_set, z0, -x_path[0], -_line_y(cfg, 0))
     if cfg.rc:
         ctrl.set_rc(True)
 
@@ -371,8 +380,8 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
                 progress(n)
     except KeyboardInterrupt:
         if out is not None:  # what was scanned is kept: its images and their summary
-            _save_partial(Path(out), cfg, engage, lines_done, abs_err_sum * T * cfg.speed_m_s
-                          / (cfg.step_height_m * cfg.step_width_m), traces, plant, a_set)
+            _save_partial(Path(out), cfg, engage, lines_done, _cse(cfg, abs_err_sum, T), traces,
+                          plant, a_set)
             if lines_done:
                 write_gwy(Path(out) / "images.gwy", cfg, trace, retrace,
                           {"afmsim: partial": f"{lines_done} of {cfg.lines} lines"})
@@ -381,7 +390,7 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     forces, guard = _force_figures(traces, plant, a_set, cfg)
     h_meas = -sig["stage_z_m"][:half]
     summary = {
-        "cse": abs_err_sum * T * cfg.speed_m_s / (cfg.step_height_m * cfg.step_width_m),
+        "cse": _cse(cfg, abs_err_sum, T),
         "error_rms_m": float(np.sqrt(np.mean(sig["error_m"] ** 2))),
         "error_mean_abs_m": float(np.mean(np.abs(sig["error_m"]))),
         "profile_error_m": metrics.profile_error(h_meas, sig["true_height_m"][:half]),

@@ -107,6 +107,16 @@ def impulse_response(p: StageParams, servo_period_s: float, timestep_s: float,
     return g
 
 
+def frequency_response(p: StageParams, servo_period_s: float, timestep_s: float,
+                       f_hz: np.ndarray, n: int = 400) -> np.ndarray:
+    """The stage's sampled frequency response at f_hz (Hz): the DFT of its first n
+    impulse-response samples, sum_k g[k] z^-k on z = exp(j 2 pi f T)."""
+    g = impulse_response(p, servo_period_s, timestep_s, n)
+    z = np.exp(-2j * np.pi * np.outer(np.asarray(f_hz, dtype=float) * servo_period_s,
+                                      np.arange(g.size)))
+    return z @ g
+
+
 @dataclass(frozen=True)
 class FitReport:
     """Agreement of the stage with the target from 1 Hz to 1 kHz."""

@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import warnings
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from afmsim import parallel
 from afmsim.experiments import StageDesign
 from afmsim.metrics import ContactLawWarning
 from afmsim.scan import ScanConfig
@@ -117,11 +116,6 @@ def check_scheduler(scheduler: str | None, timeout_s: float = 10.0) -> None:
         _connect(scheduler, timeout_s).close()
 
 
-def _ignore_interrupts() -> None:
-    """Workers leave Ctrl-C to the parent, which stops the search and keeps the results."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 class _Runner:
     """Runs evaluations in parallel on local processes or a Dask cluster."""
 
@@ -135,18 +129,19 @@ class _Runner:
     def __enter__(self) -> _Runner:
         if self.scheduler:
             self._client = _connect(self.scheduler, self.timeout_s)
-        else:
-            self._pool = ProcessPoolExecutor(max_workers=self.workers,
-                                             initializer=_ignore_interrupts)
+        else:  # spawned, deaf to Ctrl-C: the parent stops the search and keeps the results
+            self._pool = parallel.spawn_pool(self.workers)
         return self
 
     def __exit__(self, *exc) -> None:
         if self._client is not None:
             self._client.close()
-        elif exc[0] is not None:  # interrupted or failed: the scans not started are dropped
-            self._pool.shutdown(wait=False, cancel_futures=True)
+        elif exc[0] is not None:  # interrupted or failed: the scans not finished are dropped
+            self._pool.terminate()
+            self._pool.join()
         else:
-            self._pool.shutdown()
+            self._pool.close()
+            self._pool.join()
 
     def map(self, payloads: list[tuple]) -> Iterable[TuneResult]:
         if self._client is not None:
@@ -156,9 +151,7 @@ class _Runner:
             for fut in dask_completed(futures):
                 yield fut.result()
         else:
-            futures = [self._pool.submit(evaluate, p) for p in payloads]
-            for fut in as_completed(futures):
-                yield fut.result()
+            yield from self._pool.imap_unordered(evaluate, payloads)
 
 
 @dataclass(frozen=True)
@@ -205,7 +198,7 @@ def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None 
     check_workers(workers)
     check_lines(cfg.lines)
     if ticks_per_line is None:
-        ticks_per_line = int(round(2 * cfg.size_m / cfg.speed_m_s / design.g.dt))
+        ticks_per_line = cfg.ticks_per_line(design.g.dt)
     nq_max, nb_max = advance_limits(design, ticks_per_line)
     if nq_range is None:
         nq_range = (max(1, design.nq - 10), min(nq_max, design.nq + 10))

@@ -17,7 +17,7 @@ import numpy as np  # noqa: E402
 
 from afmsim import Plant, experiments  # noqa: E402
 from afmsim.env import ZScanEnv  # noqa: E402
-from afmsim.scan import ScanConfig, _line_path  # noqa: E402
+from afmsim.scan import ScanConfig, line_path  # noqa: E402
 
 
 def main() -> None:
@@ -41,7 +41,7 @@ def main() -> None:
         # the same ticks straight on the plant
         obs, info = env.reset(seed=0)
         plant, ctrl, a_set = env.plant, env.controller, env.setpoint_m
-        x = _line_path(cfg, env.n)
+        x = line_path(cfg, env.n)
         m = plant.measure()
         t0 = time.perf_counter()
         for i in range(n):

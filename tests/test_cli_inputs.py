@@ -12,7 +12,8 @@ import pytest
 
 from afmsim import cli, samples
 from afmsim.cli import common
-from afmsim.plant import PROBE_KEYS, Plant
+from afmsim.parameters import PROBE_KEYS
+from afmsim.plant import Plant
 
 
 class _WorkStarted(AssertionError):
@@ -64,6 +65,10 @@ CASES = [
     (["scan", "--pitch", "2e-8", "--angle", "10"], "1e-08 m pixels: give at least 4e-08 m"),
     (["scan", "--pitch", "1"], "--pitch 1 m is wider than the grating's heightfield "
                                "(1.2e-05 m)"),
+    # sysid's ARX degrees (not --na/--nb, which scan and track use for the RC's advances)
+    (["sysid", "--den-degree", "0"], "--den-degree 0 and --num-degree 3: need --den-degree >= 1"),
+    (["sysid", "--num-degree", "8"], "0 <= --num-degree <= --den-degree (a causal model)"),
+    (["sysid", "--samples", "10"], "--samples 10 are too few for ARX 3/7: at least 18"),
     # options with no effect
     (["scan", "--sample", "flat", "--pitch", "2e-6"],
      "--pitch: no effect on the flat sample (options that shape the grating)"),

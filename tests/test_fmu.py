@@ -632,10 +632,15 @@ for _ in range(5):
     cycle()
 h0, r0, m0 = measure()
 n = 40
-for _ in range(n):
+for _ in range(n // 2):
+    cycle()
+_, r_half, _ = measure()
+for _ in range(n - n // 2):
     cycle()
 h1, r1, m1 = measure()
-print((h1 - h0) / n, (r1 - r0) / n, m1 - m0)
+# the resident set over the second half: the allocator's one-time growth in the first
+# cycles after the warm-up (up to 0.3 MB, then flat) is not a leak, which grows every cycle
+print((h1 - h0) / n, (r1 - r_half) / (n - n // 2), m1 - m0)
 '''
 
 
@@ -645,8 +650,10 @@ def test_load_instantiate_free_unload_does_not_grow(fmus, tmp_path):
     MuJoCo's plugin table and first-model allocations, which a reloaded libmujoco makes
     anew. The heap in use is the exact measure (here about 0.1 KB per cycle, Python's
     own); the resident set also counts the allocator's fragmentation (0.3 KB here, once
-    24 KB per cycle in CI when Python's garbage of each cycle was not yet collected), and
-    no mapping may be left behind by an unload."""
+    24 KB per cycle in CI when Python's garbage of each cycle was not yet collected), read
+    over the last 20 cycles, after the one-time growth that some environments show in the
+    first ones (0.27 MB in all under pytest, nothing after); and no mapping may be left
+    behind by an unload."""
     d = tmp_path / "plant"
     extract(str(fmus["plant", "3.0"]), str(d))
     r = subprocess.run([sys.executable, "-c", LOAD_CYCLES, str(d)], capture_output=True,

@@ -169,7 +169,7 @@ def test_trapezoid_profile():
         samples.grating(sidewall_rad=math.radians(95))
     with pytest.raises(ValueError, match="walls 89 deg"):
         samples.grating(sidewall_rad=math.radians(89))
-    with pytest.raises(ValueError, match="edge_radius_m"):
+    with pytest.raises(ValueError, match="edges rounded by 1e-06 m do not fit"):
         samples.grating(edge_radius_m=1e-6)
 
 

@@ -79,7 +79,12 @@ def main(argv: list[str] | None = None) -> int:
     stdout = sys.stdout
     sys.stdout = _Stdout(stdout)
     try:
-        return _run(build_parser().parse_args(argv))
+        try:  # the parsers' help reads the built-in model (an install without it: one line)
+            parser = build_parser()
+        except (OSError, RuntimeError, ValueError) as e:
+            print(f"afmsim: error: {e}", file=sys.stderr)
+            return 2
+        return _run(parser.parse_args(argv))
     finally:
         sys.stdout = stdout
 

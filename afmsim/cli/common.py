@@ -89,9 +89,10 @@ def add_tip_args(p: argparse.ArgumentParser, model: bool = True) -> None:
 
 @functools.cache  # one table for the seven commands' parsers
 def probe_table() -> str:
-    """The probe's parameters (afmsim.plant.PROBE_KEYS) with unit and the built-in
+    """The probe's parameters (afmsim.parameters.PROBE_KEYS) with unit and the built-in
     model's value, for --help."""
-    from afmsim.plant import PROBE_KEYS, probe_defaults
+    from afmsim.parameters import PROBE_KEYS
+    from afmsim.plant import probe_defaults
 
     model = probe_defaults()
     rows = []
@@ -106,8 +107,8 @@ def probe_table() -> str:
 
 
 def describe_tip(config: dict) -> str:
-    """afmsim.plant.describe_tip, imported when needed."""
-    from afmsim.plant import describe_tip
+    """afmsim.parameters.describe_tip, imported when needed."""
+    from afmsim.parameters import describe_tip
 
     return describe_tip(config)
 
@@ -136,7 +137,7 @@ def _probe_settings(args: argparse.Namespace) -> list[tuple[str, object, str]]:
 def probe_overrides(args: argparse.Namespace) -> dict:
     """The probe configuration the options ask for (afmsim.Plant's probe=), each value
     checked against PROBE_KEYS' limits; a refusal names the option as typed."""
-    from afmsim.plant import ProbeParameterError, validate_probe_config
+    from afmsim.parameters import ProbeParameterError, validate_probe_config
 
     out: dict = {}
     typed: dict[str, str] = {}
@@ -157,7 +158,7 @@ def probe_overrides(args: argparse.Namespace) -> dict:
 
 
 def probe_error(args: argparse.Namespace, e: ValueError) -> str:
-    """A probe parameter the plant refused (afmsim.plant.ProbeParameterError), named by
+    """A probe parameter the plant refused (afmsim.parameters.ProbeParameterError), named by
     the option that set it (the model's own value: by the model)."""
     for key, _, option in _probe_settings(args):
         if key == e.probe_key:
@@ -183,7 +184,8 @@ def check_effective_options(args: argparse.Namespace) -> None:
     if args.model is not None and args.command in _BUILT_IN_ONLY:
         raise ValueError(f"--model has no effect: afmsim {args.command} "
                          f"{_BUILT_IN_ONLY[args.command]}")
-    if getattr(args, "spawn", False):
+    # (--compare refuses --spawn itself, whatever the display: it records two scans)
+    if getattr(args, "spawn", False) and not getattr(args, "compare", False):
         if getattr(args, "rrd", None) in (None, "none"):
             raise ValueError("--spawn shows the recording, and this run writes none "
                              f"(--rrd {args.rrd or 'not given'})")

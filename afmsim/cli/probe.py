@@ -54,7 +54,7 @@ def cmd_tap(args: argparse.Namespace) -> int:
             bar.update(1)
     tail = np.column_stack([series[k][n // 2:] for k in ("lockin_amplitude_m", "mean_force_n",
                                                           "peak_force_n")])
-    free = float(plant.config["free_amplitude"])
+    free = plant.probe_constants.free_amplitude_m
     print(f"stage z {args.z:g} m, x {args.x:g} m, {args.duration:g} s simulated")
     print(common.describe_tip(plant.config))
     print(f"surface under the tip      {m.surface_height_m * 1e9:10.3f} nm (world z)")

@@ -11,6 +11,7 @@ import sys
 
 import numpy as np
 
+from afmsim import samples
 from afmsim.cli import common
 
 #: the options each kind of sample uses (any other sample option has no effect on it)
@@ -26,7 +27,8 @@ _SAMPLE_ROLE = {"angle": "shape the grating", "pitch": "shape the grating",
                 "channel": "pick a .gwy height map's channel",
                 "max_pixels": "bound a height map's size"}
 #: the grating's heightfield: pixel (m) and half width (m), unrotated and rotated
-_GRATING_GRID = {False: (2e-9, 6e-6), True: (10e-9, 4e-6)}
+_GRATING_GRID = {False: (samples.GRATING_PIXEL_M, samples.GRATING_HALF_M),
+                 True: (samples.ROTATED_PIXEL_M, samples.ROTATED_HALF_M)}
 #: pixels a pitch must span for its lines and gaps to be resolved (two each)
 MIN_PITCH_PIXELS = 4
 
@@ -78,8 +80,6 @@ def _check_sample_options(args: argparse.Namespace) -> None:
 
 def _sample(args: argparse.Namespace):
     """The sample chosen on the command line (None: the model's own)."""
-    from afmsim import samples
-
     _check_sample_options(args)
     if args.sample == "flat":
         return samples.flat()
@@ -99,9 +99,7 @@ def _sample(args: argparse.Namespace):
           "edge_radius_m": args.edge_radius or 0.0}
     if angle == 0.0:
         return samples.grating(**kw)
-    pixel, half = _GRATING_GRID[True]
-    return samples.grating(angle_rad=math.radians(angle), half_x_m=half, half_y_m=half,
-                           pixel_m=pixel, **kw)
+    return samples.rotated_grating(math.radians(angle), **kw)
 
 
 def _check_scan_flags(args: argparse.Namespace) -> None:
@@ -158,10 +156,6 @@ def _scan_config(args: argparse.Namespace, plant, **extra):
     return cfg
 
 
-def _ticks_per_line(plant, cfg) -> int:
-    return int(round(2 * cfg.size_m / cfg.speed_m_s / plant.servo_period_s))
-
-
 # what a scan holds per servo tick (its four force traces, concatenated once more for the
 # force figures at the end) and per pixel of its 18 images (on disk, memory-mapped), bytes
 SCAN_BYTES_PER_TICK = 2 * 4 * 8
@@ -173,7 +167,7 @@ def _check_scan_size(args: argparse.Namespace, plant, cfg, out, scans: int = 1,
     """common.check_run_size for `scans` scans of cfg (which: the words that say so),
     `at_once` of them at a time, their images on disk in the folder out (None: in memory,
     each scan's own, as tune's)."""
-    n = _ticks_per_line(plant, cfg)
+    n = cfg.ticks_per_line(plant.servo_period_s)
     ticks = scans * cfg.lines * n
     image_bytes = cfg.lines * cfg.pixels * SCAN_BYTES_PER_PIXEL
     per_scan = ticks // scans * SCAN_BYTES_PER_TICK + (image_bytes if out is None else 0)
@@ -188,14 +182,14 @@ def _recorded_scan(plant, cfg, design, out, rrd, spawn: bool, options: dict, pro
     """scan() into the folder out, recorded to rrd (None: not recorded) as the scan goes:
     each line's signals, images and poses, about 16 line profiles, then the metrics.
     options: the command's options, for the recording's parameters."""
-    from afmsim import figures, metrics
+    from afmsim import figures
     from afmsim.scan import scan
 
     if rrd is None:
         return scan(plant, cfg, design=design, out=out, progress=progress)
     from afmsim.recording import ScanRecorder
 
-    a_free = float(plant.config["free_amplitude"])
+    a_free = plant.probe_constants.free_amplitude_m
     recorder = ScanRecorder(rrd, {"scan": options | {"command": "scan"},
                                   "probe": dict(plant.config),
                                   "tip": common.describe_tip(plant.config)},
@@ -203,10 +197,9 @@ def _recorded_scan(plant, cfg, design, out, rrd, spawn: bool, options: dict, pro
                             error_range_m=(-0.3 * a_free, 0.3 * a_free), spawn=spawn,
                             scan_size_m=(cfg.size_m, cfg.height_m))
     recorder.model3d(plant.model)
-    T, n = plant.servo_period_s, _ticks_per_line(plant, cfg)
+    T, n = plant.servo_period_s, cfg.ticks_per_line(plant.servo_period_s)
     every = max(1, -(-cfg.lines // 16))
-    nominal = metrics.nominal_force(a_free, cfg.setpoint * a_free, float(plant.config["k"]),
-                                    float(plant.config["q"]))
+    nominal = plant.probe_constants.nominal_force_n(cfg.setpoint * a_free)
 
     def on_line(line, sig, images):
         recorder.line(line, line * n * T, T,
@@ -330,8 +323,8 @@ def _scan_compare(args: argparse.Namespace) -> int:
     processes where the machine has two cores, the same numbers as one after the other."""
     from dataclasses import replace
 
+    from afmsim.metrics import rc_gain_text
     from afmsim.plant import Plant
-    from afmsim.reproduce import rc_gain_text
     from afmsim.scan import design_for_scan
 
     _check_compare_options(args)
@@ -343,7 +336,7 @@ def _scan_compare(args: argparse.Namespace) -> int:
     probe = common.probe_overrides(args)
     plant = Plant(args.model, sample=sample, probe=probe)
     cfg0 = _scan_config(args, plant)
-    n = _ticks_per_line(plant, cfg0)
+    n = cfg0.ticks_per_line(plant.servo_period_s)
     parallel = (os.cpu_count() or 1) >= 2 and cfg0.lines * n >= COMPARE_PARALLEL_TICKS
     _check_scan_size(args, plant, cfg0, out, scans=2, at_once=2 if parallel else 1,
                      which=" (two scans)")
@@ -385,8 +378,6 @@ def _scan_compare(args: argparse.Namespace) -> int:
 
 def cmd_scan(args: argparse.Namespace) -> int:
     """The main job: a tapping-mode scan of the grating in closed loop."""
-    import json
-
     from afmsim.plant import Plant
     from afmsim.scan import design_for_scan
 
@@ -406,7 +397,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
         png = figures.nb_phase(out / "nb_phase.png", design.nb_reading, design.g.dt)
         print(f"  nb phase plot: {png}")
         common.kept[:] = [f"the nb phase plot {png}"]
-    n = _ticks_per_line(plant, cfg)
+    n = cfg.ticks_per_line(plant.servo_period_s)
     with common.Progress(cfg.lines * n, "scanning", "tick") as bar:
         try:
             r = _recorded_scan(plant, cfg, design, out, rrd, args.spawn, vars(args),
@@ -430,8 +421,6 @@ def cmd_scan(args: argparse.Namespace) -> int:
         print(f"  {label:36s} {v:12.4g} {unit}")
     common.print_forces(s)
     print(f"results: {out}/" + (f", recording: {rrd}" if rrd else ""))
-    (out / "summary.json").write_text(json.dumps({"summary": s, "engage": r.engage},
-                                                 indent=2, default=float))
     return 0
 
 
@@ -466,7 +455,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     tn.check_workers(args.workers)  # before any file is made
     plant = Plant(args.model, probe=common.probe_overrides(args))
     cfg = _scan_config(args, plant)
-    _check_tune_args(args, _ticks_per_line(plant, cfg))
+    _check_tune_args(args, cfg.ticks_per_line(plant.servo_period_s))
     tn.check_scheduler(args.scheduler)
     results = common.output_file(args.results)
     rrd = None if args.rrd == "none" else common.output_file(

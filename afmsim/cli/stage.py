@@ -42,25 +42,32 @@ def cmd_sysid(args: argparse.Namespace) -> int:
     from afmsim import sysid
     from afmsim.plant import Plant
 
+    na, nb = args.den_degree, args.num_degree
+    if not (na >= 1 and 0 <= nb <= na):
+        raise ValueError(f"--den-degree {na} and --num-degree {nb}: need --den-degree >= 1 and "
+                         "0 <= --num-degree <= --den-degree (a causal model)")
+    if args.samples < 2 * na + nb + 1:
+        raise ValueError(f"--samples {args.samples} are too few for ARX {nb}/{na}: at least "
+                         f"{2 * na + nb + 1}")
     out = common.output_folder(args.out)
     rrd = None if args.rrd == "none" else common.output_file(args.rrd or out / "sysid.rrd")
     plant = Plant(args.model, probe=common.probe_overrides(args))
     T = plant.servo_period_s
     u = sysid.prbs(args.samples, args.amplitude, seed=args.seed, hold=4)
     y = sysid.run_stage(plant, u, args.z)
-    m = sysid.arx(u, y, T, na=args.na, nb=args.nb)
+    m = sysid.arx(u, y, T, na=na, nb=nb)
     pub = _published(args.target)
-    print(f"ARX {args.nb}/{args.na} of the simulated stage from a {args.samples}-sample PRBS "
+    print(f"ARX {nb}/{na} of the simulated stage from a {args.samples}-sample PRBS "
           f"({args.amplitude:g} m about z = {args.z:g} m), T = {T:g} s")
     ref = sysid.IdentifiedModel(pub[0], pub[1], T)
     print(f"{'coefficient':12s} {'simulated':>12s} {'published':>12s}")
     for i, a in enumerate(m.den[1:]):
-        name = f"a{args.na - 1 - i}"
+        name = f"a{na - 1 - i}"
         other = f"{ref.den[1 + i]:12.4f}" if ref is not None and ref.den.size == m.den.size \
             else f"{'':>12s}"
         print(f"{name:12s} {a:12.4f} {other}")
     for i, b in enumerate(m.num):
-        name = f"b{args.nb - i}"
+        name = f"b{nb - i}"
         other = f"{ref.num[i]:12.4f}" if ref is not None and ref.num.size == m.num.size \
             else f"{'':>12s}"
         print(f"{name:12s} {b:12.4f} {other}")
@@ -121,10 +128,8 @@ def cmd_stagefit(args: argparse.Namespace) -> int:
         from afmsim.sysid import IdentifiedModel
 
         T = args.servo_period
-        g = stagefit.impulse_response(p, T, args.timestep, 400)
         f = np.logspace(0, np.log10(0.5 / T * 0.999), 300)
-        z = np.exp(-2j * np.pi * np.outer(f * T, np.arange(g.size)))
-        fitted = z @ g
+        fitted = stagefit.frequency_response(p, T, args.timestep, f)
         target = IdentifiedModel(num, den, T).frequency_response(f)
         curves = {"fitted/magnitude_db": 20 * np.log10(np.abs(fitted)),
                   "fitted/phase_deg": np.degrees(np.unwrap(np.angle(fitted))),
@@ -226,8 +231,11 @@ def add_parsers(sub) -> None:
     si.add_argument("--amplitude", type=float, default=50e-9, help="PRBS amplitude, m")
     si.add_argument("--z", type=float, default=5e-6, help="operating point, m (default 5e-6)")
     si.add_argument("--seed", type=int, default=0, help="PRBS seed")
-    si.add_argument("--na", type=int, default=7, help="denominator degree (default 7)")
-    si.add_argument("--nb", type=int, default=3, help="numerator degree (default 3)")
+    # not --na/--nb: scan's and track's --nb is the RC's advance
+    si.add_argument("--den-degree", type=int, default=7,
+                    help="the ARX model's denominator degree, na (default 7)")
+    si.add_argument("--num-degree", type=int, default=3,
+                    help="the ARX model's numerator degree, nb (default 3)")
     si.add_argument("--target", default=None, help="paper_filters.json with the published G")
     si.add_argument("--out", default="afmsim-out/sysid", help="output folder")
     si.add_argument("--rrd", default="", help="recording path (default OUT/sysid.rrd; 'none': off)")
