@@ -174,3 +174,16 @@ def check_tip_fits(tip_radius: Any, half_x_m: float, half_y_m: float) -> None:
             "tip_radius", tip_radius,
             f"the apex sphere must fit on the sample: at most {limit:g} m, half the longer "
             f"side of its heightfield ({2 * half_x_m:g} x {2 * half_y_m:g} m)")
+
+
+def markdown_table(model_values: Mapping[str, str]) -> str:
+    """The probe's parameters as docs/parameters.md shows them: key, unit, the built-in
+    model's value (model_values: its MJCF's config; "(plugin)" where it leaves one out),
+    meaning."""
+    rows = ["| key | unit | built-in model | meaning |", "|---|---|---|---|"]
+    for key, (unit, text, _) in PROBE_KEYS.items():
+        value = model_values.get(key)
+        rows.append(f"| `{key}` | {unit or '-'} | {f'`{value}`' if value else '(plugin)'} "
+                    f"| {text} |")
+    return "\n".join(rows) + "\n"
+

@@ -1,16 +1,32 @@
-"""The README's Python examples run as written."""
+"""The README's and the docs' Python examples run as written, the numbers the README
+quotes are the default run's, and the docs' probe parameter table is the generated one."""
 
 import re
 from pathlib import Path
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+DOCS = sorted((ROOT / "docs").glob("*.md"))
 
 
-def test_readme_examples_run():
-    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
-    assert blocks
-    for code in blocks:
-        exec(compile(code, str(README), "exec"), {})
+def test_readme_and_docs_examples_run():
+    ran = 0
+    for page in [README, *DOCS]:
+        for code in re.findall(r"```python\n(.*?)```", page.read_text(), re.S):
+            exec(compile(code, str(page), "exec"), {})
+            ran += 1
+    assert ran >= 4  # the README's, and python.md's three
+
+
+def test_docs_probe_table_is_the_generated_one():
+    from afmsim.parameters import markdown_table
+    from afmsim.plant import probe_defaults
+
+    text = (ROOT / "docs" / "parameters.md").read_text()
+    table = text.split("<!-- probe table: generated -->\n")[1].split("<!-- end of")[0]
+    assert table == markdown_table(probe_defaults()), (
+        "docs/parameters.md's probe table is not the generated one: regenerate it (see "
+        "docs/development.md)")
 
 
 # the README's table of what the main job prints: each row's numbers in brackets, and the
