@@ -23,10 +23,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from afmsim import experiments, samples
+from afmsim import samples
+from afmsim.design import StageDesign, design_for_stage
 from afmsim.plant import Plant
+from afmsim.raster import ScanConfig, engage_probe, line_path, line_y, operating_point
 from afmsim.samples import HeightMap
-from afmsim.scan import ScanConfig, engage_probe, line_path, operating_point
 
 ENV_ID = "afmsim/ZScan-v0"
 
@@ -70,7 +71,7 @@ class ZScanEnv(gym.Env):
     episode's seed (reset's options={"sample": name or HeightMap} picks one instead,
     without changing what later resets draw from).
     The plant of each sample is built once and kept; the controller design
-    (experiments.design_for_stage, about a second) is made once, on the first reset,
+    (afmsim.design.design_for_stage, about a second) is made once, on the first reset,
     unless given.
     """
 
@@ -79,7 +80,7 @@ class ZScanEnv(gym.Env):
     def __init__(self, config: ScanConfig | None = None,
                  samples: Sequence[str | HeightMap] = ("grating",), error_weight: float = 1.0,
                  force_weight: float = 0.1, probe: dict | None = None,
-                 design: experiments.StageDesign | None = None) -> None:
+                 design: StageDesign | None = None) -> None:
         self.config = config or ScanConfig()
         self.samples = tuple(samples)
         if not self.samples:
@@ -109,8 +110,7 @@ class ZScanEnv(gym.Env):
         self._tick = 0
         self._x = line_path(self.config, self.n)
         cfg = self.config
-        self._y = (np.linspace(-cfg.height_m / 2, cfg.height_m / 2, cfg.lines) + cfg.center_m[1]
-                   if cfg.lines > 1 else np.array([cfg.center_m[1]]))
+        self._y = np.array([line_y(cfg, i) for i in range(cfg.lines)])  # the scan's own
 
     # ------------------------------------------------------------------ plants
     def _plant(self, sample: str | HeightMap) -> Plant:
@@ -134,7 +134,7 @@ class ZScanEnv(gym.Env):
                              f"{', '.join(SAMPLE_NAMES)} or a HeightMap")
         self.plant = p = self._plant(choice)
         if self.design is None:
-            self.design = experiments.design_for_stage(p)
+            self.design = design_for_stage(p)
         d = self.design
         cfg = self.config
         if cfg.nq is not None or cfg.nb is not None:

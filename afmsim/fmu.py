@@ -172,10 +172,11 @@ def _start(lib, inst, vr: int, typ: str) -> str:
 
 def controller_defaults() -> dict[str, str]:
     """The controller FMU's defaults: the PI + RC afmsim designs for the default plant
-    and scan (afmsim.scan.design_for_scan) at the default scan's operating point. The
+    and scan (afmsim.design.design_for_scan) at the default scan's operating point. The
     add-on starts off (rc_enabled false): switch it on after engage, as afmsim.scan."""
+    from afmsim.design import design_for_scan
     from afmsim.plant import Plant
-    from afmsim.scan import ScanConfig, design_for_scan, operating_point
+    from afmsim.raster import ScanConfig, operating_point
 
     plant = Plant()
     cfg = ScanConfig()

@@ -25,10 +25,12 @@ from pathlib import Path
 import numpy as np
 
 from afmsim import control, experiments, figures, metrics, parallel, sysid
+from afmsim.design import StageDesign, design_for_scan, design_for_stage, identify_stage_data
 from afmsim.parameters import describe_tip
 from afmsim.plant import Plant
+from afmsim.raster import ScanConfig
 from afmsim.samples import HeightMap, rotated_grating
-from afmsim.scan import ScanConfig, design_for_scan, scan
+from afmsim.scan import scan
 
 
 @dataclass(frozen=True)
@@ -112,7 +114,7 @@ class _Reproduction:
         self.timing: list[dict] = timing if isinstance(timing, list) else []
         self.plant = Plant(probe=probe)
         self.T = self.plant.servo_period_s
-        self._designs: dict[str, experiments.StageDesign] = {}
+        self._designs: dict[str, StageDesign] = {}
 
     def config(self, name: str) -> dict:
         """What an experiment's results depend on: the mode's settings that it reads and
@@ -143,18 +145,18 @@ class _Reproduction:
                             "wall_s": time.perf_counter() - t0, "sim_s": sim_s})
         self.timing_path.write_text(json.dumps(self.timing, indent=2))
 
-    def stage_design(self) -> experiments.StageDesign:
+    def stage_design(self) -> StageDesign:
         if "stage" not in self._designs:
-            self._designs["stage"] = experiments.design_for_stage(self.plant)
+            self._designs["stage"] = design_for_stage(self.plant)
         return self._designs["stage"]
 
-    def scan_design(self) -> experiments.StageDesign:
+    def scan_design(self) -> StageDesign:
         if "scan" not in self._designs:
             self._designs["scan"] = design_for_scan(self.plant, ScanConfig())
         return self._designs["scan"]
 
     def do_sysid(self, cfg: dict) -> float:
-        u, y, m = experiments.identify_stage_data(self.plant)
+        u, y, m = identify_stage_data(self.plant)
         figures.step_response(self.out / "fig_step.png", m, _published())
         figures.bode(self.out / "fig_bode.png", m, _published(),
                      sysid.empirical_frequency_response(u, y, self.T, 0.05))
@@ -302,7 +304,7 @@ class ScanJob:
     experiment: str  # "scans" or "images"
     key: str         # its controller and speed, "pi_3"
     scan: ScanConfig
-    design: experiments.StageDesign
+    design: StageDesign
     probe: dict
     out: Path        # the report folder (its recording goes to out/recordings)
 

@@ -5,24 +5,30 @@ amplitude at the setpoint: e = A_set - A, z command = z_engage - u. Each line is
 trace and a retrace along x at constant speed; the scanner moves the sample, so the
 tip is over sample point (x, y) when the scanner is at (-x, -y). Before the first
 line the probe starts start_gap_m above the sample and the controller closes the
-gap itself (engage). Images are written line by line to memory-mapped .npy files
+gap itself (engage). The geometry and the engage are afmsim.raster's, the controller's
+design afmsim.design's. Images are written line by line to memory-mapped .npy files
 when an output folder is given, so an interrupted scan keeps its finished lines.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import warnings
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from afmsim import control, loop, metrics, sysid
-from afmsim.experiments import StageDesign, design_for_stage, read_nb
+from afmsim import loop, metrics
+from afmsim.design import StageDesign, design_for_scan
 from afmsim.plant import Plant
+from afmsim.raster import ScanConfig, engage_probe, line_path, line_y, operating_point
+
+# isort: split
+# kept for compatibility (users' code): identify_scan_loop moved to afmsim.design, as did
+# design_for_scan; ScanConfig, line_path, operating_point and engage_probe to afmsim.raster
+from afmsim.design import identify_scan_loop  # noqa: F401
 
 IMAGES = ("height_command_m", "height_sensor_m", "error_m", "amplitude_m", "phase_rad",
           "mean_force_n", "peak_force_n", "peak_indentation_m", "true_height_m")
@@ -34,67 +40,6 @@ IMAGE_TITLES = {"height_command_m": ("height (z command)", "m"),
                 "peak_force_n": ("peak force (true)", "N"),
                 "peak_indentation_m": ("peak indentation", "m"),
                 "true_height_m": ("true height (tip-dilated)", "m")}
-
-
-@dataclass(frozen=True)
-class ScanConfig:
-    """What to scan and how (SI units)."""
-
-    size_m: float = 3e-6            # trace length along x
-    lines: int = 4
-    pixels: int = 128               # per trace
-    speed_m_s: float = 21e-6
-    height_m: float = 0.0           # extent along y (0: the same line again and again)
-    center_m: tuple[float, float] = (0.0, 0.0)
-    setpoint: float = 0.7           # of the free amplitude
-    rc: bool = True
-    nq: int | None = None           # RC advances (samples); None: the design's
-    nb: int | None = None
-    start_gap_m: float = 300e-9     # lowest tip point above the highest sample point
-    engage_timeout_s: float = 1.0
-    step_height_m: float = 82.5e-9  # for the CSE (Eq. 11)
-    step_width_m: float = 1.5e-6
-    indentation_limit_ratio: float = 0.5  # the contact-law guard: peak indentation / R
-
-    def ticks_per_line(self, servo_period_s: float) -> int:
-        """Servo ticks of one line, trace and retrace (the RC's period)."""
-        return int(round(2 * self.size_m / self.speed_m_s / servo_period_s))
-
-    def validate(self, plant: Plant) -> None:
-        if not (math.isfinite(self.speed_m_s) and self.speed_m_s > 0):
-            raise ValueError(f"scan speed {self.speed_m_s!r} m/s must be > 0")
-        if not 0 < self.setpoint < 1:
-            raise ValueError(f"setpoint {self.setpoint!r} must be in (0, 1) of the free "
-                             "amplitude")
-        if not (math.isfinite(self.indentation_limit_ratio) and self.indentation_limit_ratio > 0):
-            raise ValueError(f"indentation_limit_ratio {self.indentation_limit_ratio!r} must be "
-                             "> 0 (of the tip radius)")
-        if self.lines < 1 or self.pixels < 2:
-            raise ValueError(f"lines={self.lines} must be >= 1 and pixels={self.pixels} >= 2")
-        if not (self.size_m > 0 and self.height_m >= 0):
-            raise ValueError(f"scan size {self.size_m!r} x {self.height_m!r} m must be > 0")
-        for axis, half, c in (("scanner_x", self.size_m / 2, self.center_m[0]),
-                              ("scanner_y", self.height_m / 2, self.center_m[1])):
-            lo, hi = plant.travel_m[axis]
-            if not (lo <= -c - half and -c + half <= hi):
-                raise ValueError(f"scan of {2 * half!r} m about {c!r} m exceeds the {axis} "
-                                 f"travel [{lo!r}, {hi!r}] m")
-        # the engage starts start_gap_m above the highest point; the stage then lifts
-        # the lowest one to the tip: the relief must leave that engage height in travel
-        relief = float(plant.model.hfield("sample").size[2])
-        z0 = operating_point(plant, self)[2]
-        zlo, zhi = plant.travel_m["stage_z"]
-        if z0 < zlo:
-            room = z0 + relief - zlo
-            raise ValueError(f"the sample's relief of {relief:.4g} m does not fit the z travel "
-                             f"[{zlo:g}, {zhi:g}] m: engaging {self.start_gap_m:g} m above its "
-                             f"highest point needs a z command of {z0:.4g} m; at most "
-                             f"{room:.4g} m of relief fits")
-        hx, hy = (float(v) for v in plant.model.hfield("sample").size[:2])
-        if (abs(self.center_m[0]) + self.size_m / 2 > hx
-                or abs(self.center_m[1]) + self.height_m / 2 > hy):
-            raise ValueError(f"the scan leaves the sample's heightfield ({2 * hx:g} x "
-                             f"{2 * hy:g} m)")
 
 
 @dataclass
@@ -118,104 +63,6 @@ class ScanResult:
             {"config": asdict(self.config), "summary": self.summary, "engage": self.engage,
              "meta": self.meta}, indent=2, default=float))
         return folder
-
-
-def line_path(cfg: ScanConfig, n: int) -> np.ndarray:
-    """x of the tip over the sample for the n ticks of one line: trace then retrace."""
-    half = n // 2
-    x0, x1 = cfg.center_m[0] - cfg.size_m / 2, cfg.center_m[0] + cfg.size_m / 2
-    trace = x0 + (x1 - x0) * (np.arange(half) + 0.5) / half
-    return np.concatenate([trace, trace[::-1], np.full(n - 2 * half, x0)])
-
-
-def _line_y(cfg: ScanConfig, line: int) -> float:
-    """y (m) of the tip over the sample on line `line`: np.linspace(-h/2, h/2, lines)[line]
-    + the centre's y, bit for bit, computed alone so that no array of every line is made."""
-    if cfg.lines == 1:
-        return cfg.center_m[1]
-    lo, hi, div = -cfg.height_m / 2, cfg.height_m / 2, cfg.lines - 1
-    delta = hi - lo
-    step = delta / div
-    if line == div:
-        y = hi
-    elif step == 0:  # as numpy's linspace: a subnormal step is applied as line / div * delta
-        y = line / div * delta + lo
-    else:
-        y = line * step + lo
-    return y + cfg.center_m[1]
-
-
-def operating_point(plant: Plant, cfg: ScanConfig) -> tuple[int, float, float]:
-    """Servo ticks per line (trace and retrace: the RC period), the amplitude setpoint
-    (m) and the engage height z0 (m, the z command at zero controller output: the
-    sample's highest point start_gap_m below the tip's lowest point)."""
-    n = cfg.ticks_per_line(plant.servo_period_s)
-    a_free = plant.probe_constants.free_amplitude_m
-    top = float(plant.model.hfield("sample").size[2])
-    site_z = float(plant.model.body("cantilever_base").pos[2] + plant.model.site("tip").pos[2])
-    return n, cfg.setpoint * a_free, site_z - a_free - cfg.start_gap_m - top
-
-
-def engage_probe(plant: Plant, ctrl: control.PIRC, cfg: ScanConfig, a_set: float, z0: float,
-                 x: float, y: float):
-    """Reset the plant start_gap_m above the sample at scanner position (x, y) and let
-    the controller close the gap until the amplitude stays within 2 % of a_set for
-    10 ms. Returns the last measurement and the engage figures."""
-    T = plant.servo_period_s
-    m = plant.reset(z0, x, y)
-    settle, peak = 0, 0.0
-    for i in range(int(cfg.engage_timeout_s / T)):
-        e = a_set - m.lockin_amplitude_m
-        z = z0 - ctrl.update(e)
-        m = plant.step(z, x, y)
-        peak = max(peak, m.peak_force_n)
-        settle = settle + 1 if abs(e) < 0.02 * a_set else 0
-        if settle >= int(0.01 / T):
-            return m, {"time_s": (i + 1) * T, "peak_force_n": peak, "z_m": z}
-    raise RuntimeError(f"engage did not settle within {cfg.engage_timeout_s:g} s "
-                       f"(amplitude {m.lockin_amplitude_m:.3g} m, setpoint {a_set:.3g} m)")
-
-
-def identify_scan_loop(plant: Plant, cfg: ScanConfig, design: StageDesign,
-                       samples: int = 4096, amplitude_m: float = 1e-9, seed: int = 0
-                       ) -> sysid.FrequencyResponse:
-    """The loop the RC sees during a scan, from a simulated run: the response from the
-    controller output u (z = z0 - u) to the lock-in amplitude, tapping at the setpoint
-    at the scan's first point. The probe engages with the design's PI, then u is held
-    at its engaged value plus a PRBS of +-amplitude_m (two-sample levels) and the
-    response is read off the FFT (stage, probe amplitude response and demodulator)."""
-    n, a_set, z0 = operating_point(plant, cfg)
-    x, y = -line_path(cfg, max(n, 2))[0], -cfg.center_m[1]
-    travel = plant.travel_m["stage_z"]
-    ctrl = design.controller(0, False, z0 - travel[1], z0 - travel[0])
-    m, engage = engage_probe(plant, ctrl, cfg, a_set, z0, x, y)
-    u0 = z0 - engage["z_m"]
-    w = sysid.prbs(samples, amplitude_m, seed=seed, hold=2)
-    amp = np.empty(samples)
-    for k in range(samples):
-        amp[k] = m.lockin_amplitude_m
-        m = plant.step(z0 - (u0 + w[k]), x, y)
-    return sysid.empirical_frequency_response(w, amp - np.mean(amp), plant.servo_period_s,
-                                              0.05)
-
-
-def design_for_scan(plant: Plant, cfg: ScanConfig, **kwargs) -> StageDesign:
-    """design_for_stage (kwargs go to it), with nb read off the phase of b times the
-    closed loop of the scan (identify_scan_loop: the stage, the probe's amplitude
-    response and the demodulator) unless nb is given; the PI's margins on that loop are
-    added to the design's notes."""
-    d = design_for_stage(plant, **kwargs)
-    fr = identify_scan_loop(plant, cfg, d)
-    pi = control.pi_filter(d.kp, d.ki, d.g.dt).frequency_response(fr.f_hz)
-    loop = pi * fr.response
-    gm, pm = control.margins(loop, fr.f_hz)
-    reading = read_nb(d.b, fr.f_hz, loop / (1 + loop), d.q_design.cutoff_hz,
-                      "scan: stage, probe and lock-in, identified")
-    notes = [f"PI on the scan loop (identified): gain margin {gm:.3g}, phase margin "
-             f"{pm:.1f} deg", f"stage-only reading: {d.nb_reading.describe()}"]
-    nb = kwargs.get("nb")
-    return replace(d, nb=reading.nb if nb is None else nb, nb_reading=reading,
-                   notes=d.notes + notes)
 
 
 def _cse(cfg: ScanConfig, abs_err_sum_m: float, servo_period_s: float) -> float:
@@ -292,7 +139,7 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     ctrl = design.controller(n, False, z0 - travel[1], z0 - travel[0])
     x_path = line_path(cfg, n)
 
-    m, engage = engage_probe(plant, ctrl, cfg, a_set, z0, -x_path[0], -_line_y(cfg, 0))
+    m, engage = engage_probe(plant, ctrl, cfg, a_set, z0, -x_path[0], -line_y(cfg, 0))
     if cfg.rc:
         ctrl.set_rc(True)
 
@@ -327,7 +174,7 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     lines_done = 0
     try:
         for line in range(cfg.lines):
-            yv = _line_y(cfg, line)
+            yv = line_y(cfg, line)
             if compiled:  # the line in one call of afm_loop.c: the same numbers
                 run = loop.run_line(plant, ctrl, a_set, z0, m.lockin_amplitude_m, -x_path,
                                     np.full(n, -yv))

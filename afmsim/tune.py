@@ -17,9 +17,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from afmsim import parallel
-from afmsim.experiments import StageDesign
+from afmsim.design import StageDesign
 from afmsim.metrics import ContactLawWarning
-from afmsim.scan import ScanConfig
+from afmsim.raster import ScanConfig
 
 
 @dataclass(frozen=True)

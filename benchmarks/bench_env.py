@@ -15,9 +15,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from afmsim import Plant, experiments  # noqa: E402
+from afmsim import Plant  # noqa: E402
+from afmsim.design import design_for_stage  # noqa: E402
 from afmsim.env import ZScanEnv  # noqa: E402
-from afmsim.scan import ScanConfig, line_path  # noqa: E402
+from afmsim.raster import ScanConfig, line_path  # noqa: E402
 
 
 def main() -> None:
@@ -27,7 +28,7 @@ def main() -> None:
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     cfg = ScanConfig(lines=1)
-    design = experiments.design_for_stage(Plant())
+    design = design_for_stage(Plant())
     env = ZScanEnv(cfg, design=design)
     best_env = best_plant = float("inf")
     for _ in range(args.repeats):

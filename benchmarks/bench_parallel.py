@@ -27,7 +27,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from afmsim import Plant, reproduce, tune  # noqa: E402
-from afmsim.scan import ScanConfig, design_for_scan  # noqa: E402
+from afmsim.design import design_for_scan  # noqa: E402
+from afmsim.raster import ScanConfig  # noqa: E402
 
 
 def tune_side_by_side(workers: int) -> None:

@@ -13,14 +13,16 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from afmsim import Plant, experiments  # noqa: E402
+from afmsim import Plant  # noqa: E402
+from afmsim.design import design_for_stage  # noqa: E402
+from afmsim.raster import ScanConfig  # noqa: E402
 from afmsim.recording import ScanRecorder  # noqa: E402
-from afmsim.scan import ScanConfig, scan  # noqa: E402
+from afmsim.scan import scan  # noqa: E402
 
 
 def main() -> None:
     plant = Plant()
-    design = experiments.design_for_stage(plant)
+    design = design_for_stage(plant)
     cfg = ScanConfig()
     T = plant.servo_period_s
     n = int(round(2 * cfg.size_m / cfg.speed_m_s / T))

@@ -18,8 +18,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from afmsim import Plant, experiments  # noqa: E402
-from afmsim.scan import ScanConfig, ScanResult, scan  # noqa: E402
+from afmsim import Plant  # noqa: E402
+from afmsim.design import design_for_stage  # noqa: E402
+from afmsim.raster import ScanConfig  # noqa: E402
+from afmsim.scan import ScanResult, scan  # noqa: E402
 
 
 def same(a: ScanResult, b: ScanResult) -> bool:
@@ -58,7 +60,7 @@ def main() -> None:
     # the contact-law warnings of the scans are not the benchmark's output
     warnings.simplefilter("ignore")
     plant = Plant()
-    design = experiments.design_for_stage(plant)
+    design = design_for_stage(plant)
     compiled_against_python(plant, design, args.repeats)
     t0 = time.perf_counter()
     sim = 0.0

@@ -91,14 +91,15 @@ CASES = [
 @pytest.fixture
 def no_work(monkeypatch):
     """Any design, scan or servo tick fails the test: a refusal must come before them."""
+    import afmsim.design
     import afmsim.scan
     from afmsim.plant import Plant
 
     def work(*args, **kwargs):
         raise AssertionError("work started before the refusal")
 
-    for name in ("design_for_scan", "scan"):
-        monkeypatch.setattr(afmsim.scan, name, work)
+    monkeypatch.setattr(afmsim.design, "design_for_scan", work)
+    monkeypatch.setattr(afmsim.scan, "scan", work)
     monkeypatch.setattr(Plant, "step", work)
 
 
@@ -216,17 +217,16 @@ def test_ctrl_c_before_the_first_line_says_nothing_was_scanned(tmp_path, monkeyp
     says no line was finished, not that images were kept."""
     import json
 
+    import afmsim.design
     import afmsim.loop
-    import afmsim.scan
-    from afmsim import experiments
     from afmsim.plant import Plant
 
-    design = experiments.design_for_stage(Plant())  # the scan's identification not needed
+    design = afmsim.design.design_for_stage(Plant())  # the scan's identification not needed
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(afmsim.scan, "design_for_scan", lambda *a, **k: design)
+    monkeypatch.setattr(afmsim.design, "design_for_scan", lambda *a, **k: design)
     monkeypatch.setattr(afmsim.loop, "run_line", interrupted)
     out = tmp_path / "scan"
     assert cli.main(["scan", "--lines", "2", "--rrd", "none", "--out", str(out)]) == 130

@@ -23,7 +23,7 @@ class _WorkStarted(AssertionError):
 @pytest.fixture
 def no_work(monkeypatch):
     """Every entry to the work of the commands fails the test if it is called."""
-    import afmsim.experiments
+    import afmsim.design
     import afmsim.reproduce
     import afmsim.scan
     import afmsim.stagefit
@@ -32,8 +32,8 @@ def no_work(monkeypatch):
     def started(*a, **k):
         raise _WorkStarted("work started before the refusal")
 
-    for module, name in ((afmsim.scan, "design_for_scan"), (afmsim.scan, "scan"),
-                         (afmsim.experiments, "design_for_stage"),
+    for module, name in ((afmsim.design, "design_for_scan"), (afmsim.scan, "scan"),
+                         (afmsim.design, "design_for_stage"),
                          (afmsim.sysid, "run_stage"), (afmsim.reproduce, "run"),
                          (afmsim.stagefit, "fit"), (Plant, "step")):
         monkeypatch.setattr(module, name, started)
@@ -212,7 +212,7 @@ def test_force_model_from_the_command_line_changes_tap(capsys):
 def test_float32_tiff_is_read_as_heights(maps, monkeypatch):
     """A float32 TIFF's values are heights in m (row 0 at +y, as images are), a
     --height-scale multiplies them; a 16-bit PNG's counts need one."""
-    import afmsim.scan
+    import afmsim.design
 
     d, h = maps
     hm = samples.load_height_map(d / "f32.tif", 10e-9)
@@ -230,7 +230,7 @@ def test_float32_tiff_is_read_as_heights(maps, monkeypatch):
         seen["heights"] = plant.sample.heights_m
         raise Reached
 
-    monkeypatch.setattr(afmsim.scan, "design_for_scan", design)
+    monkeypatch.setattr(afmsim.design, "design_for_scan", design)
     with pytest.raises(Reached):
         cli.main(["scan", "--sample", str(d / "f32.tif"), "--pixel-size", "2e-7", "--rrd",
                   "none", "--out", str(d / "out")])

@@ -12,13 +12,14 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 from afmsim import Plant  # noqa: E402
 from afmsim import env as afm_env  # noqa: E402
-from afmsim import experiments as ex  # noqa: E402
-from afmsim.scan import ScanConfig, scan  # noqa: E402
+from afmsim.design import design_for_stage  # noqa: E402
+from afmsim.raster import ScanConfig  # noqa: E402
+from afmsim.scan import scan  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def design():
-    return ex.design_for_stage(Plant())
+    return design_for_stage(Plant())
 
 
 def test_passes_gymnasiums_checker(design):

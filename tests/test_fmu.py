@@ -25,8 +25,9 @@ from fmpy.validation import validate_fmu
 
 from afmsim import _native
 from afmsim import fmu as afmfmu
+from afmsim.design import design_for_scan
 from afmsim.plant import Plant
-from afmsim.scan import ScanConfig, design_for_scan, operating_point
+from afmsim.raster import ScanConfig, operating_point
 
 HERE = Path(__file__).parent
 RUNNER = HERE / "fmu_runner.py"

@@ -136,12 +136,12 @@ SCAN_OPTIONS = {
 @given(opts=st.dictionaries(st.sampled_from(sorted(SCAN_OPTIONS)), st.none(), max_size=5),
        data=st.data())
 def test_scan_arguments(opts, data, tmp_path, monkeypatch, capsys):
-    import afmsim.scan
+    import afmsim.design
 
     def reached(*a, **k):
         raise _Reached
 
-    monkeypatch.setattr(afmsim.scan, "design_for_scan", reached)
+    monkeypatch.setattr(afmsim.design, "design_for_scan", reached)
     capsys.readouterr()  # the fixture is shared by the examples: start from nothing
     argv = ["scan", "--out", str(tmp_path / "out"), "--rrd", "none"]
     for opt in opts:

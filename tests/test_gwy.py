@@ -8,17 +8,18 @@ import numpy as np
 import pytest
 
 from afmsim import gwy, samples
-from afmsim.scan import IMAGES, ScanConfig, scan
+from afmsim.raster import ScanConfig
+from afmsim.scan import IMAGES, scan
 
 
 @pytest.fixture(scope="module")
 def scanned(tmp_path_factory, plant_cls):
-    from afmsim import experiments as ex
+    from afmsim.design import design_for_stage
 
     out = tmp_path_factory.mktemp("scan")
     plant = plant_cls()
     cfg = ScanConfig(lines=3, size_m=0.6e-6, pixels=24, height_m=0.2e-6, rc=False)
-    r = scan(plant, cfg, design=ex.design_for_stage(plant), out=out)
+    r = scan(plant, cfg, design=design_for_stage(plant), out=out)
     return out, cfg, r
 
 

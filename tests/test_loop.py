@@ -8,13 +8,15 @@ import pytest
 
 from afmsim import Plant, loop
 from afmsim import experiments as ex
-from afmsim.scan import ScanConfig, operating_point, scan
+from afmsim.design import Z0_M, design_for_stage
+from afmsim.raster import ScanConfig, operating_point
+from afmsim.scan import scan
 
 
 @pytest.fixture(scope="module")
 def plant_design():
     plant = Plant()
-    return plant, ex.design_for_stage(plant)
+    return plant, design_for_stage(plant)
 
 
 @pytest.mark.parametrize("rc", [False, True], ids=["PI", "PI+RC"])
@@ -80,7 +82,7 @@ def test_compiled_tracking_is_the_python_tracking_bit_for_bit(plant_design):
     runs = []
     for compiled in (False, True):
         plant = Plant()
-        lo, hi = (v - ex.Z0_M for v in plant.travel_m["stage_z"])
+        lo, hi = (v - Z0_M for v in plant.travel_m["stage_z"])
         ctrl = d.controller(period, True, lo, hi)
         runs.append(ex.track(plant, ctrl, ref, period, "rc", compiled=compiled))
     a, b = runs

@@ -68,11 +68,12 @@ def test_contact_guard_counts_a_deep_indentation_and_not_steady_tapping(plant_cl
 def test_scan_warns_once_with_the_count(plant_cls):
     """A scan whose contact exceeds the limit warns once, with the count and the worst,
     and puts both in its summary; a run within it stays silent."""
-    from afmsim import experiments as ex
-    from afmsim.scan import ScanConfig, scan
+    from afmsim.design import design_for_stage
+    from afmsim.raster import ScanConfig
+    from afmsim.scan import scan
 
     plant = plant_cls()
-    d = ex.design_for_stage(plant)
+    d = design_for_stage(plant)
     cfg = ScanConfig(lines=2, size_m=0.3e-6, pixels=8, rc=False)
     with warnings.catch_warnings():
         warnings.simplefilter("error", metrics.ContactLawWarning)

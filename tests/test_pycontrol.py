@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 
 from afmsim import Plant, control
-from afmsim import experiments as ex
+from afmsim.design import design_for_stage
 
 
 @pytest.fixture(scope="module")
 def design():
-    return ex.design_for_stage(Plant())
+    return design_for_stage(Plant())
 
 
 def _at(sys, f_hz, dt):

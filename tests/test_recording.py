@@ -13,9 +13,10 @@ rerun_chunk = pytest.importorskip("rerun.chunk")
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     from afmsim import Plant
-    from afmsim import experiments as ex
+    from afmsim.design import design_for_stage
+    from afmsim.raster import ScanConfig
     from afmsim.recording import ScanRecorder
-    from afmsim.scan import ScanConfig, scan
+    from afmsim.scan import scan
 
     path = tmp_path_factory.mktemp("rec") / "scan.rrd"
     plant = Plant()
@@ -32,7 +33,7 @@ def recorded(tmp_path_factory):
                   "error_m": images["error_m"]})
         rec.poses(plant.model, plant.data)
 
-    r = scan(plant, cfg, design=ex.design_for_stage(plant), on_line=on_line)
+    r = scan(plant, cfg, design=design_for_stage(plant), on_line=on_line)
     rec.metrics(r.summary)
     rec.close()
     return path, r, n, T, rec.ranges["height"][0]

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from afmsim import experiments as ex
-from afmsim.scan import ScanConfig, scan
+from afmsim.design import design_for_stage
+from afmsim.raster import ScanConfig
+from afmsim.scan import scan
 
 
 @pytest.fixture(scope="module")
@@ -12,7 +13,7 @@ def plant_design():
     from afmsim import Plant
 
     plant = Plant()
-    return plant, ex.design_for_stage(plant)
+    return plant, design_for_stage(plant)
 
 
 def edges(x, h, level):
@@ -145,7 +146,7 @@ def test_rotated_grating_is_imaged_at_its_angle():
 
     plant = Plant(sample=grating(angle_rad=np.pi / 4, half_x_m=4e-6, half_y_m=4e-6,
                                  pixel_m=10e-9))
-    d = ex.design_for_stage(plant)
+    d = design_for_stage(plant)
     cfg = ScanConfig(size_m=6e-6, height_m=6e-6, lines=12, pixels=300, speed_m_s=21e-6)
     r = scan(plant, cfg, design=d)
     img = r.trace["height_sensor_m"]

@@ -5,6 +5,7 @@ import pytest
 
 from afmsim import control
 from afmsim import experiments as ex
+from afmsim.design import Z0_M, design_for_stage
 
 
 @pytest.fixture(scope="module")
@@ -12,11 +13,11 @@ def setup():
     from afmsim import Plant
 
     plant = Plant()
-    return plant, ex.design_for_stage(plant)
+    return plant, design_for_stage(plant)
 
 
 def limits(plant):
-    return tuple(t - ex.Z0_M for t in plant.travel_m["stage_z"])
+    return tuple(t - Z0_M for t in plant.travel_m["stage_z"])
 
 
 def overshoot(r, n):
@@ -67,7 +68,7 @@ def test_q_and_its_advance_designed_together_do_not_overshoot(setup):
     samples early (nq = 7, the paper's value, against a delay of 26) overshoots by
     more than 15 % (21 % measured)."""
     plant, _ = setup
-    d = ex.design_for_stage(plant, pi_rule="conservative")
+    d = design_for_stage(plant, pi_rule="conservative")
     n = int(round(1 / plant.servo_period_s))
     ref = ex.square_wave(1.0, [100e-9] * 3, plant.servo_period_s)
     lo, hi = limits(plant)

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from afmsim import experiments as ex
-from afmsim.scan import ScanConfig
+from afmsim.design import design_for_stage
+from afmsim.raster import ScanConfig
 from afmsim.tune import tune
 
 CFG = ScanConfig(size_m=2e-6, lines=2, pixels=16, speed_m_s=21e-6)  # crosses both edges
@@ -15,7 +15,7 @@ CFG = ScanConfig(size_m=2e-6, lines=2, pixels=16, speed_m_s=21e-6)  # crosses bo
 def design():
     from afmsim import Plant
 
-    return ex.design_for_stage(Plant())
+    return design_for_stage(Plant())
 
 
 def test_search_saves_results_as_they_come_and_resumes(design, tmp_path):

@@ -126,7 +126,7 @@ def _scan_config(args: argparse.Namespace, plant, **extra):
     """The ScanConfig the options ask for, checked against the plant under their flags
     (the scanner's travel, the sample's extent, two servo ticks a pixel), then by
     ScanConfig.validate for what is left (the relief against the z travel)."""
-    from afmsim.scan import ScanConfig
+    from afmsim.raster import ScanConfig
 
     _check_scan_flags(args)
     height = getattr(args, "height", 0.0)
@@ -323,9 +323,9 @@ def _scan_compare(args: argparse.Namespace) -> int:
     processes where the machine has two cores, the same numbers as one after the other."""
     from dataclasses import replace
 
+    from afmsim.design import design_for_scan
     from afmsim.metrics import rc_gain_text
     from afmsim.plant import Plant
-    from afmsim.scan import design_for_scan
 
     _check_compare_options(args)
     out = common.output_folder(args.out)
@@ -378,8 +378,8 @@ def _scan_compare(args: argparse.Namespace) -> int:
 
 def cmd_scan(args: argparse.Namespace) -> int:
     """The main job: a tapping-mode scan of the grating in closed loop."""
+    from afmsim.design import design_for_scan
     from afmsim.plant import Plant
-    from afmsim.scan import design_for_scan
 
     if args.compare:
         return _scan_compare(args)
@@ -449,8 +449,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     from afmsim import figures
     from afmsim import tune as tn
+    from afmsim.design import design_for_scan
     from afmsim.plant import Plant
-    from afmsim.scan import design_for_scan
 
     tn.check_workers(args.workers)  # before any file is made
     plant = Plant(args.model, probe=common.probe_overrides(args))

@@ -145,6 +145,7 @@ def cmd_track(args: argparse.Namespace) -> int:
     """The paper's stage tracking experiments, PI against PI + RC."""
     from afmsim import control
     from afmsim import experiments as ex
+    from afmsim.design import design_for_stage
     from afmsim.plant import Plant
 
     if args.periods < 1:
@@ -152,7 +153,7 @@ def cmd_track(args: argparse.Namespace) -> int:
     out = common.output_folder(args.out)
     rrd = None if args.rrd == "none" else common.output_file(args.rrd or out / "track.rrd")
     plant = Plant(args.model, probe=common.probe_overrides(args))
-    d = ex.design_for_stage(plant, **common.design_kwargs(args))
+    d = design_for_stage(plant, **common.design_kwargs(args))
     if args.filters != "designed":
         d = _paper_design(d, args)
     common.print_design(d)
