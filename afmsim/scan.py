@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from afmsim import loop, metrics
+from afmsim import control, loop, metrics
 from afmsim.design import StageDesign, design_for_scan
 from afmsim.plant import Plant
 from afmsim.raster import ScanConfig, engage_probe, line_path, line_y, operating_point
@@ -101,35 +101,41 @@ def write_gwy(path: str | Path, cfg: ScanConfig, trace: dict[str, np.ndarray],
                      (y0, y0 + cfg.height_m), info)
 
 
-def _save_partial(folder: Path, cfg: ScanConfig, engage: dict, lines_done: int, cse: float,
-                  traces: dict[str, list[np.ndarray]], plant: Plant, a_set: float) -> None:
-    """summary.json of an interrupted scan: the lines finished, marked partial."""
+#: the tick signals of a line (ScanResult.profile, on_line's signals)
+SIGNALS = ("x_m", "z_command_m", "stage_z_m", "amplitude_m", "phase_rad", "error_m",
+           "mean_force_n", "peak_force_n", "peak_indentation_m", "true_height_m")
+#: the per-period signals kept over every line for the force figures
+FORCE_TRACES = ("mean_force_n", "peak_force_n", "amplitude_m", "peak_indentation_m")
+
+
+def _keep_interrupted(folder: Path, cfg: ScanConfig, engage: dict, lines_done: int,
+                      cse: float, traces: dict[str, list[np.ndarray]], plant: Plant,
+                      a_set: float, trace: dict[str, np.ndarray],
+                      retrace: dict[str, np.ndarray]) -> None:
+    """What an interrupted scan keeps: summary.json of the lines finished, marked
+    partial, and their images in images.gwy (none if no line was finished)."""
     summary: dict = {"partial": True, "lines_done": lines_done, "lines": cfg.lines}
     if lines_done:
         done = {k: v[:lines_done] for k, v in traces.items()}
         summary |= {"cse": cse, **_force_figures(done, plant, a_set, cfg)[0]}
     (folder / "summary.json").write_text(json.dumps(
         {"config": asdict(cfg), "summary": summary, "engage": engage}, indent=2, default=float))
+    if lines_done:
+        write_gwy(folder / "images.gwy", cfg, trace, retrace,
+                  {"afmsim: partial": f"{lines_done} of {cfg.lines} lines"})
 
 
-def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
-         out: str | Path | None = None,
-         progress: Callable[[int], None] | None = None,
-         on_line: Callable[[int, dict[str, np.ndarray], dict[str, np.ndarray]], None] | None
-         = None, compiled: bool = True) -> ScanResult:
-    """Engage, then scan cfg.lines lines; returns images, the last line and metrics.
-
-    on_line(line, signals, trace_images) is called after each line with its tick
-    signals and the trace images so far (for recordings and progress displays).
-    compiled runs each line in C (afmsim.loop); False steps the plant from Python
-    tick by tick, with the same numbers bit for bit (slower: the reference)."""
-    cfg.validate(plant)
+def _scan_controller(plant: Plant, cfg: ScanConfig, design: StageDesign | None
+                     ) -> tuple[StageDesign, control.PIRC, int, float, float]:
+    """The design (design_for_scan's unless given) with the config's advances, and its
+    controller (RC off, the line its period) at the scan's operating point: returns the
+    design, the controller, the ticks per line, the amplitude setpoint (m) and the
+    engage height z0 (m)."""
     if design is None:
         design = design_for_scan(plant, cfg)
     if cfg.nq is not None or cfg.nb is not None:
         design = design.with_advances(design.nq if cfg.nq is None else cfg.nq,
                                       design.nb if cfg.nb is None else cfg.nb)
-    T = plant.servo_period_s
     n, a_set, z0 = operating_point(plant, cfg)
     if n < 2 * cfg.pixels:
         raise ValueError(f"{n} servo ticks per line are fewer than 2 per pixel: lower the "
@@ -137,13 +143,13 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     travel = plant.travel_m["stage_z"]
     # the controller's output u moves z the other way: z = z0 - u
     ctrl = design.controller(n, False, z0 - travel[1], z0 - travel[0])
-    x_path = line_path(cfg, n)
+    return design, ctrl, n, a_set, z0
 
-    m, engage = engage_probe(plant, ctrl, cfg, a_set, z0, -x_path[0], -line_y(cfg, 0))
-    if cfg.rc:
-        ctrl.set_rc(True)
 
-    # images, written line by line
+def _image_arrays(cfg: ScanConfig, out: str | Path | None
+                  ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """The trace and retrace images (lines x pixels, NaN until scanned): memory-mapped
+    .npy files in out, written line by line, or arrays in memory."""
     shape = (cfg.lines, cfg.pixels)
     if out is not None:
         folder = Path(out)
@@ -158,68 +164,118 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
             return a
     else:
         mk = lambda name: np.full(shape, np.nan)  # noqa: E731
-    trace = {k_: mk(f"trace_{k_}") for k_ in IMAGES}
-    retrace = {k_: mk(f"retrace_{k_}") for k_ in IMAGES}
+    return ({k_: mk(f"trace_{k_}") for k_ in IMAGES},
+            {k_: mk(f"retrace_{k_}") for k_ in IMAGES})
+
+
+def _line_compiled(plant: Plant, ctrl: control.PIRC, a_set: float, z0: float, m,
+                   x_path: np.ndarray, yv: float, sig: dict[str, np.ndarray]):
+    """One line in one call of afm_loop.c (the same numbers as _line_python), its tick
+    signals into sig; returns the last measurement."""
+    run = loop.run_line(plant, ctrl, a_set, z0, m.lockin_amplitude_m, -x_path,
+                        np.full(x_path.size, -yv))
+    sig["x_m"][:] = x_path
+    sig["z_command_m"][:] = run.z_command_m
+    sig["error_m"][:] = run.error_m
+    sig["stage_z_m"][:] = run.signal("stage_z_m")
+    sig["amplitude_m"][:] = run.signal("lockin_amplitude_m")
+    sig["phase_rad"][:] = run.signal("lockin_phase_rad")
+    for k_ in ("mean_force_n", "peak_force_n", "peak_indentation_m"):
+        sig[k_][:] = run.signal(k_)
+    sig["true_height_m"][:] = run.signal("surface_height_m") - sig["stage_z_m"]
+    return run.last
+
+
+def _line_python(plant: Plant, ctrl: control.PIRC, a_set: float, z0: float, m,
+                 x_path: np.ndarray, yv: float, sig: dict[str, np.ndarray]):
+    """One line, Python stepping the plant tick by tick (the reference), its tick
+    signals into sig; returns the last measurement."""
+    for i in range(x_path.size):
+        e = a_set - m.lockin_amplitude_m
+        z = z0 - ctrl.update(e)
+        m = plant.step(z, -x_path[i], -yv)
+        sig["x_m"][i] = x_path[i]
+        sig["z_command_m"][i] = z
+        sig["stage_z_m"][i] = m.stage_z_m
+        sig["amplitude_m"][i] = m.lockin_amplitude_m
+        sig["phase_rad"][i] = m.lockin_phase_rad
+        sig["error_m"][i] = e
+        sig["mean_force_n"][i] = m.mean_force_n
+        sig["peak_force_n"][i] = m.peak_force_n
+        sig["peak_indentation_m"][i] = m.peak_indentation_m
+        sig["true_height_m"][i] = m.surface_height_m - m.stage_z_m
+    return m
+
+
+def _bin_line(line: int, sig: dict[str, np.ndarray], pix: np.ndarray, pixels: int,
+              trace: dict[str, np.ndarray], retrace: dict[str, np.ndarray],
+              flush: bool) -> None:
+    """Row `line` of each image: its line's ticks averaged per pixel, trace (the first
+    half of the line) and retrace (the second, reversed); flushed to disk if flush."""
+    half = pix.size
+    vals = {"height_command_m": -sig["z_command_m"], "height_sensor_m": -sig["stage_z_m"],
+            "error_m": sig["error_m"], "amplitude_m": sig["amplitude_m"],
+            "phase_rad": sig["phase_rad"], "mean_force_n": sig["mean_force_n"],
+            "peak_force_n": sig["peak_force_n"],
+            "peak_indentation_m": sig["peak_indentation_m"],
+            "true_height_m": sig["true_height_m"]}
+    counts = np.bincount(pix, minlength=pixels)
+    for name, v in vals.items():
+        trace[name][line] = np.bincount(pix, v[:half], pixels) / counts
+        retrace[name][line] = np.bincount(pix, v[half:2 * half][::-1], pixels) / counts
+        if flush:
+            trace[name].flush()
+            retrace[name].flush()
+
+
+def _summary(cfg: ScanConfig, sig: dict[str, np.ndarray], abs_err_sum: float,
+             servo_period_s: float, forces: dict[str, float], half: int) -> dict:
+    """The scan's metrics: the CSE over every line, the last line's error and profile
+    error (its trace), and the force figures."""
+    h_meas = -sig["stage_z_m"][:half]
+    return {
+        "cse": _cse(cfg, abs_err_sum, servo_period_s),
+        "error_rms_m": float(np.sqrt(np.mean(sig["error_m"] ** 2))),
+        "error_mean_abs_m": float(np.mean(np.abs(sig["error_m"]))),
+        "profile_error_m": metrics.profile_error(h_meas, sig["true_height_m"][:half]),
+        **forces,
+    }
+
+
+def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
+         out: str | Path | None = None,
+         progress: Callable[[int], None] | None = None,
+         on_line: Callable[[int, dict[str, np.ndarray], dict[str, np.ndarray]], None] | None
+         = None, compiled: bool = True) -> ScanResult:
+    """Engage, then scan cfg.lines lines; returns images, the last line and metrics.
+
+    on_line(line, signals, trace_images) is called after each line with its tick
+    signals and the trace images so far (for recordings and progress displays).
+    compiled runs each line in C (afmsim.loop); False steps the plant from Python
+    tick by tick, with the same numbers bit for bit (slower: the reference)."""
+    cfg.validate(plant)
+    design, ctrl, n, a_set, z0 = _scan_controller(plant, cfg, design)
+    T = plant.servo_period_s
+    x_path = line_path(cfg, n)
+    m, engage = engage_probe(plant, ctrl, cfg, a_set, z0, -x_path[0], -line_y(cfg, 0))
+    if cfg.rc:
+        ctrl.set_rc(True)
+
+    trace, retrace = _image_arrays(cfg, out)
     half = n // 2
     pix = np.minimum((np.arange(half) * cfg.pixels) // half, cfg.pixels - 1)
-
-    sig = {name: np.empty(n) for name in ("x_m", "z_command_m", "stage_z_m", "amplitude_m",
-                                          "phase_rad", "error_m", "mean_force_n",
-                                          "peak_force_n", "peak_indentation_m",
-                                          "true_height_m")}
+    sig = {name: np.empty(n) for name in SIGNALS}
+    run_line = _line_compiled if compiled else _line_python
     abs_err_sum = 0.0
-    traces: dict[str, list[np.ndarray]] = {k_: [] for k_ in ("mean_force_n", "peak_force_n",
-                                                             "amplitude_m",
-                                                             "peak_indentation_m")}
+    traces: dict[str, list[np.ndarray]] = {k_: [] for k_ in FORCE_TRACES}
     lines_done = 0
     try:
         for line in range(cfg.lines):
-            yv = line_y(cfg, line)
-            if compiled:  # the line in one call of afm_loop.c: the same numbers
-                run = loop.run_line(plant, ctrl, a_set, z0, m.lockin_amplitude_m, -x_path,
-                                    np.full(n, -yv))
-                sig["x_m"][:] = x_path
-                sig["z_command_m"][:] = run.z_command_m
-                sig["error_m"][:] = run.error_m
-                sig["stage_z_m"][:] = run.signal("stage_z_m")
-                sig["amplitude_m"][:] = run.signal("lockin_amplitude_m")
-                sig["phase_rad"][:] = run.signal("lockin_phase_rad")
-                for k_ in ("mean_force_n", "peak_force_n", "peak_indentation_m"):
-                    sig[k_][:] = run.signal(k_)
-                sig["true_height_m"][:] = run.signal("surface_height_m") - sig["stage_z_m"]
-                m = run.last
-            else:  # the reference: Python steps the plant tick by tick
-                for i in range(n):
-                    e = a_set - m.lockin_amplitude_m
-                    z = z0 - ctrl.update(e)
-                    m = plant.step(z, -x_path[i], -yv)
-                    sig["x_m"][i] = x_path[i]
-                    sig["z_command_m"][i] = z
-                    sig["stage_z_m"][i] = m.stage_z_m
-                    sig["amplitude_m"][i] = m.lockin_amplitude_m
-                    sig["phase_rad"][i] = m.lockin_phase_rad
-                    sig["error_m"][i] = e
-                    sig["mean_force_n"][i] = m.mean_force_n
-                    sig["peak_force_n"][i] = m.peak_force_n
-                    sig["peak_indentation_m"][i] = m.peak_indentation_m
-                    sig["true_height_m"][i] = m.surface_height_m - m.stage_z_m
+            m = run_line(plant, ctrl, a_set, z0, m, x_path, line_y(cfg, line), sig)
             abs_err_sum += float(np.sum(np.abs(sig["error_m"])))
             for k_, v in traces.items():
                 v.append(sig[k_].copy())
-            vals = {"height_command_m": -sig["z_command_m"], "height_sensor_m": -sig["stage_z_m"],
-                    "error_m": sig["error_m"], "amplitude_m": sig["amplitude_m"],
-                    "phase_rad": sig["phase_rad"], "mean_force_n": sig["mean_force_n"],
-                    "peak_force_n": sig["peak_force_n"],
-                    "peak_indentation_m": sig["peak_indentation_m"],
-                    "true_height_m": sig["true_height_m"]}
-            counts = np.bincount(pix, minlength=cfg.pixels)
-            for name, v in vals.items():
-                trace[name][line] = np.bincount(pix, v[:half], cfg.pixels) / counts
-                retrace[name][line] = (np.bincount(pix, v[half:2 * half][::-1], cfg.pixels)
-                                       / counts)
-                if out is not None:
-                    trace[name].flush()
-                    retrace[name].flush()
+            _bin_line(line, sig, pix, cfg.pixels, trace, retrace, out is not None)
             if on_line:
                 on_line(line, sig, trace)
             lines_done = line + 1
@@ -227,22 +283,12 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
                 progress(n)
     except KeyboardInterrupt:
         if out is not None:  # what was scanned is kept: its images and their summary
-            _save_partial(Path(out), cfg, engage, lines_done, _cse(cfg, abs_err_sum, T), traces,
-                          plant, a_set)
-            if lines_done:
-                write_gwy(Path(out) / "images.gwy", cfg, trace, retrace,
-                          {"afmsim: partial": f"{lines_done} of {cfg.lines} lines"})
+            _keep_interrupted(Path(out), cfg, engage, lines_done, _cse(cfg, abs_err_sum, T),
+                              traces, plant, a_set, trace, retrace)
         raise
 
     forces, guard = _force_figures(traces, plant, a_set, cfg)
-    h_meas = -sig["stage_z_m"][:half]
-    summary = {
-        "cse": _cse(cfg, abs_err_sum, T),
-        "error_rms_m": float(np.sqrt(np.mean(sig["error_m"] ** 2))),
-        "error_mean_abs_m": float(np.mean(np.abs(sig["error_m"]))),
-        "profile_error_m": metrics.profile_error(h_meas, sig["true_height_m"][:half]),
-        **forces,
-    }
+    summary = _summary(cfg, sig, abs_err_sum, T, forces, half)
     if guard.periods:
         warnings.warn(guard.describe(), metrics.ContactLawWarning, stacklevel=2)
     result = ScanResult(cfg, {k_: np.asarray(v) for k_, v in trace.items()},
