@@ -178,6 +178,112 @@ def advance_limits(design: StageDesign, ticks_per_line: int) -> tuple[int, int]:
     return nq_max, nb_max
 
 
+def _ranges(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None,
+            nb_range: tuple[int, int] | None, start: tuple[int, int] | None, grid: bool,
+            ticks_per_line: int | None
+            ) -> tuple[tuple[int, int], tuple[int, int], tuple[int, int], tuple[int, int]]:
+    """The ranges searched first and the start (tune's defaults where not given),
+    checked (check_ranges), and how far the search may widen them (advance_limits):
+    returns nq_range, nb_range, start and (nq_max, nb_max)."""
+    if ticks_per_line is None:
+        ticks_per_line = cfg.ticks_per_line(design.g.dt)
+    nq_max, nb_max = advance_limits(design, ticks_per_line)
+    if nq_range is None:
+        nq_range = (max(1, design.nq - 10), min(nq_max, design.nq + 10))
+    if nb_range is None:
+        nb_range = (1, min(nb_max, max(10, 2 * design.nb)))
+    nq_range, nb_range = tuple(nq_range), tuple(nb_range)
+    check_ranges(nq_range, nb_range, ticks_per_line, grid)
+    if start is None:
+        start = (min(max(design.nq, nq_range[0]), nq_range[1]),
+                 min(max(design.nb, nb_range[0]), nb_range[1]))
+    return nq_range, nb_range, start, (nq_max, nb_max)
+
+
+class _Search:
+    """The scans of a search: runs the pairs not in the store yet on the runner, adds
+    their results to the store as they arrive and reports progress (tune's)."""
+
+    def __init__(self, store: Store, runner: _Runner, payload: tuple,
+                 progress: Callable[[TuneResult | None, int, int], None] | None):
+        self.store, self.runner, self.payload, self.progress = store, runner, payload, progress
+        self.planned: set[tuple[int, int]] = set(store.results)
+        self.done = len(store.results)
+
+    def run(self, pairs: list[tuple[int, int]]) -> None:
+        self.planned.update(pairs)
+        if self.progress:
+            self.progress(None, self.done, len(self.planned))
+        todo = [p for p in dict.fromkeys(pairs) if p not in self.store.results]
+        for r in self.runner.map([(nq, nb, *self.payload) for nq, nb in todo]):
+            self.store.add(r)
+            self.done += 1
+            if self.progress:
+                self.progress(r, self.done, len(self.planned))
+
+    def best(self, pairs: Iterable[tuple[int, int]]) -> tuple[int, int]:
+        return min(pairs, key=lambda p: self.store.results[p].cse)
+
+
+def _widen(v: int, lo: int, hi: int, lowest: int, highest: int) -> tuple[int, int]:
+    """The range lo .. hi widened by its width at the edge v lies on, within lowest ..
+    highest (unchanged if v lies inside or on an edge at that limit)."""
+    w = hi - lo + 1
+    if v == hi < highest:
+        return lo, min(highest, hi + w)
+    if v == lo > lowest:
+        return max(lowest, lo - w), hi
+    return lo, hi
+
+
+def _iterate(search: _Search, start: tuple[int, int], nq_range: tuple[int, int],
+             nb_range: tuple[int, int], limits: tuple[int, int], max_rounds: int,
+             widen: bool) -> tuple[tuple[int, int], list[tuple[int, int]], tuple[int, int],
+                                   tuple[int, int]]:
+    """The paper's iterative search: nq swept at a fixed nb, then nb at the best nq,
+    ranges widened at an edge the best pair lies on, until the pair settles or after
+    max_rounds rounds without widening. Returns the pair, the path and the final ranges."""
+    (lo_q, hi_q), (lo_b, hi_b), (nq_max, nb_max) = nq_range, nb_range, limits
+    nq, nb = start
+    path: list[tuple[int, int]] = []
+    for _ in range(max_rounds * 4):
+        sweep_q = [(q, nb) for q in range(lo_q, hi_q + 1)]
+        search.run(sweep_q)
+        nq_new = search.best(sweep_q)[0]
+        sweep_b = [(nq_new, b) for b in range(lo_b, hi_b + 1)]
+        search.run(sweep_b)
+        nb_new = search.best(sweep_b)[1]
+        path.append((nq_new, nb_new))
+        widened = False
+        if widen:
+            ranges = (lo_q, hi_q), (lo_b, hi_b)
+            lo_q, hi_q = _widen(nq_new, lo_q, hi_q, 1, nq_max)
+            lo_b, hi_b = _widen(nb_new, lo_b, hi_b, 0, nb_max)
+            widened = ((lo_q, hi_q), (lo_b, hi_b)) != ranges
+        if (nq_new, nb_new) == (nq, nb) and not widened:
+            break
+        nq, nb = nq_new, nb_new
+        if len(path) >= max_rounds and not widened:
+            break
+    return (nq, nb), path, (lo_q, hi_q), (lo_b, hi_b)
+
+
+def _edge_notes(found: tuple[int, int], nq_range: tuple[int, int], nb_range: tuple[int, int],
+                limits: tuple[int, int]) -> list[str]:
+    """One line for each range on whose edge the best pair lies, saying whether that
+    edge is the widening limit."""
+    notes = []
+    for name, v, (lo, hi), lim_lo, lim_hi in (("nq", found[0], nq_range, 1, limits[0]),
+                                              ("nb", found[1], nb_range, 0, limits[1])):
+        if v in (lo, hi) and lo != hi:
+            at = "lower" if v == lo else "upper"
+            limit = (v == lo and v <= lim_lo) or (v == hi and v >= lim_hi)
+            notes.append(f"the best {name} = {v} lies on the {at} edge of the range "
+                         f"{lo} .. {hi}" + (" (the widening limit)" if limit else
+                                            "; a wider range may find a better one"))
+    return notes
+
+
 def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None = None,
          nb_range: tuple[int, int] | None = None, start: tuple[int, int] | None = None,
          grid: bool = False, results: str | Path | None = None, workers: int | None = None,
@@ -197,87 +303,26 @@ def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None 
     the tip's; the results file records them, and refuses results of another."""
     check_workers(workers)
     check_lines(cfg.lines)
-    if ticks_per_line is None:
-        ticks_per_line = cfg.ticks_per_line(design.g.dt)
-    nq_max, nb_max = advance_limits(design, ticks_per_line)
-    if nq_range is None:
-        nq_range = (max(1, design.nq - 10), min(nq_max, design.nq + 10))
-    if nb_range is None:
-        nb_range = (1, min(nb_max, max(10, 2 * design.nb)))
-    nq_range, nb_range = tuple(nq_range), tuple(nb_range)
-    check_ranges(nq_range, nb_range, ticks_per_line, grid)
-    if start is None:
-        start = (min(max(design.nq, nq_range[0]), nq_range[1]),
-                 min(max(design.nb, nb_range[0]), nb_range[1]))
+    nq_range, nb_range, start, limits = _ranges(design, cfg, nq_range, nb_range, start, grid,
+                                                ticks_per_line)
     cfg_dict = asdict(cfg)
     probe = dict(probe or {})
     store = Store(results, {"scan": cfg_dict, "design": design.as_dict(), "probe": probe})
-    planned: set[tuple[int, int]] = set(store.results)
-    done = [len(store.results)]
-
-    def run(pairs: list[tuple[int, int]], runner: _Runner) -> None:
-        planned.update(pairs)
-        if progress:
-            progress(None, done[0], len(planned))
-        todo = [p for p in dict.fromkeys(pairs) if p not in store.results]
-        for r in runner.map([(nq, nb, cfg_dict, design, model, probe) for nq, nb in todo]):
-            store.add(r)
-            done[0] += 1
-            if progress:
-                progress(r, done[0], len(planned))
-
-    def best(pairs) -> tuple[int, int]:
-        return min(pairs, key=lambda p: store.results[p].cse)
-
-    lo_q, hi_q = nq_range
-    lo_b, hi_b = nb_range
-    path: list[tuple[int, int]] = []
     with _Runner(workers, scheduler) as runner:
+        search = _Search(store, runner, (cfg_dict, design, model, probe), progress)
         if grid:
+            (lo_q, hi_q), (lo_b, hi_b) = nq_range, nb_range
             pairs = [(q, b) for q in range(lo_q, hi_q + 1) for b in range(lo_b, hi_b + 1)]
-            run(pairs, runner)
-            found = best(pairs)
-            path.append(found)
+            search.run(pairs)
+            found = search.best(pairs)
+            path = [found]
         else:
-            nq, nb = start
-            for _ in range(max_rounds * 4):
-                sweep_q = [(q, nb) for q in range(lo_q, hi_q + 1)]
-                run(sweep_q, runner)
-                nq_new = best(sweep_q)[0]
-                sweep_b = [(nq_new, b) for b in range(lo_b, hi_b + 1)]
-                run(sweep_b, runner)
-                nb_new = best(sweep_b)[1]
-                path.append((nq_new, nb_new))
-                widened = False
-                if widen:
-                    w_q, w_b = hi_q - lo_q + 1, hi_b - lo_b + 1
-                    if nq_new == hi_q < nq_max:
-                        hi_q, widened = min(nq_max, hi_q + w_q), True
-                    elif nq_new == lo_q > 1:
-                        lo_q, widened = max(1, lo_q - w_q), True
-                    if nb_new == hi_b < nb_max:
-                        hi_b, widened = min(nb_max, hi_b + w_b), True
-                    elif nb_new == lo_b > 0:
-                        lo_b, widened = max(0, lo_b - w_b), True
-                if (nq_new, nb_new) == (nq, nb) and not widened:
-                    break
-                nq, nb = nq_new, nb_new
-                if len(path) >= max_rounds and not widened:
-                    break
-            found = (nq, nb)
-    notes = []
-    for name, v, lo, hi, lim_lo, lim_hi in (("nq", found[0], lo_q, hi_q, 1, nq_max),
-                                            ("nb", found[1], lo_b, hi_b, 0, nb_max)):
-        if v in (lo, hi) and lo != hi:
-            at = "lower" if v == lo else "upper"
-            limit = (v == lo and v <= lim_lo) or (v == hi and v >= lim_hi)
-            notes.append(f"the best {name} = {v} lies on the {at} edge of the range "
-                         f"{lo} .. {hi}" + (" (the widening limit)" if limit else
-                                            "; a wider range may find a better one"))
+            found, path, nq_range, nb_range = _iterate(search, start, nq_range, nb_range,
+                                                       limits, max_rounds, widen)
     # in (nq, nb) order, not in the order the parallel scans finished: the same outcome
     # (and the arrays reproduce saves from it) whatever the workers
-    return TuneOutcome(found, dict(sorted(store.results.items())), path, (lo_q, hi_q),
-                       (lo_b, hi_b), notes)
+    return TuneOutcome(found, dict(sorted(store.results.items())), path, nq_range, nb_range,
+                       _edge_notes(found, nq_range, nb_range, limits))
 
 
 def check_ranges(nq_range: tuple[int, int], nb_range: tuple[int, int], ticks_per_line: int,
