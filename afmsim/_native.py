@@ -61,7 +61,35 @@ def load_plugin() -> ctypes.CDLL:
     lib.afmsim_check_state.restype = ctypes.c_int
     lib.afmsim_check_state.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_char_p,
                                        ctypes.c_int]
+    _bind_plant(lib)
     return lib
+
+
+#: afm_plant_tick's and afm_plant_hold's codes (afm_plant.h, AFM_PLANT_*)
+PLANT_OK, PLANT_COMMAND, PLANT_DIVERGED, PLANT_RESET = 0, 1, 2, 3
+#: the scanner commands a tick applies (AFM_PLANT_SET_X, AFM_PLANT_SET_Y)
+PLANT_SET_X, PLANT_SET_Y = 1, 2
+#: the measurement row after its time (AFM_PLANT_NMEAS)
+PLANT_NMEAS = 16
+
+
+class PlantLayout(ctypes.Structure):
+    """afm_plant_layout (afm_plant.h): the MuJoCo steps of a servo period, the actuators
+    and joints of z, x, y, their travels (m) and the sensordata index of each measurement
+    field."""
+
+    _fields_ = [("steps_per_tick", ctypes.c_int), ("act", ctypes.c_int * 3),
+                ("jnt", ctypes.c_int * 3), ("lo", ctypes.c_double * 3),
+                ("hi", ctypes.c_double * 3), ("nmeas", ctypes.c_int),
+                ("meas", ctypes.c_int * PLANT_NMEAS)]
+
+
+def _bind_plant(lib: ctypes.CDLL) -> None:
+    vp, d, i = ctypes.c_void_p, ctypes.c_double, ctypes.c_int
+    lib.afm_plant_tick.restype = i
+    lib.afm_plant_tick.argtypes = [vp, vp, vp, ctypes.c_longlong, d, d, d, i, vp, vp]
+    lib.afm_plant_hold.restype = i
+    lib.afm_plant_hold.argtypes = [vp, vp, vp, d, d, d, vp]
 
 
 def check_state(model: mujoco.MjModel, data: mujoco.MjData) -> str | None:

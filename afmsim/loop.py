@@ -2,7 +2,8 @@
 
 `run` advances the plant and a `control.PIRC` (PI, or PI with the repetitive add-on)
 through n servo ticks in one call of afm_loop.c: the error of a measured signal against
-its reference, the controller's command, the plant's MuJoCo steps and sensors.
+its reference, the controller's command, the plant core's tick (afm_plant.c, the one
+Plant.step calls).
 `run_line` is a scan's line (the lock-in amplitude against the setpoint, z = z0 - u),
 `run_tracking` the stage tracking a reference (z = z0 + u). They do what the per-tick
 Python loops over `Plant.step` in afmsim.scan and afmsim.experiments.track do, in the
@@ -23,25 +24,11 @@ from afmsim.plant import Measurement, Plant, diverged_error, reset_error
 
 MEASUREMENT_FIELDS = tuple(f.name for f in fields(Measurement))  # time_s first
 
-_OK, _COMMAND, _DIVERGED, _RESET = 0, 1, 2, 3
-
-
 class _LoopLaw(ctypes.Structure):
     """afm_loop_law (afm_loop.h)."""
 
     _fields_ = [("reference", ctypes.POINTER(ctypes.c_double)), ("field", ctypes.c_int),
                 ("offset", ctypes.c_double), ("z0", ctypes.c_double), ("sign", ctypes.c_double)]
-
-
-class _LoopPlant(ctypes.Structure):
-    """afm_loop_plant (afm_loop.h)."""
-
-    _fields_ = [("steps_per_tick", ctypes.c_int), ("z_act", ctypes.c_int),
-                ("x_act", ctypes.c_int), ("y_act", ctypes.c_int),
-                ("z_lo", ctypes.c_double), ("z_hi", ctypes.c_double),
-                ("x_lo", ctypes.c_double), ("x_hi", ctypes.c_double),
-                ("y_lo", ctypes.c_double), ("y_hi", ctypes.c_double),
-                ("nmeas", ctypes.c_int), ("meas", ctypes.POINTER(ctypes.c_int))]
 
 
 @dataclass
@@ -71,23 +58,12 @@ def _library() -> ctypes.CDLL:
         dp = ctypes.POINTER(ctypes.c_double)
         lib.afm_loop_run.restype = ctypes.c_int
         lib.afm_loop_run.argtypes = [ctypes.c_void_p, ctypes.c_void_p,
-                                     ctypes.POINTER(_LoopPlant), ctypes.c_void_p,
+                                     ctypes.POINTER(_native.PlantLayout), ctypes.c_void_p,
                                      ctypes.c_void_p, dp, ctypes.POINTER(_LoopLaw),
                                      ctypes.c_double, dp, dp, ctypes.c_int, dp, dp, dp, dp,
                                      ctypes.POINTER(ctypes.c_int)]
         lib._afm_loop_ready = True
     return lib
-
-
-def _layout(plant: Plant) -> tuple[_LoopPlant, np.ndarray]:
-    meas = np.ascontiguousarray(plant.measurement_index, dtype=np.intc)
-    (z_lo, z_hi), (x_lo, x_hi), (y_lo, y_hi) = (plant.travel_m[n] for n in
-                                                ("stage_z", "scanner_x", "scanner_y"))
-    act = plant.actuators
-    layout = _LoopPlant(plant.steps_per_tick, act["stage_z"], act["scanner_x"],
-                        act["scanner_y"], z_lo, z_hi, x_lo, x_hi, y_lo, y_hi,
-                        len(meas), meas.ctypes.data_as(ctypes.POINTER(ctypes.c_int)))
-    return layout, meas
 
 
 def run(plant: Plant, ctrl: PIRC, reference_m: np.ndarray, field: str, offset_m: float,
@@ -111,7 +87,6 @@ def run(plant: Plant, ctrl: PIRC, reference_m: np.ndarray, field: str, offset_m:
         cmds.append(c)
     if sign not in (1.0, -1.0):
         raise ValueError(f"sign={sign!r} must be +1 or -1")
-    layout, meas = _layout(plant)
     law = _LoopLaw(ref.ctypes.data_as(ctypes.POINTER(ctypes.c_double)),
                    MEASUREMENT_FIELDS.index(field) - 1, offset_m, z0_m, sign)
     lib = _library()
@@ -121,22 +96,23 @@ def run(plant: Plant, ctrl: PIRC, reference_m: np.ndarray, field: str, offset_m:
     dp = ctypes.POINTER(ctypes.c_double)
     ptr = [None if c is None else c.ctypes.data_as(dp) for c in cmds]
     step = ctypes.cast(ctrl._step, ctypes.c_void_p)
-    code = lib.afm_loop_run(plant.model._address, plant.data._address, ctypes.byref(layout),
+    code = lib.afm_loop_run(plant.model._address, plant.data._address,
+                            ctypes.byref(plant.layout),
                             step, ctrl._handle, ctypes.pointer(ctrl._v), ctypes.byref(law),
                             measured_m, ptr[0], ptr[1], n, z.ctypes.data_as(dp),
                             e.ctypes.data_as(dp), y.ctypes.data_as(dp),
                             rows.ctypes.data_as(dp), ctypes.byref(fail))
-    del meas, ref  # kept alive through the call
+    del ref  # kept alive through the call
     i = fail.value
-    if code == _COMMAND:
+    if code == _native.PLANT_COMMAND:
         xs, ys = (None if c is None else float(c[i]) for c in cmds)
         plant.check_commands(float(z[i]), xs, ys)  # raises its own error
         raise RuntimeError(f"afm_loop_run refused tick {i} with commands in range")
-    if code == _DIVERGED:
+    if code == _native.PLANT_DIVERGED:
         raise diverged_error(float(rows[i, 0]))
-    if code == _RESET:
+    if code == _native.PLANT_RESET:
         raise reset_error(float(rows[i, 0]))
-    if code != _OK:
+    if code != _native.PLANT_OK:
         raise RuntimeError(f"afm_loop_run returned {code}")
     return LoopRun(y, e, z, rows)
 

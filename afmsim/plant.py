@@ -10,6 +10,7 @@ clipped silently): a controller is expected to limit its own output.
 
 from __future__ import annotations
 
+import ctypes
 import errno
 import math
 import numbers
@@ -41,6 +42,9 @@ PROBE_OUTPUTS = (
     "dissipated_energy_j",
     "surface_height_m",
 )
+
+#: the axes, in the plant core's order (afm_plant.h, AFM_AXIS_*)
+AXES = ("stage_z", "scanner_x", "scanner_y")
 
 
 def default_model_path() -> Path:
@@ -272,32 +276,31 @@ class Plant:
         m = self.model
         #: actuator ids by axis, and the sensordata index of each Measurement field after
         #: its time (what the compiled loop steps the plant with)
-        self.actuators = {n: m.actuator(n).id for n in ("scanner_x", "scanner_y", "stage_z")}
+        self.actuators = {n: m.actuator(n).id for n in AXES}
         self.travel_m = {n: tuple(float(v) for v in m.actuator_ctrlrange[i])
                          for n, i in self.actuators.items()}
-        self._z_travel = self.travel_m["stage_z"]
-        self._z_ctrl = self.actuators["stage_z"]
-        self._x_travel = self.travel_m["scanner_x"]
-        self._y_travel = self.travel_m["scanner_y"]
-        self._stage_act = int(m.actuator_actadr[self.actuators["stage_z"]])
-        self._servo = None
-        inst = int(m.actuator_plugin[self.actuators["stage_z"]])
-        if inst >= 0:
-            adr = int(m.plugin_stateadr[inst])
-            n = int(m.plugin_statenum[inst])
-            ki = float(self.servo_config().get("ki", "0") or 0.0)
-            self._servo = (adr, n, ki)
-        self._jnt = {n: m.joint(n) for n in ("scanner_x", "scanner_y", "stage_z")}
-        self._sens = {n: m.sensor(n).adr[0] for n in ("stage_z", "scanner_x", "scanner_y")}
+        self._sens = {n: m.sensor(n).adr[0] for n in AXES}
         self._probe_adr = m.sensor("probe").adr[0]
         self.measurement_index = np.array(
-            [self._sens[n] for n in ("stage_z", "scanner_x", "scanner_y")]
+            [self._sens[n] for n in AXES]
             + list(range(self._probe_adr, self._probe_adr + len(PROBE_OUTPUTS))))
         if m.sensor("probe").dim[0] != len(PROBE_OUTPUTS):
             raise RuntimeError("plugin sensor layout does not match this afmsim version")
         self.timestep_s = float(m.opt.timestep)
         self.servo_period_s = float(self.config.get("servo_period", "2e-4"))
         self.steps_per_tick = int(round(self.servo_period_s / self.timestep_s))
+        #: the layout the plant core's tick and hold read (afm_plant.h), shared with the
+        #: compiled loop
+        self.layout = _native.PlantLayout(
+            self.steps_per_tick, tuple(self.actuators[n] for n in AXES),
+            tuple(m.joint(n).id for n in AXES), tuple(self.travel_m[n][0] for n in AXES),
+            tuple(self.travel_m[n][1] for n in AXES), len(self.measurement_index),
+            tuple(int(i) for i in self.measurement_index))
+        self._lib = _native.load_plugin()
+        self._row = np.empty(1 + len(self.measurement_index))  # the tick's: time first
+        self._which = ctypes.c_int()
+        self._tick_args = (ctypes.addressof(self.layout), self.steps_per_tick)
+        self._out_args = (self._row.ctypes.data, ctypes.addressof(self._which))
         probe_instance = int(m.sensor_plugin[m.sensor("probe").id])
         self._state_adr = int(m.plugin_stateadr[probe_instance])
         self.nmodes = int(float(self.config.get("nmodes", "1")))
@@ -313,33 +316,16 @@ class Plant:
 
     # ------------------------------------------------------------------ stepping
     def reset(self, stage_z_m: float = 0.0, x_m: float = 0.0, y_m: float = 0.0) -> Measurement:
-        """Reset to rest: the stage and scanner held still at the given positions,
-        the cantilever at rest, the demodulators empty, time zero."""
-        mujoco.mj_resetData(self.model, self.data)
-        cmds = self.check_commands(stage_z_m, x_m, y_m)
-        for name, value in cmds.items():
-            j = self._jnt[name]
-            self.data.qpos[j.qposadr[0]] = value
-            self.data.ctrl[self.actuators[name]] = value
-        self._hold_stage(cmds["stage_z"])
-        mujoco.mj_forward(self.model, self.data)
+        """Reset to rest: the stage and scanner held still at the given positions (the
+        z drive in its steady state there), the cantilever at rest, the demodulators
+        empty, time zero. Commands beyond the travel are refused before anything moves."""
+        c = self.check_commands(stage_z_m, x_m, y_m)
+        code = self._lib.afm_plant_hold(self.model._address, self.data._address,
+                                        self._tick_args[0], c["stage_z"], c["scanner_x"],
+                                        c["scanner_y"], self._out_args[1])
+        if code != _native.PLANT_OK:
+            raise RuntimeError(f"afm_plant_hold refused commands in range ({code})")
         return self.measure()
-
-    def _hold_stage(self, z: float) -> None:
-        """Put the z drive electronics in the steady state that holds the stage at z:
-        the servo's integral supplies the flexure force, its amplifier output equals
-        it, and its latency line is full of z (state layout: afm_plugin.h)."""
-        if self._servo is None:
-            if self._stage_act >= 0:
-                self.data.act[self._stage_act] = z
-            return
-        adr, n, ki = self._servo
-        force = float(self.model.jnt_stiffness[self._jnt["stage_z"].id]) * z
-        s = self.data.plugin_state
-        s[adr] = force / ki if ki > 0 else 0.0
-        s[adr + 1] = force
-        s[adr + 2] = 0.0
-        s[adr + 3:adr + n] = z
 
     def check_commands(self, z_m: float, x_m: float | None, y_m: float | None
                        ) -> dict[str, float]:
@@ -359,38 +345,38 @@ class Plant:
         return out
 
     def step(self, z_m: float, x_m: float | None = None, y_m: float | None = None) -> Measurement:
-        """Apply the commands (m) for one servo period and advance it.
+        """Apply the commands (m) for one servo period and advance it (the plant core's
+        tick, afm_plant.c).
 
         Scanner commands left as None keep their previous values.
         """
-        zlo, zhi = self._z_travel
+        held = x_m is None, y_m is None
         try:
-            inside = zlo <= z_m <= zhi  # also refuses NaN
-        except TypeError:
-            inside = False
-        if not inside:
+            code = self._lib.afm_plant_tick(
+                self.model._address, self.data._address, *self._tick_args, z_m,
+                0.0 if held[0] else x_m, 0.0 if held[1] else y_m,
+                (0 if held[0] else _native.PLANT_SET_X) | (0 if held[1] else
+                                                           _native.PLANT_SET_Y),
+                *self._out_args)
+        except ctypes.ArgumentError:  # not a number ctypes takes: check_commands says why
+            c = self.check_commands(z_m, x_m, y_m)
+            return self.step(c["stage_z"], c.get("scanner_x"), c.get("scanner_y"))
+        v = self._row.tolist()
+        if code != _native.PLANT_OK:
+            self._refuse(code, v[0], z_m, x_m, y_m)
+        return Measurement(*v)
+
+    def _refuse(self, code: int, time_s: float, z_m: float, x_m: float | None,
+                y_m: float | None) -> None:
+        """Raise the error of a tick's code (afm_plant.h)."""
+        if code == _native.PLANT_COMMAND:
             self.check_commands(z_m, x_m, y_m)  # raises the specific error
-        ctrl = self.data.ctrl
-        ctrl[self._z_ctrl] = z_m
-        if x_m is not None or y_m is not None:
-            for name, value in self.check_commands(z_m, x_m, y_m).items():
-                ctrl[self.actuators[name]] = value
-        t_end = self.data.time + (self.steps_per_tick - 0.5) * self.timestep_s
-        mujoco.mj_step(self.model, self.data, nstep=self.steps_per_tick)
-        # sensors at the new state (mj_step leaves them one MuJoCo step behind)
-        mujoco.mj_fwdPosition(self.model, self.data)
-        mujoco.mj_sensorPos(self.model, self.data)
-        v = self.data.sensordata[self.measurement_index].tolist()
-        m = Measurement(float(self.data.time), *v)
-        # every output, not only the sums that diverge first: a restored state with
-        # absurd (finite) values can make one output overflow alone
-        if not all(map(math.isfinite, v)):
-            raise diverged_error(m.time_s)
-        if self.data.time < t_end:
-            # MuJoCo found a NaN, an infinity or a huge value and reset the state to the
-            # model's initial one (time 0): what follows would look plausible and be wrong
-            raise reset_error(m.time_s)
-        return m
+            raise RuntimeError("afm_plant_tick refused commands in range")
+        if code == _native.PLANT_DIVERGED:
+            raise diverged_error(time_s)
+        if code == _native.PLANT_RESET:
+            raise reset_error(time_s)
+        raise RuntimeError(f"afm_plant_tick returned {code}")
 
     def measure(self) -> Measurement:
         """The current measurement (as returned by the last step)."""

@@ -166,3 +166,28 @@ def test_a_run_mujoco_resets_is_stopped():
     with pytest.raises(FloatingPointError, match="MuJoCo reset it"):
         for _ in range(3):
             plant.step(5e-6)
+
+
+def test_a_reset_is_seen_in_the_first_step_and_when_it_repeats():
+    """A velocity MuJoCo finds not finite makes it reset the state (to t = 0) at the start
+    of a step. In the first step from rest the tick still ends at its own end time, so the
+    time alone cannot tell; a second reset counts the same warning as the first, so a
+    count compared across the tick cannot either. Both are refused, and so is the reset
+    in a compiled loop's tick."""
+    from afmsim import Plant, loop
+    from afmsim.control import PIRC
+
+    plant = Plant()
+    plant.reset(Z)
+    plant.data.qvel[0] = np.nan
+    with pytest.raises(FloatingPointError, match="MuJoCo reset it"):
+        plant.step(Z)
+    plant.step(Z)
+    plant.data.qvel[0] = np.nan
+    with pytest.raises(FloatingPointError, match="MuJoCo reset it"):
+        plant.step(Z)
+    plant.reset(Z)
+    plant.data.qvel[0] = np.nan
+    ctrl = PIRC(0.0, 0.0, plant.servo_period_s)
+    with pytest.raises(FloatingPointError, match="MuJoCo reset it"):
+        loop.run_tracking(plant, ctrl, np.zeros(3), Z, Z)

@@ -4,30 +4,14 @@
 
 #include <mujoco/mujoco.h>
 
+#include "afm_plant.h"
+
 #ifdef __cplusplus
 extern "C" {
 #endif
 
 /* u = step(ctrl, e, rc_out): afm_pirc_step's signature */
 typedef double (*afm_ctrl_step_fn)(void* ctrl, double e, double* rc_out);
-
-/* The plant's layout: actuators, travels (m), the MuJoCo steps of one servo period and
- * the sensordata index of each Measurement field after its time (nmeas of them; every
- * one must come out finite). */
-typedef struct {
-  int steps_per_tick;
-  int z_act, x_act, y_act;
-  double z_lo, z_hi, x_lo, x_hi, y_lo, y_hi;
-  int nmeas;
-  const int* meas;
-} afm_loop_plant;
-
-enum {
-  AFM_LOOP_OK = 0,
-  AFM_LOOP_COMMAND = 1,  /* a command beyond its travel or not finite, before it was applied */
-  AFM_LOOP_DIVERGED = 2, /* a measurement not finite */
-  AFM_LOOP_RESET = 3     /* MuJoCo reset the state (it found a NaN or a huge value) */
-};
 
 /* The loop's law: y = the measurement field `field` (its place among the nmeas) less
  * offset, e = reference[i] - y, z = z0 + sign u (sign +1 or -1, exact in IEEE). A scan:
@@ -39,15 +23,17 @@ typedef struct {
   double offset, z0, sign;
 } afm_loop_law;
 
-/* n ticks of the law (measured0: the field before the first tick), with the commands z
- * and x_cmd[i], y_cmd[i] (NULL: held), then the servo period's MuJoCo steps and sensors.
- * Writes z_out[i], e_out[i], y_out[i] and meas_out[i * (nmeas + 1) + ...] = (time, the
- * nmeas fields). Returns an AFM_LOOP_ code; *fail_tick is the tick it stopped at (n when
- * all ran); for COMMAND only that tick's z_out, e_out and y_out are written. */
-int afm_loop_run(const mjModel* m, mjData* d, const afm_loop_plant* p, afm_ctrl_step_fn step,
-                 void* ctrl, double* rc_out, const afm_loop_law* law, double measured0,
-                 const double* x_cmd, const double* y_cmd, int n, double* z_out,
-                 double* e_out, double* y_out, double* meas_out, int* fail_tick);
+/* n ticks of the law (measured0: the field before the first tick), each the plant's
+ * tick (afm_plant_tick, p->steps_per_tick MuJoCo steps) with the commands z and
+ * x_cmd[i], y_cmd[i] (NULL: held). Writes z_out[i], e_out[i], y_out[i] and
+ * meas_out[i * (nmeas + 1) + ...] = (time, the nmeas fields). Returns the AFM_PLANT_
+ * code of the tick that stopped it; *fail_tick is the tick it stopped at (n when all
+ * ran); for COMMAND only that tick's z_out, e_out and y_out are written. */
+int afm_loop_run(const mjModel* m, mjData* d, const afm_plant_layout* p,
+                 afm_ctrl_step_fn step, void* ctrl, double* rc_out, const afm_loop_law* law,
+                 double measured0, const double* x_cmd, const double* y_cmd, int n,
+                 double* z_out, double* e_out, double* y_out, double* meas_out,
+                 int* fail_tick);
 
 #ifdef __cplusplus
 }

@@ -261,5 +261,8 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
 /* afm_servo.c: registers "afmsim.stage_servo"; checks a restored state of it */
 void afm_servo_register(void);
 int afm_servo_check_state(const void* data, const mjtNum* st, int nstate, char* msg, int n);
+/* afm_servo.c: instance inst's state in the steady state that holds the stage at z (m)
+ * against the flexure's force (N) */
+void afm_servo_hold(const mjModel* m, mjData* d, int inst, double force, double z);
 
 #endif  /* AFMSIM_AFM_PLUGIN_H_ */

@@ -94,6 +94,15 @@ static void servo_advance(const mjModel* m, mjData* d, int inst) {
   st[2] = (double)((w + 1) % nring);
 }
 
+void afm_servo_hold(const mjModel* m, mjData* d, int inst, double force, double z) {
+  const servo_data* s = (const servo_data*)d->plugin_data[inst];
+  mjtNum* st = d->plugin_state + m->plugin_stateadr[inst];
+  st[0] = s->ki > 0 ? force / s->ki : 0.0;  /* the integral that gives force */
+  st[1] = force;                             /* the amplifier settled on it */
+  st[2] = 0.0;
+  for (int i = 0; i < s->ndelay + 1; i++) st[3 + i] = z;  /* the latency line full of z */
+}
+
 void afm_servo_register(void) {
   mjpPlugin q;
   mjp_defaultPlugin(&q);

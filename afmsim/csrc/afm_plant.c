@@ -1,0 +1,88 @@
+/* afmsim: the plant core (see afm_plant.h): one servo tick and the hold at rest, the
+ * same floating-point operations for afmsim.Plant, the compiled loop and the plant FMU,
+ * so that the three give the same numbers bit for bit. */
+#include <math.h>
+
+#include "afm_plant.h"
+#include "afm_plugin.h"
+
+_Static_assert(AFM_PLANT_NMEAS == 3 + AFM_NSENSOR, "the measurement row: 3 axes, the probe");
+
+/* MuJoCo's warnings that reset the state (mj_checkPos, mj_checkVel, mj_checkAcc) */
+static const int kResetWarnings[] = {mjWARN_BADQPOS, mjWARN_BADQVEL, mjWARN_BADQACC};
+#define NRESET_WARNINGS ((int)(sizeof(kResetWarnings) / sizeof(kResetWarnings[0])))
+
+static int inside(const afm_plant_layout* p, int axis, double v) {
+  return p->lo[axis] <= v && v <= p->hi[axis];  /* NaN fails both */
+}
+
+/* A reset is seen by its warning, counted afresh each tick: the time (d->time short of
+ * the tick's end) misses a reset in the first step from t = 0, which that step brings
+ * back to its end, and a count compared across the tick misses one that repeats a
+ * warning counted before, as the reset clears the counts and then counts 1. */
+static void clear_reset_warnings(mjData* d) {
+  for (int k = 0; k < NRESET_WARNINGS; k++) d->warning[kResetWarnings[k]].number = 0;
+}
+
+static int reset_seen(const mjData* d) {
+  for (int k = 0; k < NRESET_WARNINGS; k++)
+    if (d->warning[kResetWarnings[k]].number) return 1;
+  return 0;
+}
+
+int afm_plant_tick(const mjModel* m, mjData* d, const afm_plant_layout* p, long long nstep,
+                   double z, double x, double y, int set, double* row, int* which) {
+  *which = AFM_AXIS_Z;
+  if (!inside(p, AFM_AXIS_Z, z)) return AFM_PLANT_COMMAND;
+  d->ctrl[p->act[AFM_AXIS_Z]] = z;  /* before the scanner's checks, as Plant.step did */
+  *which = AFM_AXIS_X;
+  if ((set & AFM_PLANT_SET_X) && !inside(p, AFM_AXIS_X, x)) return AFM_PLANT_COMMAND;
+  *which = AFM_AXIS_Y;
+  if ((set & AFM_PLANT_SET_Y) && !inside(p, AFM_AXIS_Y, y)) return AFM_PLANT_COMMAND;
+  *which = 0;
+  if (set & AFM_PLANT_SET_X) d->ctrl[p->act[AFM_AXIS_X]] = x;
+  if (set & AFM_PLANT_SET_Y) d->ctrl[p->act[AFM_AXIS_Y]] = y;
+  clear_reset_warnings(d);
+  for (long long s = 0; s < nstep; s++) mj_step(m, d);
+  /* sensors at the new state (mj_step leaves them one MuJoCo step behind) */
+  mj_fwdPosition(m, d);
+  mj_sensorPos(m, d);
+  row[0] = d->time;
+  for (int j = 0; j < p->nmeas; j++) row[j + 1] = d->sensordata[p->meas[j]];
+  /* every field, not only the sums that diverge first: a restored state with absurd
+   * (finite) values can make one output overflow alone */
+  for (int j = 0; j < p->nmeas; j++) {
+    if (!isfinite(row[j + 1])) {
+      *which = j;
+      return AFM_PLANT_DIVERGED;
+    }
+  }
+  /* MuJoCo found a NaN, an infinity or a huge value and reset the state to the model's
+   * initial one: what follows would look plausible and be wrong */
+  return reset_seen(d) ? AFM_PLANT_RESET : AFM_PLANT_OK;
+}
+
+int afm_plant_hold(const mjModel* m, mjData* d, const afm_plant_layout* p, double z,
+                   double x, double y, int* which) {
+  const double cmd[AFM_NAXIS] = {z, x, y};
+  for (int a = 0; a < AFM_NAXIS; a++) {
+    *which = a;
+    if (!inside(p, a, cmd[a])) return AFM_PLANT_COMMAND;
+  }
+  *which = 0;
+  mj_resetData(m, d);
+  for (int a = 0; a < AFM_NAXIS; a++) {
+    d->qpos[m->jnt_qposadr[p->jnt[a]]] = cmd[a];
+    d->ctrl[p->act[a]] = cmd[a];
+  }
+  const int act = p->act[AFM_AXIS_Z];
+  const int inst = m->actuator_plugin[act];
+  if (inst >= 0) {
+    /* the flexure's force at z, which the drive supplies at rest */
+    afm_servo_hold(m, d, inst, m->jnt_stiffness[p->jnt[AFM_AXIS_Z]] * z, z);
+  } else if (m->actuator_actadr[act] >= 0) {
+    d->act[m->actuator_actadr[act]] = z;
+  }
+  mj_forward(m, d);
+  return AFM_PLANT_OK;
+}

@@ -1,0 +1,59 @@
+/* afmsim: the plant core, written once for afmsim.Plant (through ctypes), the compiled
+ * loop (afm_loop.c) and the plant FMU (fmu/fmu_plant.c): the servo tick (commands, MuJoCo
+ * steps, sensors, the divergence and reset checks) and the hold at rest (afm_plant.c). */
+#ifndef AFMSIM_AFM_PLANT_H_
+#define AFMSIM_AFM_PLANT_H_
+
+#include <mujoco/mujoco.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+/* the axes, in the order of every array below */
+enum { AFM_AXIS_Z = 0, AFM_AXIS_X = 1, AFM_AXIS_Y = 2, AFM_NAXIS = 3 };
+
+/* the measurement row after its time: the stage_z, scanner_x and scanner_y sensors, then
+ * the probe's AFM_NSENSOR outputs (afm_plugin.h, OUT_*) */
+#define AFM_PLANT_NMEAS 16
+
+/* The plant's layout: the MuJoCo steps of one servo period, the actuators and joints of
+ * z, x, y, their travels (m, the actuators' ctrlrange) and the sensordata index of each
+ * measurement field (nmeas of them). */
+typedef struct {
+  int steps_per_tick;
+  int act[AFM_NAXIS], jnt[AFM_NAXIS];
+  double lo[AFM_NAXIS], hi[AFM_NAXIS];
+  int nmeas;
+  int meas[AFM_PLANT_NMEAS];
+} afm_plant_layout;
+
+enum {
+  AFM_PLANT_OK = 0,
+  AFM_PLANT_COMMAND = 1,  /* a command beyond its travel or not finite (*which: its axis) */
+  AFM_PLANT_DIVERGED = 2, /* a measurement not finite (*which: its place among the nmeas) */
+  AFM_PLANT_RESET = 3     /* MuJoCo reset the state (it found a NaN or a huge value) */
+};
+
+/* which scanner commands a tick applies (the others are held) */
+enum { AFM_PLANT_SET_X = 1, AFM_PLANT_SET_Y = 2 };
+
+/* One servo tick of nstep MuJoCo steps: the z command (and x, y where set says so)
+ * checked against its travel and applied, the steps, the sensors at the new state, and
+ * row[0] = d->time, row[1 + j] = the measurement field j. A refused command stops it
+ * before any step (z is applied before the scanner's are checked); DIVERGED is reported
+ * before RESET. Returns an AFM_PLANT_ code, *which as said there (else 0). */
+int afm_plant_tick(const mjModel* m, mjData* d, const afm_plant_layout* p, long long nstep,
+                   double z, double x, double y, int set, double* row, int* which);
+
+/* The plant at rest, time zero: mj_resetData, the stage and scanner at z, x, y (m),
+ * commanded there, the stage's drive in the steady state that holds it (afm_servo.c),
+ * mj_forward. COMMAND (nothing changed, *which: the axis) where one is beyond its travel. */
+int afm_plant_hold(const mjModel* m, mjData* d, const afm_plant_layout* p, double z,
+                   double x, double y, int* which);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif  /* AFMSIM_AFM_PLANT_H_ */
