@@ -4,9 +4,9 @@
  * Parameters are probe plugin configuration values: their start values are read
  * from the MJCF (the single source of truth), and at the end of initialization the
  * MJCF text is compiled with the values set by the importer written into the probe
- * instance's <config> elements. A communication step of h seconds is h / timestep
- * MuJoCo steps followed by the sensor evaluation afmsim.Plant.step does, so a loop
- * with h = servo period reproduces afmsim.Plant bit for bit.
+ * instance's <config> elements. A communication step of h seconds is the plant core's
+ * tick (afm_plant.c, which afmsim.Plant.step calls too) of h / timestep MuJoCo steps, so
+ * a loop with h = servo period reproduces afmsim.Plant bit for bit.
  *
  * Every call into MuJoCo runs under guard(): mju_error (specified never to return)
  * is turned into a longjmp back to the FMI entry, which reports AFM_ERROR with the
@@ -30,6 +30,8 @@
 #include <mujoco/mujoco.h>
 
 #include "fmu_plant.h"
+
+_Static_assert(VR_OUT_END - VR_STAGE_Z == AFM_PLANT_NMEAS, "the outputs: the plant core's row");
 
 int afmsim_probe_slot(const char* name);  /* exported by the plugin library */
 int afmsim_check_state(const mjModel* m, const mjData* d, char* msg, int n);  /* likewise */
@@ -356,67 +358,50 @@ static int build(afm_model* p, void* arg) {
     logf_(p, AFM_ERROR, "cannot allocate the MuJoCo data");
     return AFM_ERROR;
   }
-  /* the indices afmsim.Plant uses */
+  /* the layout afmsim.Plant gives the plant core; the FMU steps h / timestep, not a
+   * servo period */
+  afm_plant_layout* lay = &p->layout;
+  lay->steps_per_tick = 0;
   for (int a = 0; a < 3; a++) {
-    p->act[a] = mj_name2id(m, mjOBJ_ACTUATOR, kAxes[a]);
-    int j = mj_name2id(m, mjOBJ_JOINT, kAxes[a]);
+    lay->act[a] = mj_name2id(m, mjOBJ_ACTUATOR, kAxes[a]);
+    lay->jnt[a] = mj_name2id(m, mjOBJ_JOINT, kAxes[a]);
     int s = mj_name2id(m, mjOBJ_SENSOR, kAxes[a]);
-    if (p->act[a] < 0 || j < 0 || s < 0) {
+    if (lay->act[a] < 0 || lay->jnt[a] < 0 || s < 0) {
       logf_(p, AFM_ERROR, "resources/afm.xml lacks the joint or sensor '%s'", kAxes[a]);
       return AFM_ERROR;
     }
-    p->qadr[a] = m->jnt_qposadr[j];
-    p->sens[a] = m->sensor_adr[s];
-    if (a == 0) p->stage_k = m->jnt_stiffness[j];
+    lay->lo[a] = p->lo[a];
+    lay->hi[a] = p->hi[a];
+    lay->meas[a] = m->sensor_adr[s];
   }
   int probe = mj_name2id(m, mjOBJ_SENSOR, "probe");
   if (probe < 0) {
     logf_(p, AFM_ERROR, "resources/afm.xml has no sensor 'probe'");
     return AFM_ERROR;
   }
-  p->probe_adr = m->sensor_adr[probe];
+  lay->nmeas = AFM_PLANT_NMEAS;
+  for (int j = 3; j < AFM_PLANT_NMEAS; j++) lay->meas[j] = m->sensor_adr[probe] + (j - 3);
   int inst = m->sensor_plugin[probe];
   double nmodes = 1;
   cfg_number(m, inst, "nmodes", &nmodes);
   cfg_number(m, inst, "k", &p->k_cfg);
   cfg_number(m, inst, "q", &p->q_cfg);
   p->scalar_adr = m->plugin_stateadr[inst] + 2 * (int)nmodes;
-  p->servo_adr = -1;
-  int sinst = m->actuator_plugin[p->act[0]];
-  if (sinst >= 0) {
-    p->servo_adr = m->plugin_stateadr[sinst];
-    p->servo_n = m->plugin_statenum[sinst];
-    p->servo_ki = 0;
-    cfg_number(m, sinst, "ki", &p->servo_ki);
-  }
   p->timestep = m->opt.timestep;
   p->nstate = mj_stateSize(m, mjSTATE_INTEGRATION);
   return AFM_OK;
 }
 
-/* afmsim.Plant.reset: everything at rest, held at the commands */
+/* afmsim.Plant.reset: everything at rest, held at the commands (the plant core's hold) */
 static int hold(afm_model* p, void* arg) {
   (void)arg;
-  mjModel* m = p->m;
-  mjData* d = p->d;
-  mj_resetData(m, d);
-  for (int a = 0; a < 3; a++) {
-    d->qpos[p->qadr[a]] = p->cur.in[a];
-    d->ctrl[p->act[a]] = p->cur.in[a];
+  int which;
+  if (afm_plant_hold(p->m, p->d, &p->layout, p->cur.in[0], p->cur.in[1], p->cur.in[2],
+                     &which) != AFM_PLANT_OK) {
+    logf_(p, AFM_ERROR, "the %s command %g m is beyond its travel", kAxes[which],
+          p->cur.in[which]);
+    return AFM_ERROR;
   }
-  double z = p->cur.in[0];
-  if (p->servo_adr >= 0) {
-    /* the servo's steady state (layout: afm_servo.c) */
-    double force = p->stage_k * z;
-    mjtNum* s = d->plugin_state + p->servo_adr;
-    s[0] = p->servo_ki > 0 ? force / p->servo_ki : 0.0;
-    s[1] = force;
-    s[2] = 0.0;
-    for (int i = 3; i < p->servo_n; i++) s[i] = z;
-  } else if (m->actuator_actadr[p->act[0]] >= 0) {
-    d->act[m->actuator_actadr[p->act[0]]] = z;
-  }
-  mj_forward(m, d);
   p->nstep = 0;
   p->drive_applied = p->cur.in[3];
   return AFM_OK;
@@ -461,13 +446,15 @@ static int do_step(afm_model* p, void* arg) {
         p->k_cfg * p->cur.in[3] / p->q_cfg;
     p->drive_applied = p->cur.in[3];
   }
-  for (int a = 0; a < 3; a++) d->ctrl[p->act[a]] = p->cur.in[a];
-  const int unstable[] = {mjWARN_BADQACC, mjWARN_BADQPOS, mjWARN_BADQVEL, mjWARN_BADCTRL};
-  long long bad = 0;
-  for (int k = 0; k < 4; k++) bad += d->warning[unstable[k]].number;
-  for (long long i = 0; i < n; i++) mj_step(m, d);
-  for (int k = 0; k < 4; k++) bad -= d->warning[unstable[k]].number;
-  if (bad != 0) {
+  int which;
+  const int rc = afm_plant_tick(m, d, &p->layout, n, p->cur.in[0], p->cur.in[1], p->cur.in[2],
+                                AFM_PLANT_SET_X | AFM_PLANT_SET_Y, p->row, &which);
+  if (rc == AFM_PLANT_COMMAND) {
+    logf_(p, AFM_ERROR, "the %s command %g m is beyond its travel", kAxes[which],
+          p->cur.in[which]);
+    return AFM_ERROR;
+  }
+  if (rc == AFM_PLANT_RESET) {
     /* MuJoCo met a NaN, an infinity or a huge value and reset the state: stop, as
      * afmsim.Plant does, rather than go on from the reset */
     logf_(p, AFM_ERROR, "the simulation became unstable near t = %.17g s (MuJoCo reset it)",
@@ -475,21 +462,14 @@ static int do_step(afm_model* p, void* arg) {
     p->initialized = -1;
     return AFM_ERROR;
   }
-  /* sensors at the new state (mj_step leaves them one step behind), as afmsim.Plant */
-  mj_fwdPosition(m, d);
-  mj_sensorPos(m, d);
   p->nstep += n;
-  /* no step returns with an output that is not finite (a state restored with absurd
-   * values can make one so while the stepping itself stays finite) */
-  const double* sd = d->sensordata;
-  for (unsigned vr = VR_STAGE_Z; vr < VR_OUT_END; vr++) {
-    double v = vr <= VR_YPOS ? sd[p->sens[vr - VR_STAGE_Z]] : sd[p->probe_adr + (vr - VR_AMP)];
-    if (!isfinite(v)) {
-      logf_(p, AFM_ERROR, "the simulation diverged at t = %.17g s: %s = %g",
-            afm_model_time(p), afm_var_name(vr), v);
-      p->initialized = -1;
-      return AFM_ERROR;
-    }
+  if (rc == AFM_PLANT_DIVERGED) {
+    /* no step returns with an output that is not finite (a state restored with absurd
+     * values can make one so while the stepping itself stays finite) */
+    logf_(p, AFM_ERROR, "the simulation diverged at t = %.17g s: %s = %g", afm_model_time(p),
+          afm_var_name(VR_STAGE_Z + (unsigned)which), p->row[1 + which]);
+    p->initialized = -1;
+    return AFM_ERROR;
   }
   return AFM_OK;
 }

@@ -7,6 +7,7 @@
 #include <mujoco/mujoco.h>
 
 #include "afm_fmu.h"
+#include "afm_plant.h"
 
 /* value references */
 enum {
@@ -53,9 +54,9 @@ struct afm_model {
   double start_time, timestep;
   double drive_applied;   /* drive amplitude in the plugin state */
   double k_cfg, q_cfg;    /* the compiled cantilever k and Q */
-  int act[3], qadr[3], sens[3], probe_adr, scalar_adr, nstate;
-  int servo_adr, servo_n;
-  double servo_ki, stage_k;
+  afm_plant_layout layout;  /* the plant core's (afm_plant.h), as afmsim.Plant's */
+  double row[1 + AFM_PLANT_NMEAS];  /* the last tick's measurement row */
+  int scalar_adr, nstate;
 };
 
 #define logf_(p, status, ...) afm_logf((p)->log, (p)->env, status, __VA_ARGS__)

@@ -116,7 +116,7 @@ int afm_model_get_float64(afm_model* p, unsigned vr, double* v) {
       return AFM_OK;
     }
     const double* sd = p->d->sensordata;
-    *v = vr <= VR_YPOS ? sd[p->sens[vr - VR_STAGE_Z]] : sd[p->probe_adr + (vr - VR_AMP)];
+    *v = sd[p->layout.meas[vr - VR_STAGE_Z]];
   } else {
     return AFM_ERROR;
   }

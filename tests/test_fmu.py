@@ -450,7 +450,8 @@ def test_mujoco_error_becomes_a_status(tmp_path):
     exe = tmp_path / "guard_test"
     root = HERE.parent
     subprocess.run([cc, "-std=c11", "-D_GNU_SOURCE", "-O1", f"-I{root / 'fmu'}",
-                    f"-I{mj / 'include'}", str(HERE / "c" / "guard_test.c"), "-o", str(exe),
+                    f"-I{root / 'afmsim' / 'csrc'}", f"-I{mj / 'include'}",
+                    str(HERE / "c" / "guard_test.c"), "-o", str(exe),
                     str(bins / f"libafmsim_probe.so.{_version()}"), str(libmujoco), "-lm",
                     f"-Wl,-rpath,{bins}:{mj}"], check=True)
     res = tmp_path / "resources"
