@@ -90,6 +90,18 @@ def _bind_plant(lib: ctypes.CDLL) -> None:
     lib.afm_plant_tick.argtypes = [vp, vp, vp, ctypes.c_longlong, d, d, d, i, vp, vp]
     lib.afm_plant_hold.restype = i
     lib.afm_plant_hold.argtypes = [vp, vp, vp, d, d, d, vp]
+    lib.afm_plant_layout_init.restype = i
+    lib.afm_plant_layout_init.argtypes = [vp, vp, vp, ctypes.c_char_p, i]
+
+
+def plant_layout(model: mujoco.MjModel, data: mujoco.MjData) -> PlantLayout:
+    """The plant core's layout of this model (afm_plant_layout_init); ValueError saying
+    what the model lacks."""
+    layout, buf = PlantLayout(), ctypes.create_string_buffer(256)
+    if load_plugin().afm_plant_layout_init(model._address, data._address,
+                                           ctypes.addressof(layout), buf, len(buf)):
+        raise ValueError(f"the model cannot be stepped: {buf.value.decode()}")
+    return layout
 
 
 def check_state(model: mujoco.MjModel, data: mujoco.MjData) -> str | None:

@@ -274,28 +274,20 @@ class Plant:
 
     def _index(self) -> None:
         m = self.model
-        #: actuator ids by axis, and the sensordata index of each Measurement field after
-        #: its time (what the compiled loop steps the plant with)
-        self.actuators = {n: m.actuator(n).id for n in AXES}
-        self.travel_m = {n: tuple(float(v) for v in m.actuator_ctrlrange[i])
-                         for n, i in self.actuators.items()}
-        self._sens = {n: m.sensor(n).adr[0] for n in AXES}
-        self._probe_adr = m.sensor("probe").adr[0]
-        self.measurement_index = np.array(
-            [self._sens[n] for n in AXES]
-            + list(range(self._probe_adr, self._probe_adr + len(PROBE_OUTPUTS))))
-        if m.sensor("probe").dim[0] != len(PROBE_OUTPUTS):
+        #: the layout the plant core's tick and hold read (afm_plant.h), shared with the
+        #: compiled loop: actuator ids and travels by axis, and the sensordata index of
+        #: each Measurement field after its time
+        self.layout = lay = _native.plant_layout(m, self.data)
+        self.actuators = dict(zip(AXES, lay.act, strict=True))
+        self.travel_m = {n: (lay.lo[i], lay.hi[i]) for i, n in enumerate(AXES)}
+        self.measurement_index = np.array(lay.meas[:lay.nmeas])
+        self._sens = dict(zip(AXES, lay.meas[:len(AXES)], strict=True))
+        self._probe_adr = lay.meas[len(AXES)]
+        if lay.nmeas != len(AXES) + len(PROBE_OUTPUTS):
             raise RuntimeError("plugin sensor layout does not match this afmsim version")
         self.timestep_s = float(m.opt.timestep)
         self.servo_period_s = float(self.config.get("servo_period", "2e-4"))
-        self.steps_per_tick = int(round(self.servo_period_s / self.timestep_s))
-        #: the layout the plant core's tick and hold read (afm_plant.h), shared with the
-        #: compiled loop
-        self.layout = _native.PlantLayout(
-            self.steps_per_tick, tuple(self.actuators[n] for n in AXES),
-            tuple(m.joint(n).id for n in AXES), tuple(self.travel_m[n][0] for n in AXES),
-            tuple(self.travel_m[n][1] for n in AXES), len(self.measurement_index),
-            tuple(int(i) for i in self.measurement_index))
+        self.steps_per_tick = lay.steps_per_tick
         self._lib = _native.load_plugin()
         self._row = np.empty(1 + len(self.measurement_index))  # the tick's: time first
         self._which = ctypes.c_int()

@@ -358,29 +358,13 @@ static int build(afm_model* p, void* arg) {
     logf_(p, AFM_ERROR, "cannot allocate the MuJoCo data");
     return AFM_ERROR;
   }
-  /* the layout afmsim.Plant gives the plant core; the FMU steps h / timestep, not a
-   * servo period */
-  afm_plant_layout* lay = &p->layout;
-  lay->steps_per_tick = 0;
-  for (int a = 0; a < 3; a++) {
-    lay->act[a] = mj_name2id(m, mjOBJ_ACTUATOR, kAxes[a]);
-    lay->jnt[a] = mj_name2id(m, mjOBJ_JOINT, kAxes[a]);
-    int s = mj_name2id(m, mjOBJ_SENSOR, kAxes[a]);
-    if (lay->act[a] < 0 || lay->jnt[a] < 0 || s < 0) {
-      logf_(p, AFM_ERROR, "resources/afm.xml lacks the joint or sensor '%s'", kAxes[a]);
-      return AFM_ERROR;
-    }
-    lay->lo[a] = p->lo[a];
-    lay->hi[a] = p->hi[a];
-    lay->meas[a] = m->sensor_adr[s];
-  }
-  int probe = mj_name2id(m, mjOBJ_SENSOR, "probe");
-  if (probe < 0) {
-    logf_(p, AFM_ERROR, "resources/afm.xml has no sensor 'probe'");
+  /* the plant core's layout, as afmsim.Plant's (the FMU steps h / timestep) */
+  char why[256];
+  if (afm_plant_layout_init(m, p->d, &p->layout, why, (int)sizeof(why))) {
+    logf_(p, AFM_ERROR, "resources/afm.xml: %s", why);
     return AFM_ERROR;
   }
-  lay->nmeas = AFM_PLANT_NMEAS;
-  for (int j = 3; j < AFM_PLANT_NMEAS; j++) lay->meas[j] = m->sensor_adr[probe] + (j - 3);
+  int probe = mj_name2id(m, mjOBJ_SENSOR, "probe");
   int inst = m->sensor_plugin[probe];
   double nmodes = 1;
   cfg_number(m, inst, "nmodes", &nmodes);

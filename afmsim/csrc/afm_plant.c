@@ -12,6 +12,34 @@ _Static_assert(AFM_PLANT_NMEAS == 3 + AFM_NSENSOR, "the measurement row: 3 axes,
 static const int kResetWarnings[] = {mjWARN_BADQPOS, mjWARN_BADQVEL, mjWARN_BADQACC};
 #define NRESET_WARNINGS ((int)(sizeof(kResetWarnings) / sizeof(kResetWarnings[0])))
 
+static const char* const kAxisNames[AFM_NAXIS] = {"stage_z", "scanner_x", "scanner_y"};
+
+int afm_plant_layout_init(const mjModel* m, const mjData* d, afm_plant_layout* p, char* msg,
+                          int n) {
+  for (int a = 0; a < AFM_NAXIS; a++) {
+    p->act[a] = mj_name2id(m, mjOBJ_ACTUATOR, kAxisNames[a]);
+    p->jnt[a] = mj_name2id(m, mjOBJ_JOINT, kAxisNames[a]);
+    const int s = mj_name2id(m, mjOBJ_SENSOR, kAxisNames[a]);
+    if (p->act[a] < 0 || p->jnt[a] < 0 || s < 0)
+      return afm_bad_state(msg, n, "the model lacks the actuator, joint or sensor '%s'",
+                           kAxisNames[a]);
+    p->lo[a] = m->actuator_ctrlrange[2 * p->act[a]];
+    p->hi[a] = m->actuator_ctrlrange[2 * p->act[a] + 1];
+    p->meas[a] = m->sensor_adr[s];
+  }
+  const int probe = mj_name2id(m, mjOBJ_SENSOR, "probe");
+  int slot = -1;
+  mjp_getPlugin("afmsim.probe", &slot);
+  const int inst = probe < 0 ? -1 : m->sensor_plugin[probe];
+  if (inst < 0 || m->plugin[inst] != slot || m->sensor_dim[probe] != AFM_NSENSOR)
+    return afm_bad_state(msg, n, "the model has no afmsim.probe sensor 'probe' of %d values",
+                         AFM_NSENSOR);
+  p->nmeas = AFM_PLANT_NMEAS;
+  for (int j = 0; j < AFM_NSENSOR; j++) p->meas[AFM_NAXIS + j] = m->sensor_adr[probe] + j;
+  p->steps_per_tick = ((const afm_data*)d->plugin_data[inst])->steps_per_servo;
+  return 0;
+}
+
 static int inside(const afm_plant_layout* p, int axis, double v) {
   return p->lo[axis] <= v && v <= p->hi[axis];  /* NaN fails both */
 }

@@ -38,6 +38,12 @@ enum {
 /* which scanner commands a tick applies (the others are held) */
 enum { AFM_PLANT_SET_X = 1, AFM_PLANT_SET_Y = 2 };
 
+/* The layout of the plant in m (d: its data, with the probe's constants): the actuators,
+ * joints and sensors named stage_z, scanner_x, scanner_y, the afmsim.probe sensor named
+ * probe, and the servo period's MuJoCo steps. 0, or -1 with the reason in msg (n bytes). */
+int afm_plant_layout_init(const mjModel* m, const mjData* d, afm_plant_layout* p, char* msg,
+                          int n);
+
 /* One servo tick of nstep MuJoCo steps: the z command (and x, y where set says so)
  * checked against its travel and applied, the steps, the sensors at the new state, and
  * row[0] = d->time, row[1 + j] = the measurement field j. A refused command stops it
