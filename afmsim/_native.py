@@ -75,13 +75,16 @@ PLANT_NMEAS = 16
 
 class PlantLayout(ctypes.Structure):
     """afm_plant_layout (afm_plant.h): the MuJoCo steps of a servo period, the actuators
-    and joints of z, x, y, their travels (m) and the sensordata index of each measurement
-    field."""
+    and joints of z, x, y, their travels (m), the sensordata index of each measurement
+    field, and the plugin_state addresses of the probe's state, its named scalars
+    (state_slot) and its deflection burst (burst_n samples)."""
 
     _fields_ = [("steps_per_tick", ctypes.c_int), ("act", ctypes.c_int * 3),
                 ("jnt", ctypes.c_int * 3), ("lo", ctypes.c_double * 3),
                 ("hi", ctypes.c_double * 3), ("nmeas", ctypes.c_int),
-                ("meas", ctypes.c_int * PLANT_NMEAS)]
+                ("meas", ctypes.c_int * PLANT_NMEAS), ("probe_state", ctypes.c_int),
+                ("probe_scalars", ctypes.c_int), ("probe_burst", ctypes.c_int),
+                ("burst_n", ctypes.c_int)]
 
 
 def _bind_plant(lib: ctypes.CDLL) -> None:

@@ -293,10 +293,9 @@ class Plant:
         self._which = ctypes.c_int()
         self._tick_args = (ctypes.addressof(self.layout), self.steps_per_tick)
         self._out_args = (self._row.ctypes.data, ctypes.addressof(self._which))
-        probe_instance = int(m.sensor_plugin[m.sensor("probe").id])
-        self._state_adr = int(m.plugin_stateadr[probe_instance])
+        self._state_adr = lay.probe_state
         self.nmodes = int(float(self.config.get("nmodes", "1")))
-        self._scalar = self._state_adr + 2 * self.nmodes
+        self._scalar = lay.probe_scalars
         self._nstate = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)
 
     def servo_config(self) -> dict[str, str]:
@@ -405,15 +404,12 @@ class Plant:
         With higher modes the rate is at least 2.5 samples per cycle of the highest one
         (the default integrator, contact) or 20 (rk4-fixed), so no mode folds over;
         harmonics of the deflection above half the rate do."""
-        n = int(float(self.config.get("burst_samples", "0")))
+        n, adr = self.layout.burst_n, self.layout.probe_burst
         if n == 0:
             raise ValueError("the probe keeps no deflection burst (burst_samples = 0)")
         s = self.data.plugin_state
         count = int(s[self._scalar + _native.state_slot("burst_count")])
         dt = float(s[self._scalar + _native.state_slot("burst_dt")])
-        adr = self._scalar + int(_native.state_slot("nscalar"))
-        adr += 2 * int(float(self.config.get("lockin_order", "3")))
-        adr += int(float(self.config.get("rms_order", "3")))
         ring = s[adr:adr + n]
         k = min(count, n)
         idx = (np.arange(count - k, count)) % n

@@ -364,13 +364,9 @@ static int build(afm_model* p, void* arg) {
     logf_(p, AFM_ERROR, "resources/afm.xml: %s", why);
     return AFM_ERROR;
   }
-  int probe = mj_name2id(m, mjOBJ_SENSOR, "probe");
-  int inst = m->sensor_plugin[probe];
-  double nmodes = 1;
-  cfg_number(m, inst, "nmodes", &nmodes);
+  int inst = m->sensor_plugin[mj_name2id(m, mjOBJ_SENSOR, "probe")];
   cfg_number(m, inst, "k", &p->k_cfg);
   cfg_number(m, inst, "q", &p->q_cfg);
-  p->scalar_adr = m->plugin_stateadr[inst] + 2 * (int)nmodes;
   p->timestep = m->opt.timestep;
   p->nstate = mj_stateSize(m, mjSTATE_INTEGRATION);
   return AFM_OK;
@@ -426,7 +422,7 @@ static int do_step(afm_model* p, void* arg) {
   mjModel* m = p->m;
   mjData* d = p->d;
   if (p->cur.in[3] != p->drive_applied) {
-    d->plugin_state[p->scalar_adr + afmsim_probe_slot("drive_force")] =
+    d->plugin_state[p->layout.probe_scalars + afmsim_probe_slot("drive_force")] =
         p->k_cfg * p->cur.in[3] / p->q_cfg;
     p->drive_applied = p->cur.in[3];
   }

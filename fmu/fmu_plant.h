@@ -56,7 +56,7 @@ struct afm_model {
   double k_cfg, q_cfg;    /* the compiled cantilever k and Q */
   afm_plant_layout layout;  /* the plant core's (afm_plant.h), as afmsim.Plant's */
   double row[1 + AFM_PLANT_NMEAS];  /* the last tick's measurement row */
-  int scalar_adr, nstate;
+  int nstate;
 };
 
 #define logf_(p, status, ...) afm_logf((p)->log, (p)->env, status, __VA_ARGS__)

@@ -36,7 +36,12 @@ int afm_plant_layout_init(const mjModel* m, const mjData* d, afm_plant_layout* p
                          AFM_NSENSOR);
   p->nmeas = AFM_PLANT_NMEAS;
   for (int j = 0; j < AFM_NSENSOR; j++) p->meas[AFM_NAXIS + j] = m->sensor_adr[probe] + j;
-  p->steps_per_tick = ((const afm_data*)d->plugin_data[inst])->steps_per_servo;
+  const afm_data* a = (const afm_data*)d->plugin_data[inst];
+  p->steps_per_tick = a->steps_per_servo;
+  p->probe_state = m->plugin_stateadr[inst];
+  p->probe_scalars = p->probe_state + a->nscalar_adr;
+  p->probe_burst = p->probe_state + a->burst_adr;
+  p->burst_n = a->burst_n;
   return 0;
 }
 

@@ -18,14 +18,18 @@ enum { AFM_AXIS_Z = 0, AFM_AXIS_X = 1, AFM_AXIS_Y = 2, AFM_NAXIS = 3 };
 #define AFM_PLANT_NMEAS 16
 
 /* The plant's layout: the MuJoCo steps of one servo period, the actuators and joints of
- * z, x, y, their travels (m, the actuators' ctrlrange) and the sensordata index of each
- * measurement field (nmeas of them). */
+ * z, x, y, their travels (m, the actuators' ctrlrange), the sensordata index of each
+ * measurement field (nmeas of them) and where the probe's state lies. */
 typedef struct {
   int steps_per_tick;
   int act[AFM_NAXIS], jnt[AFM_NAXIS];
   double lo[AFM_NAXIS], hi[AFM_NAXIS];
   int nmeas;
   int meas[AFM_PLANT_NMEAS];
+  /* the probe's plugin_state: its start (the 2 nmodes modal coordinates), its named
+   * scalars (afm_plugin.h, S_*; afmsim_probe_slot names them) and its deflection burst
+   * ring of burst_n samples */
+  int probe_state, probe_scalars, probe_burst, burst_n;
 } afm_plant_layout;
 
 enum {
@@ -40,7 +44,7 @@ enum { AFM_PLANT_SET_X = 1, AFM_PLANT_SET_Y = 2 };
 
 /* The layout of the plant in m (d: its data, with the probe's constants): the actuators,
  * joints and sensors named stage_z, scanner_x, scanner_y, the afmsim.probe sensor named
- * probe, and the servo period's MuJoCo steps. 0, or -1 with the reason in msg (n bytes). */
+ * probe, the servo period's MuJoCo steps and the probe's state addresses. 0, or -1 with the reason in msg (n bytes). */
 int afm_plant_layout_init(const mjModel* m, const mjData* d, afm_plant_layout* p, char* msg,
                           int n);
 
