@@ -327,16 +327,12 @@ mjPLUGIN_LIB_INIT(afmsim_probe) {
 }
 
 /* State layout for hosts (Python, FMU): the index of a named scalar slot after the
- * 2 * nmodes modal coordinates, or -1. The lock-in cascades (2 x lockin_order)
- * and the RMS cascade (rms_order) follow the AFM_NSCALAR scalars. */
+ * 2 * nmodes modal coordinates (AFM_PROBE_SLOTS' names), or -1. The lock-in cascades
+ * (2 x lockin_order) and the RMS cascade (rms_order) follow the S_NSCALAR scalars. */
 int afmsim_probe_slot(const char* name) {
-  static const char* names[S_NSCALAR + 1] = {
-    "theta", "drive_force", "drive_omega", "step", "surface_prev", "valid", "force_step_mean",
-    "jkr_contact", "noise_counter", "ref_t0", "ref_noise", "acc_impulse", "acc_fmax",
-    "acc_gmin", "acc_dissipated", "lat_fmean", "lat_fmax", "lat_gmin", "lat_edis", "force", "gap",
-    "deflection", "velocity", "surface", "surface_rate", "lockin_amplitude", "lockin_phase",
-    "rms_amplitude", "burst_count", "burst_dt", "contact_on", "contact_onset",
-    "contact_grid", "contact_piece", "nscalar"};
+#define AFM_SLOT_NAME(slot, slot_name) slot_name,
+  static const char* const names[] = {AFM_PROBE_SLOTS(AFM_SLOT_NAME)};
+#undef AFM_SLOT_NAME
   for (int i = 0; i <= S_NSCALAR; i++) if (!strcmp(names[i], name)) return i;
   return -1;
 }

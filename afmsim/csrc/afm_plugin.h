@@ -58,32 +58,40 @@ enum {
   AFM_NSENSOR
 };
 
-/* scalar state slots, after the 2 * nmodes modal coordinates */
-enum {
-  S_THETA = 0,  /* drive phase at the current time, rad in [0, 2 pi) */
-  S_DRIVE_F,    /* drive force amplitude on mode 1, N (settable at run time) */
-  S_DRIVE_W,    /* drive angular frequency, rad/s (settable at run time) */
-  S_STEP,       /* MuJoCo steps into the current servo period */
-  S_SURF_PREV,  /* surface height at the last advance, m */
-  S_VALID,      /* 1 once S_SURF_PREV and S_F are set */
-  S_FAVG,       /* fast: mean tip-sample force over the last step, N */
-  S_JKR,        /* JKR branch: 1 in contact */
-  S_NOISE_CTR,  /* noise counter */
-  S_REF_T0,     /* reference: d->time at the last advance */
-  S_REF_NOISE,  /* reference: thermal force held over the step, N */
-  S_ACC_IMPULSE, S_ACC_FMAX, S_ACC_GMIN, S_ACC_DIS,
-  S_LAT_FMEAN, S_LAT_FMAX, S_LAT_GMIN, S_LAT_EDIS,
-  S_F, S_GAP, S_Z, S_ZDOT, S_SURF, S_RATE,
-  S_LI_AMP, S_LI_PHASE, S_RMS_AMP,
-  S_BURST_COUNT, /* deflection samples written to the burst ring so far */
-  S_BURST_DT,    /* their spacing, s */
-  /* contact integrator: the contact the tip is in, laid out from its onset */
-  S_CPH_ON,      /* 1 while in it */
-  S_CPH_TON,     /* its onset, s after the start of the current MuJoCo step (<= 0) */
-  S_CPH_TGRID,   /* the origin of its pieces, likewise */
-  S_CPH_HK,      /* their length, s */
-  S_NSCALAR
-};
+/* scalar state slots, after the 2 * nmodes modal coordinates: X(slot, name), the name
+ * hosts (Python, the FMU) find the slot by (afmsim_probe_slot) */
+#define AFM_PROBE_SLOTS(X)                                                              \
+  X(S_THETA, "theta")           /* drive phase at the current time, rad in [0, 2 pi) */  \
+  X(S_DRIVE_F, "drive_force")   /* drive force amplitude on mode 1, N (settable) */      \
+  X(S_DRIVE_W, "drive_omega")   /* drive angular frequency, rad/s (settable) */          \
+  X(S_STEP, "step")             /* MuJoCo steps into the current servo period */         \
+  X(S_SURF_PREV, "surface_prev") /* surface height at the last advance, m */            \
+  X(S_VALID, "valid")           /* 1 once S_SURF_PREV and S_F are set */                 \
+  X(S_FAVG, "force_step_mean")  /* fast: mean tip-sample force over the last step, N */  \
+  X(S_JKR, "jkr_contact")       /* JKR branch: 1 in contact */                           \
+  X(S_NOISE_CTR, "noise_counter") /* noise counter */                                   \
+  X(S_REF_T0, "ref_t0")         /* reference: d->time at the last advance */             \
+  X(S_REF_NOISE, "ref_noise")   /* reference: thermal force held over the step, N */     \
+  X(S_ACC_IMPULSE, "acc_impulse") X(S_ACC_FMAX, "acc_fmax") X(S_ACC_GMIN, "acc_gmin")    \
+  X(S_ACC_DIS, "acc_dissipated")                                                         \
+  X(S_LAT_FMEAN, "lat_fmean") X(S_LAT_FMAX, "lat_fmax") X(S_LAT_GMIN, "lat_gmin")        \
+  X(S_LAT_EDIS, "lat_edis")                                                              \
+  X(S_F, "force") X(S_GAP, "gap") X(S_Z, "deflection") X(S_ZDOT, "velocity")             \
+  X(S_SURF, "surface") X(S_RATE, "surface_rate")                                         \
+  X(S_LI_AMP, "lockin_amplitude") X(S_LI_PHASE, "lockin_phase")                          \
+  X(S_RMS_AMP, "rms_amplitude")                                                          \
+  X(S_BURST_COUNT, "burst_count") /* deflection samples written to the burst ring */    \
+  X(S_BURST_DT, "burst_dt")     /* their spacing, s */                                   \
+  /* contact integrator: the contact the tip is in, laid out from its onset */           \
+  X(S_CPH_ON, "contact_on")     /* 1 while in it */                                      \
+  X(S_CPH_TON, "contact_onset") /* its onset, s after the current step's start (<= 0) */ \
+  X(S_CPH_TGRID, "contact_grid") /* the origin of its pieces, likewise */               \
+  X(S_CPH_HK, "contact_piece")  /* their length, s */                                    \
+  X(S_NSCALAR, "nscalar")       /* their count */
+
+#define AFM_SLOT_ENUM(slot, name) slot,
+enum { AFM_PROBE_SLOTS(AFM_SLOT_ENUM) };
+#undef AFM_SLOT_ENUM
 
 /* contact integrator: a fine step is split down to h / 2^AFM_LEVELS where the contact's
  * stiffness needs it, to pieces of at most AFM_CONTACT_THETA rad of its rate */
