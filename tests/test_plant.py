@@ -191,3 +191,38 @@ def test_a_reset_is_seen_in_the_first_step_and_when_it_repeats():
     ctrl = PIRC(0.0, 0.0, plant.servo_period_s)
     with pytest.raises(FloatingPointError, match="MuJoCo reset it"):
         loop.run_tracking(plant, ctrl, np.zeros(3), Z, Z)
+
+
+def test_the_plant_cores_layout_is_the_models():
+    """The layout the plant core finds (afm_plant_layout_init) names the model's own
+    actuators, joints, travels and sensors, the servo period's steps, and the probe's
+    state as the plugin lays it out: 2 nmodes modal coordinates, the named scalars, the
+    lock-in (2 x order) and RMS (order) cascades, then the burst ring."""
+    from afmsim import Plant, _native
+    from afmsim.plant import AXES
+
+    plant = Plant(probe={"nmodes": 3, "burst_samples": 64, "lockin_order": 2})
+    m, lay = plant.model, plant.layout
+    for i, name in enumerate(AXES):
+        assert lay.act[i] == m.actuator(name).id and lay.jnt[i] == m.joint(name).id
+        assert (lay.lo[i], lay.hi[i]) == tuple(m.actuator(name).ctrlrange)
+        assert lay.meas[i] == m.sensor(name).adr[0]
+    probe = m.sensor("probe")
+    assert list(lay.meas[3:lay.nmeas]) == list(range(probe.adr[0], probe.adr[0] + 13))
+    assert lay.steps_per_tick == round(float(plant.config["servo_period"]) / m.opt.timestep)
+    assert lay.probe_state == m.plugin_stateadr[m.sensor_plugin[probe.id]]
+    assert lay.probe_scalars == lay.probe_state + 2 * 3
+    rms_order = int(plant.config.get("rms_order", 3))
+    assert lay.probe_burst == (lay.probe_scalars + _native.state_slot("nscalar") + 2 * 2
+                               + rms_order)
+    assert lay.burst_n == 64
+
+
+def test_a_model_without_the_plants_parts_is_refused():
+    from afmsim import Plant
+
+    def drop_scanner_y_sensor(spec):
+        spec.delete(spec.sensor("scanner_y"))
+
+    with pytest.raises(ValueError, match="lacks the actuator, joint or sensor 'scanner_y'"):
+        Plant(edit=drop_scanner_y_sensor)
