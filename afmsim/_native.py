@@ -58,11 +58,38 @@ def load_plugin() -> ctypes.CDLL:
     lib.afmsim_probe_slot.restype = ctypes.c_int
     lib.afmsim_probe_slot.argtypes = [ctypes.c_char_p]
     lib.afmsim_probe_nsensor.restype = ctypes.c_int
+    lib.afmsim_probe_param.restype = ctypes.POINTER(ProbeParamRow)
+    lib.afmsim_probe_param.argtypes = [ctypes.c_int]
     lib.afmsim_check_state.restype = ctypes.c_int
     lib.afmsim_check_state.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_char_p,
                                        ctypes.c_int]
     _bind_plant(lib)
     return lib
+
+
+#: the kinds of the probe's parameters (afm_probe_params.h, AFM_PARAM_*)
+PARAM_NUMBER, PARAM_INTEGER, PARAM_CHOICE, PARAM_LIST, PARAM_NAME = range(5)
+
+
+class ProbeParamRow(ctypes.Structure):
+    """afm_probe_param_row (afm_probe_params.h): one probe parameter's name, SI unit, kind,
+    limits (inf: none) with open ends and their text as written, choices and doc."""
+
+    _fields_ = [("name", ctypes.c_char_p), ("unit", ctypes.c_char_p), ("kind", ctypes.c_int),
+                ("lower", ctypes.c_double), ("upper", ctypes.c_double),
+                ("lower_open", ctypes.c_int), ("upper_open", ctypes.c_int),
+                ("lower_text", ctypes.c_char_p), ("upper_text", ctypes.c_char_p),
+                ("choices", ctypes.c_char_p), ("doc", ctypes.c_char_p)]
+
+
+def probe_param_rows() -> list[ProbeParamRow]:
+    """The plugin's parameter table (afmsim_probe_param), row by row in its order."""
+    lib = load_plugin()
+    rows, i = [], 0
+    while row := lib.afmsim_probe_param(i):
+        rows.append(row.contents)
+        i += 1
+    return rows
 
 
 #: afm_plant_tick's and afm_plant_hold's codes (afm_plant.h, AFM_PLANT_*)

@@ -1,17 +1,20 @@
-"""The probe plugin's parameter table: each key's unit, meaning and limits, and the checks
-that turn overrides into the plugin's configuration strings. The values of the default
-plant live in models/afm.xml; the plugin checks them again when the model is compiled."""
+"""The probe plugin's parameter table, as the plugin exports it (afm_probe_params.h): each
+key's unit, meaning and limits, and the checks that turn overrides into the plugin's
+configuration strings. The values of the default plant live in models/afm.xml; the plugin
+checks them again when the model is compiled."""
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 from collections.abc import Mapping
 from typing import Any
 
+from afmsim import _native
 
-# Probe plugin configuration: key -> (unit, description, check). check(value) returns
-# an error message or None. The defaults live in models/afm.xml.
+
+# check(value) returns an error message or None.
 def _num(lo=None, hi=None, lo_open=False, hi_open=False, integer=False):
     def check(v: Any) -> str | None:
         if isinstance(v, bool):  # float(True) is 1: a flag is not a quantity
@@ -52,64 +55,49 @@ def _list(check_item):
     return check
 
 
-PROBE_KEYS: dict[str, tuple[str, str, Any]] = {
-    "mode": ("", "fast (plugin-integrated cantilever) or reference (MuJoCo joint)",
-             _choice("fast", "reference")),
-    "force_model": ("", "tip-sample force model", _choice("dmt", "hertz", "lj", "jkr")),
-    "tip_radius": ("m", "tip radius R (the apex sphere; at most half the sample "
-                   "heightfield's longer side)", _num(0, lo_open=True)),
-    "tip_shape": ("", "sphere, or cone (capped by the apex sphere, tangent to it)",
-                  _choice("sphere", "cone")),
-    "cone_half_angle": ("rad", "the cone's half-angle from its axis (tip_shape cone)",
-                        _num(0, math.pi / 2, True, True)),
-    "tip_youngs_modulus": ("Pa", "tip Young's modulus", _num(0, lo_open=True)),
-    "tip_poisson_ratio": ("", "tip Poisson ratio", _num(-1, 0.5, True, True)),
-    "sample_youngs_modulus": ("Pa", "sample Young's modulus", _num(0, lo_open=True)),
-    "sample_poisson_ratio": ("", "sample Poisson ratio", _num(-1, 0.5, True, True)),
-    "hamaker": ("J", "Hamaker constant H", _num(0)),
-    "a0": ("m", "intermolecular distance a0", _num(0, lo_open=True)),
-    "viscosity": ("Pa s", "Kelvin-Voigt viscosity (dmt, hertz)", _num(0)),
-    "work_of_adhesion": ("J/m^2", "JKR work of adhesion (default H / (12 pi a0^2))",
-                         _num(0, lo_open=True)),
-    "f0": ("Hz", "first resonance frequency", _num(0, lo_open=True)),
-    "k": ("N/m", "first-mode stiffness", _num(0, lo_open=True)),
-    "q": ("", "first-mode quality factor", _num(0.5, lo_open=True)),
-    "nmodes": ("", "number of eigenmodes", _num(1, 4, integer=True)),
-    "mode_frequency_ratios": ("", "f_n / f_1 for modes 2.. (Euler-Bernoulli default)",
-                              _list(_num(0, lo_open=True))),
-    "mode_stiffness_ratios": ("", "k_n / k_1 for modes 2.. (default (f_n/f_1)^2)",
-                              _list(_num(0, lo_open=True))),
-    "mode_q": ("", "Q of modes 2.. (default Q_1 f_n / f_1)", _list(_num(0.5, lo_open=True))),
-    "mode_drive_ratios": ("", "drive force on modes 2.. relative to mode 1 (default 0)",
-                          _list(_num())),
-    "free_amplitude": ("m", "free amplitude the drive gives at resonance", _num(0)),
-    "drive_frequency": ("Hz", "drive frequency (default f0)", _num(0, lo_open=True)),
-    "burst_samples": ("", "raw deflection samples kept (at the demodulator rate)",
-                      _num(0, 1e7, integer=True)),
-    "lockin_order": ("", "lock-in low-pass order", _num(1, 8, integer=True)),
-    "lockin_bandwidth": ("Hz", "lock-in low-pass -3 dB bandwidth", _num(0, lo_open=True)),
-    "rms_order": ("", "RMS-to-DC converter low-pass order", _num(1, 8, integer=True)),
-    "rms_bandwidth": ("Hz", "RMS-to-DC converter -3 dB bandwidth", _num(0, lo_open=True)),
-    "temperature": ("K", "thermal noise temperature (0: off)", _num(0)),
-    "seed": ("", "thermal noise seed", _num(0, 2**53, integer=True)),
-    "servo_period": ("s", "servo period T (at most 0.1 s: one step of the plant)",
-                     _num(0, 0.1, lo_open=True)),
-    "substeps_per_cycle": ("", "fine sub-steps per cycle of the drive or the fastest driven "
-                           "mode (integrator contact), of the highest mode (rk4-fixed)",
-                           _num(8)),
-    "coarse_ratio": ("", "fine sub-steps per coarse (free-flight) sub-step, at most (the "
-                     "contact integrator lowers it to sample the highest mode 2.5 times per "
-                     "cycle)",
-                     _num(1, integer=True)),
-    "fine_gap": ("m", "gap below which fine sub-steps are used", _num(0)),
-    "far_gap": ("m", "gap beyond which coarse sub-steps use the two-stage scheme", _num(0)),
-    "integrator": ("", "fast mode's sub-step rule: contact (per cycle of the tip's motion, "
-                   "undriven modes carried exactly) or rk4-fixed (per cycle of the highest "
-                   "mode)", _choice("contact", "rk4-fixed")),
-    "sample_geom": ("", "heightfield geom of the sample", lambda v: None),
-    "tip_site": ("", "site at the tip apex", lambda v: None),
-    "cantilever_joint": ("", "reference mode: the cantilever's slide joint", lambda v: None),
-}
+def _limit(value: float, text: bytes) -> float | int | None:
+    """A limit of the C table as it is written there (1 as 1, 1e7 as 10000000.0); None for
+    AFM_UNBOUNDED."""
+    if math.isinf(value):
+        return None
+    return int(value) if text.decode().lstrip("-").isdigit() else value
+
+
+def _row_check(row: _native.ProbeParamRow):
+    """The check of one row of the C table, by its kind (afm_probe_params.h)."""
+    kind = row.kind
+    if kind == _native.PARAM_CHOICE:
+        return _choice(*row.choices.decode().split())
+    if kind == _native.PARAM_NAME:
+        return lambda v: None
+    number = _num(_limit(row.lower, row.lower_text), _limit(row.upper, row.upper_text),
+                  bool(row.lower_open), bool(row.upper_open),
+                  integer=kind == _native.PARAM_INTEGER)
+    return _list(number) if kind == _native.PARAM_LIST else number
+
+
+class _ProbeKeys(Mapping):
+    """The plugin's table, read on first use: importing afmsim must not need the library,
+    so that a missing one is reported where the plant is made, in one line."""
+
+    @functools.cached_property
+    def _rows(self) -> dict[str, tuple[str, str, Any]]:
+        return {row.name.decode(): (row.unit.decode(), row.doc.decode(), _row_check(row))
+                for row in _native.probe_param_rows()}
+
+    def __getitem__(self, key: str) -> tuple[str, str, Any]:
+        return self._rows[key]
+
+    def __iter__(self):
+        return iter(self._rows)
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+
+#: Probe plugin configuration: key -> (unit, description, check), from the plugin's table
+#: (afmsim/csrc/afm_probe_params.h), so that the plugin and Python name the same keys.
+PROBE_KEYS: Mapping[str, tuple[str, str, Any]] = _ProbeKeys()
 
 
 def describe_tip(config: Mapping[str, str]) -> str:

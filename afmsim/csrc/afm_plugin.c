@@ -19,18 +19,11 @@
  * that afm_plugin.h lists.
  */
 #include "afm_plugin.h"
+#include "afm_probe_params.h"
 
-static const char* kAttributes[] = {
-  "mode", "force_model", "tip_radius", "tip_shape", "cone_half_angle", "tip_youngs_modulus",
-  "tip_poisson_ratio", "sample_youngs_modulus", "sample_poisson_ratio", "hamaker", "a0",
-  "viscosity",
-  "work_of_adhesion", "f0", "k", "q", "nmodes", "mode_frequency_ratios",
-  "mode_stiffness_ratios", "mode_q", "mode_drive_ratios", "free_amplitude", "drive_frequency",
-  "burst_samples", "lockin_order",
-  "lockin_bandwidth", "rms_order", "rms_bandwidth", "temperature", "seed", "servo_period",
-  "substeps_per_cycle", "coarse_ratio", "fine_gap", "far_gap", "integrator", "sample_geom",
-  "tip_site", "cantilever_joint",
-};
+#define AFM_PARAM_ATTRIBUTE(name, ...) #name,
+static const char* kAttributes[] = {AFM_PROBE_PARAMS(AFM_PARAM_ATTRIBUTE)};
+#undef AFM_PARAM_ATTRIBUTE
 #define NATTR ((int)(sizeof(kAttributes) / sizeof(kAttributes[0])))
 
 /* ------------------------------------------------------------------------ */
@@ -338,6 +331,15 @@ int afmsim_probe_slot(const char* name) {
 }
 
 int afmsim_probe_nsensor(void) { return AFM_NSENSOR; }
+
+/* The parameter table (afm_probe_params.h) for hosts: row i, or NULL past its end. */
+const afm_probe_param_row* afmsim_probe_param(int i) {
+#define AFM_PARAM_ROW(name, unit, kind, lo, lo_open, hi, hi_open, choices, doc) \
+  {#name, unit, AFM_PARAM_##kind, lo, hi, lo_open, hi_open, #lo, #hi, choices, doc},
+  static const afm_probe_param_row rows[] = {AFM_PROBE_PARAMS(AFM_PARAM_ROW)};
+#undef AFM_PARAM_ROW
+  return (i >= 0 && i < (int)(sizeof(rows) / sizeof(rows[0]))) ? &rows[i] : NULL;
+}
 
 /* ------------------------------------------------------------------------ */
 /* restored states                                                           */
