@@ -2,6 +2,9 @@
  * (afm_data): force law, cantilever modes and their propagators, step rule,
  * demodulators, noise, and the addresses of its state. */
 #include "afm_plugin.h"
+#include "afm_probe_params.h"
+
+#include <ctype.h>
 
 
 int afm_cfg_double(const mjModel* m, int inst, const char* key, double dflt, double* out) {
@@ -88,12 +91,68 @@ static int check_slide_chain(const mjModel* m, int body, const char* what) {
   return 0;
 }
 
-int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
-  memset(a, 0, sizeof(*a));
-  if (layout(m, inst, a) < 0)
-    FAIL("afmsim.probe: nmodes must be 1..%d and filter orders 1..%d", AFM_MAX_MODES,
-         AFM_MAX_LP_ORDER);
+/* ------------------------------------------------------------------------ */
+/* the table's range checks                                                  */
 
+/* whether v is outside row r's limits; then the relation it must meet and the limit */
+static int out_of_range(const afm_probe_param_row* r, double v, const char** op,
+                        double* limit) {
+  if (r->lower_open ? !(v > r->lower) : !(v >= r->lower)) {
+    *op = r->lower_open ? ">" : ">=";
+    *limit = r->lower;
+    return 1;
+  }
+  if (r->upper_open ? !(v < r->upper) : !(v <= r->upper)) {
+    *op = r->upper_open ? "<" : "<=";
+    *limit = r->upper;
+    return 1;
+  }
+  return 0;
+}
+
+static int check_value(const afm_probe_param_row* r, double v) {
+  const char* op;
+  double limit;
+  if (!isfinite(v)) FAIL("afmsim.probe: %s=%g is not finite", r->name, v);
+  if (r->kind == AFM_PARAM_INTEGER && v != floor(v))
+    FAIL("afmsim.probe: %s=%g is not a whole number", r->name, v);
+  if (out_of_range(r, v, &op, &limit))
+    FAIL("afmsim.probe: %s=%g must be %s %g", r->name, v, op, limit);
+  return 0;
+}
+
+/* every list item the MJCF gives, against the row's limits */
+static int check_list(const afm_probe_param_row* r, const char* s) {
+  while (*s) {
+    char* end;
+    double v = strtod(s, &end);
+    if (end == s) FAIL("afmsim.probe: %s='%s' is not a list of numbers", r->name, s);
+    if (check_value(r, v)) return -1;
+    for (s = end; isspace((unsigned char)*s); s++) {}
+  }
+  return 0;
+}
+
+/* The simple range checks, table-driven: each number the MJCF gives (the plugin's
+ * fallbacks below meet them by construction); the checks across fields are by hand. */
+static int check_table(const mjModel* m, int inst) {
+  const afm_probe_param_row* r;
+  for (int i = 0; (r = afmsim_probe_param(i)) != NULL; i++) {
+    const char* s = mj_getPluginConfig(m, inst, r->name);
+    if (!s || !s[0] || r->kind == AFM_PARAM_CHOICE || r->kind == AFM_PARAM_NAME) continue;
+    double v;
+    if (r->kind == AFM_PARAM_LIST ? check_list(r, s)
+                                  : afm_cfg_double(m, inst, r->name, 0.0, &v) ||
+                                        check_value(r, v))
+      return -1;
+  }
+  return 0;
+}
+
+/* ------------------------------------------------------------------------ */
+/* the parse, in its stages                                                  */
+
+static int parse_choices(const mjModel* m, int inst, afm_data* a) {
   const char* mode = cfg_string(m, inst, "mode", "fast");
   if (!strcmp(mode, "fast")) a->reference = 0;
   else if (!strcmp(mode, "reference")) a->reference = 1;
@@ -115,8 +174,12 @@ int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
   if (!strcmp(ts, "sphere")) a->tip_shape = AFM_TIP_SPHERE;
   else if (!strcmp(ts, "cone")) a->tip_shape = AFM_TIP_CONE;
   else FAIL("afmsim.probe: tip_shape='%s' is not one of sphere, cone", ts);
+  return 0;
+}
 
-  double et, nt, es, ns, seed, nmodes, lo, ro, spc;
+/* the scalar numbers, with the plugin's fallbacks where the MJCF leaves a key out */
+static int parse_numbers(const mjModel* m, int inst, afm_data* a) {
+  double et, nt, es, ns, seed, lo, ro, cr;
   int err = 0;
   err |= afm_cfg_double(m, inst, "tip_radius", 7e-9, &a->force.radius);
   err |= afm_cfg_double(m, inst, "cone_half_angle", 0.3490658503988659, &a->cone_half_angle);
@@ -130,7 +193,6 @@ int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
   err |= afm_cfg_double(m, inst, "f0", 350e3, &a->f0);
   err |= afm_cfg_double(m, inst, "k", 42.0, &a->k1);
   err |= afm_cfg_double(m, inst, "q", 436.0, &a->q1);
-  err |= afm_cfg_double(m, inst, "nmodes", 1, &nmodes);
   err |= afm_cfg_double(m, inst, "free_amplitude", 52e-9, &a->free_amplitude);
   err |= afm_cfg_double(m, inst, "drive_frequency", a->f0, &a->drive_frequency);
   err |= afm_cfg_double(m, inst, "lockin_order", 3, &lo);
@@ -140,13 +202,11 @@ int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
   err |= afm_cfg_double(m, inst, "temperature", 0.0, &a->temperature);
   err |= afm_cfg_double(m, inst, "seed", 0.0, &seed);
   err |= afm_cfg_double(m, inst, "servo_period", 2e-4, &a->servo_period);
-  err |= afm_cfg_double(m, inst, "substeps_per_cycle", 100, &spc);
-  double cr = 0.0;
   err |= afm_cfg_double(m, inst, "coarse_ratio", 5, &cr);
   err |= afm_cfg_double(m, inst, "fine_gap", 0.5e-9, &a->fine_gap);
   err |= afm_cfg_double(m, inst, "far_gap", 10e-9, &a->far_gap);
-  a->coarse_ratio = (cr >= 1.0 && cr <= 1e6) ? (int)cr : 0;  /* 0: refused below */
   if (err) return -1;
+  a->coarse_ratio = (int)cr;
   a->lockin_order = (int)lo;
   a->rms_order = (int)ro;
   a->seed = (uint64_t)seed;
@@ -154,47 +214,35 @@ int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
   double w_default = a->force.hamaker / (12.0 * M_PI * a->force.a0 * a->force.a0);
   if (afm_cfg_double(m, inst, "work_of_adhesion", w_default, &a->force.adhesion)) return -1;
   afm_force_prepare(&a->force);
-  a->jkr_loop = (a->force.model == AFM_FORCE_JKR && a->force.radius > 0.0 &&
-                 a->force.adhesion > 0.0) ? afm_jkr_loop_energy(&a->force) : 0.0;
-  a->jkr_pulloff_gap = (a->force.model == AFM_FORCE_JKR && a->force.radius > 0.0 &&
-                        a->force.adhesion > 0.0) ? -afm_jkr_critical_indentation(&a->force) : 0.0;
+  int jkr = a->force.model == AFM_FORCE_JKR && a->force.radius > 0.0 &&
+            a->force.adhesion > 0.0;
+  a->jkr_loop = jkr ? afm_jkr_loop_energy(&a->force) : 0.0;
+  a->jkr_pulloff_gap = jkr ? -afm_jkr_critical_indentation(&a->force) : 0.0;
+  return 0;
+}
 
-  if (!(a->force.radius >= 0.0)) FAIL("afmsim.probe: tip_radius=%g must be >= 0", a->force.radius);
-  if (a->tip_shape == AFM_TIP_CONE &&
-      !(a->cone_half_angle > 0.0 && a->cone_half_angle < 0.5 * M_PI))
-    FAIL("afmsim.probe: cone_half_angle=%g rad must be in (0, pi/2)", a->cone_half_angle);
-  if (!(et > 0.0) || !(es > 0.0)) FAIL("afmsim.probe: Young's moduli must be > 0");
-  if (!(nt > -1.0 && nt < 0.5) || !(ns > -1.0 && ns < 0.5))
-    FAIL("afmsim.probe: Poisson ratios must be in (-1, 0.5)");
-  if (!(a->force.hamaker >= 0.0)) FAIL("afmsim.probe: hamaker=%g must be >= 0", a->force.hamaker);
-  if (!(a->force.a0 > 0.0)) FAIL("afmsim.probe: a0=%g must be > 0", a->force.a0);
-  if (!(a->force.viscosity >= 0.0)) FAIL("afmsim.probe: viscosity must be >= 0");
+/* the checks across fields, which the table cannot state */
+static int check_cross(const mjModel* m, int inst, const afm_data* a) {
   if (a->force.viscosity > 0.0 && a->force.model != AFM_FORCE_DMT &&
       a->force.model != AFM_FORCE_HERTZ)
-    FAIL("afmsim.probe: viscosity (Kelvin-Voigt) applies to dmt or hertz only, not '%s'", fm);
+    FAIL("afmsim.probe: viscosity (Kelvin-Voigt) applies to dmt or hertz only, not '%s'",
+         cfg_string(m, inst, "force_model", "dmt"));
   if (a->force.model == AFM_FORCE_JKR && !(a->force.adhesion > 0.0 && a->force.radius > 0.0))
     FAIL("afmsim.probe: jkr needs work_of_adhesion > 0 and tip_radius > 0");
-  if (!(a->f0 > 0.0)) FAIL("afmsim.probe: f0=%g must be > 0", a->f0);
-  if (!(a->k1 > 0.0)) FAIL("afmsim.probe: k=%g must be > 0", a->k1);
-  if (!(a->q1 > 0.5)) FAIL("afmsim.probe: q=%g must be > 0.5 (underdamped)", a->q1);
-  if (!(a->free_amplitude >= 0.0)) FAIL("afmsim.probe: free_amplitude must be >= 0");
-  if (!(a->drive_frequency > 0.0)) FAIL("afmsim.probe: drive_frequency must be > 0");
-  if (!(a->lockin_bandwidth > 0.0) || !(a->rms_bandwidth > 0.0))
-    FAIL("afmsim.probe: demodulator bandwidths must be > 0");
-  if (!(a->temperature >= 0.0)) FAIL("afmsim.probe: temperature must be >= 0");
-  if (!(spc >= 8.0)) FAIL("afmsim.probe: substeps_per_cycle=%g must be >= 8", spc);
-  if (a->coarse_ratio < 1 || cr != a->coarse_ratio)
-    FAIL("afmsim.probe: coarse_ratio=%g must be a whole number in [1, 1e6]", cr);
-  if (!(a->fine_gap >= 0.0)) FAIL("afmsim.probe: fine_gap must be >= 0");
   if (!(a->far_gap >= a->fine_gap)) FAIL("afmsim.probe: far_gap must be >= fine_gap");
+  return 0;
+}
 
-  /* modes: Euler-Bernoulli clamped-free defaults */
-  const int nm = (int)nmodes;
-  double fr[AFM_MAX_MODES] = {1.0, 6.2669, 17.5475, 34.386};
+/* the cantilever's modes (Euler-Bernoulli clamped-free defaults); fr: their frequency
+ * ratios */
+static int parse_modes(const mjModel* m, int inst, afm_data* a, double fr[AFM_MAX_MODES]) {
+  const int nm = cfg_nmodes(m, inst);
+  const double fr0[AFM_MAX_MODES] = {1.0, 6.2669, 17.5475, 34.386};
   double kr[AFM_MAX_MODES] = {1.0, 6.2669 * 6.2669, 17.5475 * 17.5475, 34.386 * 34.386};
   double qs[AFM_MAX_MODES];
   double tmp[AFM_MAX_MODES];
   int n;
+  for (int i = 0; i < AFM_MAX_MODES; i++) fr[i] = fr0[i];
   n = cfg_list(m, inst, "mode_frequency_ratios", tmp, AFM_MAX_MODES - 1);
   for (int i = 0; i < n; i++) fr[i + 1] = tmp[i];
   n = cfg_list(m, inst, "mode_stiffness_ratios", tmp, AFM_MAX_MODES - 1);
@@ -214,8 +262,11 @@ int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
     a->cant.q[i] = qs[i];
     a->cant.drive[i] = a->drive_ratio[i];
   }
+  return 0;
+}
 
-  /* model objects */
+/* the model objects the probe names */
+static int find_objects(const mjModel* m, int inst, afm_data* a) {
   const char* gname = cfg_string(m, inst, "sample_geom", "sample");
   a->geom = mj_name2id(m, mjOBJ_GEOM, gname);
   if (a->geom < 0) FAIL("afmsim.probe: sample_geom '%s' not found", gname);
@@ -231,7 +282,7 @@ int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
   if (check_slide_chain(m, a->tip_body, "the tip")) return -1;
   a->cant_dof = a->cant_qpos = -1;
   if (a->reference) {
-    if (nm != 1) FAIL("afmsim.probe: mode=reference supports nmodes=1 only");
+    if (a->cant.nmodes != 1) FAIL("afmsim.probe: mode=reference supports nmodes=1 only");
     const char* jname = cfg_string(m, inst, "cantilever_joint", "cantilever");
     int j = mj_name2id(m, mjOBJ_JOINT, jname);
     if (j < 0 || m->jnt_type[j] != mjJNT_SLIDE)
@@ -239,18 +290,25 @@ int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
     a->cant_dof = m->jnt_dofadr[j];
     a->cant_qpos = m->jnt_qposadr[j];
   }
+  return 0;
+}
 
-  /* timing */
+/* the MuJoCo steps of one servo period */
+static int servo_steps(const mjModel* m, afm_data* a) {
   a->timestep = m->opt.timestep;
-  /* one servo period is one call of the host: a bound keeps each call finite (10 Hz is
-   * far below any z servo) */
-  if (!(a->servo_period > 0.0 && a->servo_period <= 0.1))
-    FAIL("afmsim.probe: servo_period=%g s must be in (0, 0.1] s", a->servo_period);
   double ratio = a->servo_period / a->timestep;
   a->steps_per_servo = (int)llround(ratio);
   if (a->steps_per_servo < 1 || fabs(ratio - a->steps_per_servo) > 1e-6)
     FAIL("afmsim.probe: servo_period=%g s is not a whole number of timesteps (%g s)",
          a->servo_period, a->timestep);
+  return 0;
+}
+
+/* the fine and coarse sub-steps of one MuJoCo step; spc: the fine sub-steps per cycle, as
+ * the step rule uses them */
+static int substeps(afm_data* a, const double fr[AFM_MAX_MODES], double* spc_out) {
+  const int nm = a->cant.nmodes;
+  double spc = *spc_out;
   /* fine sub-steps: spc per cycle of the step frequency, a whole number of coarse steps.
    * rk4-fixed: the highest mode. contact: the tip's motion, whose time scale the contact
    * inherits (its duration is a fraction of the drive period; its stiffness only shifts
@@ -307,6 +365,13 @@ int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
   if (a->ncoarse < 1) a->ncoarse = 1;
   a->coarse_ratio = cr_;
   a->nsub = a->ncoarse * cr_;
+  *spc_out = spc;
+  return 0;
+}
+
+/* the propagators of each kind of sub-step, the noise and the demodulators */
+static int prepare_steps(afm_data* a, double spc) {
+  const int nm = a->cant.nmodes, cr_ = a->coarse_ratio;
   double h = a->timestep / a->nsub;
   a->event_h = spc >= 100.0 ? h : h * (spc / 100.0);
   a->cant_c = a->cant;
@@ -347,7 +412,11 @@ int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
     double c = a->cant.mass[i] * a->cant.omega[i] / a->cant.q[i];
     a->noise_sigma[i] = sqrt(2.0 * AFM_BOLTZMANN * a->temperature * c / (a->timestep / a->nsub));
   }
+  return 0;
+}
 
+/* the sensordata address of the instance's sensor, or -1 */
+static void find_sensor(const mjModel* m, int inst, afm_data* a) {
   a->sensor_adr = -1;
   for (int i = 0; i < m->nsensor; i++) {
     if (m->sensor_type[i] == mjSENS_PLUGIN && m->sensor_plugin[i] == inst) {
@@ -355,6 +424,20 @@ int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
       break;
     }
   }
-  return 0;
 }
 
+int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
+  memset(a, 0, sizeof(*a));
+  if (check_table(m, inst)) return -1;
+  if (layout(m, inst, a) < 0)
+    FAIL("afmsim.probe: nmodes must be 1..%d and filter orders 1..%d", AFM_MAX_MODES,
+         AFM_MAX_LP_ORDER);
+  double fr[AFM_MAX_MODES], spc;
+  if (parse_choices(m, inst, a) || parse_numbers(m, inst, a) || check_cross(m, inst, a) ||
+      parse_modes(m, inst, a, fr) || find_objects(m, inst, a) || servo_steps(m, a) ||
+      afm_cfg_double(m, inst, "substeps_per_cycle", 100, &spc) || substeps(a, fr, &spc) ||
+      prepare_steps(a, spc))
+    return -1;
+  find_sensor(m, inst, a);
+  return 0;
+}

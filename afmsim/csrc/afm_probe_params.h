@@ -4,7 +4,9 @@
  * and one line of doc. The plugin's attribute list and the Python table
  * (afmsim/parameters.py, through afmsim_probe_param) come from it; the MJCF
  * (models/afm.xml) holds the default plant's values, not this table. A LIST's limits are
- * each item's. The limits are the ones a user's override must meet. */
+ * each item's. The plugin refuses a value the MJCF gives outside them
+ * (afm_probe_config.c, check_table); servo_period's bound keeps one call of the host
+ * finite (10 Hz is far below any z servo). */
 #ifndef AFM_PROBE_PARAMS_H
 #define AFM_PROBE_PARAMS_H
 
@@ -73,7 +75,7 @@ enum { AFM_PARAM_NUMBER, AFM_PARAM_INTEGER, AFM_PARAM_CHOICE, AFM_PARAM_LIST, AF
   X(substeps_per_cycle, "", NUMBER, 8, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",             \
     "fine sub-steps per cycle of the drive or the fastest driven mode (integrator contact), " \
     "of the highest mode (rk4-fixed)")                                                        \
-  X(coarse_ratio, "", INTEGER, 1, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",                  \
+  X(coarse_ratio, "", INTEGER, 1, AFM_CLOSED, 1e6, AFM_CLOSED, "",                            \
     "fine sub-steps per coarse (free-flight) sub-step, at most (the contact integrator "      \
     "lowers it to sample the highest mode 2.5 times per cycle)")                              \
   X(fine_gap, "m", NUMBER, 0, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",                      \
