@@ -6,6 +6,7 @@
 #include <string.h>
 
 #include "fmu_plant.h"
+#include "afm_probe_params.h"
 
 #define TOKEN "{d1b7c2e4-5f3a-4c1e-9a6b-2f0e8c4a7b31}"
 
@@ -196,13 +197,30 @@ int afm_model_get_string(afm_model* p, unsigned vr, const char** v) {
   return AFM_OK;
 }
 
+/* whether v is one of the choices of the probe's parameter key (afm_probe_params.h);
+ * where not, says which they are */
+static int is_choice(afm_model* p, const char* key, const char* v) {
+  const afm_probe_param_row* r;
+  for (int i = 0; (r = afmsim_probe_param(i)) != NULL && strcmp(r->name, key); i++) {}
+  if (!r) return 0;
+  char options[256] = "";
+  size_t n = strlen(v), used = 0;
+  for (const char* c = r->choices; *c;) {
+    size_t len = strcspn(c, " ");
+    if (len == n && !strncmp(c, v, n)) return 1;
+    used += (size_t)snprintf(options + used, sizeof(options) - used, "%s%.*s",
+                             used ? ", " : "", (int)len, c);
+    if (used >= sizeof(options)) used = sizeof(options) - 1;
+    for (c += len; *c == ' '; c++) {}
+  }
+  logf_(p, AFM_ERROR, "%s = '%s' is not one of %s", key, v, options);
+  return 0;
+}
+
 int afm_model_set_string(afm_model* p, unsigned vr, const char* v) {
   if (!v) v = "";
   if (vr == VR_FORCE_MODEL) {
-    if (strcmp(v, "dmt") && strcmp(v, "hertz") && strcmp(v, "lj") && strcmp(v, "jkr")) {
-      logf_(p, AFM_ERROR, "force_model = '%s' is not one of dmt, hertz, lj, jkr", v);
-      return AFM_ERROR;
-    }
+    if (!is_choice(p, "force_model", v)) return AFM_ERROR;
     snprintf(p->cur.force_model, sizeof(p->cur.force_model), "%s", v);
   } else if (vr == VR_SAMPLE) {
     if (strcmp(v, "grating") && strcmp(v, "flat")) {
@@ -211,10 +229,7 @@ int afm_model_set_string(afm_model* p, unsigned vr, const char* v) {
     }
     snprintf(p->cur.sample, sizeof(p->cur.sample), "%s", v);
   } else if (vr == VR_TIP_SHAPE) {
-    if (strcmp(v, "sphere") && strcmp(v, "cone")) {
-      logf_(p, AFM_ERROR, "tip_shape = '%s' is not one of sphere, cone", v);
-      return AFM_ERROR;
-    }
+    if (!is_choice(p, "tip_shape", v)) return AFM_ERROR;
     snprintf(p->cur.tip_shape, sizeof(p->cur.tip_shape), "%s", v);
   } else {
     return AFM_ERROR;

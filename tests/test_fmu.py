@@ -26,6 +26,7 @@ from fmpy.validation import validate_fmu
 from afmsim import _native
 from afmsim import fmu as afmfmu
 from afmsim.design import design_for_scan
+from afmsim.parameters import PROBE_KEYS
 from afmsim.plant import Plant
 from afmsim.raster import ScanConfig, operating_point
 
@@ -359,6 +360,27 @@ def test_errors_return_a_status_and_a_message(fmus):
     assert good == python_open_loop(1)[0].tolist()
     assert a.advance(fmu_runner.open_loop_command(1, Z_TAP)) == python_open_loop(2)[1].tolist()
     a.free()
+
+
+def test_string_parameters_take_the_table_choices(fmus):
+    """force_model and tip_shape accept exactly the choices of the probe's parameter table
+    (PROBE_KEYS), and a refusal lists them."""
+    messages = []
+
+    def log(env, status, category, message):
+        messages.append(message.decode())
+
+    a = Instance(fmus["plant", "3.0"], log=log)
+    for key, options in [("force_model", "dmt, hertz, lj, jkr"), ("tip_shape", "sphere, cone")]:
+        for value in options.split(", "):
+            assert PROBE_KEYS[key][2](value) is None
+            a.fmu.setString([a.vr[key]], [value])
+        for value in ["soft", options.split(", ")[0][:-1], options.split(", ")[0] + "x"]:
+            messages.clear()
+            with pytest.raises(Exception, match="status 3"):
+                a.fmu.setString([a.vr[key]], [value])
+            assert f"{key} = '{value}' is not one of {options}" in messages, messages
+    a.fmu.freeInstance()
 
 
 def test_invalid_parameter_is_reported_by_the_plugin(fmus):
