@@ -655,16 +655,17 @@ def cycle():
 for _ in range(5):
     cycle()
 h0, r0, m0 = measure()
-n = 40
-for _ in range(n // 2):
-    cycle()
-_, r_half, _ = measure()
-for _ in range(n - n // 2):
-    cycle()
+n, window = 40, 10
+rss = [r0]
+for _ in range(n // window):
+    for _ in range(window):
+        cycle()
+    rss.append(measure()[1])
 h1, r1, m1 = measure()
-# the resident set over the second half: the allocator's one-time growth in the first
-# cycles after the warm-up (up to 0.3 MB, then flat) is not a leak, which grows every cycle
-print((h1 - h0) / n, (r1 - r_half) / (n - n // 2), m1 - m0)
+# the resident set's least growth over four windows of 10 cycles: a leak grows in every
+# window, the allocator's one-time steps (up to 0.3 MB, in one window or another) do not
+growth = min(b - a for a, b in zip(rss, rss[1:]))
+print((h1 - h0) / n, growth / window, m1 - m0)
 '''
 
 
@@ -675,9 +676,10 @@ def test_load_instantiate_free_unload_does_not_grow(fmus, tmp_path):
     anew. The heap in use is the exact measure (here about 0.1 KB per cycle, Python's
     own); the resident set also counts the allocator's fragmentation (0.3 KB here, once
     24 KB per cycle in CI when Python's garbage of each cycle was not yet collected), read
-    over the last 20 cycles, after the one-time growth that some environments show in the
-    first ones (0.27 MB in all under pytest, nothing after); and no mapping may be left
-    behind by an unload."""
+    as its least growth over four windows of 10 cycles, since the allocator's one-time
+    steps (0.27 MB under pytest in some working folders, at one cycle or another) fall in
+    one window, where a leak grows in each; and no mapping may be left behind by an
+    unload."""
     d = tmp_path / "plant"
     extract(str(fmus["plant", "3.0"]), str(d))
     r = subprocess.run([sys.executable, "-c", LOAD_CYCLES, str(d)], capture_output=True,
