@@ -18,10 +18,15 @@ def _below(row) -> str:
     return f"{row.lower + 1.0!r} {v!r}" if row.kind == _native.PARAM_LIST else repr(v)
 
 
-def test_table_is_python_table():
-    assert list(ROWS) == list(PROBE_KEYS)
+def test_every_key_the_model_sets_is_in_the_table_with_a_meaning():
+    """The built-in MJCF configures only keys of the table (a key it sets that the table
+    lacks would be refused by the plugin, or set with no unit, limit or doc), and each row
+    says what it is."""
+    from afmsim.plant import probe_defaults
+
+    assert set(probe_defaults()) <= set(ROWS), set(probe_defaults()) - set(ROWS)
     for key, row in ROWS.items():
-        assert PROBE_KEYS[key][0] == row.unit.decode() and PROBE_KEYS[key][1] == row.doc.decode()
+        assert row.doc.decode().strip(), key
 
 
 @pytest.mark.parametrize("key", [k for k, r in ROWS.items()
