@@ -33,7 +33,10 @@ UNITS = {
     "m": {"m": 1}, "s": {"s": 1}, "rad": {"rad": 1}, "N": {"kg": 1, "m": 1, "s": -2},
     "J": {"kg": 1, "m": 2, "s": -2}, "m/s": {"m": 1, "s": -1}, "Hz": {"s": -1},
     "Pa": {"kg": 1, "m": -1, "s": -2}, "N/m": {"kg": 1, "s": -2}, "K": {"K": 1},
-    "Pa.s": {"kg": 1, "m": -1, "s": -1}, "1/s": {"s": -1},
+    "Pa s": {"kg": 1, "m": -1, "s": -1}, "1/s": {"s": -1}, "J/m^2": {"kg": 1, "s": -2},
+    "1/m": {"m": -1},
+    # FMI's base-unit exponents are integers: a noise density's sqrt(Hz) has none
+    "m/sqrt(Hz)": None,
 }
 
 
@@ -221,6 +224,9 @@ def _units_xml(info: ModelInfo) -> list[str]:
     used = sorted({v.unit for v in info.variables if v.unit})
     out = ["  <UnitDefinitions>"]
     for u in used:
+        if UNITS[u] is None:
+            out.append(f"    <Unit name={quoteattr(u)}/>")
+            continue
         base = " ".join(f'{k}="{e}"' for k, e in UNITS[u].items())
         out.append(f"    <Unit name={quoteattr(u)}><BaseUnit {base}/></Unit>")
     out.append("  </UnitDefinitions>")

@@ -138,29 +138,39 @@ static char* read_file(const char* path, size_t* n) {
   return buf;
 }
 
-/* Replace the value="..." of <config key="key"> inside the probe instance of xml.
- * Returns a new string, or NULL when the key is not there. */
+static char* splice(const char* xml, size_t head, size_t cut, const char* text) {
+  size_t nt = strlen(text), tail = strlen(xml + head + cut);
+  char* out = (char*)malloc(head + nt + tail + 1);
+  if (!out) return NULL;
+  memcpy(out, xml, head);
+  memcpy(out + head, text, nt);
+  memcpy(out + head + nt, xml + head + cut, tail + 1);
+  return out;
+}
+
+/* Set the value="..." of <config key="key"> inside the probe instance of xml, adding the
+ * element where the MJCF leaves the key out. Returns a new string, or NULL when the
+ * instance is not there (or out of memory). */
 static char* xml_set_config(const char* xml, const char* key, const char* value) {
   const char* inst = strstr(xml, "<instance name=\"probe\"");
-  if (!inst) return NULL;
+  const char* open_end = inst ? strchr(inst, '>') : NULL;
+  if (!open_end) return NULL;
   const char* end = strstr(inst, "</instance>");
-  char pat[64];
+  char pat[96];
   snprintf(pat, sizeof(pat), "key=\"%s\"", key);
   const char* k = strstr(inst, pat);
-  if (!k || (end && k > end)) return NULL;
+  if (!k || (end && k > end)) {
+    char element[256];
+    snprintf(element, sizeof(element), "<config key=\"%s\" value=\"%s\"/>", key, value);
+    return splice(xml, (size_t)(open_end + 1 - xml), 0, element);
+  }
   const char* tag_end = strstr(k, "/>");
   const char* v = strstr(k, "value=\"");
   if (!v || !tag_end || v > tag_end) return NULL;
   v += strlen("value=\"");
   const char* q = strchr(v, '"');
   if (!q) return NULL;
-  size_t head = (size_t)(v - xml), tail = strlen(q), nv = strlen(value);
-  char* out = (char*)malloc(head + nv + tail + 1);
-  if (!out) return NULL;
-  memcpy(out, xml, head);
-  memcpy(out + head, value, nv);
-  memcpy(out + head + nv, q, tail + 1);
-  return out;
+  return splice(xml, (size_t)(v - xml), (size_t)(q - v), value);
 }
 
 typedef struct {
@@ -193,6 +203,25 @@ static int cfg_number(const mjModel* m, int inst, const char* key, double* out) 
   return end == s ? -1 : 0;
 }
 
+/* The Float64 parameters' start values: the MJCF's, or 0 where it leaves a row to the
+ * plugin's own default, which only a row that cannot be 0 may (else 0 would be two things). */
+static int read_parameters(afm_model* p, const mjModel* m, int inst) {
+  settings* s = &p->defaults;
+  for (int i = 0; i < NPAR; i++) {
+    if (!afm_fmu_is_parameter(i)) continue;
+    const afm_probe_param_row* r = afmsim_probe_param(i);
+    s->given[i] = !cfg_number(m, inst, r->name, &s->par[i]);
+    if (s->given[i]) continue;
+    s->par[i] = 0.0;
+    if (!(r->lower > 0 || (r->lower == 0 && r->lower_open))) {
+      logf_(p, AFM_ERROR, "resources/afm.xml: probe config '%s' is missing (0 is one of its "
+            "values, so the parameter's start cannot stand for the plugin's default)", r->name);
+      return AFM_ERROR;
+    }
+  }
+  return AFM_OK;
+}
+
 /* Read the parameter start values and the command ranges from the compiled MJCF. */
 static int read_defaults(afm_model* p, const mjModel* m) {
   int inst = mj_name2id(m, mjOBJ_PLUGIN, "probe");
@@ -201,12 +230,7 @@ static int read_defaults(afm_model* p, const mjModel* m) {
     return AFM_ERROR;
   }
   settings* s = &p->defaults;
-  for (int i = 0; i < NPAR; i++) {
-    if (cfg_number(m, inst, kKeys[i], &s->par[i])) {
-      logf_(p, AFM_ERROR, "resources/afm.xml: probe config '%s' is missing", kKeys[i]);
-      return AFM_ERROR;
-    }
-  }
+  if (read_parameters(p, m, inst)) return AFM_ERROR;
   const char* fm = mj_getPluginConfig(m, inst, "force_model");
   snprintf(s->force_model, sizeof(s->force_model), "%s", fm && *fm ? fm : "dmt");
   snprintf(s->sample, sizeof(s->sample), "grating");
@@ -304,37 +328,42 @@ void afm_model_free(afm_model* p) {
   free(p);
 }
 
-static int build(afm_model* p, void* arg) {
-  (void)arg;
+/* Set key to value in *xml (replaced by the new string); AFM_ERROR where it cannot. */
+static int put(afm_model* p, char** xml, const char* key, const char* value) {
+  char* next = xml_set_config(*xml, key, value);
+  free(*xml);
+  *xml = next;
+  if (!next) logf_(p, AFM_ERROR, "resources/afm.xml has no afmsim.probe instance 'probe'");
+  return next ? AFM_OK : AFM_ERROR;
+}
+
+/* The MJCF with the parameters set so far: each Float64 the MJCF sets or that is given a
+ * value (a 0 the MJCF leaves out stays the plugin's default), the strings, the seed and
+ * the drive. NULL (logged) where it cannot be made. */
+static char* configured_xml(afm_model* p) {
   char value[64];
   char* xml = (char*)malloc(strlen(p->xml) + 1);
+  if (!xml) return NULL;
   strcpy(xml, p->xml);
-  for (int i = 0; i < NPAR + 4; i++) {
-    const char* key;
-    if (i < NPAR) {
-      key = kKeys[i];
-      snprintf(value, sizeof(value), "%.17g", p->cur.par[i]);
-    } else if (i == NPAR) {
-      key = "force_model";
-      snprintf(value, sizeof(value), "%s", p->cur.force_model);
-    } else if (i == NPAR + 1) {
-      key = "seed";
-      snprintf(value, sizeof(value), "%d", p->cur.seed);
-    } else if (i == NPAR + 2) {
-      key = "tip_shape";
-      snprintf(value, sizeof(value), "%s", p->cur.tip_shape);
-    } else {
-      key = "free_amplitude";
-      snprintf(value, sizeof(value), "%.17g", p->cur.in[3]);
-    }
-    char* next = xml_set_config(xml, key, value);
-    free(xml);
-    if (!next) {
-      logf_(p, AFM_ERROR, "resources/afm.xml: probe config '%s' is missing", key);
-      return AFM_ERROR;
-    }
-    xml = next;
+  int rc = AFM_OK;
+  for (int i = 0; i < NPAR && rc == AFM_OK; i++) {
+    if (!afm_fmu_is_parameter(i) || (!p->cur.given[i] && p->cur.par[i] == 0.0)) continue;
+    snprintf(value, sizeof(value), "%.17g", p->cur.par[i]);
+    rc = put(p, &xml, afmsim_probe_param(i)->name, value);
   }
+  snprintf(value, sizeof(value), "%d", p->cur.seed);
+  if (rc == AFM_OK) rc = put(p, &xml, "force_model", p->cur.force_model);
+  if (rc == AFM_OK) rc = put(p, &xml, "seed", value);
+  if (rc == AFM_OK) rc = put(p, &xml, "tip_shape", p->cur.tip_shape);
+  snprintf(value, sizeof(value), "%.17g", p->cur.in[3]);
+  if (rc == AFM_OK) rc = put(p, &xml, "free_amplitude", value);
+  return rc == AFM_OK ? xml : NULL;
+}
+
+static int build(afm_model* p, void* arg) {
+  (void)arg;
+  char* xml = configured_xml(p);
+  if (!xml) return AFM_ERROR;
   compile_args c = {xml, NULL, ""};
   int rc = do_compile(p, &c);
   free(xml);

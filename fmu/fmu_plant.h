@@ -8,6 +8,7 @@
 
 #include "afm_fmu.h"
 #include "afm_plant.h"
+#include "afm_probe_params.h"
 
 /* value references */
 enum {
@@ -18,20 +19,22 @@ enum {
   VR_STAGE_Z = 10, VR_XPOS, VR_YPOS, VR_AMP, VR_PHASE, VR_RMS, VR_DEFL, VR_VEL, VR_GAP,
   VR_FORCE, VR_MEAN_F, VR_PEAK_F, VR_MIN_GAP, VR_INDENT, VR_EDIS, VR_SURFACE,
   VR_OUT_END,
-  /* Float64 parameters (probe config keys, see kKeys) */
+  /* Float64 parameters: VR_PAR0 + the row of the probe's parameter table
+   * (afm_probe_params.h) for each NUMBER row but free_amplitude (the drive input) */
   VR_PAR0 = 100,
   VR_FORCE_MODEL = 200, VR_SAMPLE = 201, VR_SEED = 202, VR_TIP_SHAPE = 203,
 };
 
-/* probe config keys of the Float64 parameters, in vr order from VR_PAR0 */
-#define NPAR 14
+/* the rows of the probe's parameter table, and whether row i is a Float64 parameter */
+#define NPAR AFM_PROBE_NPARAM
+int afm_fmu_is_parameter(int i) __attribute__((visibility("hidden")));
 /* (hidden: tables of this library, not symbols for the host process) */
-extern const char* const kKeys[NPAR] __attribute__((visibility("hidden")));
 /* the actuators, joints and sensors of z, x, y */
 extern const char* const kAxes[3] __attribute__((visibility("hidden")));
 
 typedef struct {
-  double par[NPAR];
+  double par[NPAR];       /* by table row; 0 where the MJCF leaves the row to the plugin */
+  unsigned char given[NPAR];  /* whether the MJCF sets the row */
   char force_model[16];
   char sample[16];
   char tip_shape[16];

@@ -2,15 +2,16 @@
  * modelDescription.xml, and that the FMI layers check calls against) and the getters
  * and setters by value reference. */
 #include <math.h>
+#include <pthread.h>
 #include <stdio.h>
 #include <string.h>
 
 #include "fmu_plant.h"
-#include "afm_probe_params.h"
 
 #define TOKEN "{d1b7c2e4-5f3a-4c1e-9a6b-2f0e8c4a7b31}"
 
-static const afm_var kVars[] = {
+/* the variables but the Float64 parameters, which come from the probe's table */
+static const afm_var kFixed[] = {
   {VR_TIME, "time", AFM_FLOAT64, AFM_INDEPENDENT, "s", "simulation time"},
   {VR_Z, "z_command_m", AFM_FLOAT64, AFM_INPUT, "m",
    "z-stage position command (positive lifts the sample toward the tip)"},
@@ -41,28 +42,6 @@ static const afm_var kVars[] = {
    "tip-sample energy dissipated per drive cycle over the last statistics period"},
   {VR_SURFACE, "surface_height_m", AFM_FLOAT64, AFM_OUTPUT, "m",
    "height of the (tip-dilated) sample surface under the tip"},
-  {VR_PAR0 + 0, "f0_hz", AFM_FLOAT64, AFM_PARAMETER, "Hz", "cantilever first resonance"},
-  {VR_PAR0 + 1, "k_n_per_m", AFM_FLOAT64, AFM_PARAMETER, "N/m", "cantilever stiffness"},
-  {VR_PAR0 + 2, "q", AFM_FLOAT64, AFM_PARAMETER, "", "cantilever quality factor"},
-  {VR_PAR0 + 3, "tip_radius_m", AFM_FLOAT64, AFM_PARAMETER, "m",
-   "tip radius R (the apex sphere)"},
-  {VR_PAR0 + 4, "tip_youngs_modulus_pa", AFM_FLOAT64, AFM_PARAMETER, "Pa",
-   "tip Young's modulus"},
-  {VR_PAR0 + 5, "tip_poisson_ratio", AFM_FLOAT64, AFM_PARAMETER, "", "tip Poisson ratio"},
-  {VR_PAR0 + 6, "sample_youngs_modulus_pa", AFM_FLOAT64, AFM_PARAMETER, "Pa",
-   "sample Young's modulus"},
-  {VR_PAR0 + 7, "sample_poisson_ratio", AFM_FLOAT64, AFM_PARAMETER, "",
-   "sample Poisson ratio"},
-  {VR_PAR0 + 8, "hamaker_j", AFM_FLOAT64, AFM_PARAMETER, "J", "Hamaker constant"},
-  {VR_PAR0 + 9, "a0_m", AFM_FLOAT64, AFM_PARAMETER, "m", "intermolecular distance a0"},
-  {VR_PAR0 + 10, "viscosity_pa_s", AFM_FLOAT64, AFM_PARAMETER, "Pa.s",
-   "Kelvin-Voigt sample viscosity (dmt and hertz)"},
-  {VR_PAR0 + 11, "temperature_k", AFM_FLOAT64, AFM_PARAMETER, "K",
-   "thermal noise temperature (0: no noise)"},
-  {VR_PAR0 + 12, "stats_period_s", AFM_FLOAT64, AFM_PARAMETER, "s",
-   "period of the force statistics outputs (the servo period)"},
-  {VR_PAR0 + 13, "cone_half_angle_rad", AFM_FLOAT64, AFM_PARAMETER, "rad",
-   "half-angle of the tip's cone from its axis (tip_shape cone), in (0, pi/2)"},
   {VR_TIP_SHAPE, "tip_shape", AFM_STRING, AFM_PARAMETER, "",
    "tip: cone (capped by the apex sphere, tangent to it) or sphere (the apex sphere)"},
   {VR_FORCE_MODEL, "force_model", AFM_STRING, AFM_PARAMETER, "",
@@ -71,14 +50,35 @@ static const afm_var kVars[] = {
    "sample: grating (the model's heightfield) or flat (its base plane, z = 0)"},
   {VR_SEED, "seed", AFM_INT32, AFM_PARAMETER, "", "thermal noise seed"},
 };
-#define NVARS ((int)(sizeof(kVars) / sizeof(kVars[0])))
+#define NFIXED ((int)(sizeof(kFixed) / sizeof(kFixed[0])))
 
-/* probe config keys of the Float64 parameters, in vr order from VR_PAR0 */
-const char* const kKeys[] = {
-  "f0", "k", "q", "tip_radius", "tip_youngs_modulus", "tip_poisson_ratio",
-  "sample_youngs_modulus", "sample_poisson_ratio", "hamaker", "a0", "viscosity",
-  "temperature", "servo_period", "cone_half_angle"};
-_Static_assert(sizeof(kKeys) / sizeof(kKeys[0]) == NPAR, "a key for each Float64 parameter");
+/* The probe's NUMBER rows are the FMU's Float64 parameters, under the table's name and
+ * unit (as the MJCF attribute and Plant's probe key), but free_amplitude: the drive
+ * amplitude input sets it. */
+int afm_fmu_is_parameter(int i) {
+  const afm_probe_param_row* r = afmsim_probe_param(i);
+  return r && r->kind == AFM_PARAM_NUMBER && strcmp(r->name, "free_amplitude") != 0;
+}
+
+static afm_var vars[NFIXED + NPAR];
+static int nvars;
+
+/* Built once (pthread_once: instances may be made on several threads). */
+static void build_vars(void) {
+  int n = NFIXED;
+  memcpy(vars, kFixed, sizeof(kFixed));
+  for (int i = 0; i < NPAR; i++) {
+    if (!afm_fmu_is_parameter(i)) continue;
+    const afm_probe_param_row* r = afmsim_probe_param(i);
+    vars[n++] = (afm_var){VR_PAR0 + (unsigned)i, r->name, AFM_FLOAT64, AFM_PARAMETER, r->unit,
+                          r->doc};
+  }
+  nvars = n;
+}
+
+static pthread_once_t vars_once = PTHREAD_ONCE_INIT;
+
+_Static_assert(VR_PAR0 + NPAR <= VR_FORCE_MODEL, "the parameters' value references overlap");
 
 const char* const kAxes[3] = {"stage_z", "scanner_x", "scanner_y"};
 
@@ -88,8 +88,15 @@ const char* afm_model_description(void) {
   return "afmsim: tapping-mode AFM plant (piezo z-stage, x-y scanner, sample, cantilever, "
          "tip-sample forces) simulated with MuJoCo";
 }
-int afm_model_nvars(void) { return NVARS; }
-const afm_var* afm_model_vars(void) { return kVars; }
+int afm_model_nvars(void) {
+  pthread_once(&vars_once, build_vars);
+  return nvars;
+}
+
+const afm_var* afm_model_vars(void) {
+  pthread_once(&vars_once, build_vars);
+  return vars;
+}
 int afm_model_variable_step(void) { return 1; }
 void afm_model_default_experiment(double* start, double* stop, double* step) {
   *start = 0.0;
@@ -100,7 +107,8 @@ void afm_model_default_experiment(double* start, double* stop, double* step) {
 /* ---------------------------------------------------------------- variables */
 
 static int par_index(unsigned vr) {
-  return (vr >= VR_PAR0 && vr < VR_PAR0 + NPAR) ? (int)(vr - VR_PAR0) : -1;
+  const int i = (int)(vr - VR_PAR0);
+  return (vr >= VR_PAR0 && i < NPAR && afm_fmu_is_parameter(i)) ? i : -1;
 }
 
 int afm_model_get_float64(afm_model* p, unsigned vr, double* v) {

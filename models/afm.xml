@@ -58,6 +58,7 @@
         <config key="substeps_per_cycle" value="100"/>
         <config key="coarse_ratio" value="5"/>
         <config key="fine_gap" value="0.5e-9"/>
+        <config key="far_gap" value="10e-9"/>
         <config key="sample_geom" value="sample"/>
         <config key="tip_site" value="tip"/>
       </instance>

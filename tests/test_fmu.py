@@ -162,12 +162,12 @@ def test_start_values_are_the_models(fmus):
     md = read_model_description(str(fmus["plant", "3.0"]))
     start = {v.name: v.start for v in md.modelVariables}
     plant = Plant()
-    assert float(start["f0_hz"]) == float(plant.config["f0"])
+    assert float(start["f0"]) == float(plant.config["f0"])
     assert float(start["q"]) == float(plant.config["q"])
     assert float(start["drive_amplitude_m"]) == float(plant.config["free_amplitude"])
     assert start["force_model"] == plant.config["force_model"]
     assert start["tip_shape"] == plant.config["tip_shape"] == "cone"
-    assert float(start["cone_half_angle_rad"]) == float(plant.config["cone_half_angle"])
+    assert float(start["cone_half_angle"]) == float(plant.config["cone_half_angle"])
     z = next(v for v in md.modelVariables if v.name == "z_command_m")
     assert (float(z.min), float(z.max)) == plant.travel_m["stage_z"]
     cmd = read_model_description(str(fmus["controller", "2.0"]))
@@ -413,14 +413,14 @@ def test_parameters_take_effect(fmus):
     h_f = flat.get("surface_height_m")[0] - flat.get("stage_z_m")[0]
     assert h_g - h_f == pytest.approx(82.5e-9, rel=1e-6)
     stiff = Instance(fmus["plant", "2.0"], "s")
-    stiff.init(z_command_m=Z_TAP, k_n_per_m=84.0)
+    stiff.init(z_command_m=Z_TAP, k=84.0)
     assert stiff.run(0, 20)[-1, 1] != python_open_loop(20)[-1, 1]
     for x in (grating, flat, stiff):
         x.free()
 
 
-@pytest.mark.parametrize("tip", [{"tip_shape": "sphere"}, {"cone_half_angle_rad": 0.2},
-                                 {"tip_shape": "cone", "cone_half_angle_rad": 0.6}])
+@pytest.mark.parametrize("tip", [{"tip_shape": "sphere"}, {"cone_half_angle": 0.2},
+                                 {"tip_shape": "cone", "cone_half_angle": 0.6}])
 def test_tip_parameters_match_the_python_plant(fmus, tip):
     """10 nm off a line's edge the cone's flank raises the surface under the apex: the
     FMU's tip parameters give the Python plant's surface there, bit for bit."""
@@ -431,8 +431,8 @@ def test_tip_parameters_match_the_python_plant(fmus, tip):
     got = f.get("surface_height_m")[0] - f.get("stage_z_m")[0]
     f.free()
     probe = {"tip_shape": tip.get("tip_shape", "cone")}
-    if "cone_half_angle_rad" in tip:
-        probe["cone_half_angle"] = tip["cone_half_angle_rad"]
+    if "cone_half_angle" in tip:
+        probe["cone_half_angle"] = tip["cone_half_angle"]
     plant = Plant(probe=probe)
     plant.reset(5e-6, x, 0.0)
     m = plant.step(5e-6, x, 0.0)

@@ -161,8 +161,8 @@ def test_scan_arguments(opts, data, tmp_path, monkeypatch, capsys):
 # ---------------------------------------------------------------- FMUs
 
 FUZZ = Path(__file__).with_name("fmu_fuzz.py")
-VARS = ["z_command_m", "x_command_m", "drive_amplitude_m", "q", "tip_radius_m",
-        "cone_half_angle_rad", "amplitude_m", "setpoint_m", "servo_period_s", "kp"]
+VARS = ["z_command_m", "x_command_m", "drive_amplitude_m", "q", "tip_radius",
+        "cone_half_angle", "amplitude_m", "setpoint_m", "servo_period_s", "kp"]
 OPS = st.one_of(
     st.tuples(st.sampled_from(["enter_init", "exit_init", "get_state", "reset",
                                "terminate"])),

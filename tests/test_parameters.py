@@ -41,3 +41,82 @@ def test_plugin_refuses_what_the_table_refuses(key):
 
     with pytest.raises(ValueError, match=f"afmsim.probe: {key}=.* must be >"):
         Plant(edit=edit)
+
+
+# ---------------------------------------------------------------- one name, one unit
+
+EDGE_X_M = -(0.75e-6 + 10e-9)  # 10 nm off the grating line's edge: the cone's flank counts
+TAP_Z_M = 9.89e-6  # in repulsive contact on the line (0.91 A_free, 45 nN peaks at tick 30)
+TICKS = 30  # past the ring-up (2 Q / w0 = 0.4 ms) and the lock-in's settling
+SIGNALS = ("stage_z_m", "lockin_amplitude_m", "lockin_phase_rad", "rms_amplitude_m",
+           "mean_force_n", "peak_force_n", "min_gap_m", "surface_height_m")
+#: values away from the model's (a row the MJCF leaves out has none); the strings with them
+CHANGED = {"viscosity": (20.0, {}), "temperature": (300.0, {}), "servo_period": (2.2e-4, {}),
+           "drive_frequency": (349.5e3, {}), "work_of_adhesion": (0.05, {"force_model": "jkr"})}
+
+
+def _fmu_parameters(fmus) -> dict:
+    from fmpy import read_model_description
+
+    md = read_model_description(str(fmus["plant", "3.0"]))
+    return {v.name: v for v in md.modelVariables
+            if v.causality == "parameter" and v.type == "Float64"}
+
+
+def _plant_run(probe: dict, period_s: float) -> list:
+    plant = Plant(probe=probe)
+    assert plant.servo_period_s == period_s
+    plant.reset(TAP_Z_M, EDGE_X_M, 0.0)
+    rows = []
+    for _ in range(TICKS):
+        m = plant.step(TAP_Z_M, EDGE_X_M, 0.0)
+        rows.append([getattr(m, s) for s in SIGNALS])
+    return rows
+
+
+def _fmu_run(path, values: dict, period_s: float) -> list:
+    import fmu_runner
+
+    f = fmu_runner.FmpyFMU(path, "p")
+    f.init(z_command_m=TAP_Z_M, x_command_m=EDGE_X_M, **values)
+    names = {"lockin_amplitude_m": "amplitude_m", "lockin_phase_rad": "phase_rad"}
+    rows = []
+    for k in range(TICKS):
+        f.fmu.doStep(k * period_s, period_s)
+        rows.append(f.get(*(names.get(s, s) for s in SIGNALS)))
+    f.fmu.terminate()
+    f.fmu.freeInstance()
+    return rows
+
+
+def test_the_fmu_parameters_are_the_tables_numbers_under_its_names_and_units(fmus):
+    """Each NUMBER row of the probe's table but free_amplitude (the drive input sets it)
+    is a Float64 parameter of the plant FMU, named and united as in the table (which is
+    Plant's probe key and the MJCF attribute), starting at the MJCF's value."""
+    from afmsim.plant import probe_defaults
+
+    params = _fmu_parameters(fmus)
+    numbers = {k for k, r in ROWS.items() if r.kind == _native.PARAM_NUMBER}
+    assert set(params) == numbers - {"free_amplitude"}
+    defaults = probe_defaults()
+    for name, v in params.items():
+        assert (v.unit or "") == ROWS[name].unit.decode() == PROBE_KEYS[name][0], name
+        assert float(v.start) == float(defaults.get(name, 0.0)), name
+
+
+@pytest.mark.parametrize("key", sorted(k for k, r in ROWS.items()
+                                       if r.kind == _native.PARAM_NUMBER
+                                       and k != "free_amplitude"))
+def test_every_fmu_parameter_reaches_the_plugin_as_plants_does(fmus, key):
+    """The row set to another value through the FMU and through Plant's probe key gives
+    the same tapping trajectory bit for bit, and one that the model's value does not
+    give: the value reached the plugin in both, under the one name."""
+    from afmsim.plant import probe_defaults
+
+    default = float(probe_defaults().get(key, 0.0))
+    value, strings = CHANGED.get(key, (1.25 * default, {}))
+    period = value if key == "servo_period" else 2e-4
+    base = _plant_run(dict(strings), 2e-4)
+    changed = _plant_run({key: value, **strings}, period)
+    assert changed != base, f"{key} = {value} changes nothing here: the test proves nothing"
+    assert _fmu_run(fmus["plant", "3.0"], {key: value, **strings}, period) == changed

@@ -93,6 +93,10 @@ enum { AFM_PARAM_NUMBER, AFM_PARAM_INTEGER, AFM_PARAM_CHOICE, AFM_PARAM_LIST, AF
   X(cantilever_joint, "", NAME, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",   \
     "reference mode: the cantilever's slide joint")
 
+#define AFM_PARAM_COUNT_ROW(name, ...) +1
+/* the number of rows */
+enum { AFM_PROBE_NPARAM = 0 AFM_PROBE_PARAMS(AFM_PARAM_COUNT_ROW) };
+
 /* One row as hosts read it (afmsim_probe_param). lower_text/upper_text: the limits as
  * written above, so a host can print 1 as 1 and 1e7 as 1e7's value. */
 typedef struct {
