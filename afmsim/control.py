@@ -20,6 +20,7 @@ import re
 import warnings
 from dataclasses import dataclass, field
 from importlib import resources
+from typing import Any
 
 import numpy as np
 from scipy import signal
@@ -278,7 +279,7 @@ def _butterworth(order: int, cutoff_hz: float, dt: float) -> DiscreteFilter:
 
 
 def design_q(kind: str = "fir", order: int = 4, cutoff_hz: float | None = None,
-             nq: int | None = None, dt: float = 2e-4) -> QDesign:
+             nq: int | None = None, *, dt: float) -> QDesign:
     """Design q and nq together. Give the cut-off (nq follows from q's delay) or nq (the
     cut-off is chosen so that q's delay is nq samples); given both, both are kept.
 
@@ -674,3 +675,8 @@ class PIRC:
     def rc_output(self) -> float:
         """v, the RC's contribution at the last update."""
         return self._v.value
+
+    def native_step(self) -> tuple[ctypes.c_void_p, int, Any]:
+        """What a compiled loop calls in place of update (afm_loop.c): the C step
+        function, this controller's handle and the pointer it writes v through."""
+        return ctypes.cast(self._step, ctypes.c_void_p), self._handle, ctypes.pointer(self._v)

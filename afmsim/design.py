@@ -142,7 +142,7 @@ def design_for_stage(plant: Plant, pi_rule: str = "performance", q_kind: str = "
     else:
         raise ValueError(f"PI rule {pi_rule!r} must be one of {', '.join(control.PI_RULES)}")
     pi = control.pi_filter(pt.kp, pt.ki, dt)
-    qd = control.design_q(q_kind, q_order, q_cutoff_hz, nq, dt)
+    qd = control.design_q(q_kind, q_order, q_cutoff_hz, nq, dt=dt)
     b = control.design_b(g, pi)
     f = np.linspace(0.5, 0.5 / dt * 0.99, 4000)
     t = control.closed_loop(g, pi).frequency_response(f)

@@ -95,10 +95,8 @@ def run(plant: Plant, ctrl: PIRC, reference_m: np.ndarray, field: str, offset_m:
     fail = ctypes.c_int()
     dp = ctypes.POINTER(ctypes.c_double)
     ptr = [None if c is None else c.ctypes.data_as(dp) for c in cmds]
-    step = ctypes.cast(ctrl._step, ctypes.c_void_p)
     code = lib.afm_loop_run(plant.model._address, plant.data._address,
-                            ctypes.byref(plant.layout),
-                            step, ctrl._handle, ctypes.pointer(ctrl._v), ctypes.byref(law),
+                            ctypes.byref(plant.layout), *ctrl.native_step(), ctypes.byref(law),
                             measured_m, ptr[0], ptr[1], n, z.ctypes.data_as(dp),
                             e.ctypes.data_as(dp), y.ctypes.data_as(dp),
                             rows.ctypes.data_as(dp), ctypes.byref(fail))

@@ -151,8 +151,8 @@ def compare(p: StageParams, num, den, servo_period_s: float, timestep_s: float) 
                      float(np.sqrt(np.mean(step**2))))
 
 
-def fit(num, den, servo_period_s: float = 2e-4, timestep_s: float = 2e-5,
-        mass_kg: float = 0.05, delays_s: np.ndarray | None = None,
+def fit(num, den, *, servo_period_s: float, timestep_s: float, mass_kg: float = 0.05,
+        delays_s: np.ndarray | None = None,
         progress=None) -> tuple[StageParams, FitReport]:
     """Least-squares fit of flexure and servo parameters (mass fixed) to G(z) = num/den:
     magnitude (dB) and phase (per 10 deg) from 1 Hz to 1 kHz and the step response

@@ -73,6 +73,7 @@ def test_fit_recovers_a_stage_of_the_same_structure():
     # the sampled impulse response as a FIR transfer function sum_k g[k] z^-k
     num = g[1:]
     den = np.concatenate([[1.0], np.zeros(len(num))])
-    p, rep = stagefit.fit(num, den, delays_s=np.array([5.6e-4]))
+    p, rep = stagefit.fit(num, den, servo_period_s=T, timestep_s=2e-5,
+                          delays_s=np.array([5.6e-4]))
     assert rep.within(0.1, 1.0, 0.003)
     assert abs(p.resonance_hz / truth.resonance_hz - 1) < 0.02

@@ -109,6 +109,14 @@ def cmd_stagefit(args: argparse.Namespace) -> int:
 
     rrd = common.output_file(args.rrd) if args.rrd else None
     num, den, _ = _published(args.target)
+    if args.servo_period is None or args.timestep is None:
+        from afmsim.plant import Plant
+
+        plant = Plant()  # the built-in model's servo period and MuJoCo timestep
+        if args.servo_period is None:
+            args.servo_period = plant.servo_period_s
+        if args.timestep is None:
+            args.timestep = plant.timestep_s
     p, rep = stagefit.fit(num, den, servo_period_s=args.servo_period, timestep_s=args.timestep,
                           progress=lambda d, c: print(f"  latency {d * 1e6:7.1f} us: cost {c:.4g}",
                                                       file=sys.stderr))
@@ -243,8 +251,11 @@ def add_parsers(sub) -> None:
     sf = sub.add_parser("stagefit", help="fit the physical z-stage to a target G(z)")
     sf.add_argument("--target", default=None,
                     help="JSON with num and den (or paper_filters.json); default: the paper's")
-    sf.add_argument("--servo-period", type=float, default=2e-4, help="T, s (default 2e-4)")
-    sf.add_argument("--timestep", type=float, default=2e-5, help="MuJoCo timestep, s")
+    sf.add_argument("--servo-period", type=float, default=None,
+                    help="T of the target G(z), s (default: the built-in model's)")
+    sf.add_argument("--timestep", type=float, default=None,
+                    help="MuJoCo timestep the fitted stage runs at, s (default: the built-in "
+                         "model's)")
     sf.add_argument("--rrd", default=None, help="write the fitted and target Bode curves "
                                                 "to this rerun recording")
     tr = sub.add_parser("track", help="stage tracking: 100 nm square waves at 1 and 7 Hz and "
