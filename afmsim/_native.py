@@ -60,6 +60,8 @@ def load_plugin() -> ctypes.CDLL:
     lib.afmsim_probe_nsensor.restype = ctypes.c_int
     lib.afmsim_probe_param.restype = ctypes.POINTER(ProbeParamRow)
     lib.afmsim_probe_param.argtypes = [ctypes.c_int]
+    lib.afmsim_measurement.restype = ctypes.POINTER(MeasurementRow)
+    lib.afmsim_measurement.argtypes = [ctypes.c_int]
     lib.afmsim_check_state.restype = ctypes.c_int
     lib.afmsim_check_state.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_char_p,
                                        ctypes.c_int]
@@ -92,10 +94,29 @@ def probe_param_rows() -> list[ProbeParamRow]:
     return rows
 
 
+class MeasurementRow(ctypes.Structure):
+    """afm_measurement_row (afm_plant.h): one field of the plant core's measurement row, its
+    name (afmsim.Measurement's field, the plant FMU's output), SI unit and meaning."""
+
+    _fields_ = [("name", ctypes.c_char_p), ("unit", ctypes.c_char_p), ("doc", ctypes.c_char_p)]
+
+
+def measurement_rows() -> list[MeasurementRow]:
+    """The plant core's measurement table (afmsim_measurement), field by field in its row."""
+    lib = load_plugin()
+    rows, j = [], 0
+    while row := lib.afmsim_measurement(j):
+        rows.append(row.contents)
+        j += 1
+    return rows
+
+
 #: afm_plant_tick's and afm_plant_hold's codes (afm_plant.h, AFM_PLANT_*)
 PLANT_OK, PLANT_COMMAND, PLANT_DIVERGED, PLANT_RESET = 0, 1, 2, 3
 #: the scanner commands a tick applies (AFM_PLANT_SET_X, AFM_PLANT_SET_Y)
 PLANT_SET_X, PLANT_SET_Y = 1, 2
+#: the tip shapes (afm_physics.h, AFM_TIP_*)
+TIP_SPHERE, TIP_CONE = 0, 1
 #: the measurement row after its time (AFM_PLANT_NMEAS)
 PLANT_NMEAS = 16
 
@@ -104,14 +125,20 @@ class PlantLayout(ctypes.Structure):
     """afm_plant_layout (afm_plant.h): the MuJoCo steps of a servo period, the actuators
     and joints of z, x, y, their travels (m), the sensordata index of each measurement
     field, and the plugin_state addresses of the probe's state, its named scalars
-    (state_slot) and its deflection burst (burst_n samples)."""
+    (state_slot) and its deflection burst (burst_n samples), and the probe's constants as
+    the plugin parsed them (SI; tip_shape: TIP_SPHERE or TIP_CONE)."""
 
     _fields_ = [("steps_per_tick", ctypes.c_int), ("act", ctypes.c_int * 3),
                 ("jnt", ctypes.c_int * 3), ("lo", ctypes.c_double * 3),
                 ("hi", ctypes.c_double * 3), ("nmeas", ctypes.c_int),
                 ("meas", ctypes.c_int * PLANT_NMEAS), ("probe_state", ctypes.c_int),
                 ("probe_scalars", ctypes.c_int), ("probe_burst", ctypes.c_int),
-                ("burst_n", ctypes.c_int)]
+                ("burst_n", ctypes.c_int), ("servo_period", ctypes.c_double),
+                ("free_amplitude", ctypes.c_double), ("k", ctypes.c_double),
+                ("q", ctypes.c_double), ("tip_radius", ctypes.c_double),
+                ("cone_half_angle", ctypes.c_double), ("nmodes", ctypes.c_int),
+                ("tip_shape", ctypes.c_int), ("probe_lockin", ctypes.c_int),
+                ("probe_rms", ctypes.c_int), ("servo_state", ctypes.c_int)]
 
 
 def _bind_plant(lib: ctypes.CDLL) -> None:

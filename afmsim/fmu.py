@@ -390,7 +390,7 @@ def build_all(out_dir: str | Path, models=MODELS, fmi_versions=FMI_VERSIONS,
 
 SSP_NAME = "afmsim_closed_loop.ssp"
 #: the closed loop's connections: (from component, its output, to component, its input)
-SSP_CONNECTIONS = (("plant", "amplitude_m", "controller", "amplitude_m"),
+SSP_CONNECTIONS = (("plant", "lockin_amplitude_m", "controller", "amplitude_m"),
                    ("controller", "z_command_m", "plant", "z_command_m"))
 _SSC = "http://ssp-standard.org/SSP1/SystemStructureCommon"
 _SSD = "http://ssp-standard.org/SSP1/SystemStructureDescription"
@@ -472,7 +472,8 @@ def build_ssp(out_dir: str | Path, fmus: dict[str, Path] | None = None,
 
 CONTAINER_NAME = "afmsim_closed_loop.fmu"
 #: the plant's and the controller's outputs the container exposes (FMU, variable)
-CONTAINER_OUTPUTS = (("plant", "stage_z_m"), ("plant", "amplitude_m"), ("plant", "phase_rad"),
+CONTAINER_OUTPUTS = (("plant", "stage_z_m"), ("plant", "lockin_amplitude_m"),
+                     ("plant", "lockin_phase_rad"),
                      ("plant", "mean_force_n"), ("plant", "peak_force_n"),
                      ("controller", "z_command_m"), ("controller", "error_m"))
 

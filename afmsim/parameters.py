@@ -100,11 +100,12 @@ class _ProbeKeys(Mapping):
 PROBE_KEYS: Mapping[str, tuple[str, str, Any]] = _ProbeKeys()
 
 
-def describe_tip(config: Mapping[str, str]) -> str:
-    """One line on the tip of a probe configuration (Plant.config)."""
-    r = float(config.get("tip_radius", "7e-9")) * 1e9
-    if config.get("tip_shape", "sphere") == "cone":
-        deg = math.degrees(float(config.get("cone_half_angle", "0.3490658503988659")))
+def describe_tip(tip_radius_m: float, cone_half_angle_rad: float | None = None) -> str:
+    """One line on a tip: the apex sphere of tip_radius_m, on a cone of that half-angle
+    where one is given (Plant.tip_description gives the simulated tip's)."""
+    r = tip_radius_m * 1e9
+    if cone_half_angle_rad is not None:
+        deg = math.degrees(cone_half_angle_rad)
         return f"tip: cone of {deg:.4g} deg half-angle on an apex sphere of R = {r:g} nm"
     return f"tip: sphere of R = {r:g} nm"
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import errno
+import functools
 import math
 import numbers
 from collections.abc import Callable, Mapping
@@ -23,28 +24,18 @@ import mujoco
 import numpy as np
 
 from afmsim import _native, metrics
-from afmsim.parameters import PROBE_KEYS, check_tip_fits, validate_probe_config
+from afmsim.parameters import PROBE_KEYS, check_tip_fits, describe_tip, validate_probe_config
 from afmsim.samples import HeightMap
-
-#: Values of the probe sensor, in the plugin's order (afm_plugin.h, OUT_*).
-PROBE_OUTPUTS = (
-    "lockin_amplitude_m",
-    "lockin_phase_rad",
-    "rms_amplitude_m",
-    "deflection_m",
-    "tip_velocity_m_s",
-    "gap_m",
-    "force_n",
-    "mean_force_n",
-    "peak_force_n",
-    "min_gap_m",
-    "peak_indentation_m",
-    "dissipated_energy_j",
-    "surface_height_m",
-)
 
 #: the axes, in the plant core's order (afm_plant.h, AFM_AXIS_*)
 AXES = ("stage_z", "scanner_x", "scanner_y")
+
+
+@functools.cache
+def measurement_fields() -> tuple[str, ...]:
+    """Measurement's fields after its time, from the plant core's table (afm_plant.h,
+    afmsim_measurement): the stage and scanner sensors, then the probe's outputs."""
+    return tuple(r.name.decode() for r in _native.measurement_rows())
 
 
 def default_model_path() -> Path:
@@ -91,7 +82,7 @@ MEASUREMENT_FIELDS = tuple(f.name for f in fields(Measurement))
 
 @dataclass(frozen=True)
 class ProbeConstants:
-    """The probe's constants that the scan's figures use, read once from Plant.config."""
+    """The probe's constants that the scan's figures use, as the plugin parsed them."""
 
     free_amplitude_m: float
     k_n_m: float
@@ -233,9 +224,11 @@ class Plant:
 
     @staticmethod
     def _make_reference(spec: mujoco.MjSpec, config: dict[str, str], spc: int) -> None:
-        f0 = float(config.get("f0", "350e3"))
-        k = float(config.get("k", "42"))
-        q = float(config.get("q", "436"))
+        missing = [key for key in ("f0", "k", "q") if key not in config]
+        if missing:  # the joint is made before the plugin parses them: no default to take
+            raise ValueError(f"the reference mode builds the cantilever's joint from f0, k "
+                             f"and q: the MJCF's probe sets no {', '.join(missing)}")
+        f0, k, q = (float(config[key]) for key in ("f0", "k", "q"))
         w = 2 * math.pi * f0
         mass = k / w**2
         site_name = config.get("tip_site", "tip")
@@ -282,20 +275,18 @@ class Plant:
         self.travel_m = {n: (lay.lo[i], lay.hi[i]) for i, n in enumerate(AXES)}
         self.measurement_index = np.array(lay.meas[:lay.nmeas])
         self._sens = dict(zip(AXES, lay.meas[:len(AXES)], strict=True))
-        self._probe_adr = lay.meas[len(AXES)]
-        if lay.nmeas != len(AXES) + len(PROBE_OUTPUTS):
-            raise RuntimeError("plugin sensor layout does not match this afmsim version")
+        if measurement_fields() != tuple(f.name for f in fields(Measurement))[1:]:
+            raise RuntimeError("the plant core's measurement table (afm_plant.h) does not "
+                               "match this afmsim version's Measurement")
         self.timestep_s = float(m.opt.timestep)
-        self.servo_period_s = float(self.config.get("servo_period", "2e-4"))
+        self.servo_period_s = lay.servo_period
         self.steps_per_tick = lay.steps_per_tick
         self._lib = _native.load_plugin()
         self._row = np.empty(1 + len(self.measurement_index))  # the tick's: time first
         self._which = ctypes.c_int()
         self._tick_args = (ctypes.addressof(self.layout), self.steps_per_tick)
         self._out_args = (self._row.ctypes.data, ctypes.addressof(self._which))
-        self._state_adr = lay.probe_state
-        self.nmodes = int(float(self.config.get("nmodes", "1")))
-        self._scalar = lay.probe_scalars
+        self.nmodes = lay.nmodes
         self._nstate = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)
 
     def servo_config(self) -> dict[str, str]:
@@ -390,12 +381,12 @@ class Plant:
             force_n = c.k_n_m * a / c.q
         if force_n is not None:
             f = _finite("drive force", force_n)
-            s[self._scalar + _native.state_slot("drive_force")] = f
+            s[self.plugin_state_index("drive_force")] = f
         if frequency_hz is not None:
             f = _finite("drive frequency", frequency_hz)
             if f <= 0:
                 raise ValueError(f"frequency_hz={f!r} must be > 0")
-            s[self._scalar + _native.state_slot("drive_omega")] = 2 * math.pi * f
+            s[self.plugin_state_index("drive_omega")] = 2 * math.pi * f
 
     def deflection_burst(self) -> tuple[np.ndarray, np.ndarray]:
         """The last burst_samples raw deflection samples (m) at the demodulators' sample
@@ -408,13 +399,29 @@ class Plant:
         if n == 0:
             raise ValueError("the probe keeps no deflection burst (burst_samples = 0)")
         s = self.data.plugin_state
-        count = int(s[self._scalar + _native.state_slot("burst_count")])
-        dt = float(s[self._scalar + _native.state_slot("burst_dt")])
+        count = int(s[self.plugin_state_index("burst_count")])
+        dt = float(s[self.plugin_state_index("burst_dt")])
         ring = s[adr:adr + n]
         k = min(count, n)
         idx = (np.arange(count - k, count)) % n
         t = float(self.data.time) - dt * np.arange(k - 1, -1, -1)
         return t, ring[idx].copy()
+
+    def plugin_state_index(self, name: str) -> int:
+        """Index in data.plugin_state of the probe's named state: "modal" (its 2 nmodes
+        modal coordinates start there), a scalar slot (afm_plugin.h, AFM_PROBE_SLOTS'
+        names), "lockin" and "rms" (the demodulators' stages start there), "burst" (its
+        deflection ring); or "servo" (the stage servo's state). KeyError for another."""
+        lay = self.layout
+        starts = {"modal": lay.probe_state, "lockin": lay.probe_lockin, "rms": lay.probe_rms,
+                  "burst": lay.probe_burst, "servo": lay.servo_state}
+        return starts[name] if name in starts else lay.probe_scalars + _native.state_slot(name)
+
+    def state_index(self, name: str) -> int:
+        """Index in get_state()'s vector of plugin_state_index(name): the plugins' states
+        come last in mjSTATE_INTEGRATION."""
+        plugins = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_PLUGIN)
+        return self._nstate - plugins + self.plugin_state_index(name)
 
     def get_state(self) -> np.ndarray:
         """Full integration state (mjSTATE_INTEGRATION, including the plugin's), every
@@ -444,10 +451,17 @@ class Plant:
     # ------------------------------------------------------------------ parameters
     @property
     def probe_constants(self) -> ProbeConstants:
-        """Free amplitude (m), k (N/m), Q and tip radius (m) of the probe as simulated."""
-        c = self.config
-        return ProbeConstants(float(c["free_amplitude"]), float(c["k"]), float(c["q"]),
-                              float(c["tip_radius"]))
+        """Free amplitude (m), k (N/m), Q and tip radius (m) of the probe as simulated
+        (as the plugin parsed them)."""
+        lay = self.layout
+        return ProbeConstants(lay.free_amplitude, lay.k, lay.q, lay.tip_radius)
+
+    @property
+    def tip_description(self) -> str:
+        """One line on the tip as simulated (parameters.describe_tip)."""
+        lay = self.layout
+        return describe_tip(lay.tip_radius, lay.cone_half_angle
+                            if lay.tip_shape == _native.TIP_CONE else None)
 
     def parameters(self) -> list[Parameter]:
         """The plant's physical parameters with units (from the compiled model)."""
@@ -522,15 +536,8 @@ class PlantBatch:
                 )
             self._ctrl[:, p.actuators[name]] = c
         self.batch.step(nstep=p.steps_per_tick, stage=mujoco.mjtStage.mjSTAGE_ACC.value)
-        sd = self._sensor
-        out = {
-            "stage_z_m": sd[:, p._sens["stage_z"]].copy(),
-            "scanner_x_m": sd[:, p._sens["scanner_x"]].copy(),
-            "scanner_y_m": sd[:, p._sens["scanner_y"]].copy(),
-        }
-        for i, name in enumerate(PROBE_OUTPUTS):
-            out[name] = sd[:, p._probe_adr + i].copy()
-        return out
+        return {name: self._sensor[:, i].copy()
+                for name, i in zip(measurement_fields(), p.measurement_index, strict=True)}
 
     def set_drive_frequency(self, frequency_hz: np.ndarray) -> None:
         """Per-simulation drive frequency, Hz."""
@@ -538,4 +545,4 @@ class PlantBatch:
         if not (np.isfinite(f).all() and (f > 0).all()):
             raise ValueError("drive frequencies must be finite and > 0 Hz")
         ps = self.batch.bind("plugin_state")
-        ps[:, self.plant._scalar + _native.state_slot("drive_omega")] = 2 * math.pi * f
+        ps[:, self.plant.plugin_state_index("drive_omega")] = 2 * math.pi * f

@@ -26,7 +26,6 @@ import numpy as np
 
 from afmsim import control, experiments, figures, metrics, parallel, sysid
 from afmsim.design import StageDesign, design_for_scan, design_for_stage, identify_stage_data
-from afmsim.parameters import describe_tip
 from afmsim.plant import Plant
 from afmsim.raster import ScanConfig
 from afmsim.samples import HeightMap, rotated_grating
@@ -319,7 +318,7 @@ class ScanJob:
                            f"{self.experiment[:-1]}_{self.key}.rrd", say)
         k = self.key
         info = {"summary": r.summary, "ticks_per_line": r.meta["ticks_per_line"],
-                "servo_period_s": plant.servo_period_s}
+                "servo_period_s": plant.servo_period_s, "tip": plant.tip_description}
         if self.experiment == "images":
             return {f"{k}_height": r.trace["height_sensor_m"]}, info
         p = r.profile
@@ -410,7 +409,7 @@ def _recorded_scan(plant: Plant, cfg: ScanConfig, design, path: Path,
     T = plant.servo_period_s
     n = cfg.ticks_per_line(T)
     with ScanRecorder(path, {"scan": asdict(cfg), "probe": dict(plant.config),
-                             "tip": describe_tip(plant.config)},
+                             "tip": plant.tip_description},
                       2.5 * cfg.step_height_m, (0.0, 5e-8),
                       (-2e-8, 2e-8), scan_size_m=(cfg.size_m, cfg.height_m)) as rec:
         rec.model3d(plant.model)
@@ -549,8 +548,10 @@ def write_report(out: Path, mode: Mode, timing: list[dict]) -> None:
         rate = t["sim_s"] / t["wall_s"] if t["wall_s"] > 0 and t["sim_s"] else float("nan")
         lines.append(f"| {t['experiment']} | {t['mode']} | {t['wall_s']:.1f} | "
                      f"{t['sim_s']:.2f} | {rate:.3g} |")
-    probe = json.loads((data / "scans.json").read_text())["config"].get("probe", {})
-    lines += ["", "## Parameters", "", describe_tip(probe) + " (the scans' and the images')",
+    scans = json.loads((data / "scans.json").read_text())
+    probe = scans["config"].get("probe", {})
+    tip = next(iter(scans["runs"].values()))["tip"]
+    lines += ["", "## Parameters", "", tip + " (the scans' and the images')",
               "", "```json", json.dumps({"mode": asdict(mode), "probe": probe}, indent=2),
               "```", ""]
     (out / "report.md").write_text("\n".join(lines))

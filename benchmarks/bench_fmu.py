@@ -28,14 +28,12 @@ from fmpy.fmi3 import FMU3Slave  # noqa: E402
 
 from afmsim import Plant  # noqa: E402
 from afmsim import fmu as afmfmu  # noqa: E402
+from afmsim.plant import measurement_fields  # noqa: E402
 
 Z = 9.8815e-6  # about 0.7 of the free amplitude on a grating line
 SPEED = 3e-6   # m/s
 T = 2e-4
-OUTPUTS = ("stage_z_m", "x_m", "y_m", "amplitude_m", "phase_rad", "rms_amplitude_m",
-           "deflection_m", "tip_velocity_m_s", "gap_m", "force_n", "mean_force_n",
-           "peak_force_n", "min_gap_m", "peak_indentation_m", "dissipated_energy_j",
-           "surface_height_m")
+OUTPUTS = measurement_fields()  # the plant FMU outputs every field of the row
 
 
 def y_of(i: int) -> float:

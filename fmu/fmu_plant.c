@@ -393,9 +393,6 @@ static int build(afm_model* p, void* arg) {
     logf_(p, AFM_ERROR, "resources/afm.xml: %s", why);
     return AFM_ERROR;
   }
-  int inst = m->sensor_plugin[mj_name2id(m, mjOBJ_SENSOR, "probe")];
-  cfg_number(m, inst, "k", &p->k_cfg);
-  cfg_number(m, inst, "q", &p->q_cfg);
   p->timestep = m->opt.timestep;
   p->nstate = mj_stateSize(m, mjSTATE_INTEGRATION);
   return AFM_OK;
@@ -452,7 +449,7 @@ static int do_step(afm_model* p, void* arg) {
   mjData* d = p->d;
   if (p->cur.in[3] != p->drive_applied) {
     d->plugin_state[p->layout.probe_scalars + afmsim_probe_slot("drive_force")] =
-        p->k_cfg * p->cur.in[3] / p->q_cfg;
+        p->layout.k * p->cur.in[3] / p->layout.q;  /* as Plant.set_drive */
     p->drive_applied = p->cur.in[3];
   }
   int which;

@@ -15,10 +15,10 @@ enum {
   VR_TIME = 0,
   /* inputs */
   VR_Z = 1, VR_X = 2, VR_Y = 3, VR_DRIVE = 4,
-  /* outputs: the sensors stage_z, scanner_x, scanner_y, then the probe's 13 */
-  VR_STAGE_Z = 10, VR_XPOS, VR_YPOS, VR_AMP, VR_PHASE, VR_RMS, VR_DEFL, VR_VEL, VR_GAP,
-  VR_FORCE, VR_MEAN_F, VR_PEAK_F, VR_MIN_GAP, VR_INDENT, VR_EDIS, VR_SURFACE,
-  VR_OUT_END,
+  /* outputs: VR_STAGE_Z + the field of the plant core's measurement row (afm_plant.h,
+   * afmsim_measurement: the stage and scanner sensors, then the probe's outputs) */
+  VR_STAGE_Z = 10,
+  VR_OUT_END = VR_STAGE_Z + AFM_PLANT_NMEAS,
   /* Float64 parameters: VR_PAR0 + the row of the probe's parameter table
    * (afm_probe_params.h) for each NUMBER row but free_amplitude (the drive input) */
   VR_PAR0 = 100,
@@ -56,7 +56,6 @@ struct afm_model {
   long long nstep;        /* MuJoCo steps since initialization */
   double start_time, timestep;
   double drive_applied;   /* drive amplitude in the plugin state */
-  double k_cfg, q_cfg;    /* the compiled cantilever k and Q */
   afm_plant_layout layout;  /* the plant core's (afm_plant.h), as afmsim.Plant's */
   double row[1 + AFM_PLANT_NMEAS];  /* the last tick's measurement row */
   int nstate;

@@ -10,8 +10,8 @@
 
 #define TOKEN "{d1b7c2e4-5f3a-4c1e-9a6b-2f0e8c4a7b31}"
 
-/* the variables but the Float64 parameters, which come from the probe's table */
-static const afm_var kFixed[] = {
+/* the independent variable and the inputs */
+static const afm_var kInputs[] = {
   {VR_TIME, "time", AFM_FLOAT64, AFM_INDEPENDENT, "s", "simulation time"},
   {VR_Z, "z_command_m", AFM_FLOAT64, AFM_INPUT, "m",
    "z-stage position command (positive lifts the sample toward the tip)"},
@@ -19,29 +19,11 @@ static const afm_var kFixed[] = {
   {VR_Y, "y_command_m", AFM_FLOAT64, AFM_INPUT, "m", "y scanner position command"},
   {VR_DRIVE, "drive_amplitude_m", AFM_FLOAT64, AFM_INPUT, "m",
    "dither drive, as the free amplitude it gives at resonance (A = F Q / k)"},
-  {VR_STAGE_Z, "stage_z_m", AFM_FLOAT64, AFM_OUTPUT, "m", "z-stage position (its sensor)"},
-  {VR_XPOS, "x_m", AFM_FLOAT64, AFM_OUTPUT, "m", "x scanner position (its sensor)"},
-  {VR_YPOS, "y_m", AFM_FLOAT64, AFM_OUTPUT, "m", "y scanner position (its sensor)"},
-  {VR_AMP, "amplitude_m", AFM_FLOAT64, AFM_OUTPUT, "m", "lock-in amplitude of the deflection"},
-  {VR_PHASE, "phase_rad", AFM_FLOAT64, AFM_OUTPUT, "rad", "lock-in phase (drive to deflection)"},
-  {VR_RMS, "rms_amplitude_m", AFM_FLOAT64, AFM_OUTPUT, "m", "RMS-to-DC amplitude"},
-  {VR_DEFL, "deflection_m", AFM_FLOAT64, AFM_OUTPUT, "m", "instantaneous cantilever deflection"},
-  {VR_VEL, "tip_velocity_m_s", AFM_FLOAT64, AFM_OUTPUT, "m/s", "tip velocity"},
-  {VR_GAP, "gap_m", AFM_FLOAT64, AFM_OUTPUT, "m", "tip-sample gap"},
-  {VR_FORCE, "force_n", AFM_FLOAT64, AFM_OUTPUT, "N",
-   "instantaneous tip-sample force (positive repulsive)"},
-  {VR_MEAN_F, "mean_force_n", AFM_FLOAT64, AFM_OUTPUT, "N",
-   "mean tip-sample force over the last statistics period"},
-  {VR_PEAK_F, "peak_force_n", AFM_FLOAT64, AFM_OUTPUT, "N",
-   "peak tip-sample force over the last statistics period"},
-  {VR_MIN_GAP, "min_gap_m", AFM_FLOAT64, AFM_OUTPUT, "m",
-   "minimum gap over the last statistics period"},
-  {VR_INDENT, "peak_indentation_m", AFM_FLOAT64, AFM_OUTPUT, "m",
-   "peak indentation over the last statistics period"},
-  {VR_EDIS, "dissipated_energy_j", AFM_FLOAT64, AFM_OUTPUT, "J",
-   "tip-sample energy dissipated per drive cycle over the last statistics period"},
-  {VR_SURFACE, "surface_height_m", AFM_FLOAT64, AFM_OUTPUT, "m",
-   "height of the (tip-dilated) sample surface under the tip"},
+};
+
+/* the variables after the outputs (the plant core's measurement table, afm_plant.h) and
+ * before the Float64 parameters (the probe's parameter table) */
+static const afm_var kStrings[] = {
   {VR_TIP_SHAPE, "tip_shape", AFM_STRING, AFM_PARAMETER, "",
    "tip: cone (capped by the apex sphere, tangent to it) or sphere (the apex sphere)"},
   {VR_FORCE_MODEL, "force_model", AFM_STRING, AFM_PARAMETER, "",
@@ -50,7 +32,8 @@ static const afm_var kFixed[] = {
    "sample: grating (the model's heightfield) or flat (its base plane, z = 0)"},
   {VR_SEED, "seed", AFM_INT32, AFM_PARAMETER, "", "thermal noise seed"},
 };
-#define NFIXED ((int)(sizeof(kFixed) / sizeof(kFixed[0])))
+#define NINPUTS ((int)(sizeof(kInputs) / sizeof(kInputs[0])))
+#define NSTRINGS ((int)(sizeof(kStrings) / sizeof(kStrings[0])))
 
 /* The probe's NUMBER rows are the FMU's Float64 parameters, under the table's name and
  * unit (as the MJCF attribute and Plant's probe key), but free_amplitude: the drive
@@ -60,13 +43,21 @@ int afm_fmu_is_parameter(int i) {
   return r && r->kind == AFM_PARAM_NUMBER && strcmp(r->name, "free_amplitude") != 0;
 }
 
-static afm_var vars[NFIXED + NPAR];
+static afm_var vars[NINPUTS + AFM_PLANT_NMEAS + NSTRINGS + NPAR];
 static int nvars;
 
-/* Built once (pthread_once: instances may be made on several threads). */
+/* The table, built once (pthread_once: instances may be made on several threads): the
+ * inputs, the outputs, the strings and seed, the Float64 parameters. */
 static void build_vars(void) {
-  int n = NFIXED;
-  memcpy(vars, kFixed, sizeof(kFixed));
+  int n = NINPUTS;
+  memcpy(vars, kInputs, sizeof(kInputs));
+  for (int j = 0; j < AFM_PLANT_NMEAS; j++) {
+    const afm_measurement_row* r = afmsim_measurement(j);
+    vars[n++] = (afm_var){VR_STAGE_Z + (unsigned)j, r->name, AFM_FLOAT64, AFM_OUTPUT, r->unit,
+                          r->doc};
+  }
+  memcpy(vars + n, kStrings, sizeof(kStrings));
+  n += NSTRINGS;
   for (int i = 0; i < NPAR; i++) {
     if (!afm_fmu_is_parameter(i)) continue;
     const afm_probe_param_row* r = afmsim_probe_param(i);

@@ -46,7 +46,7 @@ class Case:
         self.serialize = f.serializeFMUState if v3 else f.serializeFMUstate
         self.deserialize = f.deserializeFMUState if v3 else f.deSerializeFMUstate
         self.raw_free = f.fmi3FreeFMUState if v3 else f.fmi2FreeFMUstate
-        self.out = "amplitude_m" if self.plant else "z_command_m"
+        self.out = "lockin_amplitude_m" if self.plant else "z_command_m"
         self.k = 0
 
     def init(self, **params: float) -> None:

@@ -18,7 +18,8 @@ import sys
 
 import numpy as np
 
-SIGNALS = ("stage_z_m", "amplitude_m", "phase_rad", "mean_force_n", "peak_force_n")
+SIGNALS = ("stage_z_m", "lockin_amplitude_m", "lockin_phase_rad", "mean_force_n",
+           "peak_force_n")
 STEP_S = 2e-4
 #: closed loops: the repetitive add-on is switched on before this tick (after engage)
 RC_ON_TICK = 1500
@@ -92,7 +93,7 @@ def run_fmpy(plant_path: str, ctrl_path: str, steps: int) -> np.ndarray:
     for k in range(steps):
         if k == RC_ON_TICK:
             ctrl.set_bool("rc_enabled", True)
-        ctrl.set("amplitude_m", plant.get("amplitude_m")[0])
+        ctrl.set("amplitude_m", plant.get("lockin_amplitude_m")[0])
         ctrl.step(k)
         z = ctrl.get("z_command_m")[0]
         plant.set("z_command_m", z)
@@ -114,7 +115,7 @@ def run_ecos(plant_path: str, ctrl_path: str, steps: int) -> np.ndarray:
     with EcosSimulationStructure() as ss:
         ss.add_model("ctrl", ctrl_path)
         ss.add_model("plant", plant_path)
-        ss.make_real_connection("plant::amplitude_m", "ctrl::amplitude_m")
+        ss.make_real_connection("plant::lockin_amplitude_m", "ctrl::amplitude_m")
         ss.make_real_connection("ctrl::z_command_m", "plant::z_command_m")
         with EcosSimulation(structure=ss, step_size=STEP_S) as sim:
             sim.init()

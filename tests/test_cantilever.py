@@ -242,7 +242,7 @@ def test_thermal_equipartition_per_mode_at_coarse_steps(plant_cls, integrator):
     )
     plant.reset(FAR_Z)
     q = np.empty((20000, 3))
-    slots = plant._state_adr + 2 * np.arange(3)
+    slots = plant.plugin_state_index("modal") + 2 * np.arange(3)
     for i in range(len(q)):
         plant.step(FAR_Z)
         q[i] = plant.data.plugin_state[slots]

@@ -23,7 +23,6 @@ from fmpy.fmi2 import FMU2Slave
 from fmpy.fmi3 import FMU3Slave
 from fmpy.validation import validate_fmu
 
-from afmsim import _native
 from afmsim import fmu as afmfmu
 from afmsim.design import design_for_scan
 from afmsim.parameters import PROBE_KEYS
@@ -463,7 +462,6 @@ def test_mujoco_error_becomes_a_status(tmp_path):
     """The guard around every MuJoCo call: a mju_error inside it returns AFM_ERROR with
     the message, restores the host's handlers, and the process goes on to build and
     step a plant (tests/c/guard_test.c, compiled against the package's FMU binaries)."""
-    import mujoco
 
     cc = shutil.which("cc") or shutil.which("gcc")
     assert cc, "a C compiler is needed (the package build needs one too)"
@@ -548,16 +546,10 @@ def _plant_offsets() -> dict[str, int]:
     mjSTATE_INTEGRATION, whose plugin states come last) of slots a tampered state
     would use to write out of bounds."""
     plant = Plant()
-    m = plant.model
-    n = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)
-    plugins = 72 + 8 * (n - mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_PLUGIN))
-    servo = int(m.actuator_plugin[m.actuator("stage_z").id])
-    probe = int(m.sensor_plugin[m.sensor("probe").id])
-    scalars = plugins + 8 * (int(m.plugin_stateadr[probe]) + 2 * plant.nmodes)
-    return {"servo ring index": plugins + 8 * (int(m.plugin_stateadr[servo]) + 2),
-            "burst counter": scalars + 8 * _native.state_slot("burst_count"),
-            "step in the servo period": scalars + 8 * _native.state_slot("step"),
-            "modal coordinate": plugins + 8 * int(m.plugin_stateadr[probe])}
+    return {"servo ring index": 72 + 8 * (plant.state_index("servo") + 2),
+            "burst counter": 72 + 8 * plant.state_index("burst_count"),
+            "step in the servo period": 72 + 8 * plant.state_index("step"),
+            "modal coordinate": 72 + 8 * plant.state_index("modal")}
 
 
 @pytest.mark.parametrize("fmi", afmfmu.FMI_VERSIONS)
@@ -603,12 +595,8 @@ def test_plant_set_state_refuses_a_tampered_state():
     plant.reset(Z_TAP)
     plant.step(Z_TAP)
     good = plant.get_state()
-    m = plant.model
-    n = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)
-    base = n - mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_PLUGIN)
-    servo = int(m.actuator_plugin[m.actuator("stage_z").id])
     bad = good.copy()
-    bad[base + int(m.plugin_stateadr[servo]) + 2] = 2e9
+    bad[plant.state_index("servo") + 2] = 2e9  # its ring index
     with pytest.raises(ValueError, match="ring index"):
         plant.set_state(bad)
     np.testing.assert_array_equal(plant.get_state(), good)  # kept its state

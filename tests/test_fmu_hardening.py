@@ -13,7 +13,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import pytest
 
@@ -40,15 +39,8 @@ def _script(name: str, *args: str) -> tuple[str, str]:
 
 def _probe_layout(plant: Plant) -> dict[str, int]:
     """Indices in get_state() of the probe's scalar slots and demodulator stages."""
-    m = plant.model
-    n = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)
-    plugins = n - mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_PLUGIN)
-    probe = int(m.sensor_plugin[m.sensor("probe").id])
-    scalars = plugins + int(m.plugin_stateadr[probe]) + 2 * plant.nmodes
-    lockin = scalars + _native.state_slot("nscalar")
-    rms = lockin + 2 * int(float(plant.config.get("lockin_order", "3")))
-    return {"modal": plugins + int(m.plugin_stateadr[probe]), "scalars": scalars,
-            "lockin": lockin, "rms": rms}
+    return {"modal": plant.state_index("modal"), "scalars": plant.state_index("theta"),  # slot 0
+            "lockin": plant.state_index("lockin"), "rms": plant.state_index("rms")}
 
 
 # ---------------------------------------------------------------- restore after an Error
@@ -141,7 +133,7 @@ def layout() -> dict[str, int]:
 @pytest.mark.parametrize("fmi", afmfmu.FMI_VERSIONS)
 def test_restored_absurd_demodulator_values_are_refused(fmus, fmi, layout):
     """A lock-in stage of 1e300 passed the state check, and the steps after returned OK
-    with amplitude_m = +inf. The demodulators' stages are low-passes of unit DC gain of
+    with lockin_amplitude_m = +inf. The demodulators' stages are low-passes of unit DC gain of
     the deflection (times cos or sin) and of its square, so no cantilever's state holds
     more than 1 m there, nor a negative mean square: such states are refused. The
     unchanged slot (0 written) runs."""

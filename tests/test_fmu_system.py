@@ -14,7 +14,7 @@ from test_fmu import default_scan_loop  # tests/ is on the path (pytest's rootdi
 from afmsim import fmu as afmfmu
 
 STEPS = 500  # 0.1 s: the loop engages from where the schedule starts it and taps
-COLUMNS = ("controller.z_command_m", "plant.amplitude_m", "plant.stage_z_m",
+COLUMNS = ("controller.z_command_m", "plant.lockin_amplitude_m", "plant.stage_z_m",
            "plant.mean_force_n", "plant.peak_force_n")
 
 

@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from afmsim import _native, flat
+from afmsim import flat
 
 R = 7e-9
 E_STAR = 1.0 / ((1 - 0.28**2) / 130e9 + (1 - 0.17**2) / 70e9)
@@ -99,7 +99,7 @@ def test_kelvin_voigt(plant_cls, model):
 def test_jkr_loaded_branch(plant_cls):
     w = H / (12 * math.pi * A0**2)
     plant = make(plant_cls, force_model="jkr")
-    slot = plant._scalar + _native.state_slot("jkr_contact")
+    slot = plant.plugin_state_index("jkr_contact")
     c = math.sqrt(2 * math.pi * w / E_STAR)
     s_crit = (c * R / 4) ** (1 / 3)
     for g in np.linspace(-1.5e-9, 0.04e-9, 17):
@@ -126,7 +126,7 @@ def test_jkr_hysteresis(plant_cls):
     """Contact forms at d = 0 and breaks only at the pull-off indentation: on the way
     out the tip is held (pulled, F < 0) at gaps up to -delta_c > 0."""
     plant = make(plant_cls, force_model="jkr")
-    slot = plant._scalar + _native.state_slot("jkr_contact")
+    slot = plant.plugin_state_index("jkr_contact")
     g = 0.02e-9  # between 0 and -delta_c (about 0.05 nm)
     q = g - 10e-6 + Z_STAGE
     plant.data.plugin_state[slot] = 0.0   # approaching: no contact yet

@@ -68,7 +68,7 @@ def modal_harmonics(plant, z, settle_ticks=40, samples=1000, harmonics=25):
     seven cycles, so the samples strobe through the phase)."""
     m = settle(plant, z, settle_ticks)
     f = float(plant.config["drive_frequency"])
-    adr = plant._state_adr + 2 * np.arange(plant.nmodes)
+    adr = plant.plugin_state_index("modal") + 2 * np.arange(plant.nmodes)
     t, q = np.empty(samples), np.empty((samples, plant.nmodes))
     for j in range(samples):
         mujoco.mj_step(plant.model, plant.data)
@@ -160,7 +160,7 @@ def test_steady_tapping_with_three_modes_is_periodic(plant_cls, model):
     q = []
     for _ in range(100):
         mujoco.mj_step(plant.model, plant.data)
-        q.append(plant.data.plugin_state[plant._state_adr])
+        q.append(plant.data.plugin_state[plant.plugin_state_index("modal")])
     assert np.ptp(q) < 1e-13
 
 
@@ -169,12 +169,11 @@ def test_restore_inside_a_contact_continues_bit_for_bit(plant_cls):
     100 Hz below f0, the contact drifts across the step ends) carries the contact's
     layout of pieces (its onset, origin and piece length): restored, the plant steps on
     to the same bits."""
-    from afmsim import _native
 
     plant = plant_cls(sample=flat(), probe={"force_model": "hertz", "drive_frequency": 349.9e3})
     z = 10e-6 - 15e-9
     settle(plant, z, ticks=20)
-    slot = plant._scalar + _native.state_slot("contact_on")
+    slot = plant.plugin_state_index("contact_on")
     for _ in range(200):
         mujoco.mj_step(plant.model, plant.data)
         if plant.data.plugin_state[slot] == 1.0:

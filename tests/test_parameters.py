@@ -79,11 +79,10 @@ def _fmu_run(path, values: dict, period_s: float) -> list:
 
     f = fmu_runner.FmpyFMU(path, "p")
     f.init(z_command_m=TAP_Z_M, x_command_m=EDGE_X_M, **values)
-    names = {"lockin_amplitude_m": "amplitude_m", "lockin_phase_rad": "phase_rad"}
     rows = []
     for k in range(TICKS):
         f.fmu.doStep(k * period_s, period_s)
-        rows.append(f.get(*(names.get(s, s) for s in SIGNALS)))
+        rows.append(f.get(*SIGNALS))
     f.fmu.terminate()
     f.fmu.freeInstance()
     return rows
@@ -120,3 +119,23 @@ def test_every_fmu_parameter_reaches_the_plugin_as_plants_does(fmus, key):
     changed = _plant_run({key: value, **strings}, period)
     assert changed != base, f"{key} = {value} changes nothing here: the test proves nothing"
     assert _fmu_run(fmus["plant", "3.0"], {key: value, **strings}, period) == changed
+
+
+def test_measurement_fields_fmu_outputs_and_units_come_from_one_table(fmus):
+    """The plant core's measurement table (afm_plant.h) names Measurement's fields after
+    its time, the plant FMU's outputs in the same order, and their units."""
+    from dataclasses import fields
+
+    from fmpy import read_model_description
+
+    from afmsim.plant import Measurement, measurement_fields
+
+    rows = _native.measurement_rows()
+    assert tuple(f.name for f in fields(Measurement))[1:] == measurement_fields()
+    md = read_model_description(str(fmus["plant", "3.0"]))
+    outputs = [v for v in md.modelVariables if v.causality == "output"]
+    assert [v.name for v in outputs] == [r.name.decode() for r in rows]
+    for v, r in zip(outputs, rows, strict=True):
+        assert (v.unit or "") == r.unit.decode(), v.name
+        assert v.name.endswith({"m": "_m", "N": "_n", "rad": "_rad", "J": "_j",
+                                "m/s": "_m_s"}[r.unit.decode()]), v.name  # names carry units

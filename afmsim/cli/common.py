@@ -106,13 +106,6 @@ def probe_table() -> str:
                       f"  {'key':22s} {'unit':6s} {'built-in model':>19s}  meaning", *rows])
 
 
-def describe_tip(config: dict) -> str:
-    """afmsim.parameters.describe_tip, imported when needed."""
-    from afmsim.parameters import describe_tip
-
-    return describe_tip(config)
-
-
 def _probe_settings(args: argparse.Namespace) -> list[tuple[str, object, str]]:
     """(key, value, the option as typed) of each probe parameter the options set."""
     out: list[tuple[str, object, str]] = []

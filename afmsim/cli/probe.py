@@ -15,7 +15,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
     plant = Plant(args.model, probe=common.probe_overrides(args))
     print(f"model: {plant.model_path}")
-    print(common.describe_tip(plant.config))
+    print(plant.tip_description)
     print(f"servo period {plant.servo_period_s:g} s = {plant.steps_per_tick} MuJoCo steps "
           f"of {plant.timestep_s:g} s")
     print(f"{'parameter':32s} {'value':>24s}  unit")
@@ -56,7 +56,7 @@ def cmd_tap(args: argparse.Namespace) -> int:
                                                           "peak_force_n")])
     free = plant.probe_constants.free_amplitude_m
     print(f"stage z {args.z:g} m, x {args.x:g} m, {args.duration:g} s simulated")
-    print(common.describe_tip(plant.config))
+    print(plant.tip_description)
     print(f"surface under the tip      {m.surface_height_m * 1e9:10.3f} nm (world z)")
     print(f"amplitude (lock-in)        {tail[:, 0].mean() * 1e9:10.3f} nm "
           f"({tail[:, 0].mean() / free:.3f} of free)")

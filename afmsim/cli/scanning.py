@@ -192,7 +192,7 @@ def _recorded_scan(plant, cfg, design, out, rrd, spawn: bool, options: dict, pro
     a_free = plant.probe_constants.free_amplitude_m
     recorder = ScanRecorder(rrd, {"scan": options | {"command": "scan"},
                                   "probe": dict(plant.config),
-                                  "tip": common.describe_tip(plant.config)},
+                                  "tip": plant.tip_description},
                             height_range_m=2.5 * cfg.step_height_m, force_range_n=(0.0, 50e-9),
                             error_range_m=(-0.3 * a_free, 0.3 * a_free), spawn=spawn,
                             scan_size_m=(cfg.size_m, cfg.height_m))
@@ -408,7 +408,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
     s = r.summary
     name = "PI+RC" if cfg.rc else "PI"
     what = plant.sample.name if plant.sample is not None else "the default grating"
-    print(common.describe_tip(plant.config))
+    print(plant.tip_description)
     print(f"{name} scan of {what}: {cfg.lines} lines x {cfg.pixels} px, "
           f"{cfg.size_m * 1e6:g} um at {cfg.speed_m_s * 1e6:g} um/s, setpoint "
           f"{cfg.setpoint:g} of the free amplitude")

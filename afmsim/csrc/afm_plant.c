@@ -14,6 +14,17 @@ static const int kResetWarnings[] = {mjWARN_BADQPOS, mjWARN_BADQVEL, mjWARN_BADQ
 
 static const char* const kAxisNames[AFM_NAXIS] = {"stage_z", "scanner_x", "scanner_y"};
 
+const afm_measurement_row* afmsim_measurement(int j) {
+#define AFM_OUTPUT_ROW(index, name, unit, doc) {name, unit, doc},
+  static const afm_measurement_row rows[AFM_PLANT_NMEAS] = {
+    {"stage_z_m", "m", "z-stage position (its sensor)"},
+    {"scanner_x_m", "m", "x scanner position (its sensor)"},
+    {"scanner_y_m", "m", "y scanner position (its sensor)"},
+    AFM_PROBE_OUTPUTS(AFM_OUTPUT_ROW)};
+#undef AFM_OUTPUT_ROW
+  return j >= 0 && j < AFM_PLANT_NMEAS ? &rows[j] : NULL;
+}
+
 int afm_plant_layout_init(const mjModel* m, const mjData* d, afm_plant_layout* p, char* msg,
                           int n) {
   for (int a = 0; a < AFM_NAXIS; a++) {
@@ -42,6 +53,18 @@ int afm_plant_layout_init(const mjModel* m, const mjData* d, afm_plant_layout* p
   p->probe_scalars = p->probe_state + a->nscalar_adr;
   p->probe_burst = p->probe_state + a->burst_adr;
   p->burst_n = a->burst_n;
+  p->servo_period = a->servo_period;
+  p->free_amplitude = a->free_amplitude;
+  p->k = a->k1;
+  p->q = a->q1;
+  p->tip_radius = a->force.radius;
+  p->cone_half_angle = a->cone_half_angle;
+  p->nmodes = a->cant.nmodes;
+  p->tip_shape = a->tip_shape;
+  p->probe_lockin = p->probe_state + a->li_adr;
+  p->probe_rms = p->probe_state + a->rms_adr;
+  const int servo = m->actuator_plugin[p->act[AFM_AXIS_Z]];
+  p->servo_state = servo < 0 ? -1 : m->plugin_stateadr[servo];
   return 0;
 }
 

@@ -14,8 +14,19 @@ extern "C" {
 enum { AFM_AXIS_Z = 0, AFM_AXIS_X = 1, AFM_AXIS_Y = 2, AFM_NAXIS = 3 };
 
 /* the measurement row after its time: the stage_z, scanner_x and scanner_y sensors, then
- * the probe's AFM_NSENSOR outputs (afm_plugin.h, OUT_*) */
+ * the probe's AFM_NSENSOR outputs (afm_plugin.h, AFM_PROBE_OUTPUTS) */
 #define AFM_PLANT_NMEAS 16
+
+/* One field of the measurement row as hosts read it (afmsim_measurement): the name of
+ * afmsim.Measurement's field and of the plant FMU's output, its unit and meaning. */
+typedef struct {
+  const char* name;
+  const char* unit;
+  const char* doc;
+} afm_measurement_row;
+
+/* field j of the measurement row (0 <= j < AFM_PLANT_NMEAS), or NULL */
+const afm_measurement_row* afmsim_measurement(int j);
 
 /* The plant's layout: the MuJoCo steps of one servo period, the actuators and joints of
  * z, x, y, their travels (m, the actuators' ctrlrange), the sensordata index of each
@@ -30,6 +41,14 @@ typedef struct {
    * scalars (afm_plugin.h, S_*; afmsim_probe_slot names them) and its deflection burst
    * ring of burst_n samples */
   int probe_state, probe_scalars, probe_burst, burst_n;
+  /* the probe's constants as the plugin parsed them (the MJCF's values, or the plugin's
+   * own where it leaves them out): its servo period (s), modes, free amplitude (m),
+   * first-mode k (N/m) and Q, tip radius (m), shape (AFM_TIP_*) and cone half-angle (rad) */
+  double servo_period, free_amplitude, k, q, tip_radius, cone_half_angle;
+  int nmodes, tip_shape;
+  /* the plugin_state indices of the probe's lock-in stages (2 per order: in phase and
+   * quadrature) and RMS stages, and of the stage servo's state */
+  int probe_lockin, probe_rms, servo_state;
 } afm_plant_layout;
 
 enum {

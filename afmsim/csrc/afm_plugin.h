@@ -40,23 +40,32 @@
  * their squares (afm_plugin.c, check_probe). */
 #define AFM_MAX_DEFLECTION 1.0 /* m */
 
-/* sensor layout: one plugin sensor of AFM_NSENSOR values */
-enum {
-  OUT_LOCKIN_AMPLITUDE = 0, /* m   */
-  OUT_LOCKIN_PHASE,         /* rad, of the deflection relative to the drive */
-  OUT_RMS_AMPLITUDE,        /* m, sqrt(2) x RMS of the deflection */
-  OUT_DEFLECTION,           /* m   */
-  OUT_TIP_VELOCITY,         /* m/s */
-  OUT_GAP,                  /* m   */
-  OUT_FORCE,                /* N   */
-  OUT_MEAN_FORCE,           /* N, over the last servo period */
-  OUT_PEAK_FORCE,           /* N, over the last servo period */
-  OUT_MIN_GAP,              /* m, over the last servo period */
-  OUT_PEAK_INDENTATION,     /* m, over the last servo period */
-  OUT_DISSIPATED_ENERGY,    /* J per drive cycle, over the last servo period */
-  OUT_SURFACE_HEIGHT,       /* m, world z of the tip-dilated surface under the tip */
-  AFM_NSENSOR
-};
+/* sensor layout: one plugin sensor of AFM_NSENSOR values, written once:
+ * X(index, name, unit, doc), the name as afmsim.Measurement's field and the plant FMU's
+ * output (the plant core's table, afm_plant.h, puts the stage and scanner first) */
+#define AFM_PROBE_OUTPUTS(X)                                                              \
+  X(OUT_LOCKIN_AMPLITUDE, "lockin_amplitude_m", "m", "lock-in amplitude of the deflection") \
+  X(OUT_LOCKIN_PHASE, "lockin_phase_rad", "rad",                                          \
+    "lock-in phase of the deflection relative to the drive")                              \
+  X(OUT_RMS_AMPLITUDE, "rms_amplitude_m", "m",                                            \
+    "RMS-to-DC amplitude (sqrt(2) x the deflection's RMS)")                               \
+  X(OUT_DEFLECTION, "deflection_m", "m", "instantaneous cantilever deflection")           \
+  X(OUT_TIP_VELOCITY, "tip_velocity_m_s", "m/s", "tip velocity")                          \
+  X(OUT_GAP, "gap_m", "m", "tip-sample gap")                                              \
+  X(OUT_FORCE, "force_n", "N", "instantaneous tip-sample force (positive repulsive)")     \
+  X(OUT_MEAN_FORCE, "mean_force_n", "N", "mean tip-sample force over the last servo period") \
+  X(OUT_PEAK_FORCE, "peak_force_n", "N", "peak tip-sample force over the last servo period") \
+  X(OUT_MIN_GAP, "min_gap_m", "m", "smallest gap over the last servo period")             \
+  X(OUT_PEAK_INDENTATION, "peak_indentation_m", "m",                                      \
+    "peak indentation over the last servo period")                                        \
+  X(OUT_DISSIPATED_ENERGY, "dissipated_energy_j", "J",                                    \
+    "tip-sample energy dissipated per drive cycle over the last servo period")            \
+  X(OUT_SURFACE_HEIGHT, "surface_height_m", "m",                                          \
+    "world z of the tip-dilated sample surface under the tip")
+
+#define AFM_OUTPUT_ENUM(index, name, unit, doc) index,
+enum { AFM_PROBE_OUTPUTS(AFM_OUTPUT_ENUM) AFM_NSENSOR };
+#undef AFM_OUTPUT_ENUM
 
 /* scalar state slots, after the 2 * nmodes modal coordinates: X(slot, name), the name
  * hosts (Python, the FMU) find the slot by (afmsim_probe_slot) */

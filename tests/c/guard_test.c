@@ -6,6 +6,7 @@
 #include "../../fmu/afm_fmu_common.c"
 #include "../../fmu/fmu_plant.c"
 #include "../../fmu/fmu_plant_vars.c"
+#include "afm_plugin.h"
 
 static char logged[2048];
 
@@ -49,7 +50,8 @@ int main(int argc, char** argv) {
   CHECK(afm_model_initialize(p, 0.0) == AFM_OK);
   for (int k = 0; k < 10; k++) CHECK(afm_model_step(p, k * 2e-4, 2e-4) == AFM_OK);
   double a = 0;
-  CHECK(afm_model_get_float64(p, VR_AMP, &a) == AFM_OK && a > 1e-9);
+  CHECK(afm_model_get_float64(p, VR_STAGE_Z + AFM_NAXIS + OUT_LOCKIN_AMPLITUDE, &a) == AFM_OK &&
+        a > 1e-9);
   CHECK(mju_user_error == host_error);
   afm_model_free(p);
   printf("plant ok\n");
