@@ -208,8 +208,15 @@ static int cfg_number(const mjModel* m, int inst, const char* key, double* out) 
 static int read_parameters(afm_model* p, const mjModel* m, int inst) {
   settings* s = &p->defaults;
   for (int i = 0; i < NPAR; i++) {
-    if (!afm_fmu_is_parameter(i)) continue;
     const afm_probe_param_row* r = afmsim_probe_param(i);
+    if (afm_fmu_is_choice(i)) {  /* the plugin's default is the first choice */
+      const char* c = mj_getPluginConfig(m, inst, r->name);
+      if (c && *c) snprintf(s->choice[i], AFM_CHOICE_LEN, "%s", c);
+      else snprintf(s->choice[i], AFM_CHOICE_LEN, "%.*s", (int)strcspn(r->choices, " "),
+                    r->choices);
+      continue;
+    }
+    if (!afm_fmu_is_parameter(i)) continue;
     s->given[i] = !cfg_number(m, inst, r->name, &s->par[i]);
     if (s->given[i]) continue;
     s->par[i] = 0.0;
@@ -231,11 +238,7 @@ static int read_defaults(afm_model* p, const mjModel* m) {
   }
   settings* s = &p->defaults;
   if (read_parameters(p, m, inst)) return AFM_ERROR;
-  const char* fm = mj_getPluginConfig(m, inst, "force_model");
-  snprintf(s->force_model, sizeof(s->force_model), "%s", fm && *fm ? fm : "dmt");
   snprintf(s->sample, sizeof(s->sample), "grating");
-  const char* ts = mj_getPluginConfig(m, inst, "tip_shape");
-  snprintf(s->tip_shape, sizeof(s->tip_shape), "%s", ts && *ts ? ts : "sphere");
   double seed = 0;
   if (cfg_number(m, inst, "seed", &seed)) seed = 0;
   s->seed = (int)seed;
@@ -347,14 +350,16 @@ static char* configured_xml(afm_model* p) {
   strcpy(xml, p->xml);
   int rc = AFM_OK;
   for (int i = 0; i < NPAR && rc == AFM_OK; i++) {
+    if (afm_fmu_is_choice(i)) {
+      rc = put(p, &xml, afmsim_probe_param(i)->name, p->cur.choice[i]);
+      continue;
+    }
     if (!afm_fmu_is_parameter(i) || (!p->cur.given[i] && p->cur.par[i] == 0.0)) continue;
     snprintf(value, sizeof(value), "%.17g", p->cur.par[i]);
     rc = put(p, &xml, afmsim_probe_param(i)->name, value);
   }
   snprintf(value, sizeof(value), "%d", p->cur.seed);
-  if (rc == AFM_OK) rc = put(p, &xml, "force_model", p->cur.force_model);
   if (rc == AFM_OK) rc = put(p, &xml, "seed", value);
-  if (rc == AFM_OK) rc = put(p, &xml, "tip_shape", p->cur.tip_shape);
   snprintf(value, sizeof(value), "%.17g", p->cur.in[3]);
   if (rc == AFM_OK) rc = put(p, &xml, "free_amplitude", value);
   return rc == AFM_OK ? xml : NULL;

@@ -22,12 +22,18 @@ enum {
   /* Float64 parameters: VR_PAR0 + the row of the probe's parameter table
    * (afm_probe_params.h) for each NUMBER row but free_amplitude (the drive input) */
   VR_PAR0 = 100,
-  VR_FORCE_MODEL = 200, VR_SAMPLE = 201, VR_SEED = 202, VR_TIP_SHAPE = 203,
+  VR_SAMPLE = 201, VR_SEED = 202,
+  /* String parameters: VR_STR0 + the row of each CHOICE row but mode (the FMU runs the
+   * fast mode: the reference mode's joint is built in Python) */
+  VR_STR0 = 300,
 };
 
 /* the rows of the probe's parameter table, and whether row i is a Float64 parameter */
 #define NPAR AFM_PROBE_NPARAM
 int afm_fmu_is_parameter(int i) __attribute__((visibility("hidden")));
+int afm_fmu_is_choice(int i) __attribute__((visibility("hidden")));
+/* the longest choice a String parameter holds, with its terminator */
+#define AFM_CHOICE_LEN 32
 /* (hidden: tables of this library, not symbols for the host process) */
 /* the actuators, joints and sensors of z, x, y */
 extern const char* const kAxes[3] __attribute__((visibility("hidden")));
@@ -35,9 +41,8 @@ extern const char* const kAxes[3] __attribute__((visibility("hidden")));
 typedef struct {
   double par[NPAR];       /* by table row; 0 where the MJCF leaves the row to the plugin */
   unsigned char given[NPAR];  /* whether the MJCF sets the row */
-  char force_model[16];
+  char choice[NPAR][AFM_CHOICE_LEN];  /* CHOICE rows: the MJCF's, or the first choice */
   char sample[16];
-  char tip_shape[16];
   int seed;
   double in[4];           /* z, x, y commands, drive amplitude */
 } settings;

@@ -24,10 +24,6 @@ static const afm_var kInputs[] = {
 /* the variables after the outputs (the plant core's measurement table, afm_plant.h) and
  * before the Float64 parameters (the probe's parameter table) */
 static const afm_var kStrings[] = {
-  {VR_TIP_SHAPE, "tip_shape", AFM_STRING, AFM_PARAMETER, "",
-   "tip: cone (capped by the apex sphere, tangent to it) or sphere (the apex sphere)"},
-  {VR_FORCE_MODEL, "force_model", AFM_STRING, AFM_PARAMETER, "",
-   "tip-sample force model: dmt, hertz, lj or jkr"},
   {VR_SAMPLE, "sample", AFM_STRING, AFM_PARAMETER, "",
    "sample: grating (the model's heightfield) or flat (its base plane, z = 0)"},
   {VR_SEED, "seed", AFM_INT32, AFM_PARAMETER, "", "thermal noise seed"},
@@ -43,7 +39,13 @@ int afm_fmu_is_parameter(int i) {
   return r && r->kind == AFM_PARAM_NUMBER && strcmp(r->name, "free_amplitude") != 0;
 }
 
-static afm_var vars[NINPUTS + AFM_PLANT_NMEAS + NSTRINGS + NPAR];
+/* The probe's CHOICE rows are its String parameters, likewise, but mode. */
+int afm_fmu_is_choice(int i) {
+  const afm_probe_param_row* r = afmsim_probe_param(i);
+  return r && r->kind == AFM_PARAM_CHOICE && strcmp(r->name, "mode") != 0;
+}
+
+static afm_var vars[NINPUTS + AFM_PLANT_NMEAS + NSTRINGS + 2 * NPAR];
 static int nvars;
 
 /* The table, built once (pthread_once: instances may be made on several threads): the
@@ -59,6 +61,12 @@ static void build_vars(void) {
   memcpy(vars + n, kStrings, sizeof(kStrings));
   n += NSTRINGS;
   for (int i = 0; i < NPAR; i++) {
+    const afm_probe_param_row* r = afmsim_probe_param(i);
+    if (afm_fmu_is_choice(i))
+      vars[n++] = (afm_var){VR_STR0 + (unsigned)i, r->name, AFM_STRING, AFM_PARAMETER, "",
+                            r->doc};
+  }
+  for (int i = 0; i < NPAR; i++) {
     if (!afm_fmu_is_parameter(i)) continue;
     const afm_probe_param_row* r = afmsim_probe_param(i);
     vars[n++] = (afm_var){VR_PAR0 + (unsigned)i, r->name, AFM_FLOAT64, AFM_PARAMETER, r->unit,
@@ -69,7 +77,8 @@ static void build_vars(void) {
 
 static pthread_once_t vars_once = PTHREAD_ONCE_INIT;
 
-_Static_assert(VR_PAR0 + NPAR <= VR_FORCE_MODEL, "the parameters' value references overlap");
+_Static_assert(VR_PAR0 + NPAR <= VR_SAMPLE && VR_STR0 + NPAR < 1000,
+               "the parameters' value references overlap");
 
 const char* const kAxes[3] = {"stage_z", "scanner_x", "scanner_y"};
 
@@ -188,20 +197,22 @@ int afm_model_set_boolean(afm_model* p, unsigned vr, int v) {
   return AFM_ERROR;
 }
 
+static int choice_index(unsigned vr) {
+  const int i = (int)(vr - VR_STR0);
+  return (vr >= VR_STR0 && i < NPAR && afm_fmu_is_choice(i)) ? i : -1;
+}
+
 int afm_model_get_string(afm_model* p, unsigned vr, const char** v) {
-  if (vr == VR_FORCE_MODEL) *v = p->cur.force_model;
-  else if (vr == VR_SAMPLE) *v = p->cur.sample;
-  else if (vr == VR_TIP_SHAPE) *v = p->cur.tip_shape;
+  const int i = choice_index(vr);
+  if (vr == VR_SAMPLE) *v = p->cur.sample;
+  else if (i >= 0) *v = p->cur.choice[i];
   else return AFM_ERROR;
   return AFM_OK;
 }
 
-/* whether v is one of the choices of the probe's parameter key (afm_probe_params.h);
+/* whether v is one of the choices of the probe's parameter row r (afm_probe_params.h);
  * where not, says which they are */
-static int is_choice(afm_model* p, const char* key, const char* v) {
-  const afm_probe_param_row* r;
-  for (int i = 0; (r = afmsim_probe_param(i)) != NULL && strcmp(r->name, key); i++) {}
-  if (!r) return 0;
+static int is_choice(afm_model* p, const afm_probe_param_row* r, const char* v) {
   char options[256] = "";
   size_t n = strlen(v), used = 0;
   for (const char* c = r->choices; *c;) {
@@ -212,24 +223,22 @@ static int is_choice(afm_model* p, const char* key, const char* v) {
     if (used >= sizeof(options)) used = sizeof(options) - 1;
     for (c += len; *c == ' '; c++) {}
   }
-  logf_(p, AFM_ERROR, "%s = '%s' is not one of %s", key, v, options);
+  logf_(p, AFM_ERROR, "%s = '%s' is not one of %s", r->name, v, options);
   return 0;
 }
 
 int afm_model_set_string(afm_model* p, unsigned vr, const char* v) {
   if (!v) v = "";
-  if (vr == VR_FORCE_MODEL) {
-    if (!is_choice(p, "force_model", v)) return AFM_ERROR;
-    snprintf(p->cur.force_model, sizeof(p->cur.force_model), "%s", v);
+  const int i = choice_index(vr);
+  if (i >= 0) {
+    if (!is_choice(p, afmsim_probe_param(i), v)) return AFM_ERROR;
+    snprintf(p->cur.choice[i], AFM_CHOICE_LEN, "%s", v);  /* a choice is shorter */
   } else if (vr == VR_SAMPLE) {
     if (strcmp(v, "grating") && strcmp(v, "flat")) {
       logf_(p, AFM_ERROR, "sample = '%s' is not one of grating, flat", v);
       return AFM_ERROR;
     }
     snprintf(p->cur.sample, sizeof(p->cur.sample), "%s", v);
-  } else if (vr == VR_TIP_SHAPE) {
-    if (!is_choice(p, "tip_shape", v)) return AFM_ERROR;
-    snprintf(p->cur.tip_shape, sizeof(p->cur.tip_shape), "%s", v);
   } else {
     return AFM_ERROR;
   }

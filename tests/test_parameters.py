@@ -121,6 +121,39 @@ def test_every_fmu_parameter_reaches_the_plugin_as_plants_does(fmus, key):
     assert _fmu_run(fmus["plant", "3.0"], {key: value, **strings}, period) == changed
 
 
+def _other_choice(key: str) -> str:
+    from afmsim.plant import probe_defaults
+
+    choices = ROWS[key].choices.decode().split()
+    return next(c for c in choices if c != probe_defaults().get(key, choices[0]))
+
+
+def test_the_fmu_strings_are_the_tables_choices(fmus):
+    """Each CHOICE row but mode (the FMU runs the fast mode) is a String parameter of the
+    plant FMU under its name, starting at the MJCF's choice or the first (the plugin's
+    default)."""
+    from fmpy import read_model_description
+
+    from afmsim.plant import probe_defaults
+
+    md = read_model_description(str(fmus["plant", "3.0"]))
+    strings = {v.name: v.start for v in md.modelVariables
+               if v.causality == "parameter" and v.type == "String"}
+    choices = {k for k, r in ROWS.items() if r.kind == _native.PARAM_CHOICE} - {"mode"}
+    assert set(strings) == choices | {"sample"}
+    for key in choices:
+        assert strings[key] == probe_defaults().get(key, ROWS[key].choices.decode().split()[0])
+
+
+@pytest.mark.parametrize("key", sorted(k for k, r in ROWS.items()
+                                       if r.kind == _native.PARAM_CHOICE and k != "mode"))
+def test_every_fmu_choice_reaches_the_plugin_as_plants_does(fmus, key):
+    value = _other_choice(key)
+    changed = _plant_run({key: value}, 2e-4)
+    assert changed != _plant_run({}, 2e-4), f"{key} = {value} changes nothing here"
+    assert _fmu_run(fmus["plant", "3.0"], {key: value}, 2e-4) == changed
+
+
 def test_measurement_fields_fmu_outputs_and_units_come_from_one_table(fmus):
     """The plant core's measurement table (afm_plant.h) names Measurement's fields after
     its time, the plant FMU's outputs in the same order, and their units."""

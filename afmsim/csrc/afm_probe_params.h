@@ -6,7 +6,8 @@
  * (models/afm.xml) holds the default plant's values, not this table. A LIST's limits are
  * each item's. The plugin refuses a value the MJCF gives outside them
  * (afm_probe_config.c, check_table); servo_period's bound keeps one call of the host
- * finite (10 Hz is far below any z servo). */
+ * finite (10 Hz is far below any z servo). A CHOICE the MJCF leaves out takes its first
+ * choice. */
 #ifndef AFM_PROBE_PARAMS_H
 #define AFM_PROBE_PARAMS_H
 
