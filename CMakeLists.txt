@@ -39,6 +39,7 @@ function(afmsim_probe_library target)
   add_library(${target} SHARED afmsim/csrc/afm_physics.c afmsim/csrc/afm_heightfield.c
               afmsim/csrc/afm_noise.c afmsim/csrc/afm_plugin.c
               afmsim/csrc/afm_probe_config.c afmsim/csrc/afm_fast.c afmsim/csrc/afm_servo.c
+              afmsim/csrc/afm_piezo.c
               afmsim/csrc/afm_plant.c afmsim/csrc/afm_loop.c)
   target_include_directories(${target} PRIVATE "${MUJOCO_DIR}/include" afmsim/csrc)
   target_link_libraries(${target} PRIVATE "${MUJOCO_LIBRARY}" m)

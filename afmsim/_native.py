@@ -60,6 +60,8 @@ def load_plugin() -> ctypes.CDLL:
     lib.afmsim_probe_nsensor.restype = ctypes.c_int
     lib.afmsim_probe_param.restype = ctypes.POINTER(ProbeParamRow)
     lib.afmsim_probe_param.argtypes = [ctypes.c_int]
+    lib.afmsim_servo_param.restype = ctypes.POINTER(ProbeParamRow)
+    lib.afmsim_servo_param.argtypes = [ctypes.c_int]
     lib.afmsim_check_state.restype = ctypes.c_int
     lib.afmsim_check_state.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_char_p,
                                        ctypes.c_int]
@@ -84,9 +86,18 @@ class ProbeParamRow(ctypes.Structure):
 
 def probe_param_rows() -> list[ProbeParamRow]:
     """The plugin's parameter table (afmsim_probe_param), row by row in its order."""
-    lib = load_plugin()
+    return _rows(load_plugin().afmsim_probe_param)
+
+
+def servo_param_rows() -> list[ProbeParamRow]:
+    """The stage servo's parameter table (afmsim_servo_param, afm_servo_params.h: the
+    probe's row type), row by row in its order."""
+    return _rows(load_plugin().afmsim_servo_param)
+
+
+def _rows(table) -> list[ProbeParamRow]:
     rows, i = [], 0
-    while row := lib.afmsim_probe_param(i):
+    while row := table(i):
         rows.append(row.contents)
         i += 1
     return rows

@@ -77,13 +77,17 @@ def _row_check(row: _native.ProbeParamRow):
 
 
 class _ProbeKeys(Mapping):
-    """The plugin's table, read on first use: importing afmsim must not need the library,
-    so that a missing one is reported where the plant is made, in one line."""
+    """A plugin's table (rows: its reader in _native), read on first use: importing afmsim
+    must not need the library, so that a missing one is reported where the plant is
+    made, in one line."""
+
+    def __init__(self, rows=_native.probe_param_rows) -> None:
+        self._read = rows
 
     @functools.cached_property
     def _rows(self) -> dict[str, tuple[str, str, Any]]:
         return {row.name.decode(): (row.unit.decode(), row.doc.decode(), _row_check(row))
-                for row in _native.probe_param_rows()}
+                for row in self._read()}
 
     def __getitem__(self, key: str) -> tuple[str, str, Any]:
         return self._rows[key]
@@ -98,6 +102,9 @@ class _ProbeKeys(Mapping):
 #: Probe plugin configuration: key -> (unit, description, check), from the plugin's table
 #: (afmsim/csrc/afm_probe_params.h), so that the plugin and Python name the same keys.
 PROBE_KEYS: Mapping[str, tuple[str, str, Any]] = _ProbeKeys()
+#: The z stage's drive electronics (afmsim.stage_servo), likewise from its table
+#: (afmsim/csrc/afm_servo_params.h).
+STAGE_KEYS: Mapping[str, tuple[str, str, Any]] = _ProbeKeys(_native.servo_param_rows)
 
 
 def describe_tip(config: Mapping[str, str]) -> str:
@@ -122,21 +129,32 @@ def validate_probe_config(config: Mapping[str, Any]) -> dict[str, str]:
 
     Raises ValueError naming the key, the value and the limit.
     """
+    return _validate(config, PROBE_KEYS, ProbeParameterError)
+
+
+def validate_stage_config(config: Mapping[str, Any]) -> dict[str, str]:
+    """Check overrides of the z stage's electronics (STAGE_KEYS) and return them as
+    plugin config strings; StageParameterError names the key, the value and the limit."""
+    return _validate(config, STAGE_KEYS, StageParameterError)
+
+
+def _validate(config: Mapping[str, Any], keys: Mapping[str, tuple[str, str, Any]],
+              error: type) -> dict[str, str]:
     out: dict[str, str] = {}
     for key, value in config.items():
-        if key not in PROBE_KEYS:
-            known = ", ".join(sorted(PROBE_KEYS))
-            raise ValueError(f"unknown probe parameter {key!r}; known: {known}")
+        if key not in keys:
+            known = ", ".join(sorted(keys))
+            raise ValueError(f"unknown {error.what} parameter {key!r}; known: {known}")
         if isinstance(value, (str, numbers.Real)):  # numbers are checked as numbers
-            msg = PROBE_KEYS[key][2](value)
+            msg = keys[key][2](value)
         elif isinstance(value, (list, tuple)):  # lists as the config string they become
             msg = next((f"{x!r} is not a number" for x in value
                         if isinstance(x, bool) or not isinstance(x, (numbers.Real, str))), None)
-            msg = msg or PROBE_KEYS[key][2](_format(value))
+            msg = msg or keys[key][2](_format(value))
         else:
             msg = f"{value!r} is not a number, a string or a list"
         if msg:
-            raise ProbeParameterError(key, value, msg)
+            raise error(key, value, msg)
         out[key] = _format(value)
     return out
 
@@ -145,12 +163,28 @@ class ProbeParameterError(ValueError):
     """A probe parameter refused: its key, the value given and why (the message names all
     three; the command line names the option the user typed instead)."""
 
+    what = "probe"
+
     def __init__(self, key: str, value: Any, reason: str) -> None:
-        super().__init__(f"probe parameter {key}={value!r}: {reason}")
+        super().__init__(f"{self.what} parameter {key}={value!r}: {reason}")
         self.probe_key, self.value, self.reason = key, value, reason
 
     def __reduce__(self):  # across processes as it was raised
         return type(self), (self.probe_key, self.value, self.reason)
+
+
+class StageParameterError(ValueError):
+    """A parameter of the z stage's electronics refused (Plant(stage=...)): its key, the
+    value given and why."""
+
+    what = "stage"
+
+    def __init__(self, key: str, value: Any, reason: str) -> None:
+        super().__init__(f"stage parameter {key}={value!r}: {reason}")
+        self.stage_key, self.value, self.reason = key, value, reason
+
+    def __reduce__(self):
+        return type(self), (self.stage_key, self.value, self.reason)
 
 
 def check_tip_fits(tip_radius: Any, half_x_m: float, half_y_m: float) -> None:
@@ -164,12 +198,13 @@ def check_tip_fits(tip_radius: Any, half_x_m: float, half_y_m: float) -> None:
             f"side of its heightfield ({2 * half_x_m:g} x {2 * half_y_m:g} m)")
 
 
-def markdown_table(model_values: Mapping[str, str]) -> str:
-    """The probe's parameters as docs/parameters.md shows them: key, unit, the built-in
-    model's value (model_values: its MJCF's config; "(plugin)" where it leaves one out),
-    meaning."""
+def markdown_table(model_values: Mapping[str, str],
+                   keys: Mapping[str, tuple[str, str, Any]] = PROBE_KEYS) -> str:
+    """A plugin's parameters (keys: PROBE_KEYS or STAGE_KEYS) as docs/parameters.md shows
+    them: key, unit, the built-in model's value (model_values: its MJCF's config;
+    "(plugin)" where it leaves one out), meaning."""
     rows = ["| key | unit | built-in model | meaning |", "|---|---|---|---|"]
-    for key, (unit, text, _) in PROBE_KEYS.items():
+    for key, (unit, text, _) in keys.items():
         value = model_values.get(key)
         rows.append(f"| `{key}` | {unit or '-'} | {f'`{value}`' if value else '(plugin)'} "
                     f"| {text} |")

@@ -23,8 +23,16 @@ import mujoco
 import numpy as np
 
 from afmsim import _native, metrics
-from afmsim.parameters import PROBE_KEYS, check_tip_fits, validate_probe_config
+from afmsim.parameters import (
+    PROBE_KEYS,
+    check_tip_fits,
+    validate_probe_config,
+    validate_stage_config,
+)
 from afmsim.samples import HeightMap
+
+#: the z stage's drive electronics' plugin (afm_servo.c)
+SERVO_PLUGIN_NAME = "afmsim.stage_servo"
 
 #: Values of the probe sensor, in the plugin's order (afm_plugin.h, OUT_*).
 PROBE_OUTPUTS = (
@@ -121,6 +129,14 @@ def probe_defaults(model: str | Path | None = None) -> dict[str, str]:
     return dict(Plant._probe_plugin(mujoco.MjSpec.from_file(str(path))).config)
 
 
+def stage_defaults(model: str | Path | None = None) -> dict[str, str]:
+    """The z stage servo's configuration an MJCF gives (default: the package's model),
+    uncompiled; keys it leaves out are 0 (off), "closed" for servo."""
+    _native.load_plugin()
+    path = Path(model) if model is not None else default_model_path()
+    return dict(Plant._servo_plugin(mujoco.MjSpec.from_file(str(path))).config)
+
+
 def diverged_error(time_s: float) -> FloatingPointError:
     """What a step raises when a measurement is not finite."""
     return FloatingPointError(f"the simulation diverged at t = {time_s!r} s")
@@ -156,6 +172,9 @@ class Plant:
         tip's motion and the contact, split at the force law's kinks and jumps, a
         contact's pieces laid out from its onset, higher modes carried exactly) or
         "rk4-fixed" (the rule before it, per cycle of the highest mode).
+    stage: overrides of the z stage's drive electronics (the afmsim.stage_servo
+        instance; see STAGE_KEYS): its servo, the sensor's and the amplifier's noise, the
+        converters, the piezo's hysteresis and creep.
     reference: replace the fast cantilever by an ordinary MuJoCo slide joint
         stepped by MuJoCo's RK4 at reference_steps_per_cycle steps per cycle.
     edit: a function that changes any other parameter of the model before it is
@@ -169,6 +188,7 @@ class Plant:
         *,
         sample: HeightMap | None = None,
         probe: Mapping[str, Any] | None = None,
+        stage: Mapping[str, Any] | None = None,
         reference: bool = False,
         reference_steps_per_cycle: int = 200,
         edit: Callable[[mujoco.MjSpec], None] | None = None,
@@ -185,6 +205,9 @@ class Plant:
         if edit is not None:
             edit(spec)
         overrides = validate_probe_config(dict(probe or {}))
+        if stage:
+            servo = self._servo_plugin(spec)
+            servo.config = dict(servo.config) | validate_stage_config(dict(stage))
         plugin = self._probe_plugin(spec)
         config = dict(plugin.config)
         config.update(overrides)
@@ -230,6 +253,13 @@ class Plant:
             if p.plugin_name == _native.PLUGIN_NAME:
                 return p
         raise ValueError(f"model has no {_native.PLUGIN_NAME} plugin instance")
+
+    @staticmethod
+    def _servo_plugin(spec: mujoco.MjSpec):
+        for p in spec.plugins:
+            if p.plugin_name == SERVO_PLUGIN_NAME:
+                return p
+        raise ValueError(f"model has no {SERVO_PLUGIN_NAME} plugin instance to override")
 
     @staticmethod
     def _make_reference(spec: mujoco.MjSpec, config: dict[str, str], spc: int) -> None:
@@ -300,10 +330,10 @@ class Plant:
 
     def servo_config(self) -> dict[str, str]:
         """Configuration of the z-stage's drive electronics (afmsim.stage_servo)."""
-        for p in self.spec.plugins:
-            if p.plugin_name == "afmsim.stage_servo":
-                return dict(p.config)
-        return {}
+        try:
+            return dict(self._servo_plugin(self.spec).config)
+        except ValueError:
+            return {}
 
     # ------------------------------------------------------------------ stepping
     def reset(self, stage_z_m: float = 0.0, x_m: float = 0.0, y_m: float = 0.0) -> Measurement:
@@ -496,6 +526,11 @@ class PlantBatch:
                                 f"{type(v).__name__}")
             if v < least:
                 raise ValueError(f"{name}={v!r} must be >= {least}")
+        cfg = plant.servo_config()
+        if any(float(cfg.get(k, "0")) != 0 for k in ("sensor_noise_density", "sensor_adc_bits")):
+            raise ValueError("a batch reads the stage_z sensor without the plant core, so "
+                             "without its noise and ADC (stage sensor_noise_density, "
+                             "sensor_adc_bits): step the plants one by one")
         self.plant = plant
         self.batch = mjbatch.Batch(plant.model, nsim=nsim, nthread=nthread)
         state = plant.get_state()

@@ -69,6 +69,19 @@
         <config key="ki" value="768423143"/>
         <config key="tau" value="2.0643e-4"/>
         <config key="delay" value="6e-4"/>
+        <!-- the instrument's imperfections (afm_servo_params.h), all off -->
+        <config key="servo" value="closed"/>
+        <config key="sensor_noise_density" value="0"/>
+        <config key="sensor_bandwidth" value="0"/>
+        <config key="amplifier_noise_density" value="0"/>
+        <config key="dac_bits" value="0"/>
+        <config key="sensor_adc_bits" value="0"/>
+        <config key="hysteresis_ratio" value="0"/>
+        <config key="hysteresis_operators" value="0"/>
+        <config key="creep_ratio" value="0"/>
+        <config key="creep_time_min" value="0"/>
+        <config key="creep_time_max" value="0"/>
+        <config key="seed" value="0"/>
       </instance>
     </plugin>
   </extension>

@@ -1,5 +1,6 @@
 """The README's and the docs' Python examples run as written, the numbers the README
-quotes are the default run's, and the docs' probe parameter table is the generated one."""
+quotes are the default run's, and the docs' probe and stage parameter tables are the
+generated ones."""
 
 import re
 from pathlib import Path
@@ -26,6 +27,17 @@ def test_docs_probe_table_is_the_generated_one():
     table = text.split("<!-- probe table: generated -->\n")[1].split("<!-- end of")[0]
     assert table == markdown_table(probe_defaults()), (
         "docs/parameters.md's probe table is not the generated one: regenerate it (see "
+        "docs/development.md)")
+
+
+def test_docs_stage_table_is_the_generated_one():
+    from afmsim.parameters import STAGE_KEYS, markdown_table
+    from afmsim.plant import stage_defaults
+
+    text = (ROOT / "docs" / "parameters.md").read_text()
+    table = text.split("<!-- stage table: generated -->\n")[1].split("<!-- end of")[0]
+    assert table == markdown_table(stage_defaults(), STAGE_KEYS), (
+        "docs/parameters.md's stage table is not the generated one: regenerate it (see "
         "docs/development.md)")
 
 

@@ -63,6 +63,16 @@ static int reset_seen(const mjData* d) {
   return 0;
 }
 
+/* the z sensor as the instrument reports it (its noise, its ADC: afm_servo.c), in
+ * sensordata itself, so that every reader of it sees the same number */
+static void report_stage_sensor(const mjModel* m, mjData* d, const afm_plant_layout* p) {
+  const int inst = afm_servo_instance(m, p->act[AFM_AXIS_Z]);
+  if (inst >= 0) {
+    mjtNum* y = d->sensordata + p->meas[AFM_AXIS_Z];
+    *y = afm_servo_reading(m, d, inst, *y);
+  }
+}
+
 int afm_plant_tick(const mjModel* m, mjData* d, const afm_plant_layout* p, long long nstep,
                    double z, double x, double y, int set, double* row, int* which) {
   *which = AFM_AXIS_Z;
@@ -80,6 +90,7 @@ int afm_plant_tick(const mjModel* m, mjData* d, const afm_plant_layout* p, long 
   /* sensors at the new state (mj_step leaves them one MuJoCo step behind) */
   mj_fwdPosition(m, d);
   mj_sensorPos(m, d);
+  report_stage_sensor(m, d, p);
   row[0] = d->time;
   for (int j = 0; j < p->nmeas; j++) row[j + 1] = d->sensordata[p->meas[j]];
   /* every field, not only the sums that diverge first: a restored state with absurd
@@ -104,18 +115,21 @@ int afm_plant_hold(const mjModel* m, mjData* d, const afm_plant_layout* p, doubl
   }
   *which = 0;
   mj_resetData(m, d);
-  for (int a = 0; a < AFM_NAXIS; a++) {
-    d->qpos[m->jnt_qposadr[p->jnt[a]]] = cmd[a];
-    d->ctrl[p->act[a]] = cmd[a];
-  }
+  double at[AFM_NAXIS] = {z, x, y};
   const int act = p->act[AFM_AXIS_Z];
-  const int inst = m->actuator_plugin[act];
+  const int inst = afm_servo_instance(m, act);
   if (inst >= 0) {
-    /* the flexure's force at z, which the drive supplies at rest */
-    afm_servo_hold(m, d, inst, m->jnt_stiffness[p->jnt[AFM_AXIS_Z]] * z, z);
+    /* the drive in the steady state at the flexure's force; the stage rests where the
+     * command lands through the DAC */
+    at[AFM_AXIS_Z] = afm_servo_hold(m, d, inst, m->jnt_stiffness[p->jnt[AFM_AXIS_Z]], z);
   } else if (m->actuator_actadr[act] >= 0) {
     d->act[m->actuator_actadr[act]] = z;
   }
+  for (int a = 0; a < AFM_NAXIS; a++) {
+    d->qpos[m->jnt_qposadr[p->jnt[a]]] = at[a];
+    d->ctrl[p->act[a]] = cmd[a];
+  }
   mj_forward(m, d);
+  report_stage_sensor(m, d, p);
   return AFM_PLANT_OK;
 }

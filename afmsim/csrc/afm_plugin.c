@@ -334,10 +334,7 @@ int afmsim_probe_nsensor(void) { return AFM_NSENSOR; }
 
 /* The parameter table (afm_probe_params.h) for hosts: row i, or NULL past its end. */
 const afm_probe_param_row* afmsim_probe_param(int i) {
-#define AFM_PARAM_ROW(name, unit, kind, lo, lo_open, hi, hi_open, choices, doc) \
-  {#name, unit, AFM_PARAM_##kind, lo, hi, lo_open, hi_open, #lo, #hi, choices, doc},
   static const afm_probe_param_row rows[] = {AFM_PROBE_PARAMS(AFM_PARAM_ROW)};
-#undef AFM_PARAM_ROW
   return (i >= 0 && i < (int)(sizeof(rows) / sizeof(rows[0]))) ? &rows[i] : NULL;
 }
 

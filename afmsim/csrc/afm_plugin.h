@@ -21,6 +21,7 @@
 #include <mujoco/mujoco.h>
 
 #include "afm_physics.h"
+#include "afm_probe_params.h"
 
 #ifndef M_PI
 #define M_PI 3.14159265358979323846
@@ -225,6 +226,11 @@ static inline void demodulate(const afm_data* a, afm_demod* dm, double z, double
  * it is not a number */
 int afm_cfg_double(const mjModel* m, int inst, const char* key, double dflt, double* out);
 
+/* the range checks of a parameter table (row(i): its rows, NULL past the end) on the
+ * numbers instance inst's MJCF gives; -1 with a warning "plugin: key=value must be ..." */
+int afm_check_table(const mjModel* m, int inst, const afm_probe_param_row* (*row)(int),
+                    const char* plugin);
+
 /* plugin_data holds constants only: a copied mjData gets its own copy */
 static inline void afm_copy_data(mjData* dest, const mjData* src, int inst, size_t size) {
   void* a = malloc(size);
@@ -269,8 +275,14 @@ void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtN
 /* afm_servo.c: registers "afmsim.stage_servo"; checks a restored state of it */
 void afm_servo_register(void);
 int afm_servo_check_state(const void* data, const mjtNum* st, int nstate, char* msg, int n);
-/* afm_servo.c: instance inst's state in the steady state that holds the stage at z (m)
- * against the flexure's force (N) */
-void afm_servo_hold(const mjModel* m, mjData* d, int inst, double force, double z);
+/* afm_servo.c: the stage_servo instance that drives actuator, or -1 */
+int afm_servo_instance(const mjModel* m, int actuator);
+/* afm_servo.c: instance inst's state in the steady state that holds the stage at rest
+ * under the command z (m) against the flexure's stiffness (N/m); returns the rest
+ * position (z through the DAC) */
+double afm_servo_hold(const mjModel* m, mjData* d, int inst, double stiffness, double z);
+/* afm_servo.c: the stage sensor's reading as the instrument reports it: the position y
+ * (m) plus the sensor's current noise, through its ADC (y itself where both are off) */
+double afm_servo_reading(const mjModel* m, const mjData* d, int inst, double y);
 
 #endif  /* AFMSIM_AFM_PLUGIN_H_ */

@@ -110,40 +110,41 @@ static int out_of_range(const afm_probe_param_row* r, double v, const char** op,
   return 0;
 }
 
-static int check_value(const afm_probe_param_row* r, double v) {
+static int check_value(const char* plugin, const afm_probe_param_row* r, double v) {
   const char* op;
   double limit;
-  if (!isfinite(v)) FAIL("afmsim.probe: %s=%g is not finite", r->name, v);
+  if (!isfinite(v)) FAIL("%s: %s=%g is not finite", plugin, r->name, v);
   if (r->kind == AFM_PARAM_INTEGER && v != floor(v))
-    FAIL("afmsim.probe: %s=%g is not a whole number", r->name, v);
+    FAIL("%s: %s=%g is not a whole number", plugin, r->name, v);
   if (out_of_range(r, v, &op, &limit))
-    FAIL("afmsim.probe: %s=%g must be %s %g", r->name, v, op, limit);
+    FAIL("%s: %s=%g must be %s %g", plugin, r->name, v, op, limit);
   return 0;
 }
 
 /* every list item the MJCF gives, against the row's limits */
-static int check_list(const afm_probe_param_row* r, const char* s) {
+static int check_list(const char* plugin, const afm_probe_param_row* r, const char* s) {
   while (*s) {
     char* end;
     double v = strtod(s, &end);
-    if (end == s) FAIL("afmsim.probe: %s='%s' is not a list of numbers", r->name, s);
-    if (check_value(r, v)) return -1;
+    if (end == s) FAIL("%s: %s='%s' is not a list of numbers", plugin, r->name, s);
+    if (check_value(plugin, r, v)) return -1;
     for (s = end; isspace((unsigned char)*s); s++) {}
   }
   return 0;
 }
 
-/* The simple range checks, table-driven: each number the MJCF gives (the plugin's
- * fallbacks below meet them by construction); the checks across fields are by hand. */
-static int check_table(const mjModel* m, int inst) {
+/* The simple range checks, table-driven: each number the MJCF gives (the plugins'
+ * fallbacks meet them by construction); the checks across fields are by hand. */
+int afm_check_table(const mjModel* m, int inst, const afm_probe_param_row* (*row)(int),
+                    const char* plugin) {
   const afm_probe_param_row* r;
-  for (int i = 0; (r = afmsim_probe_param(i)) != NULL; i++) {
+  for (int i = 0; (r = row(i)) != NULL; i++) {
     const char* s = mj_getPluginConfig(m, inst, r->name);
     if (!s || !s[0] || r->kind == AFM_PARAM_CHOICE || r->kind == AFM_PARAM_NAME) continue;
     double v;
-    if (r->kind == AFM_PARAM_LIST ? check_list(r, s)
+    if (r->kind == AFM_PARAM_LIST ? check_list(plugin, r, s)
                                   : afm_cfg_double(m, inst, r->name, 0.0, &v) ||
-                                        check_value(r, v))
+                                        check_value(plugin, r, v))
       return -1;
   }
   return 0;
@@ -428,7 +429,7 @@ static void find_sensor(const mjModel* m, int inst, afm_data* a) {
 
 int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
   memset(a, 0, sizeof(*a));
-  if (check_table(m, inst)) return -1;
+  if (afm_check_table(m, inst, afmsim_probe_param, "afmsim.probe")) return -1;
   if (layout(m, inst, a) < 0)
     FAIL("afmsim.probe: nmodes must be 1..%d and filter orders 1..%d", AFM_MAX_MODES,
          AFM_MAX_LP_ORDER);

@@ -5,7 +5,7 @@
  * (afmsim/parameters.py, through afmsim_probe_param) come from it; the MJCF
  * (models/afm.xml) holds the default plant's values, not this table. A LIST's limits are
  * each item's. The plugin refuses a value the MJCF gives outside them
- * (afm_probe_config.c, check_table); servo_period's bound keeps one call of the host
+ * (afm_probe_config.c, afm_check_table); servo_period's bound keeps one call of the host
  * finite (10 Hz is far below any z servo). */
 #ifndef AFM_PROBE_PARAMS_H
 #define AFM_PROBE_PARAMS_H
@@ -108,5 +108,9 @@ typedef struct {
 } afm_probe_param_row;
 
 const afm_probe_param_row* afmsim_probe_param(int i);
+
+/* one X-macro row as an afm_probe_param_row initialiser (this table's and the stage's) */
+#define AFM_PARAM_ROW(name, unit, kind, lo, lo_open, hi, hi_open, choices, doc) \
+  {#name, unit, AFM_PARAM_##kind, lo, hi, lo_open, hi_open, #lo, #hi, choices, doc},
 
 #endif

@@ -1,59 +1,162 @@
 /* afmsim: MuJoCo actuator plugin "afmsim.stage_servo" (see below). */
+#include "afm_piezo.h"
 #include "afm_plugin.h"
+#include "afm_servo_params.h"
 
 /* ------------------------------------------------------------------------ */
-/* "afmsim.stage_servo": the drive electronics of a closed-loop piezo stage.  */
+/* "afmsim.stage_servo": the drive electronics of a piezo stage.              */
 /*                                                                           */
-/* The command reaches the stage's own controller after a latency `delay`;   */
-/* a PI acts on the error between it and the stage's position sensor (the    */
-/* actuator length), and its output drives the piezo through an amplifier     */
-/* with a first-order lag `tau`:                                             */
-/*   F' = (kp e + ki integral(e) - F) / tau,  e = r(t - delay) - y.           */
-/* State (plugin_state): [integral, F, write index, ring of delayed commands]. */
+/* The command reaches the stage's electronics after a latency `delay` (through */
+/* the DAC, dac_bits over the ctrlrange). servo "closed": a PI acts on the error */
+/* between it and the stage's position sensor (the actuator length plus the   */
+/* sensor's noise), and its output drives the piezo through an amplifier with  */
+/* a first-order lag `tau`:                                                   */
+/*   F' = (kp e + ki integral(e) - F) / tau,  e = r(t - delay) - (y + n_s).    */
+/* servo "open": the amplifier's input is k r(t - delay) (k: the joint's        */
+/* stiffness, so that the static stroke is the command), no sensor in the loop. */
+/* The amplifier's noise (as free stroke) adds to its output v = F / k, the    */
+/* piezo's hysteresis and creep turn v into the stroke x (afm_piezo.c), and the */
+/* force on the joint is k x; with none of them the force is F itself.         */
+/* State (plugin_state): [integral, F, write index, ring of delayed commands],  */
+/* then, where a noise, the hysteresis or the creep is on, [noise counter, the  */
+/* sensor's noise, the force, the play operators, the Kelvin elements].        */
 
-static const char* kServoAttributes[] = {"kp", "ki", "tau", "delay"};
+#define AFM_SERVO_NAME(name, unit, kind, lo, lo_open, hi, hi_open, choices, doc) #name,
+static const char* kServoAttributes[] = {AFM_SERVO_PARAMS(AFM_SERVO_NAME)};
+#undef AFM_SERVO_NAME
+
+/* the slots after the ring (the play operators follow X_PLAY, then the Kelvin ones) */
+enum { X_CTR = 0, X_NOISE = 1, X_FORCE = 2, X_PLAY = 3 };
+
+/* the stage's noise stream: its seed with these bits flipped, so that equal seeds of
+ * the probe and the stage draw different streams */
+#define SERVO_SEED_SALT 0x5eed5a6e5eed5a6eull
 
 typedef struct {
   double kp, ki, tau, lag;  /* lag = exp(-timestep / tau) */
-  int ndelay, actuator;
+  int ndelay, actuator, open;
+  double stiffness;          /* the joint's, N/m: the piezo's force per m of stroke */
+  double lo, hi, dac_lsb, adc_lsb;  /* the ctrlrange, m; the converters' steps (0: off) */
+  double sensor_sigma, sensor_keep, amp_sigma;  /* m, per step */
+  uint64_t seed;
+  afm_piezo piezo;
+  int extra;      /* the start of the slots after the ring, or 0 where there are none */
+  int force_adr;  /* where compute reads the force: 1 (F) or extra + X_FORCE */
+  int nstate;
 } servo_data;
 
-static int servo_parse(const mjModel* m, int inst, servo_data* s) {
-  double delay;
-  if (afm_cfg_double(m, inst, "kp", 0.0, &s->kp) || afm_cfg_double(m, inst, "ki", 0.0, &s->ki) ||
-      afm_cfg_double(m, inst, "tau", 0.0, &s->tau) || afm_cfg_double(m, inst, "delay", 0.0, &delay))
-    return -1;
-  if (!(s->kp >= 0.0) || !(s->ki >= 0.0)) FAIL("afmsim.stage_servo: kp and ki must be >= 0");
-  if (!(s->tau >= 0.0)) FAIL("afmsim.stage_servo: tau must be >= 0");
-  double steps = delay / m->opt.timestep;
-  s->ndelay = (int)llround(steps);
-  if (!(delay >= 0.0) || fabs(steps - s->ndelay) > 1e-6)
-    FAIL("afmsim.stage_servo: delay=%g s must be >= 0 and a whole number of timesteps (%g s)",
-         delay, m->opt.timestep);
-  s->lag = s->tau > 0.0 ? exp(-m->opt.timestep / s->tau) : 0.0;
+static int parse_numbers(const mjModel* m, int inst, servo_data* s, double v[8]) {
+  static const char* const keys[8] = {"sensor_noise_density", "sensor_bandwidth",
+                                      "amplifier_noise_density", "dac_bits",
+                                      "sensor_adc_bits", "hysteresis_ratio",
+                                      "hysteresis_operators", "seed"};
+  for (int i = 0; i < 8; i++)
+    if (afm_cfg_double(m, inst, keys[i], 0.0, &v[i])) return -1;
+  const char* mode = mj_getPluginConfig(m, inst, "servo");
+  if (!mode || !mode[0] || !strcmp(mode, "closed")) s->open = 0;
+  else if (!strcmp(mode, "open")) s->open = 1;
+  else FAIL("afmsim.stage_servo: servo='%s' is not one of closed, open", mode);
+  s->seed = (uint64_t)v[7] ^ SERVO_SEED_SALT;
+  return 0;
+}
+
+/* the actuator, its joint's stiffness and its range */
+static int find_actuator(const mjModel* m, int inst, servo_data* s) {
   s->actuator = -1;
   for (int i = 0; i < m->nu; i++)
     if (m->actuator_plugin[i] == inst) { s->actuator = i; break; }
   if (s->actuator < 0) FAIL("afmsim.stage_servo: no actuator uses this instance");
+  const int a = s->actuator;
+  s->stiffness = m->actuator_trntype[a] == mjTRN_JOINT
+                     ? m->jnt_stiffness[m->actuator_trnid[2 * a]] : 0.0;
+  s->lo = m->actuator_ctrlrange[2 * a];
+  s->hi = m->actuator_ctrlrange[2 * a + 1];
+  return 0;
+}
+
+/* the converters, the noises, the piezo (v: parse_numbers' values); compiled: whether
+ * the model's actuator arrays are filled in (not yet when MuJoCo asks for the state's
+ * size, which depends on none of them) */
+static int parse_instrument(const mjModel* m, int inst, servo_data* s, const double v[8],
+                            int compiled) {
+  const double h = m->opt.timestep;
+  const int ranged = m->actuator_ctrllimited[s->actuator] && s->hi > s->lo;
+  if (compiled && (v[3] > 0 || v[4] > 0 || v[5] > 0) && !ranged)
+    FAIL("afmsim.stage_servo: dac_bits, sensor_adc_bits and hysteresis_ratio need the "
+         "actuator's ctrlrange (the travel)");
+  s->dac_lsb = afm_converter_lsb((int)v[3], s->lo, s->hi);
+  s->adc_lsb = afm_converter_lsb((int)v[4], s->lo, s->hi);
+  s->sensor_sigma = v[0] / sqrt(2.0 * h);
+  s->sensor_keep = v[1] > 0.0 ? exp(-2.0 * M_PI * v[1] * h) : 0.0;
+  s->amp_sigma = v[2] / sqrt(2.0 * h);
+  if (afm_piezo_hysteresis(&s->piezo, v[5], (int)v[6], s->lo, s->hi))
+    FAIL("afmsim.stage_servo: hysteresis_ratio=%g must be < %g with "
+         "hysteresis_operators=%d (at least 2)", v[5], afm_hysteresis_max_ratio((int)v[6]),
+         (int)v[6]);
+  double creep, tmin, tmax;
+  if (afm_cfg_double(m, inst, "creep_ratio", 0.0, &creep) ||
+      afm_cfg_double(m, inst, "creep_time_min", 0.0, &tmin) ||
+      afm_cfg_double(m, inst, "creep_time_max", 0.0, &tmax))
+    return -1;
+  if (creep > 0.0 && !(tmin > 0.0 && tmax > tmin && tmax <= 1e9 * tmin))
+    FAIL("afmsim.stage_servo: creep_ratio=%g needs 0 < creep_time_min < creep_time_max <= "
+         "1e9 creep_time_min (got %g, %g s)", creep, tmin, tmax);
+  if (afm_piezo_creep(&s->piezo, creep, tmin, tmax, h))
+    FAIL("afmsim.stage_servo: creep_ratio=%g over %g .. %g s leaves no instantaneous "
+         "stroke: lower it", creep, tmin, tmax);
+  if (compiled && (s->open || s->piezo.nplay || s->piezo.nkelvin || s->amp_sigma > 0) &&
+      !(s->stiffness > 0))
+    FAIL("afmsim.stage_servo: servo open, amplifier noise, hysteresis and creep need the "
+         "actuator's joint to have a stiffness > 0 (the piezo's force per m of stroke)");
+  return 0;
+}
+
+static int servo_parse(const mjModel* m, int inst, servo_data* s, int compiled) {
+  double delay, v[8];
+  memset(s, 0, sizeof(*s));
+  if (afm_check_table(m, inst, afmsim_servo_param, "afmsim.stage_servo") ||
+      afm_cfg_double(m, inst, "kp", 0.0, &s->kp) || afm_cfg_double(m, inst, "ki", 0.0, &s->ki) ||
+      afm_cfg_double(m, inst, "tau", 0.0, &s->tau) || afm_cfg_double(m, inst, "delay", 0.0, &delay) ||
+      parse_numbers(m, inst, s, v))
+    return -1;
+  double steps = delay / m->opt.timestep;
+  s->ndelay = (int)llround(steps);
+  if (fabs(steps - s->ndelay) > 1e-6)
+    FAIL("afmsim.stage_servo: delay=%g s must be a whole number of timesteps (%g s)",
+         delay, m->opt.timestep);
+  s->lag = s->tau > 0.0 ? exp(-m->opt.timestep / s->tau) : 0.0;
+  if (find_actuator(m, inst, s) || parse_instrument(m, inst, s, v, compiled)) return -1;
+  const int base = 3 + s->ndelay + 1;
+  const int extra = s->sensor_sigma > 0 || s->amp_sigma > 0 || s->piezo.nplay ||
+                    s->piezo.nkelvin;
+  s->extra = extra ? base : 0;
+  s->force_adr = extra && (s->amp_sigma > 0 || s->piezo.nplay || s->piezo.nkelvin)
+                     ? base + X_FORCE : 1;
+  s->nstate = base + (extra ? X_PLAY + s->piezo.nplay + s->piezo.nkelvin : 0);
   return 0;
 }
 
 static int servo_nstate(const mjModel* m, int inst) {
   servo_data s;
-  if (servo_parse(m, inst, &s)) return 0;
-  return 3 + s.ndelay + 1;
+  if (servo_parse(m, inst, &s, 0)) return 0;
+  return s.nstate;
 }
 
+/* at rest with no force: the piezo's state at a drive of 0, which gives no stroke */
 static void servo_reset(const mjModel* m, mjtNum* state, void* pdata, int inst) {
   const servo_data* s = (const servo_data*)pdata;
-  memset(state, 0, sizeof(mjtNum) * (3 + s->ndelay + 1));
+  memset(state, 0, sizeof(mjtNum) * s->nstate);
+  if (s->extra) {
+    mjtNum* x = state + s->extra;
+    afm_piezo_rest(&s->piezo, 0.0, x + X_PLAY, x + X_PLAY + s->piezo.nplay);
+  }
   (void)m; (void)inst;
 }
 
 static int servo_init(const mjModel* m, mjData* d, int inst) {
   servo_data* s = (servo_data*)malloc(sizeof(servo_data));
   if (!s) return -1;
-  if (servo_parse(m, inst, s)) { free(s); return -1; }
+  if (servo_parse(m, inst, s, 1)) { free(s); return -1; }
   d->plugin_data[inst] = (uintptr_t)s;
   servo_reset(m, d->plugin_state + m->plugin_stateadr[inst], s, inst);
   return 0;
@@ -72,12 +175,30 @@ static void servo_copy(mjData* dest, const mjModel* m, const mjData* src, int in
 static void servo_compute(const mjModel* m, mjData* d, int inst, int capability) {
   if (!(capability & mjPLUGIN_ACTUATOR)) return;
   const servo_data* s = (const servo_data*)d->plugin_data[inst];
-  d->actuator_force[s->actuator] = d->plugin_state[m->plugin_stateadr[inst] + 1];
+  d->actuator_force[s->actuator] = d->plugin_state[m->plugin_stateadr[inst] + s->force_adr];
+}
+
+/* The instrument's part of a step (x: the slots after the ring): the sensor noise the
+ * servo reads now is x[X_NOISE] (returned), the next one drawn; the amplifier's noise
+ * drawn into *amp. */
+static double servo_noises(const servo_data* s, mjtNum* x, double* amp) {
+  double z[2] = {0.0, 0.0};
+  const double now = x[X_NOISE];
+  const int n = (s->sensor_sigma > 0) + (s->amp_sigma > 0);
+  if (n) {
+    uint64_t ctr = (uint64_t)x[X_CTR];
+    afm_normal_fill(s->seed, &ctr, n, z);
+    x[X_CTR] = (double)ctr;
+  }
+  if (s->sensor_sigma > 0) x[X_NOISE] = afm_lowpass_noise(now, s->sensor_keep, s->sensor_sigma, z[0]);
+  *amp = s->amp_sigma > 0 ? s->amp_sigma * z[n - 1] : 0.0;
+  return now;
 }
 
 static void servo_advance(const mjModel* m, mjData* d, int inst) {
   const servo_data* s = (const servo_data*)d->plugin_data[inst];
   mjtNum* st = d->plugin_state + m->plugin_stateadr[inst];
+  mjtNum* x = s->extra ? st + s->extra : NULL;
   const int nring = s->ndelay + 1;
   int w = (int)st[2];
   double u = d->ctrl[s->actuator];
@@ -85,22 +206,57 @@ static void servo_advance(const mjModel* m, mjData* d, int inst) {
     const mjtNum* r = m->actuator_ctrlrange + 2 * s->actuator;
     u = u < r[0] ? r[0] : (u > r[1] ? r[1] : u);
   }
+  if (s->dac_lsb > 0) u = afm_quantise(u, s->lo, s->dac_lsb);
   st[3 + w] = u;                                   /* newest command */
   double r_delayed = st[3 + (w + 1) % nring];      /* the one ndelay steps old */
-  double e = r_delayed - d->actuator_length[s->actuator];
-  st[0] += e * m->opt.timestep;
-  double target = s->kp * e + s->ki * st[0];
+  double amp = 0.0, target;
+  if (s->open) {
+    if (x) servo_noises(s, x, &amp);
+    target = s->stiffness * r_delayed;
+  } else {
+    double e = r_delayed - d->actuator_length[s->actuator];
+    if (x) e -= servo_noises(s, x, &amp);
+    st[0] += e * m->opt.timestep;
+    target = s->kp * e + s->ki * st[0];
+  }
   st[1] = s->lag * st[1] + (1.0 - s->lag) * target; /* exact first-order lag, held input */
+  if (s->force_adr != 1) {  /* the amplifier's noise, the piezo */
+    const double v = st[1] / s->stiffness + amp;
+    x[X_FORCE] = s->stiffness * afm_piezo_step(&s->piezo, v, x + X_PLAY,
+                                               x + X_PLAY + s->piezo.nplay);
+  }
   st[2] = (double)((w + 1) % nring);
 }
 
-void afm_servo_hold(const mjModel* m, mjData* d, int inst, double force, double z) {
+int afm_servo_instance(const mjModel* m, int actuator) {
+  int slot = -1;
+  mjp_getPlugin("afmsim.stage_servo", &slot);
+  const int inst = m->actuator_plugin[actuator];
+  return inst >= 0 && m->plugin[inst] == slot ? inst : -1;
+}
+
+double afm_servo_hold(const mjModel* m, mjData* d, int inst, double stiffness, double z) {
   const servo_data* s = (const servo_data*)d->plugin_data[inst];
   mjtNum* st = d->plugin_state + m->plugin_stateadr[inst];
-  st[0] = s->ki > 0 ? force / s->ki : 0.0;  /* the integral that gives force */
+  const double zq = s->dac_lsb > 0 ? afm_quantise(z, s->lo, s->dac_lsb) : z;
+  const double force = stiffness * zq;      /* the flexure's force at the rest position */
+  st[0] = !s->open && s->ki > 0 ? force / s->ki : 0.0;  /* the integral that gives it */
   st[1] = force;                             /* the amplifier settled on it */
   st[2] = 0.0;
-  for (int i = 0; i < s->ndelay + 1; i++) st[3 + i] = z;  /* the latency line full of z */
+  for (int i = 0; i < s->ndelay + 1; i++) st[3 + i] = zq;  /* the latency line full of z */
+  if (s->extra) {  /* the piezo at rest under the drive that gives it */
+    mjtNum* x = st + s->extra;
+    x[X_FORCE] = force;
+    afm_piezo_rest(&s->piezo, force / s->stiffness, x + X_PLAY, x + X_PLAY + s->piezo.nplay);
+  }
+  return zq;
+}
+
+double afm_servo_reading(const mjModel* m, const mjData* d, int inst, double y) {
+  const servo_data* s = (const servo_data*)d->plugin_data[inst];
+  if (s->sensor_sigma > 0) y += d->plugin_state[m->plugin_stateadr[inst] + s->extra + X_NOISE];
+  if (s->adc_lsb > 0) y = afm_quantise(fmin(fmax(y, s->lo), s->hi), s->lo, s->adc_lsb);
+  return y;
 }
 
 void afm_servo_register(void) {
@@ -129,5 +285,15 @@ int afm_servo_check_state(const void* data, const mjtNum* st, int nstate, char* 
     return afm_bad_state(msg, n,
                          "stage servo state: the ring index %g is not a whole number in [0, %d]",
                          st[2], sv->ndelay);
+  if (sv->extra && !afm_whole_in(st[sv->extra + X_CTR], 0, 9007199254740992.0))
+    return afm_bad_state(msg, n,
+                         "stage servo state: the noise counter %g is not a whole number in "
+                         "[0, 2^53]", st[sv->extra + X_CTR]);
   return 0;
+}
+
+/* The parameter table (afm_servo_params.h) for hosts: row i, or NULL past its end. */
+const afm_probe_param_row* afmsim_servo_param(int i) {
+  static const afm_probe_param_row rows[] = {AFM_SERVO_PARAMS(AFM_PARAM_ROW)};
+  return (i >= 0 && i < (int)(sizeof(rows) / sizeof(rows[0]))) ? &rows[i] : NULL;
 }
