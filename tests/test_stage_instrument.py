@@ -175,3 +175,63 @@ def test_stage_table_and_overrides():
         Plant(stage={"creep_ratio": 0.02, "creep_time_min": 1, "creep_time_max": 0.5})
     with pytest.raises(ValueError, match="hysteresis_ratio=0.1 must be < 0"):
         Plant(stage={"hysteresis_ratio": 0.1, "hysteresis_operators": 1})
+
+
+def codes(v, lsb, lo=0.0):
+    """v in steps of lsb from lo (the travel's start)."""
+    return (np.asarray(v) - lo) / lsb
+
+
+def uniform_checks(err, lsb, what):
+    """err against the uniform error of a converter of step lsb: within +-lsb / 2, its
+    variance lsb^2 / 12 (the estimate's relative spread is 0.894 / sqrt(n) for a uniform
+    variable: 4 sigma), and Kolmogorov-Smirnov's test at the 0.1 % level."""
+    from scipy import stats
+
+    n = err.size
+    assert np.all(np.abs(err) <= lsb / 2 * (1 + 1e-9)), what
+    assert np.var(err) / (lsb**2 / 12) == pytest.approx(1, abs=4 * 0.894 / np.sqrt(n)), what
+    assert stats.kstest(err / lsb, stats.uniform(-0.5, 1).cdf).pvalue > 1e-3, what
+
+
+def test_dac_quantises_the_command():
+    """dac_bits: the stage follows the command rounded to the DAC's codes (the same
+    positions, bit for bit, as a stage without a DAC given the rounded commands), it
+    settles on the codes, and the settled position's error is uniform over one step."""
+    bits = 8
+    lsb = 20e-6 / (2**bits - 1)  # the actuator's ctrlrange, both ends codes
+    z = np.random.default_rng(0).uniform(0.5e-6, 4e-6, 80)
+    dac, plain = Plant(stage={"dac_bits": bits}), Plant()
+    q = np.round(z / lsb) * lsb
+    assert dac.reset(z[0]).stage_z_m == q[0]  # the hold rests where the command lands
+    plain.reset(q[0])
+    settled = []
+    for zi, qi in zip(z, q, strict=True):
+        a = [dac.step(zi).stage_z_m for _ in range(100)]
+        b = [plain.step(qi).stage_z_m for _ in range(100)]
+        assert a == b
+        settled.append(a[-1])
+    # after 100 ticks (20 ms) the stage is within 1e-4 of a step (<= 45 codes) of its end
+    k = codes(settled, lsb)
+    assert np.all(np.abs(k - np.round(k)) < 0.01)
+    assert len(set(np.round(k))) > 20
+    uniform_checks(np.asarray(settled) - z, lsb, "DAC error")
+
+
+def test_adc_quantises_the_reported_sensor():
+    """sensor_adc_bits: the reported stage_z is on the ADC's codes over the travel, its
+    error against the true position uniform over one step (a slow ramp across 180
+    codes)."""
+    bits = 10
+    lsb = 20e-6 / (2**bits - 1)
+    plant = Plant(stage={"sensor_adc_bits": bits})
+    j = plant.model.joint("stage_z").qposadr[0]
+    plant.reset(0.5e-6)
+    rep, true = [], []
+    for z in np.linspace(0.5e-6, 4e-6, 5000):
+        rep.append(plant.step(z).stage_z_m)
+        true.append(plant.data.qpos[j])
+    k = codes(rep, lsb)
+    assert np.all(np.abs(k - np.round(k)) < 1e-6)
+    assert np.unique(np.diff(np.unique(np.round(k)))).tolist() == [1.0]  # every code seen
+    uniform_checks(np.asarray(rep) - np.asarray(true), lsb, "ADC error")
