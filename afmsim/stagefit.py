@@ -11,6 +11,7 @@ fit runs MuJoCo itself on a model of the stage alone.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 
 import mujoco
@@ -64,7 +65,7 @@ _STAGE_ONLY = """
         <config key="kp" value="{kp!r}"/>
         <config key="ki" value="{ki!r}"/>
         <config key="tau" value="{tau!r}"/>
-        <config key="delay" value="{delay!r}"/>
+        <config key="delay" value="{delay!r}"/>{extra}
       </instance>
     </plugin>
   </extension>
@@ -75,19 +76,29 @@ _STAGE_ONLY = """
     </body>
   </worldbody>
   <actuator>
-    <plugin name="stage_z" plugin="afmsim.stage_servo" instance="zservo" joint="stage_z"/>
+    <plugin name="stage_z" plugin="afmsim.stage_servo" instance="zservo" joint="stage_z"{range}/>
   </actuator>
 </mujoco>
 """
 
 
-def stage_only(p: StageParams, timestep_s: float) -> mujoco.MjModel:
-    """A model of the z-stage alone, with the same MuJoCo elements as the plant."""
+def stage_only(p: StageParams, timestep_s: float, servo: Mapping[str, str] | None = None,
+               travel_m: tuple[float, float] | None = None) -> mujoco.MjModel:
+    """A model of the z-stage alone, with the same MuJoCo elements as the plant; servo:
+    attributes of its electronics (config strings, e.g. the plant's servo_config()) beside
+    or instead of p's kp, ki, tau and delay; travel_m: the actuator's ctrlrange (m; default
+    none)."""
     _native.load_plugin()
     v = {k: float(x) for k, x in asdict(p).items()}
+    own = {"kp": "kp_n_m", "ki": "ki_n_m_s", "tau": "tau_s", "delay": "delay_s"}
+    v |= {own[k]: float(x) for k, x in (servo or {}).items() if k in own}
+    extra = "".join(f'\n        <config key="{k}" value="{x}"/>'
+                    for k, x in (servo or {}).items() if k not in own)
+    rng = f' ctrlrange="{travel_m[0]!r} {travel_m[1]!r}"' if travel_m else ""
     xml = _STAGE_ONLY.format(timestep=float(timestep_s), kp=v["kp_n_m"], ki=v["ki_n_m_s"],
                              tau=v["tau_s"], delay=v["delay_s"], mass=v["mass_kg"],
-                             k=v["stiffness_n_m"], c=v["damping_n_s_m"])
+                             k=v["stiffness_n_m"], c=v["damping_n_s_m"], extra=extra,
+                             range=rng)
     return mujoco.MjModel.from_xml_string(xml)
 
 

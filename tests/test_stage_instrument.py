@@ -116,28 +116,24 @@ def test_white_sensor_noise_at_the_step_rate():
 
 
 def test_amplifier_noise_as_free_stroke_on_the_open_stage():
-    """The amplifier's noise on the open stage: the position's PSD is its density times
-    |G|^2, G the flexure's response to the stroke (identified from a one-step pulse of
-    the same plant, with no amplifier lag or latency in the way)."""
+    """The amplifier's noise on the open stage (alone, read at every MuJoCo step): the
+    position's PSD is the noise's density times |G|^2, G the flexure's response to the
+    stroke (identified from a one-step command pulse of the same stage with no amplifier
+    lag or latency, where the noise enters: after the amplifier)."""
     density = 5e-12
-    cfg = {"servo": "open", "tau": 0, "delay": 0}
-    plant = Plant(stage=cfg | {"amplifier_noise_density": density, "seed": 5})
-    plant.reset(Z0)
-    _, true = record(plant, 12000)
-    probe = Plant(stage=cfg)
-    probe.reset(Z0)
-    m, d, act = probe.model, probe.data, probe.actuators["stage_z"]
-    j = m.joint("stage_z").qposadr[0]
-    g = np.empty(F50.size)
-    for k in range(g.size):
-        g[k] = (d.qpos[j] - Z0) / 1e-9
-        d.ctrl[act] = Z0 + (1e-9 if k == 0 else 0.0)
-        mujoco.mj_step(m, d)
-    sy = decimated(np.abs(np.fft.fft(g)) ** 2 * density**2 / 2)
-    bands = ((20, 300), (300, 700), (700, 1500))
-    for (lo, hi), (r, tol) in zip(bands, band_ratio(true - true.mean(), on_grid(sy), bands),
-                                  strict=True):
-        assert abs(r - 1) < tol, f"open stage {lo}-{hi} Hz: PSD {r:.3f} of |G|^2 S_a"
+    cfg = {"servo": "open", "tau": "0", "delay": "0"}
+    # at rest at the bottom of the travel, where the stage alone starts
+    y = drive(*stage_alone(Plant(), cfg | {"amplifier_noise_density": str(density),
+                                            "seed": "5"}), np.zeros(2**16))[SKIP:]
+    g = drive(*stage_alone(Plant(), cfg), np.r_[1e-9, np.zeros(F50.size - 1)])
+    response = np.abs(np.fft.fft(g / 1e-9)) ** 2  # 1 Hz grid over the step rate
+    bands = ((20, 300), (300, 700), (700, 1500), (1500, 5000))
+    f, p = signal.welch(y - y.mean(), fs=1 / H, nperseg=4096)
+    k = 2 * y.size // 4096 - 1
+    for lo, hi in bands:
+        s = (f >= lo) & (f < hi)
+        r = np.mean(p[s] / (density**2 * np.interp(f[s], F50, response)))
+        assert abs(r - 1) < 4 * np.sqrt(1.06 / (k * s.sum() / 2)), f"{lo}-{hi} Hz: {r:.3f}"
 
 
 def test_noise_is_seeded_and_restored_with_the_state():
@@ -235,3 +231,160 @@ def test_adc_quantises_the_reported_sensor():
     assert np.all(np.abs(k - np.round(k)) < 1e-6)
     assert np.unique(np.diff(np.unique(np.round(k)))).tolist() == [1.0]  # every code seen
     uniform_checks(np.asarray(rep) - np.asarray(true), lsb, "ADC error")
+
+
+TRAVEL = (0.0, 20e-6)  # the default stage's ctrlrange
+
+
+def stage_alone(plant, servo):
+    """The plant's stage alone (no probe, so the full travel is free) with these
+    electronics' attributes, and its data."""
+    m = stagefit.stage_only(stagefit.from_plant(plant), H, servo, TRAVEL)
+    return m, mujoco.MjData(m)
+
+
+def drive(model, data, command):
+    """The position after each MuJoCo step under the command (one value a step)."""
+    y = np.empty(command.size)
+    for k, u in enumerate(command):
+        data.ctrl[0] = u
+        mujoco.mj_step(model, data)
+        y[k] = data.qpos[0]
+    return y
+
+
+def pi_loop(amplitude, ratio, n, half=10e-6):
+    """The Prandtl-Ishlinskii loop's closed form for a symmetric cycle of the given
+    amplitude (m) after its extremes wiped the operators' memory (afm_piezo.h: thresholds
+    r_i = i half / n, weights w0 and w such that a full-travel cycle spans the travel and
+    opens by ratio of it at its middle): its largest width (at the middle), its area, its
+    span. Operator i opens its own loop, a parallelogram, only where r_i < amplitude."""
+    r = np.arange(n) * half / n
+    width_units = 2 * np.minimum(r[1:], half - r[1:]).sum()
+    w = 2 * ratio * half / width_units
+    weights = np.r_[1 - w * (half - r[1:]).sum() / half, np.full(n - 1, w)]
+    a = np.maximum(amplitude - r, 0)
+    width = np.sum(weights * 2 * (a - np.maximum(amplitude - 2 * r, 0)))
+    return width, np.sum(weights * 4 * r * a), np.sum(weights * 2 * a)
+
+
+def loop_of(v, y):
+    """The loop y(v) of one cycle: its width at the middle of v's range, its area, its
+    turning points (each branch ordered by v)."""
+    up = np.gradient(v) > 0
+    mid = 0.5 * (v.min() + v.max())
+    branch = [np.interp(mid, *(lambda i: (v[s][i], y[s][i]))(np.argsort(v[s])))
+              for s in (up, ~up)]
+    return branch[1] - branch[0], abs(np.trapezoid(y, v)), y.min(), y.max()
+
+
+@pytest.mark.parametrize("amplitude", [10e-6, 5e-6])
+def test_hysteresis_loop_of_the_open_stage_is_the_model_closed_form(amplitude):
+    """A 1 Hz symmetric triangle on the open stage: the loop of position against the
+    command (lagged by the stage's first moment, latency + amplifier lag + c / k) has the
+    closed form's width, area and (full travel) turning points. The stage's dynamics
+    beyond that lag leave errors below the lag's own size, the ramp's rate times it."""
+    ratio, n = 0.15, 7
+    plant = Plant()
+    sp = stagefit.from_plant(plant)
+    model, data = stage_alone(plant, {"servo": "open", "hysteresis_ratio": str(ratio),
+                                      "hysteresis_operators": str(n)})
+    centre, per = 10e-6, int(round(1 / H))
+    t = np.arange(2 * per) * H
+    phase = np.abs(1 - 2 * (t % 1.0))  # 1 -> 0 -> 1: from the bottom, a cycle a second
+    command = centre + amplitude * (1 - 2 * phase)
+    # from rest at the bottom of the travel (every operator's memory wiped there) up to
+    # the cycle's bottom, then two cycles
+    y = drive(model, data, np.r_[np.linspace(0, centre - amplitude, per // 2), command])
+    y = y[per // 2 + per: per // 2 + 2 * per]  # the second cycle
+    lag = sp.delay_s + sp.tau_s + sp.damping_n_s_m / sp.stiffness_n_m
+    v = np.interp(t[per:] - lag, t, command)
+    tol = 4 * amplitude * lag  # the ramp's rate (4 A a second) times the lag
+    width, area, lo, hi = loop_of(v, y)
+    w0, a0, span = pi_loop(amplitude, ratio, n)
+    assert width == pytest.approx(w0, abs=tol)
+    assert area == pytest.approx(a0, abs=tol * 2 * amplitude)
+    assert hi - lo == pytest.approx(span, abs=tol)
+    if amplitude == 10e-6:  # the full-travel cycle spans the travel, its width ratio of it
+        assert (lo, hi) == pytest.approx(TRAVEL, abs=tol)
+        assert w0 == pytest.approx(ratio * 20e-6)
+
+
+def test_creep_of_the_open_stage_is_logarithmic_over_two_decades():
+    """A step on the open stage creeps as x(t) = x(t_min) (1 + creep_ratio log10(t /
+    t_min)) from t_min = 10 ms to t_max = 1 s (time from the step's arrival at the piezo,
+    the stage's first moment after the command); the Kelvin chain's ripple and its ends
+    keep it within 0.3 % of a decade's creep (afm_piezo.h), the lag's residual adds less."""
+    ratio, tmin, tmax = 0.02, 0.01, 1.0
+    plant = Plant()
+    sp = stagefit.from_plant(plant)
+    model, data = stage_alone(plant, {"servo": "open", "creep_ratio": str(ratio),
+                                      "creep_time_min": str(tmin),
+                                      "creep_time_max": str(tmax)})
+    y = drive(model, data, np.full(int(round(1.01 / H)), 10e-6))
+    t = np.arange(1, y.size + 1) * H
+    lag = sp.delay_s + sp.tau_s + sp.damping_n_s_m / sp.stiffness_n_m
+    tt = np.logspace(np.log10(tmin), np.log10(tmax), 40)
+    x = np.interp(tt + lag, t, y)
+    law = 1 + ratio * np.log10(tt / tmin)
+    assert np.max(np.abs(x / x[0] - law)) < 0.01 * ratio
+    assert x[-1] / x[0] - 1 == pytest.approx(2 * ratio, rel=0.01)  # two decades
+
+
+def fundamental(x, t, f0, start):
+    """The complex amplitude at f0 of x over the whole cycles from index start, a
+    quadratic trend (the slowest Kelvin elements' start) removed."""
+    tt, xx = t[start:], x[start:]
+    xx = xx - np.polyval(np.polyfit(tt, xx, 2), tt)
+    return 2 * np.mean(xx * np.exp(-2j * np.pi * f0 * tt))
+
+
+def test_the_closed_stage_reduces_creep_and_hysteresis_by_its_sensitivity():
+    """A 5 Hz sine on the open and the closed stage, each with and without the effect:
+    at the input's frequency the closed stage's error (against itself without it) is the
+    open stage's times S = 1 / (1 + L N), the sensitivity of its loop with the piezo in
+    it (N: the effect's gain at f0 on the open stage, L = T / (1 - T) from the linear
+    closed stage), and times T / M, the drive the servo gives the piezo relative to the
+    command (M: the linear open stage). Creep is linear: to 2 % (the window's start
+    transient); hysteresis to first order: the servo's correction changes the drive the
+    piezo sees by the order of the hysteresis, which changes its gain N as much, so to
+    hysteresis_ratio."""
+    plant = Plant()
+    f0, per, ncyc = 5.0, int(round(1 / (5.0 * H))), 5
+    t = np.arange(ncyc * per) * H
+    command = 10e-6 + 3e-6 * np.sin(2 * np.pi * f0 * t)
+    start = (ncyc - 3) * per
+    delay = stagefit.from_plant(plant).delay_s
+    r = fundamental(command, t, f0, start) * np.exp(-2j * np.pi * f0 * delay)
+
+    def run(servo):
+        return fundamental(drive(*stage_alone(plant, servo), command), t, f0, start)
+
+    closed_lin, open_lin = run({}), run({"servo": "open"})
+    tc, m = closed_lin / r, open_lin / r
+    loop = tc / (1 - tc)
+    assert abs(1 - tc) < 0.1  # 5 Hz lies well inside the stage's bandwidth
+    effects = {"creep": ({"creep_ratio": "0.02", "creep_time_min": "0.01",
+                          "creep_time_max": "1"}, 0.02),
+               "hysteresis": ({"hysteresis_ratio": "0.05", "hysteresis_operators": "7"},
+                              0.05)}
+    for name, (cfg, tol) in effects.items():
+        open_eff, closed_eff = run({"servo": "open"} | cfg), run(cfg)
+        gain = open_eff / open_lin
+        predicted = (open_eff - open_lin) * tc / (m * (1 + loop * gain))
+        assert abs((closed_eff - closed_lin) / predicted - 1) < tol, name
+        assert abs(closed_eff - closed_lin) < 0.1 * abs(open_eff - open_lin), name
+
+
+@pytest.mark.parametrize("servo", ["closed", "open"])
+def test_the_hold_is_at_rest_with_hysteresis_and_creep(servo):
+    """Plant.reset(z) puts the piezo's operators and Kelvin elements in the state at rest
+    that gives the stroke z: held at z, the stage does not move (a creeping or hysteretic
+    piezo started from any other state would drift by up to the creep or the loop's
+    width, micrometres here)."""
+    plant = Plant(stage={"servo": servo, "hysteresis_ratio": 0.1, "hysteresis_operators": 9,
+                         "creep_ratio": 0.02, "creep_time_min": 0.01, "creep_time_max": 10})
+    for z in (3e-6, 7.5e-6):
+        assert plant.reset(z).stage_z_m == z
+        y = np.array([plant.step(z).stage_z_m for _ in range(100)])
+        assert np.max(np.abs(y - z)) < 1e-18, (servo, z)  # rounding: 1e-21 m measured
