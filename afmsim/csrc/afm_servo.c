@@ -45,18 +45,27 @@ typedef struct {
   int nstate;
 } servo_data;
 
-static int parse_numbers(const mjModel* m, int inst, servo_data* s, double v[8]) {
-  static const char* const keys[8] = {"sensor_noise_density", "sensor_bandwidth",
-                                      "amplifier_noise_density", "dac_bits",
-                                      "sensor_adc_bits", "hysteresis_ratio",
-                                      "hysteresis_operators", "seed"};
-  for (int i = 0; i < 8; i++)
-    if (afm_cfg_double(m, inst, keys[i], 0.0, &v[i])) return -1;
+/* the instrument's numbers as the MJCF gives them (0 where it leaves one out) */
+typedef struct {
+  double sensor_density, sensor_bandwidth, amp_density, dac_bits, adc_bits;
+  double hyst_ratio, hyst_operators, creep_ratio, creep_min, creep_max, seed;
+} servo_cfg;
+
+static int parse_numbers(const mjModel* m, int inst, servo_data* s, servo_cfg* c) {
+  struct { const char* key; double* out; } keys[] = {
+      {"sensor_noise_density", &c->sensor_density}, {"sensor_bandwidth", &c->sensor_bandwidth},
+      {"amplifier_noise_density", &c->amp_density}, {"dac_bits", &c->dac_bits},
+      {"sensor_adc_bits", &c->adc_bits}, {"hysteresis_ratio", &c->hyst_ratio},
+      {"hysteresis_operators", &c->hyst_operators}, {"creep_ratio", &c->creep_ratio},
+      {"creep_time_min", &c->creep_min}, {"creep_time_max", &c->creep_max},
+      {"seed", &c->seed}};
+  for (size_t i = 0; i < sizeof(keys) / sizeof(keys[0]); i++)
+    if (afm_cfg_double(m, inst, keys[i].key, 0.0, keys[i].out)) return -1;
   const char* mode = mj_getPluginConfig(m, inst, "servo");
   if (!mode || !mode[0] || !strcmp(mode, "closed")) s->open = 0;
   else if (!strcmp(mode, "open")) s->open = 1;
   else FAIL("afmsim.stage_servo: servo='%s' is not one of closed, open", mode);
-  s->seed = (uint64_t)v[7] ^ SERVO_SEED_SALT;
+  s->seed = (uint64_t)c->seed ^ SERVO_SEED_SALT;
   return 0;
 }
 
@@ -74,36 +83,33 @@ static int find_actuator(const mjModel* m, int inst, servo_data* s) {
   return 0;
 }
 
-/* the converters, the noises, the piezo (v: parse_numbers' values); compiled: whether
+/* the converters, the noises, the piezo (c: parse_numbers' values); compiled: whether
  * the model's actuator arrays are filled in (not yet when MuJoCo asks for the state's
  * size, which depends on none of them) */
-static int parse_instrument(const mjModel* m, int inst, servo_data* s, const double v[8],
+static int parse_instrument(const mjModel* m, servo_data* s, const servo_cfg* c,
                             int compiled) {
   const double h = m->opt.timestep;
   const int ranged = m->actuator_ctrllimited[s->actuator] && s->hi > s->lo;
-  if (compiled && (v[3] > 0 || v[4] > 0 || v[5] > 0) && !ranged)
+  if (compiled && (c->dac_bits > 0 || c->adc_bits > 0 || c->hyst_ratio > 0) && !ranged)
     FAIL("afmsim.stage_servo: dac_bits, sensor_adc_bits and hysteresis_ratio need the "
          "actuator's ctrlrange (the travel)");
-  s->dac_lsb = afm_converter_lsb((int)v[3], s->lo, s->hi);
-  s->adc_lsb = afm_converter_lsb((int)v[4], s->lo, s->hi);
-  s->sensor_sigma = v[0] / sqrt(2.0 * h);
-  s->sensor_keep = v[1] > 0.0 ? exp(-2.0 * M_PI * v[1] * h) : 0.0;
-  s->amp_sigma = v[2] / sqrt(2.0 * h);
-  if (afm_piezo_hysteresis(&s->piezo, v[5], (int)v[6], s->lo, s->hi))
+  s->dac_lsb = afm_converter_lsb((int)c->dac_bits, s->lo, s->hi);
+  s->adc_lsb = afm_converter_lsb((int)c->adc_bits, s->lo, s->hi);
+  s->sensor_sigma = c->sensor_density / sqrt(2.0 * h);
+  s->sensor_keep = c->sensor_bandwidth > 0.0 ? exp(-2.0 * M_PI * c->sensor_bandwidth * h) : 0.0;
+  s->amp_sigma = c->amp_density / sqrt(2.0 * h);
+  const int nop = (int)c->hyst_operators;
+  if (afm_piezo_hysteresis(&s->piezo, c->hyst_ratio, nop, s->lo, s->hi))
     FAIL("afmsim.stage_servo: hysteresis_ratio=%g must be < %g with "
-         "hysteresis_operators=%d (at least 2)", v[5], afm_hysteresis_max_ratio((int)v[6]),
-         (int)v[6]);
-  double creep, tmin, tmax;
-  if (afm_cfg_double(m, inst, "creep_ratio", 0.0, &creep) ||
-      afm_cfg_double(m, inst, "creep_time_min", 0.0, &tmin) ||
-      afm_cfg_double(m, inst, "creep_time_max", 0.0, &tmax))
-    return -1;
-  if (creep > 0.0 && !(tmin > 0.0 && tmax > tmin && tmax <= 1e9 * tmin))
+         "hysteresis_operators=%d (at least 2)", c->hyst_ratio, afm_hysteresis_max_ratio(nop),
+         nop);
+  const double r = c->creep_ratio, t0 = c->creep_min, t1 = c->creep_max;
+  if (r > 0.0 && !(t0 > 0.0 && t1 > t0 && t1 <= 1e9 * t0))
     FAIL("afmsim.stage_servo: creep_ratio=%g needs 0 < creep_time_min < creep_time_max <= "
-         "1e9 creep_time_min (got %g, %g s)", creep, tmin, tmax);
-  if (afm_piezo_creep(&s->piezo, creep, tmin, tmax, h))
+         "1e9 creep_time_min (got %g, %g s)", r, t0, t1);
+  if (afm_piezo_creep(&s->piezo, r, t0, t1, h))
     FAIL("afmsim.stage_servo: creep_ratio=%g over %g .. %g s leaves no instantaneous "
-         "stroke: lower it", creep, tmin, tmax);
+         "stroke: lower it", r, t0, t1);
   if (compiled && (s->open || s->piezo.nplay || s->piezo.nkelvin || s->amp_sigma > 0) &&
       !(s->stiffness > 0))
     FAIL("afmsim.stage_servo: servo open, amplifier noise, hysteresis and creep need the "
@@ -112,12 +118,13 @@ static int parse_instrument(const mjModel* m, int inst, servo_data* s, const dou
 }
 
 static int servo_parse(const mjModel* m, int inst, servo_data* s, int compiled) {
-  double delay, v[8];
+  double delay;
+  servo_cfg c;
   memset(s, 0, sizeof(*s));
   if (afm_check_table(m, inst, afmsim_servo_param, "afmsim.stage_servo") ||
       afm_cfg_double(m, inst, "kp", 0.0, &s->kp) || afm_cfg_double(m, inst, "ki", 0.0, &s->ki) ||
       afm_cfg_double(m, inst, "tau", 0.0, &s->tau) || afm_cfg_double(m, inst, "delay", 0.0, &delay) ||
-      parse_numbers(m, inst, s, v))
+      parse_numbers(m, inst, s, &c))
     return -1;
   double steps = delay / m->opt.timestep;
   s->ndelay = (int)llround(steps);
@@ -125,7 +132,7 @@ static int servo_parse(const mjModel* m, int inst, servo_data* s, int compiled) 
     FAIL("afmsim.stage_servo: delay=%g s must be a whole number of timesteps (%g s)",
          delay, m->opt.timestep);
   s->lag = s->tau > 0.0 ? exp(-m->opt.timestep / s->tau) : 0.0;
-  if (find_actuator(m, inst, s) || parse_instrument(m, inst, s, v, compiled)) return -1;
+  if (find_actuator(m, inst, s) || parse_instrument(m, s, &c, compiled)) return -1;
   const int base = 3 + s->ndelay + 1;
   const int extra = s->sensor_sigma > 0 || s->amp_sigma > 0 || s->piezo.nplay ||
                     s->piezo.nkelvin;
@@ -228,9 +235,12 @@ static void servo_advance(const mjModel* m, mjData* d, int inst) {
   st[2] = (double)((w + 1) % nring);
 }
 
+/* the plugin's slot, set once as the library registers it (before any model loads) */
+static int servo_slot = -1;
+
 int afm_servo_instance(const mjModel* m, int actuator) {
-  int slot = -1;
-  mjp_getPlugin("afmsim.stage_servo", &slot);
+  int slot = servo_slot;
+  if (slot < 0) mjp_getPlugin("afmsim.stage_servo", &slot);
   const int inst = m->actuator_plugin[actuator];
   return inst >= 0 && m->plugin[inst] == slot ? inst : -1;
 }
@@ -273,7 +283,7 @@ void afm_servo_register(void) {
   q.reset = servo_reset;
   q.compute = servo_compute;
   q.advance = servo_advance;
-  mjp_registerPlugin(&q);
+  servo_slot = mjp_registerPlugin(&q);
 }
 
 int afm_servo_check_state(const void* data, const mjtNum* st, int nstate, char* msg, int n) {
