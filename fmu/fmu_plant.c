@@ -138,41 +138,6 @@ static char* read_file(const char* path, size_t* n) {
   return buf;
 }
 
-static char* splice(const char* xml, size_t head, size_t cut, const char* text) {
-  size_t nt = strlen(text), tail = strlen(xml + head + cut);
-  char* out = (char*)malloc(head + nt + tail + 1);
-  if (!out) return NULL;
-  memcpy(out, xml, head);
-  memcpy(out + head, text, nt);
-  memcpy(out + head + nt, xml + head + cut, tail + 1);
-  return out;
-}
-
-/* Set the value="..." of <config key="key"> inside the probe instance of xml, adding the
- * element where the MJCF leaves the key out. Returns a new string, or NULL when the
- * instance is not there (or out of memory). */
-static char* xml_set_config(const char* xml, const char* key, const char* value) {
-  const char* inst = strstr(xml, "<instance name=\"probe\"");
-  const char* open_end = inst ? strchr(inst, '>') : NULL;
-  if (!open_end) return NULL;
-  const char* end = strstr(inst, "</instance>");
-  char pat[96];
-  snprintf(pat, sizeof(pat), "key=\"%s\"", key);
-  const char* k = strstr(inst, pat);
-  if (!k || (end && k > end)) {
-    char element[256];
-    snprintf(element, sizeof(element), "<config key=\"%s\" value=\"%s\"/>", key, value);
-    return splice(xml, (size_t)(open_end + 1 - xml), 0, element);
-  }
-  const char* tag_end = strstr(k, "/>");
-  const char* v = strstr(k, "value=\"");
-  if (!v || !tag_end || v > tag_end) return NULL;
-  v += strlen("value=\"");
-  const char* q = strchr(v, '"');
-  if (!q) return NULL;
-  return splice(xml, (size_t)(v - xml), (size_t)(q - v), value);
-}
-
 typedef struct {
   const char* xml;
   mjModel* model;
@@ -203,32 +168,6 @@ static int cfg_number(const mjModel* m, int inst, const char* key, double* out) 
   return end == s ? -1 : 0;
 }
 
-/* The Float64 parameters' start values: the MJCF's, or 0 where it leaves a row to the
- * plugin's own default, which only a row that cannot be 0 may (else 0 would be two things). */
-static int read_parameters(afm_model* p, const mjModel* m, int inst) {
-  settings* s = &p->defaults;
-  for (int i = 0; i < NPAR; i++) {
-    const afm_probe_param_row* r = afmsim_probe_param(i);
-    if (afm_fmu_is_choice(i)) {  /* the plugin's default is the first choice */
-      const char* c = mj_getPluginConfig(m, inst, r->name);
-      if (c && *c) snprintf(s->choice[i], AFM_CHOICE_LEN, "%s", c);
-      else snprintf(s->choice[i], AFM_CHOICE_LEN, "%.*s", (int)strcspn(r->choices, " "),
-                    r->choices);
-      continue;
-    }
-    if (!afm_fmu_is_parameter(i)) continue;
-    s->given[i] = !cfg_number(m, inst, r->name, &s->par[i]);
-    if (s->given[i]) continue;
-    s->par[i] = 0.0;
-    if (!(r->lower > 0 || (r->lower == 0 && r->lower_open))) {
-      logf_(p, AFM_ERROR, "resources/afm.xml: probe config '%s' is missing (0 is one of its "
-            "values, so the parameter's start cannot stand for the plugin's default)", r->name);
-      return AFM_ERROR;
-    }
-  }
-  return AFM_OK;
-}
-
 /* Read the parameter start values and the command ranges from the compiled MJCF. */
 static int read_defaults(afm_model* p, const mjModel* m) {
   int inst = mj_name2id(m, mjOBJ_PLUGIN, "probe");
@@ -237,11 +176,8 @@ static int read_defaults(afm_model* p, const mjModel* m) {
     return AFM_ERROR;
   }
   settings* s = &p->defaults;
-  if (read_parameters(p, m, inst)) return AFM_ERROR;
+  if (afm_param_read(p, m) != AFM_OK) return AFM_ERROR;
   snprintf(s->sample, sizeof(s->sample), "grating");
-  double seed = 0;
-  if (cfg_number(m, inst, "seed", &seed)) seed = 0;
-  s->seed = (int)seed;
   if (cfg_number(m, inst, "free_amplitude", &s->in[3])) {
     logf_(p, AFM_ERROR, "resources/afm.xml: probe config 'free_amplitude' is missing");
     return AFM_ERROR;
@@ -331,38 +267,19 @@ void afm_model_free(afm_model* p) {
   free(p);
 }
 
-/* Set key to value in *xml (replaced by the new string); AFM_ERROR where it cannot. */
-static int put(afm_model* p, char** xml, const char* key, const char* value) {
-  char* next = xml_set_config(*xml, key, value);
-  free(*xml);
-  *xml = next;
-  if (!next) logf_(p, AFM_ERROR, "resources/afm.xml has no afmsim.probe instance 'probe'");
-  return next ? AFM_OK : AFM_ERROR;
-}
-
-/* The MJCF with the parameters set so far: each Float64 the MJCF sets or that is given a
- * value (a 0 the MJCF leaves out stays the plugin's default), the strings, the seed and
- * the drive. NULL (logged) where it cannot be made. */
+/* The MJCF with the parameters set so far (the tables' rows, fmu_plant_params.c) and the
+ * drive. NULL (logged) where it cannot be made. */
 static char* configured_xml(afm_model* p) {
   char value[64];
   char* xml = (char*)malloc(strlen(p->xml) + 1);
   if (!xml) return NULL;
   strcpy(xml, p->xml);
-  int rc = AFM_OK;
-  for (int i = 0; i < NPAR && rc == AFM_OK; i++) {
-    if (afm_fmu_is_choice(i)) {
-      rc = put(p, &xml, afmsim_probe_param(i)->name, p->cur.choice[i]);
-      continue;
-    }
-    if (!afm_fmu_is_parameter(i) || (!p->cur.given[i] && p->cur.par[i] == 0.0)) continue;
-    snprintf(value, sizeof(value), "%.17g", p->cur.par[i]);
-    rc = put(p, &xml, afmsim_probe_param(i)->name, value);
-  }
-  snprintf(value, sizeof(value), "%d", p->cur.seed);
-  if (rc == AFM_OK) rc = put(p, &xml, "seed", value);
+  if (afm_param_xml(p, &xml) != AFM_OK) return NULL;
   snprintf(value, sizeof(value), "%.17g", p->cur.in[3]);
-  if (rc == AFM_OK) rc = put(p, &xml, "free_amplitude", value);
-  return rc == AFM_OK ? xml : NULL;
+  char* next = afm_xml_set_config(xml, "probe", "free_amplitude", value);
+  free(xml);
+  if (!next) logf_(p, AFM_ERROR, "resources/afm.xml has no afmsim.probe instance 'probe'");
+  return next;
 }
 
 static int build(afm_model* p, void* arg) {

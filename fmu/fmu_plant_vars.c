@@ -21,35 +21,21 @@ static const afm_var kInputs[] = {
    "dither drive, as the free amplitude it gives at resonance (A = F Q / k)"},
 };
 
-/* the variables after the outputs (the plant core's measurement table, afm_plant.h) and
- * before the Float64 parameters (the probe's parameter table) */
+/* the variable after the outputs (the plant core's measurement table, afm_plant.h) and
+ * before the plugins' parameters (their tables) */
 static const afm_var kStrings[] = {
   {VR_SAMPLE, "sample", AFM_STRING, AFM_PARAMETER, "",
    "sample: grating (the model's heightfield) or flat (its base plane, z = 0)"},
-  {VR_SEED, "seed", AFM_INT32, AFM_PARAMETER, "", "thermal noise seed"},
 };
 #define NINPUTS ((int)(sizeof(kInputs) / sizeof(kInputs[0])))
 #define NSTRINGS ((int)(sizeof(kStrings) / sizeof(kStrings[0])))
 
-/* The probe's NUMBER rows are the FMU's Float64 parameters, under the table's name and
- * unit (as the MJCF attribute and Plant's probe key), but free_amplitude: the drive
- * amplitude input sets it. */
-int afm_fmu_is_parameter(int i) {
-  const afm_probe_param_row* r = afmsim_probe_param(i);
-  return r && r->kind == AFM_PARAM_NUMBER && strcmp(r->name, "free_amplitude") != 0;
-}
-
-/* The probe's CHOICE rows are its String parameters, likewise, but mode. */
-int afm_fmu_is_choice(int i) {
-  const afm_probe_param_row* r = afmsim_probe_param(i);
-  return r && r->kind == AFM_PARAM_CHOICE && strcmp(r->name, "mode") != 0;
-}
-
-static afm_var vars[NINPUTS + AFM_PLANT_NMEAS + NSTRINGS + 2 * NPAR];
+static afm_var vars[NINPUTS + AFM_PLANT_NMEAS + NSTRINGS + AFM_NTABLE * AFM_TABLE_ROWS];
 static int nvars;
 
 /* The table, built once (pthread_once: instances may be made on several threads): the
- * inputs, the outputs, the strings and seed, the Float64 parameters. */
+ * inputs, the outputs (the plant core's measurement row), the sample, the plugins'
+ * parameters (their tables). */
 static void build_vars(void) {
   int n = NINPUTS;
   memcpy(vars, kInputs, sizeof(kInputs));
@@ -60,25 +46,12 @@ static void build_vars(void) {
   }
   memcpy(vars + n, kStrings, sizeof(kStrings));
   n += NSTRINGS;
-  for (int i = 0; i < NPAR; i++) {
-    const afm_probe_param_row* r = afmsim_probe_param(i);
-    if (afm_fmu_is_choice(i))
-      vars[n++] = (afm_var){VR_STR0 + (unsigned)i, r->name, AFM_STRING, AFM_PARAMETER, "",
-                            r->doc};
-  }
-  for (int i = 0; i < NPAR; i++) {
-    if (!afm_fmu_is_parameter(i)) continue;
-    const afm_probe_param_row* r = afmsim_probe_param(i);
-    vars[n++] = (afm_var){VR_PAR0 + (unsigned)i, r->name, AFM_FLOAT64, AFM_PARAMETER, r->unit,
-                          r->doc};
-  }
-  nvars = n;
+  nvars = n + (afm_param_tables_fit() ? afm_param_vars(vars + n) : 0);
 }
 
 static pthread_once_t vars_once = PTHREAD_ONCE_INIT;
 
-_Static_assert(VR_PAR0 + NPAR <= VR_SAMPLE && VR_STR0 + NPAR < 1000,
-               "the parameters' value references overlap");
+
 
 const char* const kAxes[3] = {"stage_z", "scanner_x", "scanner_y"};
 
@@ -106,19 +79,21 @@ void afm_model_default_experiment(double* start, double* stop, double* step) {
 
 /* ---------------------------------------------------------------- variables */
 
-static int par_index(unsigned vr) {
-  const int i = (int)(vr - VR_PAR0);
-  return (vr >= VR_PAR0 && i < NPAR && afm_fmu_is_parameter(i)) ? i : -1;
+/* the value of vr's parameter row of this kind, or NULL */
+static afm_param_value* param(afm_model* p, unsigned vr, int kind) {
+  int t, i;
+  const afm_probe_param_row* r = afm_param_of(vr, &t, &i);
+  return r && r->kind == kind ? &p->cur.par[t][i] : NULL;
 }
 
 int afm_model_get_float64(afm_model* p, unsigned vr, double* v) {
-  int i = par_index(vr);
+  const afm_param_value* par = param(p, vr, AFM_PARAM_NUMBER);
   if (vr == VR_TIME) {
     *v = p->initialized == 1 ? afm_model_time(p) : p->start_time;
   } else if (vr >= VR_Z && vr <= VR_DRIVE) {
     *v = p->cur.in[vr - VR_Z];
-  } else if (i >= 0) {
-    *v = p->cur.par[i];
+  } else if (par) {
+    *v = par->num;
   } else if (vr >= VR_STAGE_Z && vr < VR_OUT_END) {
     if (p->initialized != 1 || !p->d) {
       *v = 0.0;  /* outputs are defined from the end of initialization */
@@ -165,25 +140,23 @@ int afm_model_set_float64(afm_model* p, unsigned vr, double v) {
     p->cur.in[3] = v;
     return AFM_OK;
   }
-  int i = par_index(vr);
-  if (i < 0) return AFM_ERROR;
-  p->cur.par[i] = v;  /* the plugin checks the physical ranges when the plant is built */
+  afm_param_value* par = param(p, vr, AFM_PARAM_NUMBER);
+  if (!par) return AFM_ERROR;
+  par->num = v;  /* the plugin checks the physical ranges when the plant is built */
   return AFM_OK;
 }
 
 int afm_model_get_int32(afm_model* p, unsigned vr, int* v) {
-  if (vr != VR_SEED) return AFM_ERROR;
-  *v = p->cur.seed;
+  const afm_param_value* par = param(p, vr, AFM_PARAM_INTEGER);
+  if (!par) return AFM_ERROR;
+  *v = (int)par->num;
   return AFM_OK;
 }
 
 int afm_model_set_int32(afm_model* p, unsigned vr, int v) {
-  if (vr != VR_SEED) return AFM_ERROR;
-  if (v < 0) {
-    logf_(p, AFM_ERROR, "seed = %d must be >= 0", v);
-    return AFM_ERROR;
-  }
-  p->cur.seed = v;
+  afm_param_value* par = param(p, vr, AFM_PARAM_INTEGER);
+  if (!par) return AFM_ERROR;
+  par->num = v;  /* the plugin checks the range when the plant is built */
   return AFM_OK;
 }
 
@@ -197,15 +170,10 @@ int afm_model_set_boolean(afm_model* p, unsigned vr, int v) {
   return AFM_ERROR;
 }
 
-static int choice_index(unsigned vr) {
-  const int i = (int)(vr - VR_STR0);
-  return (vr >= VR_STR0 && i < NPAR && afm_fmu_is_choice(i)) ? i : -1;
-}
-
 int afm_model_get_string(afm_model* p, unsigned vr, const char** v) {
-  const int i = choice_index(vr);
+  const afm_param_value* par = param(p, vr, AFM_PARAM_CHOICE);
   if (vr == VR_SAMPLE) *v = p->cur.sample;
-  else if (i >= 0) *v = p->cur.choice[i];
+  else if (par) *v = par->text;
   else return AFM_ERROR;
   return AFM_OK;
 }
@@ -229,10 +197,11 @@ static int is_choice(afm_model* p, const afm_probe_param_row* r, const char* v) 
 
 int afm_model_set_string(afm_model* p, unsigned vr, const char* v) {
   if (!v) v = "";
-  const int i = choice_index(vr);
-  if (i >= 0) {
-    if (!is_choice(p, afmsim_probe_param(i), v)) return AFM_ERROR;
-    snprintf(p->cur.choice[i], AFM_CHOICE_LEN, "%s", v);  /* a choice is shorter */
+  int t, i;
+  const afm_probe_param_row* r = afm_param_of(vr, &t, &i);
+  if (r && r->kind == AFM_PARAM_CHOICE) {
+    if (!is_choice(p, r, v)) return AFM_ERROR;
+    snprintf(p->cur.par[t][i].text, AFM_CHOICE_LEN, "%s", v);  /* a choice is shorter */
   } else if (vr == VR_SAMPLE) {
     if (strcmp(v, "grating") && strcmp(v, "flat")) {
       logf_(p, AFM_ERROR, "sample = '%s' is not one of grating, flat", v);
