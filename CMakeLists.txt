@@ -37,7 +37,7 @@ set(AFM_C_FLAGS -O3 -fno-math-errno -Wall -Wextra -Wno-unused-parameter -std=c11
 
 function(afmsim_probe_library target)
   add_library(${target} SHARED afmsim/csrc/afm_physics.c afmsim/csrc/afm_heightfield.c
-              afmsim/csrc/afm_noise.c afmsim/csrc/afm_plugin.c
+              afmsim/csrc/afm_noise.c afmsim/csrc/afm_instrument.c afmsim/csrc/afm_plugin.c
               afmsim/csrc/afm_probe_config.c afmsim/csrc/afm_fast.c afmsim/csrc/afm_servo.c
               afmsim/csrc/afm_plant.c afmsim/csrc/afm_loop.c)
   target_include_directories(${target} PRIVATE "${MUJOCO_DIR}/include" afmsim/csrc)

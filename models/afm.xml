@@ -58,6 +58,20 @@
         <config key="substeps_per_cycle" value="100"/>
         <config key="coarse_ratio" value="5"/>
         <config key="fine_gap" value="0.5e-9"/>
+        <!-- the instrument's probe side (afmsim.instrument): all 0, off; the "ideal" preset -->
+        <config key="detector_noise_density" value="0"/>
+        <config key="detector_noise_corner" value="0"/>
+        <config key="amplitude_adc_bits" value="0"/>
+        <config key="amplitude_adc_range" value="0"/>
+        <config key="sample_tilt_x" value="0"/>
+        <config key="sample_tilt_y" value="0"/>
+        <config key="scanner_bow" value="0"/>
+        <config key="xz_coupling" value="0"/>
+        <config key="drift_x" value="0"/>
+        <config key="drift_y" value="0"/>
+        <config key="drift_z" value="0"/>
+        <config key="floor_vibration_amplitudes" value="0"/>
+        <config key="floor_vibration_frequencies" value="0"/>
         <config key="sample_geom" value="sample"/>
         <config key="tip_site" value="tip"/>
       </instance>

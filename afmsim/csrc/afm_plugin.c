@@ -65,6 +65,11 @@ void afm_probe_geometry(const mjModel* m, const mjData* d, const afm_data* a,
   mju_sub3(rel, g->tip, gpos);
   mju_negQuat(inv, gquat);
   mju_rotVecQuat(local, rel, inv);
+  const afm_instrument* in = &a->inst;
+  if (in->geo_on) {  /* the sample drifts under the tip */
+    local[0] -= in->drift_x * d->time;
+    local[1] -= in->drift_y * d->time;
+  }
   const int h = a->hfield;
   afm_hfield hf = {m->hfield_data + m->hfield_adr[h], m->hfield_nrow[h], m->hfield_ncol[h],
                    m->hfield_size[4 * h], m->hfield_size[4 * h + 1], m->hfield_size[4 * h + 2],
@@ -75,6 +80,9 @@ void afm_probe_geometry(const mjModel* m, const mjData* d, const afm_data* a,
                   : afm_dilated_height(&hf, local[0], local[1], a->force.radius);
   /* the heightfield frame's z axis is vertical (checked at init) */
   g->surface = gpos[2] + hz;
+  if (in->geo_on)  /* tilt, bow, coupling, z drift, floor vibration */
+    g->surface += afm_instrument_height(in, d->time, local[0], local[1],
+                                        gpos[0] - in->origin_x, gpos[1] - in->origin_y);
   g->sample_point[0] = g->tip[0];
   g->sample_point[1] = g->tip[1];
   g->sample_point[2] = g->surface;
@@ -86,7 +94,7 @@ void afm_probe_geometry(const mjModel* m, const mjData* d, const afm_data* a,
 static void afm_reset(const mjModel* m, mjtNum* state, void* pdata, int inst) {
   (void)m; (void)inst;
   const afm_data* a = (const afm_data*)pdata;
-  int n = a->burst_adr + a->burst_n;
+  int n = a->det_adr + a->det_n;
   memset(state, 0, sizeof(mjtNum) * n);
   mjtNum* s = state + a->nscalar_adr;
   s[S_BURST_DT] = a->timestep / a->ncoarse;
@@ -106,6 +114,8 @@ static int afm_init(const mjModel* m, mjData* d, int inst) {
   chain_point(m, d, a->sample_body, m->geom_pos + 3 * a->geom, m->geom_quat + 4 * a->geom, pos,
               NULL, gq);
   mju_rotVecQuat(zax, ez, gq);
+  a->inst.origin_x = pos[0];  /* the scanner at rest: its bow and coupling are 0 there */
+  a->inst.origin_y = pos[1];
   if (fabs(zax[2] - 1.0) > 1e-9) {
     mju_warning("afmsim.probe: the sample heightfield must lie flat (z axis vertical)");
     free(a);
@@ -223,6 +233,10 @@ void afm_probe_demodulator_outputs(const afm_data* a, mjtNum* st) {
   s[S_LI_AMP] = 2.0 * sqrt(x * x + y * y);
   s[S_LI_PHASE] = atan2(-y, x);
   s[S_RMS_AMP] = sqrt(2.0 * (r > 0.0 ? r : 0.0));
+  if (a->inst.adc_on) {  /* both amplitudes as the ADC reads them */
+    s[S_LI_AMP] = afm_adc(&a->inst, s[S_LI_AMP]);
+    s[S_RMS_AMP] = afm_adc(&a->inst, s[S_RMS_AMP]);
+  }
 }
 
 void afm_probe_servo_tick(const afm_data* a, mjtNum* s) {
@@ -365,6 +379,13 @@ static int check_demodulators(const afm_data* a, const mjtNum* st, char* msg, in
     if (!(fabs(st[i]) <= zmax))
       return afm_bad_state(msg, n, "probe state: burst sample %d = %g is not finite within "
                            "+-%g m", i, st[i], zmax);
+  for (int i = a->det_adr; i < a->det_adr + a->det_n; i++) {
+    const int counter = i == a->det_adr;
+    if (counter ? !afm_whole_in(st[i], 0, 9007199254740992.0) : !(fabs(st[i]) <= zmax))
+      return afm_bad_state(msg, n, "probe state: detector value %d = %g is not %s", i, st[i],
+                           counter ? "a whole number in [0, 2^53]"
+                                   : "finite within +-1 m (a detector's noise)");
+  }
   if (!(s[S_LI_AMP] >= 0.0 && s[S_LI_AMP] <= 2.0 * sqrt(2.0) * zmax) ||
       !(s[S_RMS_AMP] >= 0.0 && s[S_RMS_AMP] <= sqrt(2.0) * zmax))
     return afm_bad_state(msg, n, "probe state: lockin_amplitude = %g m must be in [0, %g], "

@@ -20,6 +20,7 @@
 
 #include <mujoco/mujoco.h>
 
+#include "afm_instrument.h"
 #include "afm_physics.h"
 
 #ifndef M_PI
@@ -169,6 +170,8 @@ typedef struct {
   int geom, hfield, sample_body, site, tip_body, cant_dof, cant_qpos;
   int sensor_adr;
   int xadr, nscalar_adr, li_adr, rms_adr, burst_adr, burst_n;
+  afm_instrument inst;  /* the instrument's imperfections (afm_instrument.h) */
+  int det_adr, det_n;   /* the detector's state, after the burst (det_n 0: off) */
 } afm_data;
 
 typedef struct {
@@ -187,6 +190,7 @@ typedef struct {
   double count;  /* burst samples written so far */
   long pos;      /* where the next one goes: count mod the ring's length */
   mjtNum* burst;
+  double det[AFM_DET_STATE_PINK];  /* the detector's state */
 } afm_demod;
 
 static inline void demod_load(const afm_data* a, mjtNum* st, afm_demod* dm) {
@@ -195,21 +199,25 @@ static inline void demod_load(const afm_data* a, mjtNum* st, afm_demod* dm) {
   dm->count = st[a->nscalar_adr + S_BURST_COUNT];
   dm->burst = a->burst_n ? st + a->burst_adr : NULL;
   dm->pos = a->burst_n ? (long)dm->count % a->burst_n : 0;
+  if (a->det_n) memcpy(dm->det, st + a->det_adr, sizeof(double) * a->det_n);
 }
 
 static inline void demod_store(const afm_data* a, mjtNum* st, const afm_demod* dm) {
   memcpy(st + a->li_adr, dm->li, sizeof(double) * 2 * a->lockin_order);
   memcpy(st + a->rms_adr, dm->rms, sizeof(double) * a->rms_order);
   st[a->nscalar_adr + S_BURST_COUNT] = dm->count;
+  if (a->det_n) memcpy(st + a->det_adr, dm->det, sizeof(double) * a->det_n);
 }
 
-/* one sample of the deflection z at drive phase (c, sn) through the demodulators */
+/* one sample of the deflection z at drive phase (c, sn) through the detector (its noise
+ * floor) and the demodulators */
 static inline void demodulate(const afm_data* a, afm_demod* dm, double z, double c,
                               double sn) {
+  if (a->inst.det_on) z += afm_detector_sample(&a->inst, dm->det);
   afm_lowpass_step(dm->li, a->lockin_order, a->alpha_lockin, z * c);
   afm_lowpass_step(dm->li + a->lockin_order, a->lockin_order, a->alpha_lockin, z * sn);
   afm_lowpass_step(dm->rms, a->rms_order, a->alpha_rms, z * z);
-  if (dm->burst) {  /* the raw deflection, at the demodulators' sample rate */
+  if (dm->burst) {  /* the detected deflection, at the demodulators' sample rate */
     dm->burst[dm->pos] = z;
     if (++dm->pos == a->burst_n) dm->pos = 0;
     dm->count += 1.0;

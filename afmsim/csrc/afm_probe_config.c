@@ -66,7 +66,13 @@ static int layout(const mjModel* m, int inst, afm_data* a) {
   if (afm_cfg_double(m, inst, "burst_samples", 0, &nb) || nb < 0 || nb > 1e7) return -1;
   a->burst_n = (int)nb;
   a->burst_adr = a->rms_adr + ro;
-  return a->burst_adr + a->burst_n;
+  double dens, corner;
+  if (afm_cfg_double(m, inst, "detector_noise_density", 0, &dens) ||
+      afm_cfg_double(m, inst, "detector_noise_corner", 0, &corner))
+    return -1;
+  a->det_adr = a->burst_adr + a->burst_n;
+  a->det_n = afm_detector_state_size(dens, corner);
+  return a->det_adr + a->det_n;
 }
 
 int afm_probe_nstate(const mjModel* m, int inst) {
@@ -415,6 +421,62 @@ static int prepare_steps(afm_data* a, double spc) {
   return 0;
 }
 
+/* the floor vibration's tones: as many frequencies as amplitudes, at most
+ * AFM_MAX_TONES, each tone with an amplitude at a frequency > 0 */
+static int parse_tones(const mjModel* m, int inst, afm_instrument* in) {
+  double amp[AFM_MAX_TONES + 1], freq[AFM_MAX_TONES + 1];
+  const int na = cfg_list(m, inst, "floor_vibration_amplitudes", amp, AFM_MAX_TONES + 1);
+  const int nf = cfg_list(m, inst, "floor_vibration_frequencies", freq, AFM_MAX_TONES + 1);
+  if (na > AFM_MAX_TONES || nf > AFM_MAX_TONES)
+    FAIL("afmsim.probe: floor_vibration_amplitudes and _frequencies hold at most %d tones",
+         AFM_MAX_TONES);
+  in->ntones = 0;
+  for (int i = 0; i < na || i < nf; i++) {
+    const double ai = i < na ? amp[i] : 0.0;
+    if (ai == 0.0) continue;  /* a tone of amplitude 0 is off */
+    if (i >= nf || !(freq[i] > 0.0))
+      FAIL("afmsim.probe: floor vibration tone %d of amplitude %g m needs a frequency > 0 in "
+           "floor_vibration_frequencies", i + 1, ai);
+    in->tone_amp[in->ntones] = ai;
+    in->tone_omega[in->ntones++] = 2.0 * M_PI * freq[i];
+  }
+  return 0;
+}
+
+/* The instrument's imperfections (afm_instrument.h): the detector at the demodulators'
+ * sample step dt (s), the amplitude ADC and the geometry under the tip. */
+static int parse_instrument(const mjModel* m, int inst, afm_data* a, double dt) {
+  afm_instrument* in = &a->inst;
+  double dens, corner, bits, range;
+  int err = 0;
+  err |= afm_cfg_double(m, inst, "detector_noise_density", 0, &dens);
+  err |= afm_cfg_double(m, inst, "detector_noise_corner", 0, &corner);
+  err |= afm_cfg_double(m, inst, "amplitude_adc_bits", 0, &bits);
+  err |= afm_cfg_double(m, inst, "amplitude_adc_range", 0, &range);
+  err |= afm_cfg_double(m, inst, "sample_tilt_x", 0, &in->tilt_x);
+  err |= afm_cfg_double(m, inst, "sample_tilt_y", 0, &in->tilt_y);
+  err |= afm_cfg_double(m, inst, "scanner_bow", 0, &in->bow);
+  err |= afm_cfg_double(m, inst, "xz_coupling", 0, &in->xz);
+  err |= afm_cfg_double(m, inst, "drift_x", 0, &in->drift_x);
+  err |= afm_cfg_double(m, inst, "drift_y", 0, &in->drift_y);
+  err |= afm_cfg_double(m, inst, "drift_z", 0, &in->drift_z);
+  if (err || parse_tones(m, inst, in)) return -1;
+  const double corner_max = AFM_DET_MAX_CORNER_RATIO / dt;
+  if (dens > 0.0 && corner > corner_max)
+    FAIL("afmsim.probe: detector_noise_corner=%g Hz must be <= %g Hz, 1/400 of the "
+         "demodulators' sample rate (%g Hz)", corner, corner_max, 1.0 / dt);
+  afm_detector_design(in, dens, corner, dt, a->seed);
+  in->adc_on = bits > 0.0;
+  if (in->adc_on && !(range > 0.0))
+    FAIL("afmsim.probe: amplitude_adc_bits=%g needs amplitude_adc_range > 0 m", bits);
+  in->adc_step = in->adc_on ? range / ldexp(1.0, (int)bits) : 0.0;
+  in->adc_top_code = in->adc_on ? ldexp(1.0, (int)bits) - 1.0 : 0.0;
+  in->geo_on = in->tilt_x != 0.0 || in->tilt_y != 0.0 || in->bow != 0.0 || in->xz != 0.0 ||
+               in->drift_x != 0.0 || in->drift_y != 0.0 || in->drift_z != 0.0 ||
+               in->ntones > 0;
+  return 0;
+}
+
 /* the sensordata address of the instance's sensor, or -1 */
 static void find_sensor(const mjModel* m, int inst, afm_data* a) {
   a->sensor_adr = -1;
@@ -436,7 +498,8 @@ int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
   if (parse_choices(m, inst, a) || parse_numbers(m, inst, a) || check_cross(m, inst, a) ||
       parse_modes(m, inst, a, fr) || find_objects(m, inst, a) || servo_steps(m, a) ||
       afm_cfg_double(m, inst, "substeps_per_cycle", 100, &spc) || substeps(a, fr, &spc) ||
-      prepare_steps(a, spc))
+      prepare_steps(a, spc) ||
+      parse_instrument(m, inst, a, a->timestep / a->nsub * a->coarse_ratio))
     return -1;
   find_sensor(m, inst, a);
   return 0;

@@ -69,7 +69,8 @@ enum { AFM_PARAM_NUMBER, AFM_PARAM_INTEGER, AFM_PARAM_CHOICE, AFM_PARAM_LIST, AF
     "RMS-to-DC converter -3 dB bandwidth")                                                    \
   X(temperature, "K", NUMBER, 0, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",                   \
     "thermal noise temperature (0: off)")                                                     \
-  X(seed, "", INTEGER, 0, AFM_CLOSED, 9007199254740992, AFM_CLOSED, "", "thermal noise seed") \
+  X(seed, "", INTEGER, 0, AFM_CLOSED, 9007199254740992, AFM_CLOSED, "",                          \
+    "seed of the thermal and the detector noise (each its own stream)")                      \
   X(servo_period, "s", NUMBER, 0, AFM_OPEN, 0.1, AFM_CLOSED, "",                              \
     "servo period T (at most 0.1 s: one step of the plant)")                                  \
   X(substeps_per_cycle, "", NUMBER, 8, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",             \
@@ -86,6 +87,32 @@ enum { AFM_PARAM_NUMBER, AFM_PARAM_INTEGER, AFM_PARAM_CHOICE, AFM_PARAM_LIST, AF
     "contact rk4-fixed",                                                                      \
     "fast mode's sub-step rule: contact (per cycle of the tip's motion, undriven modes "      \
     "carried exactly) or rk4-fixed (per cycle of the highest mode)")                          \
+  X(detector_noise_density, "m/sqrt(Hz)", NUMBER, 0, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",\
+    "deflection detector's white noise floor, one-sided (0: off)")                          \
+  X(detector_noise_corner, "Hz", NUMBER, 0, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",      \
+    "frequency below which the detector's 1/f noise exceeds its white floor (0: white)")    \
+  X(amplitude_adc_bits, "", INTEGER, 0, AFM_CLOSED, 32, AFM_CLOSED, "",                       \
+    "bits of the ADC of the lock-in and RMS amplitudes (0: off)")                            \
+  X(amplitude_adc_range, "m", NUMBER, 0, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",          \
+    "the amplitude ADC's full scale, from 0")                                                 \
+  X(sample_tilt_x, "", NUMBER, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",    \
+    "the sample plane's slope dz/dx along its own x")                                         \
+  X(sample_tilt_y, "", NUMBER, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",    \
+    "the sample plane's slope dz/dy along its own y")                                         \
+  X(scanner_bow, "1/m", NUMBER, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",   \
+    "scanner bow: z += scanner_bow (x^2 + y^2), x, y the scanner's displacement")            \
+  X(xz_coupling, "", NUMBER, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",      \
+    "scanner x-to-z cross-coupling: z += xz_coupling x")                                      \
+  X(drift_x, "m/s", NUMBER, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",       \
+    "thermal drift of the sample under the tip along x")                                      \
+  X(drift_y, "m/s", NUMBER, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",       \
+    "thermal drift of the sample under the tip along y")                                      \
+  X(drift_z, "m/s", NUMBER, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",       \
+    "thermal drift of the sample's surface along z")                                          \
+  X(floor_vibration_amplitudes, "m", LIST, 0, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",     \
+    "floor vibration on the gap: the tones' amplitudes (0: off; at most 8 tones)")          \
+  X(floor_vibration_frequencies, "Hz", LIST, 0, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",   \
+    "floor vibration on the gap: the tones' frequencies, one a tone")                        \
   X(sample_geom, "", NAME, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",        \
     "heightfield geom of the sample")                                                         \
   X(tip_site, "", NAME, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",           \
