@@ -2,11 +2,17 @@
 sample's and scanner's geometry under the tip, and the presets (afmsim.instrument)."""
 
 import math
+import warnings
 
 import numpy as np
+import pytest
 from scipy import signal
 
 from afmsim import flat
+from afmsim.design import design_for_stage
+from afmsim.metrics import ContactLawWarning
+from afmsim.raster import ScanConfig, line_y
+from afmsim.scan import scan
 
 FAR_Z = 9.0e-6  # the sample 1 um below the resting tip: free oscillation
 FS = 7e6  # the demodulators' sample rate of the default probe (20 a drive cycle), Hz
@@ -112,3 +118,105 @@ def test_lockin_amplitude_noise_from_the_floor_and_the_enbw(plant_cls):
     want = d * math.sqrt(2 * _lockin_enbw(3, 10e3, FS))
     assert abs(np.std(amp) / want - 1) < 5 / math.sqrt(2 * len(amp)), (np.std(amp), want)
     assert abs(np.mean(amp) / 52e-9 - 1) < 1e-3
+
+
+# ---------------------------------------------------------------- the geometry
+
+
+@pytest.fixture(scope="module")
+def stage_design(plant_cls):
+    """The default stage's PI design (the probe's parameters do not enter it)."""
+    return design_for_stage(plant_cls(sample=flat()))
+
+
+def _plane(img, x, y):
+    """Least-squares plane z = a x + b y + c through an image; (a, b) and the std of a
+    and b from the residuals."""
+    xx, yy = np.meshgrid(x, y)
+    a = np.column_stack([xx.ravel(), yy.ravel(), np.ones(xx.size)])
+    coef, *_ = np.linalg.lstsq(a, img.ravel(), rcond=None)
+    res = np.std(img.ravel() - a @ coef)
+    return coef[:2], (res / math.sqrt(np.sum((xx - xx.mean()) ** 2)),
+                      res / math.sqrt(np.sum((yy - yy.mean()) ** 2)))
+
+
+def test_plane_fit_of_a_scanned_image_recovers_the_tilt(plant_cls, stage_design):
+    """A flat sample tilted by (tx, ty), scanned in closed loop: the plane fit of the
+    height image (the stage sensor's) gives (tx, ty) within 5 sigma of the fit's residuals.
+    The two pixels after each turnaround are left out: the scanner's and the servo's
+    transients there are not the sample's."""
+    tilt = (1e-2, -5e-3)
+    plant = plant_cls(sample=flat(), probe={"sample_tilt_x": tilt[0], "sample_tilt_y": tilt[1]})
+    cfg = ScanConfig(rc=False, lines=6, size_m=1e-6, height_m=1e-6, pixels=16,
+                     speed_m_s=20e-6)
+    r = scan(plant, cfg, design=stage_design)
+    x = -cfg.size_m / 2 + (np.arange(cfg.pixels) + 0.5) * cfg.size_m / cfg.pixels
+    y = np.array([line_y(cfg, i) for i in range(cfg.lines)])
+    for img, keep in ((r.trace["height_sensor_m"], slice(2, None)),
+                      (r.retrace["height_sensor_m"], slice(0, -2))):
+        (a, b), (sa, sb) = _plane(img[:, keep], x[keep], y)
+        assert abs(a - tilt[0]) < 5 * sa and abs(b - tilt[1]) < 5 * sb, (a, b, sa, sb)
+
+
+def test_drift_rate_between_lines_of_the_same_area(plant_cls, stage_design):
+    """The same line scanned again and again over a grating's rising edge, with the sample
+    drifting: between lines a line period T apart the plateau's height rises by drift_z T
+    and the edge moves by drift_x T. The edge is located by the centroid of the height's
+    gradient; its error, a tenth of a pixel (8 nm), over the 30 nm of three lines' drift is
+    the tolerance on drift_x (3 %); the plateaus' means are exact to the servo's
+    numerics (1e-4)."""
+    drift_x, drift_z = 1e-7, 2e-8
+    plant = plant_cls(probe={"drift_x": drift_x, "drift_z": drift_z})
+    cfg = ScanConfig(rc=False, lines=4, size_m=1e-6, center_m=(-0.75e-6, 0.0), pixels=125,
+                     speed_m_s=20e-6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ContactLawWarning)  # the edge's peak indentation
+        img = scan(plant, cfg, design=stage_design).trace["height_sensor_m"]
+    period = 2 * cfg.size_m / cfg.speed_m_s
+    x = cfg.center_m[0] - cfg.size_m / 2 + (np.arange(cfg.pixels) + 0.5) * cfg.size_m / cfg.pixels
+    xm = 0.5 * (x[1:] + x[:-1])
+    low = img[:, 5:40].mean(axis=1)
+    assert np.allclose(np.diff(low) / period, drift_z, rtol=1e-4)
+    edges = []
+    for row in img:
+        g = np.diff(row)
+        k = int(np.argmax(g))
+        w = slice(k - 20, k + 20)
+        edges.append(np.sum(xm[w] * g[w]) / np.sum(g[w]))
+    rate = (edges[-1] - edges[0]) / ((cfg.lines - 1) * period)
+    assert abs(rate / drift_x - 1) < 0.03, rate
+
+
+def _surface_at_rest(plant_cls, x, y, **probe):
+    """The surface under the tip with the scanner held at (x, y) (m), one servo period."""
+    plant = plant_cls(sample=flat(), probe=probe)
+    plant.reset(FAR_Z, x, y)
+    return plant.step(FAR_Z, x, y).surface_height_m
+
+
+def test_scanner_bow_and_coupling_by_their_closed_form(plant_cls):
+    """On a flat sample the surface under the tip, the scanner at rest at (x, y), rises by
+    scanner_bow (x^2 + y^2) + xz_coupling x over that of the ideal scanner (x, y the
+    scanner's displacement, not the sample point under the tip, which is (-x, -y))."""
+    bow, xz = 2e-3, 1e-3
+    for x, y in ((0.0, 0.0), (20e-6, 0.0), (-30e-6, 10e-6), (5e-6, -40e-6)):
+        base = _surface_at_rest(plant_cls, x, y)
+        dz = _surface_at_rest(plant_cls, x, y, scanner_bow=bow, xz_coupling=xz) - base
+        want = bow * (x * x + y * y) + xz * x
+        assert abs(dz - want) <= 1e-12 * max(abs(want), 1e-9), (x, y, dz, want)
+
+
+def test_floor_vibration_tones_on_the_gap(plant_cls):
+    """The floor's tones move the surface under the tip by sum a_i sin(2 pi f_i t), t the
+    time of the measurement; a tone of amplitude 0 is off."""
+    amps, freqs = (1e-9, 0.0, 3e-10), (120.0, 50.0, 1e3)
+    ideal = plant_cls(sample=flat())
+    plant = plant_cls(sample=flat(), probe={"floor_vibration_amplitudes": list(amps),
+                                            "floor_vibration_frequencies": list(freqs)})
+    for p in (ideal, plant):
+        p.reset(FAR_Z)
+    for _ in range(60):
+        m0, m = ideal.step(FAR_Z), plant.step(FAR_Z)
+        want = sum(a * math.sin(2 * math.pi * f * m.time_s)
+                   for a, f in zip(amps, freqs, strict=True))
+        assert abs(m.surface_height_m - m0.surface_height_m - want) < 1e-18
