@@ -220,3 +220,50 @@ def test_floor_vibration_tones_on_the_gap(plant_cls):
         want = sum(a * math.sin(2 * math.pi * f * m.time_s)
                    for a, f in zip(amps, freqs, strict=True))
         assert abs(m.surface_height_m - m0.surface_height_m - want) < 1e-18
+
+
+# ---------------------------------------------------------------- the amplitude ADC
+
+
+def _amplitude_ramp(plant_cls, ticks, **probe):
+    """The lock-in and RMS amplitudes of a free lever whose drive rises slowly from 10 to
+    50 nm of free amplitude (0.1 code of a 10-bit ADC over 100 nm a servo period)."""
+    plant = plant_cls(sample=flat(), probe={"free_amplitude": 10e-9, **probe})
+    plant.reset(FAR_Z)
+    out = []
+    for i in range(ticks):
+        plant.set_drive(free_amplitude_m=10e-9 + 40e-9 * i / ticks)
+        m = plant.step(FAR_Z)
+        out.append((m.lockin_amplitude_m, m.rms_amplitude_m))
+    return np.array(out)[20:]  # after the ring-up
+
+
+def test_amplitude_adc_step_and_uniform_error(plant_cls):
+    """amplitude_adc_bits over amplitude_adc_range: each reading is a whole number of steps
+    range / 2^bits, and the error against the same run without the ADC is uniform over a
+    step: mean 0 within 5 step / sqrt(12 n), variance step^2 / 12 within 5 times its
+    estimate's std (0.894 / sqrt(n) of it for a uniform error)."""
+    bits, full = 10, 100e-9
+    step = full / 2**bits
+    exact = _amplitude_ramp(plant_cls, 2000)
+    read = _amplitude_ramp(plant_cls, 2000, amplitude_adc_bits=bits, amplitude_adc_range=full)
+    assert np.array_equal(read, np.round(read / step) * step)
+    assert np.min(np.diff(np.unique(read[:, 0]))) == pytest.approx(step, rel=1e-12)
+    err = read - exact
+    n = len(err)
+    assert np.all(np.abs(err) <= step / 2 * (1 + 1e-9))
+    for e in err.T:
+        assert abs(np.mean(e)) < 5 * step / math.sqrt(12 * n)
+        assert abs(np.var(e) / (step**2 / 12) - 1) < 5 * 0.894 / math.sqrt(n)
+
+
+def test_amplitude_adc_saturates_at_its_top_code(plant_cls):
+    """Beyond its range the ADC reads its top code, range (1 - 2^-bits)."""
+    bits, full = 8, 30e-9
+    plant = plant_cls(sample=flat(), probe={"amplitude_adc_bits": bits,
+                                            "amplitude_adc_range": full})
+    plant.reset(FAR_Z)
+    for _ in range(20):
+        m = plant.step(FAR_Z)
+    top = full * (1 - 2.0**-bits)
+    assert m.lockin_amplitude_m == top and m.rms_amplitude_m == top
