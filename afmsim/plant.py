@@ -23,6 +23,7 @@ import mujoco
 import numpy as np
 
 from afmsim import _native, metrics
+from afmsim import instrument as instrument_presets
 from afmsim.parameters import PROBE_KEYS, check_tip_fits, validate_probe_config
 from afmsim.samples import HeightMap
 
@@ -161,6 +162,9 @@ class Plant:
     edit: a function that changes any other parameter of the model before it is
         compiled, given the mujoco.MjSpec (e.g. ``lambda s: setattr(s.joint("stage_z"),
         "stiffness", [4e6, 0, 0])``).
+    instrument: the instrument's imperfections (afmsim.instrument): a preset's name
+        ("ideal", the default: the model as it is; "lab"), a JSON file's path or an
+        Instrument; set in the model before probe's overrides, which win over it.
     """
 
     def __init__(
@@ -172,8 +176,10 @@ class Plant:
         reference: bool = False,
         reference_steps_per_cycle: int = 200,
         edit: Callable[[mujoco.MjSpec], None] | None = None,
+        instrument: str | Path | instrument_presets.Instrument | None = None,
     ) -> None:
         _native.load_plugin()
+        self.instrument = instrument_presets.load(instrument)
         path = Path(model) if model is not None else default_model_path()
         if not path.is_file():
             raise FileNotFoundError(errno.ENOENT, "model file not found", str(path))
@@ -182,6 +188,7 @@ class Plant:
         except Exception as e:  # MuJoCo raises ValueError with its parser message
             raise ValueError(f"invalid model file {path}: {e}") from None
         self.model_path = path
+        self.instrument.apply(spec)
         if edit is not None:
             edit(spec)
         overrides = validate_probe_config(dict(probe or {}))

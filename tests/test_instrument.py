@@ -1,14 +1,17 @@
 """The instrument's probe side: the detector's noise floor, the amplitude ADC, the
 sample's and scanner's geometry under the tip, and the presets (afmsim.instrument)."""
 
+import dataclasses
+import json
 import math
+import re
 import warnings
 
 import numpy as np
 import pytest
 from scipy import signal
 
-from afmsim import flat
+from afmsim import flat, instrument
 from afmsim.design import design_for_stage
 from afmsim.metrics import ContactLawWarning
 from afmsim.raster import ScanConfig, line_y
@@ -267,3 +270,94 @@ def test_amplitude_adc_saturates_at_its_top_code(plant_cls):
         m = plant.step(FAR_Z)
     top = full * (1 - 2.0**-bits)
     assert m.lockin_amplitude_m == top and m.rms_amplitude_m == top
+
+
+# ---------------------------------------------------------------- the presets
+
+
+def _probe_half(inst):
+    """inst with its stage side off (the stage's attributes land with afm_servo.c's)."""
+    stage_off = {f.name: f.default for f in instrument.value_fields()
+                 if f.metadata["plugin"] == instrument.STAGE}
+    return dataclasses.replace(inst, name=f"{inst.name} (probe side)", **stage_off)
+
+
+def test_ideal_is_the_model_as_it_is(plant_cls):
+    """instrument="ideal" (the default) sets nothing: the same configuration and the same
+    numbers bit for bit; every one of its values is the off value."""
+    assert instrument.IDEAL.attributes(instrument.PROBE) == {}
+    assert instrument.IDEAL.attributes(instrument.STAGE) == {}
+    plants = [plant_cls(), plant_cls(instrument="ideal")]
+    assert plants[0].config == plants[1].config
+    rows = [[p.step(9.6e-6) for _ in range(5)] for p in plants]
+    assert rows[0] == rows[1]
+
+
+def test_every_lab_value_has_its_unit_doc_and_source():
+    for f in instrument.value_fields():
+        assert f.metadata["unit"] and f.metadata["doc"], f.name
+        assert instrument.LAB.sources.get(f.name), f.name
+    lines = instrument.LAB.describe()
+    assert len(lines) == 1 + len(instrument.value_fields())
+    assert instrument.LAB.resolutions(20e-6) == {"amplitude_adc_m_per_lsb": 100e-9 / 2**16,
+                                                 "dac_m_per_lsb": 20e-6 / 2**16,
+                                                 "sensor_adc_m_per_lsb": 20e-6 / 2**16}
+
+
+def test_lab_probe_side_reaches_the_probe(plant_cls):
+    """The lab preset's probe side sets the probe's attributes (one place: Instrument.apply),
+    and its effects show: the amplitude read in whole ADC steps, the surface tilted."""
+    lab = _probe_half(instrument.LAB)
+    plant = plant_cls(sample=flat(), instrument=lab)
+    for attr, text in instrument.LAB.attributes(instrument.PROBE).items():
+        assert plant.config[attr] == text
+    plant.reset(FAR_Z, -20e-6, 0.0)
+    for _ in range(10):
+        m = plant.step(FAR_Z, -20e-6, 0.0)
+    step = 100e-9 / 2**16
+    assert m.lockin_amplitude_m == round(m.lockin_amplitude_m / step) * step
+    ideal = plant_cls(sample=flat())
+    ideal.reset(FAR_Z, -20e-6, 0.0)
+    for _ in range(10):
+        m0 = ideal.step(FAR_Z, -20e-6, 0.0)
+    # the sample point under the tip is (20 um, 0): tilt, bow and coupling there
+    want = 1e-3 * 20e-6 + 4.0 * (20e-6) ** 2 + 1e-4 * -20e-6
+    assert abs(m.surface_height_m - m0.surface_height_m - want) < 2e-10  # + drift, tones
+
+
+@pytest.mark.xfail(strict=True, raises=ValueError,
+                   reason="the stage's attributes (sensor_noise_density, ...) are refused until "
+                          "wt-stage's afm_servo.c lands (issue 32); remove this mark then")
+def test_lab_builds_with_its_stage_side(plant_cls):
+    plant = plant_cls(instrument="lab")
+    for attr, text in instrument.LAB.attributes(instrument.STAGE).items():
+        assert plant.servo_config()[attr] == text
+    plant.step(9.6e-6)
+
+
+def test_instrument_file_round_trip_and_refusals(tmp_path):
+    """A JSON file of field names gives the instrument they name; an unknown key is refused
+    by name, a bad value with the value and its limit."""
+    good = tmp_path / "bench.json"
+    good.write_text(json.dumps({"name": "bench", "detector_noise_density_m_rthz": 2e-13,
+                                "floor_vibration_amplitudes_m": [1e-10],
+                                "floor_vibration_frequencies_hz": [50],
+                                "sources": {"detector_noise_density_m_rthz": "measured"}}))
+    inst = instrument.load(good)
+    assert inst.name == "bench" and inst.detector_noise_density_m_rthz == 2e-13
+    assert inst.attributes(instrument.PROBE) == {"detector_noise_density": "2e-13",
+                                                 "floor_vibration_amplitudes": "1e-10",
+                                                 "floor_vibration_frequencies": "50.0"}
+    assert instrument.load("lab") is instrument.LAB and instrument.load(None) is instrument.IDEAL
+    for content, words in (({"detector_noise_density": 1e-13}, "unknown key "
+                                                                "'detector_noise_density'"),
+                           ({"drift_x_m_s": "fast"}, "drift_x_m_s='fast': must be a finite"),
+                           ({"detector_noise_corner_hz": -1}, "-1.0 must be >= 0"),
+                           ({"amplitude_adc_bits": 40}, "40.0 must be <= 32"),
+                           ({"servo": "half"}, "servo='half': must be closed or open")):
+        bad = tmp_path / "bad.json"
+        bad.write_text(json.dumps(content))
+        with pytest.raises(ValueError, match=re.escape(words)):
+            instrument.load(bad)
+    with pytest.raises(ValueError, match="is not one of ideal, lab"):
+        instrument.load("bench")
