@@ -25,6 +25,8 @@ from gymnasium import spaces
 
 from afmsim import samples
 from afmsim.design import StageDesign, design_for_stage
+from afmsim.instrument import Instrument
+from afmsim.instrument import load as load_instrument
 from afmsim.plant import Plant
 from afmsim.raster import ScanConfig, engage_probe, line_path, line_y, operating_point
 from afmsim.samples import HeightMap
@@ -72,7 +74,8 @@ class ZScanEnv(gym.Env):
     without changing what later resets draw from).
     The plant of each sample is built once and kept; the controller design
     (afmsim.design.design_for_stage, about a second) is made once, on the first reset,
-    unless given.
+    unless given. instrument: afmsim.Plant's (a preset's name, a JSON file or an
+    Instrument; default ideal), for every sample's plant.
     """
 
     metadata = {"render_modes": []}
@@ -80,7 +83,8 @@ class ZScanEnv(gym.Env):
     def __init__(self, config: ScanConfig | None = None,
                  samples: Sequence[str | HeightMap] = ("grating",), error_weight: float = 1.0,
                  force_weight: float = 0.1, probe: dict | None = None,
-                 design: StageDesign | None = None) -> None:
+                 design: StageDesign | None = None,
+                 instrument: str | Instrument | None = None) -> None:
         self.config = config or ScanConfig()
         self.samples = tuple(samples)
         if not self.samples:
@@ -94,6 +98,7 @@ class ZScanEnv(gym.Env):
                 raise ValueError(f"{name}={w!r} must be finite and >= 0")
         self.error_weight, self.force_weight = float(error_weight), float(force_weight)
         self.probe = dict(probe or {})
+        self.instrument = load_instrument(instrument)
         self.design = design
         self._plants: dict[Any, tuple[str | HeightMap, Plant]] = {}
         self.plant = self._plant(self.samples[0])
@@ -118,7 +123,7 @@ class ZScanEnv(gym.Env):
         key = sample if isinstance(sample, str) else id(sample)
         if key not in self._plants:
             hm = sample if isinstance(sample, HeightMap) else _named_sample(sample)
-            plant = Plant(sample=hm, probe=self.probe)
+            plant = Plant(sample=hm, probe=self.probe, instrument=self.instrument)
             self.config.validate(plant)
             self._plants[key] = (sample, plant)  # the map is held, so its id stays its own
         return self._plants[key][1]

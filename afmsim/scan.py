@@ -60,8 +60,9 @@ class ScanResult:
         folder.mkdir(parents=True, exist_ok=True)
         np.savez(folder / "profile.npz", **self.profile)
         (folder / "summary.json").write_text(json.dumps(
-            {"config": asdict(self.config), "summary": self.summary, "engage": self.engage,
-             "meta": self.meta}, indent=2, default=float))
+            {"config": asdict(self.config), "instrument": self.meta.get("instrument", "ideal"),
+             "summary": self.summary, "engage": self.engage, "meta": self.meta}, indent=2,
+            default=float))
         return folder
 
 
@@ -119,7 +120,8 @@ def _keep_interrupted(folder: Path, cfg: ScanConfig, engage: dict, lines_done: i
         done = {k: v[:lines_done] for k, v in traces.items()}
         summary |= {"cse": cse, **_force_figures(done, plant, a_set, cfg)[0]}
     (folder / "summary.json").write_text(json.dumps(
-        {"config": asdict(cfg), "summary": summary, "engage": engage}, indent=2, default=float))
+        {"config": asdict(cfg), "instrument": plant.instrument.name, "summary": summary,
+         "engage": engage}, indent=2, default=float))
     if lines_done:
         write_gwy(folder / "images.gwy", cfg, trace, retrace,
                   {"afmsim: partial": f"{lines_done} of {cfg.lines} lines"})
@@ -294,7 +296,8 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     result = ScanResult(cfg, {k_: np.asarray(v) for k_, v in trace.items()},
                         {k_: np.asarray(v) for k_, v in retrace.items()},
                         {k_: v.copy() for k_, v in sig.items()}, summary, engage,
-                        {"ticks_per_line": n, "servo_period_s": T, "kp": ctrl.kp,
+                        {"instrument": plant.instrument.name,
+                         "ticks_per_line": n, "servo_period_s": T, "kp": ctrl.kp,
                          "ki": ctrl.ki, "nq": design.nq, "nb": design.nb})
     if out is not None:
         result.save(out)

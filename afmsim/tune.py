@@ -15,9 +15,11 @@ import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 from afmsim import parallel
 from afmsim.design import StageDesign
+from afmsim.instrument import load as load_instrument
 from afmsim.metrics import ContactLawWarning
 from afmsim.raster import ScanConfig
 
@@ -36,8 +38,8 @@ def evaluate(payload: tuple) -> TuneResult:
     from afmsim.plant import Plant
     from afmsim.scan import scan
 
-    nq, nb, cfg_dict, design, model, probe = payload
-    plant = Plant(model, probe=probe)
+    nq, nb, cfg_dict, design, model, probe, instrument = payload
+    plant = Plant(model, probe=probe, instrument=instrument)
     cfg = ScanConfig(**{**cfg_dict, "nq": nq, "nb": nb, "rc": True,
                         "center_m": tuple(cfg_dict["center_m"])})
     with warnings.catch_warnings():  # the guard's count is in the result
@@ -291,7 +293,7 @@ def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None 
          progress: Callable[[TuneResult | None, int, int], None] | None = None,
          max_rounds: int = 5,
          widen: bool = True, ticks_per_line: int | None = None,
-         probe: dict | None = None) -> TuneOutcome:
+         probe: dict | None = None, instrument: Any = None) -> TuneOutcome:
     """Search (nq, nb) minimising the CSE. Ranges default to the design's advances +-10
     (nq) and 1 .. max(10, 2 nb) (nb); start defaults to the design's pair. When the best
     pair lies on an edge of a range, the iterative search widens that edge (by the
@@ -300,16 +302,22 @@ def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None 
     is planned, before it starts), planned the number of
     scans known to be needed so far (it grows when a sweep or a widening is planned).
     probe: overrides of the plant's probe configuration (afmsim.Plant's probe=), such as
-    the tip's; the results file records them, and refuses results of another."""
+    the tip's; the results file records them, and refuses results of another.
+    instrument: afmsim.Plant's instrument= (a preset's name, a JSON file or an Instrument),
+    recorded by name in the results file likewise."""
     check_workers(workers)
     check_lines(cfg.lines)
     nq_range, nb_range, start, limits = _ranges(design, cfg, nq_range, nb_range, start, grid,
                                                 ticks_per_line)
     cfg_dict = asdict(cfg)
     probe = dict(probe or {})
-    store = Store(results, {"scan": cfg_dict, "design": design.as_dict(), "probe": probe})
+    header = {"scan": cfg_dict, "design": design.as_dict(), "probe": probe}
+    inst = load_instrument(instrument)
+    if inst.name != "ideal":  # (a results file of the ideal instrument keeps its header)
+        header["instrument"] = inst.name
+    store = Store(results, header)
     with _Runner(workers, scheduler) as runner:
-        search = _Search(store, runner, (cfg_dict, design, model, probe), progress)
+        search = _Search(store, runner, (cfg_dict, design, model, probe, inst), progress)
         if grid:
             (lo_q, hi_q), (lo_b, hi_b) = nq_range, nb_range
             pairs = [(q, b) for q in range(lo_q, hi_q + 1) for b in range(lo_b, hi_b + 1)]

@@ -161,20 +161,22 @@ def test_plane_fit_of_a_scanned_image_recovers_the_tilt(plant_cls, stage_design)
         assert abs(a - tilt[0]) < 5 * sa and abs(b - tilt[1]) < 5 * sb, (a, b, sa, sb)
 
 
-def test_drift_rate_between_lines_of_the_same_area(plant_cls, stage_design):
+def test_drift_rate_between_lines_of_the_same_area(plant_cls, stage_design, tmp_path):
     """The same line scanned again and again over a grating's rising edge, with the sample
     drifting: between lines a line period T apart the plateau's height rises by drift_z T
     and the edge moves by drift_x T. The edge is located by the centroid of the height's
     gradient; its error, a tenth of a pixel (8 nm), over the 30 nm of three lines' drift is
     the tolerance on drift_x (3 %); the plateaus' means are exact to the servo's
-    numerics (1e-4)."""
+    numerics (1e-4). The scan's summary.json names the instrument."""
     drift_x, drift_z = 1e-7, 2e-8
-    plant = plant_cls(probe={"drift_x": drift_x, "drift_z": drift_z})
+    plant = plant_cls(instrument=instrument.Instrument(name="drifting", drift_x_m_s=drift_x,
+                                                       drift_z_m_s=drift_z))
     cfg = ScanConfig(rc=False, lines=4, size_m=1e-6, center_m=(-0.75e-6, 0.0), pixels=125,
                      speed_m_s=20e-6)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ContactLawWarning)  # the edge's peak indentation
-        img = scan(plant, cfg, design=stage_design).trace["height_sensor_m"]
+        img = scan(plant, cfg, design=stage_design, out=tmp_path).trace["height_sensor_m"]
+    assert json.loads((tmp_path / "summary.json").read_text())["instrument"] == "drifting"
     period = 2 * cfg.size_m / cfg.speed_m_s
     x = cfg.center_m[0] - cfg.size_m / 2 + (np.arange(cfg.pixels) + 0.5) * cfg.size_m / cfg.pixels
     xm = 0.5 * (x[1:] + x[:-1])
@@ -361,3 +363,31 @@ def test_instrument_file_round_trip_and_refusals(tmp_path):
             instrument.load(bad)
     with pytest.raises(ValueError, match="is not one of ideal, lab"):
         instrument.load("bench")
+
+
+def test_cli_instrument_option(tmp_path, capsys):
+    """--instrument FILE.json reaches the plant (info lists each value and the converters'
+    resolutions); a bad name is one line naming the option as typed."""
+    from afmsim import cli
+
+    path = tmp_path / "det.json"
+    path.write_text(json.dumps({"name": "det", "amplitude_adc_bits": 12,
+                                "amplitude_adc_range_m": 1e-7}))
+    assert cli.main(["info", "--instrument", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "instrument: det" in out and "amplitude_adc_bits = 12 bit" in out
+    assert f"amplitude_adc_m_per_lsb = {1e-7 / 4096:.4g} m" in out
+    assert "dac_m_per_lsb = off" in out
+    assert cli.main(["info", "--instrument", "bench"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["afmsim: error: --instrument bench: instrument 'bench' is not one of "
+                   "ideal, lab nor a .json file"]
+
+
+def test_env_passes_its_instrument_to_the_plant():
+    from afmsim.env import ZScanEnv
+
+    env = ZScanEnv(ScanConfig(lines=1, size_m=0.2e-6, pixels=4), samples=("step",),
+                     instrument=_probe_half(instrument.LAB))
+    assert env.plant.instrument.name == "lab (probe side)"
+    assert env.plant.config["detector_noise_density"] == "1e-13"

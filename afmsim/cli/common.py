@@ -71,6 +71,11 @@ def add_tip_args(p: argparse.ArgumentParser, model: bool = True) -> None:
         g.add_argument("--model", dest="model_after", default=None, metavar="MJCF",
                        help="MJCF of the plant (default: the built-in one); also accepted "
                             "before the command")
+    g.add_argument("--instrument", default="ideal", metavar="ideal|lab|FILE.json",
+                   help="the instrument's imperfections (afmsim.instrument): ideal (default: "
+                        "none), lab (a P-517-class stage, optical-lever detector, 16-bit "
+                        "converters) or a JSON file of its fields; afmsim info --instrument "
+                        "NAME lists them")
     g.add_argument("--probe", action="append", default=[], metavar="KEY=VALUE",
                    help="set one probe parameter (repeatable), e.g. --probe force_model=hertz "
                         "--probe k=40 --probe q=300 (the cantilever's Q; --q is the q "
@@ -155,6 +160,23 @@ def probe_overrides(args: argparse.Namespace) -> dict:
         raise ValueError(f"{typed['cone_half_angle']} applies to the cone; the tip is a "
                          f"sphere ({typed['tip_shape']})")
     return out
+
+
+def instrument(args: argparse.Namespace):
+    """The instrument --instrument names (afmsim.instrument.load); a refusal names the
+    option as typed."""
+    from afmsim import instrument as presets
+
+    typed = getattr(args, "instrument", None) or "ideal"
+    try:
+        return presets.load(typed)
+    except ValueError as e:
+        raise ValueError(f"--instrument {typed}: {e}") from None
+
+
+def plant_kwargs(args: argparse.Namespace) -> dict:
+    """afmsim.Plant's probe= and instrument= from the options."""
+    return {"probe": probe_overrides(args), "instrument": instrument(args)}
 
 
 def probe_error(args: argparse.Namespace, e: ValueError) -> str:

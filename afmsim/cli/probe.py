@@ -13,7 +13,7 @@ from afmsim.cli import common
 def cmd_info(args: argparse.Namespace) -> int:
     from afmsim.plant import Plant
 
-    plant = Plant(args.model, probe=common.probe_overrides(args))
+    plant = Plant(args.model, **common.plant_kwargs(args))
     print(f"model: {plant.model_path}")
     print(common.describe_tip(plant.config))
     print(f"servo period {plant.servo_period_s:g} s = {plant.steps_per_tick} MuJoCo steps "
@@ -23,6 +23,13 @@ def cmd_info(args: argparse.Namespace) -> int:
         v = p.value
         text = f"{v[0]:g} .. {v[1]:g}" if isinstance(v, tuple) else str(v)
         print(f"{p.name:32s} {text:>24s}  {p.unit}")
+    inst = plant.instrument
+    print()
+    for line in inst.describe():
+        print(line)
+    for key, lsb in inst.resolutions(plant.travel_m["stage_z"][1] -
+                                     plant.travel_m["stage_z"][0]).items():
+        print(f"  {key} = {'off' if lsb is None else f'{lsb:.4g} m'}")
     print()
     for pkg, ver in common.versions():
         print(f"{pkg:10s} {ver}")
@@ -36,7 +43,7 @@ def cmd_tap(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.duration) and args.duration > 0):
         raise ValueError(f"--duration {args.duration:g} s must be > 0")
     rrd = common.output_file(args.rrd) if args.rrd else None
-    plant = Plant(args.model, probe=common.probe_overrides(args))
+    plant = Plant(args.model, **common.plant_kwargs(args))
     n = int(round(args.duration / plant.servo_period_s))
     if n < 1:
         raise ValueError(f"--duration {args.duration:g} s is shorter than one servo period "

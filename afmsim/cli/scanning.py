@@ -192,6 +192,7 @@ def _recorded_scan(plant, cfg, design, out, rrd, spawn: bool, options: dict, pro
     a_free = plant.probe_constants.free_amplitude_m
     recorder = ScanRecorder(rrd, {"scan": options | {"command": "scan"},
                                   "probe": dict(plant.config),
+                                  "instrument": plant.instrument.name,
                                   "tip": common.describe_tip(plant.config)},
                             height_range_m=2.5 * cfg.step_height_m, force_range_n=(0.0, 50e-9),
                             error_range_m=(-0.3 * a_free, 0.3 * a_free), spawn=spawn,
@@ -250,8 +251,8 @@ def _compare_run(job: tuple) -> tuple[bool, dict | None, list[tuple[str, type]]]
     from afmsim import parallel
     from afmsim.plant import Plant
 
-    rc, model, sample, probe, cfg, design, folder, rrd, options = job
-    plant = Plant(model, sample=sample, probe=probe)
+    rc, model, sample, probe, instrument, cfg, design, folder, rrd, options = job
+    plant = Plant(model, sample=sample, probe=probe, instrument=instrument)
 
     def progress(n: int) -> None:
         _compare_progress.put((rc, n))
@@ -333,8 +334,8 @@ def _scan_compare(args: argparse.Namespace) -> int:
     rrd = {rc: None if args.rrd == "none" else common.output_file(folder[rc] / "scan.rrd")
            for rc in (False, True)}
     sample = _sample(args)
-    probe = common.probe_overrides(args)
-    plant = Plant(args.model, sample=sample, probe=probe)
+    probe, instrument = common.probe_overrides(args), common.instrument(args)
+    plant = Plant(args.model, sample=sample, probe=probe, instrument=instrument)
     cfg0 = _scan_config(args, plant)
     n = cfg0.ticks_per_line(plant.servo_period_s)
     parallel = (os.cpu_count() or 1) >= 2 and cfg0.lines * n >= COMPARE_PARALLEL_TICKS
@@ -347,8 +348,8 @@ def _scan_compare(args: argparse.Namespace) -> int:
                                 position=int(rc) if parallel else None) for rc in (False, True)}
     try:
         if parallel:
-            jobs = [(rc, args.model, sample, probe, replace(cfg0, rc=rc), design, folder[rc],
-                     rrd[rc], options) for rc in (False, True)]
+            jobs = [(rc, args.model, sample, probe, instrument, replace(cfg0, rc=rc), design,
+                     folder[rc], rrd[rc], options) for rc in (False, True)]
             results = _compare_in_parallel(jobs, bars)
         else:
             for rc in (False, True):
@@ -385,7 +386,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
         return _scan_compare(args)
     out = common.output_folder(args.out)
     rrd = None if args.rrd == "none" else common.output_file(args.rrd or out / "scan.rrd")
-    plant = Plant(args.model, sample=_sample(args), probe=common.probe_overrides(args))
+    plant = Plant(args.model, sample=_sample(args), **common.plant_kwargs(args))
     controller = args.controller or "pirc"
     cfg = _scan_config(args, plant, rc=controller == "pirc")
     _check_scan_size(args, plant, cfg, out)
@@ -453,7 +454,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from afmsim.plant import Plant
 
     tn.check_workers(args.workers)  # before any file is made
-    plant = Plant(args.model, probe=common.probe_overrides(args))
+    plant = Plant(args.model, **common.plant_kwargs(args))
     cfg = _scan_config(args, plant)
     _check_tune_args(args, cfg.ticks_per_line(plant.servo_period_s))
     tn.check_scheduler(args.scheduler)
@@ -483,7 +484,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         o = tn.tune(design, cfg, nq_range=nq_range, nb_range=nb_range, start=start,
                     grid=args.grid, results=args.results, workers=args.workers,
                     scheduler=args.scheduler, model=args.model, progress=progress,
-                    probe=common.probe_overrides(args))
+                    probe=common.probe_overrides(args), instrument=common.instrument(args))
     best, res = o.best, o.results
     print(f"{'nq':>4s} {'nb':>4s} {'CSE':>10s} {'true force dev. RMS (nN)':>25s}")
     for (nq, nb), r in sorted(res.items()):
@@ -517,6 +518,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from afmsim.tune import check_workers
 
     check_workers(args.workers)  # before the folder is made
+    if common.instrument(args).name != "ideal":
+        raise ValueError(f"--instrument {args.instrument}: reproduce runs the ideal "
+                         "instrument only so far (its ideal and lab columns are to come)")
     mode = reproduce.FULL if args.full else reproduce.QUICK
     out = common.output_folder(args.out)
     common.kept[:] = [f"the finished experiments are in {out}/data; a rerun resumes from them"]

@@ -51,7 +51,7 @@ def cmd_sysid(args: argparse.Namespace) -> int:
                          f"{2 * na + nb + 1}")
     out = common.output_folder(args.out)
     rrd = None if args.rrd == "none" else common.output_file(args.rrd or out / "sysid.rrd")
-    plant = Plant(args.model, probe=common.probe_overrides(args))
+    plant = Plant(args.model, **common.plant_kwargs(args))
     T = plant.servo_period_s
     u = sysid.prbs(args.samples, args.amplitude, seed=args.seed, hold=4)
     y = sysid.run_stage(plant, u, args.z)
@@ -152,7 +152,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         raise ValueError(f"--periods {args.periods} must be >= 1")
     out = common.output_folder(args.out)
     rrd = None if args.rrd == "none" else common.output_file(args.rrd or out / "track.rrd")
-    plant = Plant(args.model, probe=common.probe_overrides(args))
+    plant = Plant(args.model, **common.plant_kwargs(args))
     d = design_for_stage(plant, **common.design_kwargs(args))
     if args.filters != "designed":
         d = _paper_design(d, args)
