@@ -11,6 +11,7 @@ preset reaches the model."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import numbers
@@ -171,8 +172,6 @@ def _check(f: dataclasses.Field, v: Any) -> str | None:
 
 # ------------------------------------------------------------------ the presets
 
-IDEAL = Instrument(name="ideal", sources={f.name: "ideal: off" for f in value_fields()})
-
 _P517 = "PI P-517.3CD data sheet class (the reference paper's stage)"
 _LAB_VALUES: dict[str, tuple[Any, str]] = {
     "detector_noise_density_m_rthz": (
@@ -211,10 +210,25 @@ _LAB_VALUES: dict[str, tuple[Any, str]] = {
     "servo": ("closed", f"{_P517}: closed loop on its capacitive sensor (the paper)"),
     "stage_seed": (0, "seed 0"),
 }
-LAB = Instrument(name="lab", **{k: v for k, (v, _) in _LAB_VALUES.items()},
-                 sources={k: s for k, (_, s) in _LAB_VALUES.items()})
+PRESETS = ("ideal", "lab")
 
-PRESETS: dict[str, Instrument] = {"ideal": IDEAL, "lab": LAB}
+
+@functools.cache
+def preset(name: str) -> Instrument:
+    """A preset by name (made on first use: its checks read the plugin's table, which
+    importing afmsim must not need)."""
+    if name == "ideal":
+        return Instrument(name="ideal", sources={f.name: "ideal: off" for f in value_fields()})
+    if name == "lab":
+        return Instrument(name="lab", **{k: v for k, (v, _) in _LAB_VALUES.items()},
+                          sources={k: s for k, (_, s) in _LAB_VALUES.items()})
+    raise ValueError(f"instrument {name!r} is not one of {', '.join(PRESETS)}")
+
+
+def __getattr__(name: str) -> Instrument:  # IDEAL and LAB, made on first use
+    if name in ("IDEAL", "LAB"):
+        return preset(name.lower())
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def load(name_or_path: str | Path | Instrument | None) -> Instrument:
@@ -222,12 +236,12 @@ def load(name_or_path: str | Path | Instrument | None) -> Instrument:
     file: an object of field names and values (missing fields off), with an optional
     "name" and "sources" (field -> source); unknown keys are refused by name."""
     if name_or_path is None:
-        return IDEAL
+        return preset("ideal")
     if isinstance(name_or_path, Instrument):
         return name_or_path
     key = str(name_or_path)
     if key in PRESETS:
-        return PRESETS[key]
+        return preset(key)
     path = Path(key)
     if path.suffix.lower() != ".json" and not path.is_file():
         raise ValueError(f"instrument {key!r} is not one of {', '.join(PRESETS)} nor a .json file")

@@ -49,20 +49,25 @@ def child(probe: dict, case: str, ticks: int) -> None:
             plant.step(Z_FREE)
 
 
-def count(probe: dict, case: str, ticks: int) -> int:
-    """Instructions executed inside mj_step over `ticks` ticks (reset included)."""
+def callgrind(argv: list[str], what: str) -> int:
+    """Instructions executed inside mj_step by `python argv...` (what: for the error)."""
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "callgrind.out")
         cmd = ["valgrind", "--tool=callgrind", "--toggle-collect=mj_step",
-               f"--callgrind-out-file={out}", sys.executable, __file__, "--child",
-               json.dumps(probe), case, str(ticks)]
+               f"--callgrind-out-file={out}", sys.executable, *argv]
         env = os.environ | {"OPENBLAS_NUM_THREADS": "1"}
         res = subprocess.run(cmd, capture_output=True, text=True, env=env)
         found = re.search(r"Collected\s*:\s*([\d,]+)", res.stderr)
         if res.returncode != 0 or not found:
             tail = res.stderr.strip().splitlines()[-3:]
-            raise SystemExit(f"callgrind failed on {case} {probe}: " + " | ".join(tail))
+            raise SystemExit(f"callgrind failed on {what}: " + " | ".join(tail))
         return int(found.group(1).replace(",", ""))
+
+
+def count(probe: dict, case: str, ticks: int) -> int:
+    """Instructions executed inside mj_step over `ticks` ticks (reset included)."""
+    return callgrind([__file__, "--child", json.dumps(probe), case, str(ticks)],
+                     f"{case} {probe}")
 
 
 def per_tick(probe: dict, case: str, ticks: int) -> float:
