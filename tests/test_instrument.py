@@ -93,6 +93,28 @@ def test_detector_noise_spares_the_motion_and_the_thermal_stream(plant_cls):
     assert np.array_equal(a1, a2) and np.array_equal(b1, b2)
 
 
+def test_detector_state_restores_bit_for_bit(plant_cls):
+    """The detector's counter and 1/f filter live in the plugin's state (after the burst):
+    a restored state continues bit for bit; a counter that is not a whole number is
+    refused."""
+    plant = plant_cls(sample=flat(), probe={"detector_noise_density": 1e-12,
+                                            "detector_noise_corner": 2e3})
+    plant.reset(FAR_Z)
+    for _ in range(3):
+        plant.step(FAR_Z)
+    state = plant.get_state()
+    first = [plant.step(FAR_Z) for _ in range(3)]
+    plant.set_state(state)
+    assert [plant.step(FAR_Z) for _ in range(3)] == first
+    lay = plant.layout  # the detector's counter: right after the burst ring
+    det = lay.probe_burst + lay.burst_n
+    plant.data.plugin_state[det] = 0.5
+    bad = plant.get_state()
+    plant.set_state(state)
+    with pytest.raises(ValueError, match="detector value"):
+        plant.set_state(bad)
+
+
 def _lockin_enbw(order, bandwidth, fs):
     """The lock-in low-pass' equivalent noise bandwidth (one-sided, Hz, DC gain 1): fs / 2
     times the sum of its squared impulse response. The filter: order equal sections
