@@ -413,3 +413,19 @@ def test_env_passes_its_instrument_to_the_plant():
                      instrument=_probe_half(instrument.LAB))
     assert env.plant.instrument.name == "lab (probe side)"
     assert env.plant.config["detector_noise_density"] == "1e-13"
+
+
+def test_compiled_loop_matches_python_with_the_lab_probe_side(plant_cls, stage_design):
+    """The instrument acts inside the plant's tick, which the compiled loop and Plant.step
+    share: a scan with the lab preset's probe side gives the same numbers bit for bit."""
+    cfg = ScanConfig(lines=2, size_m=0.3e-6, pixels=8, speed_m_s=20e-6)
+    runs = []
+    for compiled in (True, False):
+        plant = plant_cls(instrument=_probe_half(instrument.LAB))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ContactLawWarning)
+            r = scan(plant, cfg, design=stage_design, compiled=compiled)
+        runs.append(r)
+    for name, img in runs[0].trace.items():
+        assert np.array_equal(img, runs[1].trace[name]), name
+    assert runs[0].summary == runs[1].summary
