@@ -185,8 +185,7 @@ _LAB_VALUES: dict[str, tuple[Any, str]] = {
     "sample_tilt_x": (1e-3, "assumed: a sample mounted by hand, levelled to 1 mrad"),
     "sample_tilt_y": (-5e-4, "assumed: as sample_tilt_x"),
     "scanner_bow_per_m": (4.0, "assumed: flexure stage flatness of 10 nm at 50 um of travel"),
-    "xz_coupling": (1e-4, f"assumed: out-of-plane crosstalk of 0.01 % ({_P517}: crosstalk "
-                          "figures of that order)"),
+    "xz_coupling": (1e-4, "assumed: out-of-plane crosstalk of 0.01 %, 10 nm over 100 um"),
     "drift_x_m_s": (3e-11, "assumed: thermal drift of 2 nm/min in a lab without enclosure"),
     "drift_y_m_s": (-2e-11, "assumed: as drift_x_m_s"),
     "drift_z_m_s": (1.7e-11, "assumed: thermal drift of 1 nm/min"),
@@ -194,17 +193,21 @@ _LAB_VALUES: dict[str, tuple[Any, str]] = {
         (1e-10, 5e-11), "assumed: residual floor vibration on a passive isolation table"),
     "floor_vibration_frequencies_hz": ((25.0, 100.0), "assumed: building and pump tones"),
     "sensor_noise_density_m_rthz": (
-        1.8e-12, f"{_P517}: capacitive sensor resolution 0.1 nm RMS (the paper), spread over "
-                 "the sensor bandwidth: 0.1 nm / sqrt(3 kHz)"),
-    "sensor_bandwidth_hz": (3e3, "assumed: E-509 class sensor electronics"),
+        1.8e-12, f"{_P517}: capacitive sensors of 0.1 nm resolution (the paper), taken as "
+                 "0.1 nm RMS over the sensor bandwidth: 0.1 nm / sqrt(3 kHz)"),
+    "sensor_bandwidth_hz": (3e3, "assumed: E-509-class sensor electronics (not checked)"),
     "amplifier_noise_density_m_rthz": (
-        4e-13, "assumed: E-505 class amplifier, 0.8 mV RMS over 100 kHz times 20 um / 120 V"),
+        4e-13, "assumed: an E-505-class amplifier's noise of about 0.8 mV RMS over 100 kHz "
+        "(a figure of the class, not checked against its data sheet here) times 20 um / "
+        "120 V"),
     "dac_bits": (16, "the issue's 16-bit DAC of the z command"),
     "sensor_adc_bits": (16, "assumed: 16-bit acquisition of the z sensor"),
-    "hysteresis_ratio": (0.12, "PI piezo actuators: open-loop hysteresis 10 to 15 % of the "
-                               "stroke (PI, Piezoelectrics in Positioning)"),
+    "hysteresis_ratio": (0.12, "PI's tutorial Piezoelectrics in Positioning: open-loop "
+                               "hysteresis 10 to 15 % of the stroke (as recalled, not checked "
+                               "here)"),
     "hysteresis_operators": (10, "assumed: 10 play operators resolve the loop"),
-    "creep_ratio": (0.02, "PI, Piezoelectrics in Positioning: creep of 1 to 2 % a time decade"),
+    "creep_ratio": (0.02, "PI's tutorial Piezoelectrics in Positioning: creep of about 1 to "
+                      "2 % a time decade (as recalled, not checked here)"),
     "creep_time_min_s": (0.01, "assumed: creep's fastest time"),
     "creep_time_max_s": (100.0, "assumed: creep's slowest time"),
     "servo": ("closed", f"{_P517}: closed loop on its capacitive sensor (the paper)"),
