@@ -115,6 +115,21 @@ def test_detector_state_restores_bit_for_bit(plant_cls):
         plant.set_state(bad)
 
 
+def test_probe_refuses_what_the_instrument_cannot_be(plant_cls):
+    """The plugin's checks across the new attributes, each one line with its limit."""
+    for probe, words in (
+            ({"detector_noise_density": 1e-13, "detector_noise_corner": 2e4},
+             "detector_noise_corner=20000 Hz must be <= 17500 Hz"),
+            ({"amplitude_adc_bits": 12}, "amplitude_adc_bits=12 needs amplitude_adc_range > 0"),
+            ({"floor_vibration_amplitudes": "1e-9 2e-9", "floor_vibration_frequencies": "50"},
+             "tone 2 of amplitude 2e-09 m needs a frequency > 0"),
+            ({"floor_vibration_amplitudes": " ".join(["1e-10"] * 9),
+              "floor_vibration_frequencies": " ".join(["10"] * 9)}, "at most 8 tones"),
+            ({"detector_noise_density": -1e-13}, "-1e-13 must be >= 0")):
+        with pytest.raises(ValueError, match=re.escape(words)):
+            plant_cls(sample=flat(), probe=probe)
+
+
 def _lockin_enbw(order, bandwidth, fs):
     """The lock-in low-pass' equivalent noise bandwidth (one-sided, Hz, DC gain 1): fs / 2
     times the sum of its squared impulse response. The filter: order equal sections
