@@ -150,8 +150,8 @@ def test_every_plant_command_lists_every_probe_parameter(capsys):
         out = capsys.readouterr().out
         assert "--probe KEY=VALUE" in out and ("--model MJCF" in out) == (cmd != "reproduce")
         # the table's columns: key, unit, the built-in model's value, meaning
-        rows = {ln[2:24].strip(): (ln[25:31].strip(), ln[32:51].strip())
-                for ln in out.splitlines() if ln[2:24].strip() in PROBE_KEYS}
+        rows = {ln[2:30].strip(): (ln[31:41].strip(), ln[42:61].strip())
+                for ln in out.splitlines() if ln[2:30].strip() in PROBE_KEYS}
         assert rows.keys() == PROBE_KEYS.keys(), cmd
         for key, (unit, value) in rows.items():
             assert unit == (PROBE_KEYS[key][0] or "-"), key

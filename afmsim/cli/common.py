@@ -102,13 +102,13 @@ def probe_table() -> str:
     model = probe_defaults()
     rows = []
     for key, (unit, text, _) in PROBE_KEYS.items():
-        lines = textwrap.wrap(text, 44) or [""]
-        rows.append(f"  {key:22s} {unit or '-':6s} {model.get(key, '(plugin)'):>19s}  "
+        lines = textwrap.wrap(text, 40) or [""]
+        rows.append(f"  {key:28s} {unit or '-':10s} {model.get(key, '(plugin)'):>19s}  "
                     f"{lines[0]}")
-        rows += [f"{'':53s}{line}" for line in lines[1:]]
+        rows += [f"{'':63s}{line}" for line in lines[1:]]
     return "\n".join(["probe parameters (--probe KEY=VALUE; VALUE in the unit shown; "
                       "lists space-separated, quoted):",
-                      f"  {'key':22s} {'unit':6s} {'built-in model':>19s}  meaning", *rows])
+                      f"  {'key':28s} {'unit':10s} {'built-in model':>19s}  meaning", *rows])
 
 
 def describe_tip(config: dict) -> str:
