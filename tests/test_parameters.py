@@ -46,12 +46,14 @@ def test_plugin_refuses_what_the_table_refuses(key):
 # ---------------------------------------------------------------- one name, one unit
 
 EDGE_X_M = -(0.75e-6 + 10e-9)  # 10 nm off the grating line's edge: the cone's flank counts
+Y_M = 0.5e-6  # off the axis, so that what y scales (a tilt, the bow) shows
 TAP_Z_M = 9.89e-6  # in repulsive contact on the line (0.91 A_free, 45 nN peaks at tick 30)
 STATE_HEADER_BYTES = 72  # a serialized plant FMU state's header (fmu_plant.c), then doubles
 TICKS = 30  # past the ring-up (2 Q / w0 = 0.4 ms) and the lock-in's settling
 SIGNALS = ("stage_z_m", "lockin_amplitude_m", "lockin_phase_rad", "rms_amplitude_m",
            "mean_force_n", "peak_force_n", "min_gap_m", "surface_height_m")
-#: values away from the model's (a row the MJCF leaves out has none); the strings with them
+#: values away from the model's (a row the MJCF leaves out has none), the rows set with them
+#: and, where not the model, what they change against
 CHANGED = {"viscosity": (20.0, {}), "temperature": (300.0, {}), "servo_period": (2.2e-4, {}),
            "drive_frequency": (349.5e3, {}), "work_of_adhesion": (0.05, {"force_model": "jkr"}),
            "stage.delay": (4e-4, {}), "stage.sensor_noise_density": (1e-11, {}),
@@ -67,7 +69,15 @@ CHANGED = {"viscosity": (20.0, {}), "temperature": (300.0, {}), "servo_period": 
            "stage.creep_time_max": (1.0, {"stage.creep_ratio": 0.05,
                                           "stage.creep_time_min": 1e-4}),
            "stage.seed": (7, {"stage.sensor_noise_density": 1e-11}), "nmodes": (2, {}),
-           "seed": (5, {"temperature": 300.0})}
+           "seed": (5, {"temperature": 300.0}), "detector_noise_density": (1e-13, {}),
+           "detector_noise_corner": (5e3, {"detector_noise_density": 1e-13}),
+           "amplitude_adc_bits": (12, {"amplitude_adc_range": 1e-7}),
+           "amplitude_adc_range": (1e-7, {"amplitude_adc_bits": 12}),
+           "sample_tilt_x": (0.01, {}), "sample_tilt_y": (0.01, {}), "scanner_bow": (1e3, {}),
+           "xz_coupling": (0.01, {}), "drift_x": (1e-5, {}),
+           # the grating is the same along y: a tilt along y shows the drift (against it)
+           "drift_y": (1e-5, {"sample_tilt_y": 0.01}, {"sample_tilt_y": 0.01}),
+           "drift_z": (1e-6, {})}
 #: the FMU's name of a table's row: the probe's as its own, the stage servo's after stage.
 TABLES = {"": ROWS, "stage.": {r.name.decode(): r for r in _native.servo_param_rows()}}
 EXPOSED = {_native.PARAM_NUMBER: "Float64", _native.PARAM_INTEGER: "Int32",
@@ -103,10 +113,10 @@ def _plant_run(values: dict, period_s: float) -> list:
     stage = {k[len("stage."):]: v for k, v in values.items() if k.startswith("stage.")}
     plant = Plant(probe=probe, stage=stage)
     assert plant.servo_period_s == period_s
-    plant.reset(TAP_Z_M, EDGE_X_M, 0.0)
+    plant.reset(TAP_Z_M, EDGE_X_M, Y_M)
     rows = []
     for k in range(TICKS):
-        m = plant.step(_z(k), EDGE_X_M, 0.0)
+        m = plant.step(_z(k), EDGE_X_M, Y_M)
         rows.append([getattr(m, s) for s in SIGNALS])
     return rows + [len(plant.get_state())]  # a row may size the state only (a ring)
 
@@ -118,6 +128,7 @@ def _fmu_run(path, values: dict, period_s: float) -> list:
     f.fmu.enterInitializationMode(startTime=0.0)
     f.set("z_command_m", TAP_Z_M)
     f.set("x_command_m", EDGE_X_M)
+    f.set("y_command_m", Y_M)
     exposed = _exposed()
     for name, v in values.items():
         kind = EXPOSED[exposed[name][1].kind]
@@ -166,11 +177,11 @@ def _other(name: str, prefix: str, row):
     model = _defaults(prefix)
     if row.kind == _native.PARAM_CHOICE:
         choices = row.choices.decode().split()
-        return next(c for c in choices if c != model.get(key, choices[0])), {}
+        return next(c for c in choices if c != model.get(key, choices[0])), {}, {}
     if name in CHANGED:
-        return CHANGED[name]
+        return (*CHANGED[name], {})[:3]
     value = 1.25 * float(model[key])
-    return (round(value) if row.kind == _native.PARAM_INTEGER else value), {}
+    return (round(value) if row.kind == _native.PARAM_INTEGER else value), {}, {}
 
 
 @pytest.mark.parametrize("name", sorted(_exposed()))
@@ -179,10 +190,10 @@ def test_every_fmu_parameter_reaches_the_plugin_as_plants_does(fmus, name):
     key gives the same tapping trajectory bit for bit, and one that the model's value does
     not give: the value reached the plugin in both, under the one name."""
     prefix, row = _exposed()[name]
-    value, others = _other(name, prefix, row)
+    value, others, base = _other(name, prefix, row)
     period = value if name == "servo_period" else 2e-4
     changed = _plant_run({name: value, **others}, period)
-    assert changed != _plant_run({}, 2e-4), f"{name} = {value} changes nothing here"
+    assert changed != _plant_run(base, 2e-4), f"{name} = {value} changes nothing here"
     assert _fmu_run(fmus["plant", "3.0"], {name: value, **others}, period) == changed
 
 
