@@ -207,6 +207,48 @@ def sinusoid(amplitude_m: float = 20e-9, period_m: float = 1e-6, angle_rad: floa
                      name="sinusoid")
 
 
+def rough(rms_m: float = 5e-9, correlation_m: float = 100e-9, seed: int = 0,
+          half_x_m: float = 2e-6, half_y_m: float = 0.5e-6, pixel_m: float = 5e-9) -> HeightMap:
+    """A random rough surface: Gaussian heights of RMS rms_m with a Gaussian
+    autocorrelation of length correlation_m (m), white noise filtered in Fourier space,
+    drawn from seed (the same seed, the same surface)."""
+    if not (rms_m >= 0 and correlation_m > 0 and pixel_m > 0):
+        raise ValueError(f"rms_m={rms_m!r} must be >= 0, correlation_m={correlation_m!r} and "
+                         f"pixel_m={pixel_m!r} > 0")
+    ncol = int(round(2 * half_x_m / pixel_m)) + 1
+    nrow = int(round(2 * half_y_m / pixel_m)) + 1
+    white = np.random.default_rng(seed).standard_normal((nrow, ncol))
+    kx = np.fft.fftfreq(ncol, pixel_m)
+    ky = np.fft.fftfreq(nrow, pixel_m)
+    # the Gaussian autocorrelation exp(-r^2 / l^2) has the spectrum exp(-(pi l k)^2)
+    gain = np.exp(-0.5 * (np.pi * correlation_m) ** 2 * (kx[None, :] ** 2 + ky[:, None] ** 2))
+    h = np.fft.ifft2(np.fft.fft2(white) * gain).real
+    h = h - h.mean()
+    sd = float(np.sqrt(np.mean(h * h)))
+    return HeightMap(h * (rms_m / sd if sd > 0 else 0.0), half_x_m, half_y_m,
+                     name=f"rough {rms_m * 1e9:g} nm rms, l {correlation_m * 1e9:g} nm")
+
+
+def bars(heights_m: tuple[float, ...] = (20e-9, 50e-9, 100e-9), width_m: float = 0.5e-6,
+         half_x_m: float = 2e-6, pixel_m: float = 2e-9) -> HeightMap:
+    """Raised bars of the given heights (m) along x, each width_m wide and width_m
+    apart, the row centred on x = 0: steps of several heights up and down."""
+    if not (heights_m and all(h >= 0 for h in heights_m) and width_m > 0):
+        raise ValueError(f"heights_m={heights_m!r} must be >= 0 and width_m={width_m!r} > 0")
+    if (2 * len(heights_m) - 1) * width_m > 2 * half_x_m:
+        raise ValueError(f"{len(heights_m)} bars of {width_m:g} m do not fit in "
+                         f"{2 * half_x_m:g} m")
+    ncol = int(round(2 * half_x_m / pixel_m)) + 1
+    x = np.linspace(-half_x_m, half_x_m, ncol)
+    start = -(2 * len(heights_m) - 1) * width_m / 2
+    h = np.zeros(ncol)
+    for i, hi in enumerate(heights_m):
+        lo = start + 2 * i * width_m
+        h[(x >= lo) & (x < lo + width_m)] = hi
+    return HeightMap(np.vstack([h, h]), half_x_m, half_x_m,
+                     name="bars " + ", ".join(f"{v * 1e9:g}" for v in heights_m) + " nm")
+
+
 #: the largest height map load_height_map reads by default (pixels): 5000 x 5000, 100 MB as
 #: MuJoCo's float32 heightfield; larger maps need max_pixels raised on purpose
 MAX_PIXELS = 25_000_000

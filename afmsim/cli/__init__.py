@@ -1,7 +1,7 @@
 """Command line: argument parsing and printing only; the physics lives elsewhere.
 
 One module per command group: probe (info, tap), stage (sysid, stagefit, track),
-scanning (scan, tune, reproduce) and fmu; common holds the options they share.
+scanning (scan, tune, reproduce), fmu and bench; common holds the options they share.
 """
 
 from __future__ import annotations
@@ -11,12 +11,13 @@ import os
 import sys
 import warnings
 
-from afmsim.cli import common, fmu, probe, scanning, stage
+from afmsim.cli import bench, common, fmu, probe, scanning, stage
 
 COMMANDS = {"info": probe.cmd_info, "tap": probe.cmd_tap, "sysid": stage.cmd_sysid,
             "stagefit": stage.cmd_stagefit, "track": stage.cmd_track,
             "scan": scanning.cmd_scan, "tune": scanning.cmd_tune,
-            "reproduce": scanning.cmd_reproduce, "fmu": fmu.cmd_fmu}
+            "reproduce": scanning.cmd_reproduce, "fmu": fmu.cmd_fmu,
+            "bench": bench.cmd_bench}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MJCF of the plant (default: the built-in one); also accepted after "
                         "the command")
     sub = p.add_subparsers(dest="command", required=True)
-    for group in (probe, stage, scanning, fmu):
+    for group in (probe, stage, scanning, fmu, bench):
         group.add_parsers(sub)
     return p
 

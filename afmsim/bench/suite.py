@@ -1,0 +1,208 @@
+"""Running the benchmark: one scenario with several controllers (the design made once),
+the results as one JSON per run, the suite over scenarios in spawned processes
+(afmsim.parallel) with each result written as it comes, and the comparison: a
+Markdown table and a figure, and the reference table of docs/bench.md.
+
+A result file (RESULT_SCHEMA) holds: scenario {name, version, hash, spec},
+controller {name, design}, afmsim_version, path (python, gymnasium or fmu), metrics
+(afmsim.bench.metrics.compute and margins; null where a figure does not exist: no
+crossing, or a controller that is not linear) and wall_s.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict
+from importlib.metadata import version
+from pathlib import Path
+
+from afmsim.bench import controllers, metrics, run, scenarios
+from afmsim.bench.scenarios import Scenario
+
+RESULT_SCHEMA = 1
+#: the table's columns: metric, heading, scale
+TABLE = (("cse", "CSE", 1.0), ("profile_error_m", "profile err (nm)", 1e9),
+         ("error_rms_m", "e RMS (nm)", 1e9),
+         ("true_force_above_nominal_n", "F above nom (nN)", 1e9),
+         ("true_peak_force_n", "F peak (nN)", 1e9),
+         ("contact_guard_periods", "beyond law", 1.0),
+         ("parachute_time_s", "parachute (ms)", 1e3),
+         ("gain_margin", "GM", 1.0), ("phase_margin_deg", "PM (deg)", 1.0),
+         ("controller_mean_s", "cost (us/tick)", 1e6))
+DOCS_BEGIN = "<!-- bench table: begin (afmsim bench --controllers pi,pirc,hinf --docs) -->"
+DOCS_END = "<!-- bench table: end -->"
+
+
+def controller_factory(name: str) -> Callable[[controllers.Setup], object]:
+    """A reference controller's name (controllers.REFERENCE), or "module:function" for a
+    function of one's own that takes the Setup and returns a bench controller."""
+    if name in controllers.REFERENCE:
+        return lambda s: controllers.reference(name, s)
+    if ":" in name:
+        mod, _, fn = name.partition(":")
+        try:
+            return getattr(importlib.import_module(mod), fn)
+        except (ImportError, AttributeError) as e:
+            raise ValueError(f"--controllers {name!r}: cannot load {fn} from {mod}: {e}") from None
+    raise ValueError(f"--controllers {name!r} is not one of {', '.join(controllers.REFERENCE)} "
+                     "(or module:function)")
+
+
+def _finite(d: dict) -> dict:
+    """Non-finite figures as null (JSON has no infinity): no crossing, no figure."""
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in d.items()}
+
+
+def result(sc: Scenario, name: str, ctrl, r: run.Run, s: controllers.Setup,
+           wall_s: float) -> dict:
+    """The result record of one run (RESULT_SCHEMA)."""
+    return {"schema": RESULT_SCHEMA,
+            "scenario": {**sc.ident(), "spec": asdict(sc)},
+            "controller": {"name": getattr(ctrl, "name", name),
+                           "design": getattr(ctrl, "design", {})},
+            "afmsim_version": version("afmsim"), "path": r.meta["path"],
+            "metrics": _finite(metrics.compute(r) | metrics.margins(ctrl, s.scan_loop)),
+            "wall_s": wall_s}
+
+
+def folder_name(sc: Scenario) -> str:
+    return sc.name.replace("/", "@")
+
+
+def write_result(out: Path, res: dict, r: run.Run | None = None) -> Path:
+    """OUT/SCENARIO@INSTRUMENT/CONTROLLER.json (and its run's .npz beside it)."""
+    d = out / res["scenario"]["name"].replace("/", "@")
+    d.mkdir(parents=True, exist_ok=True)
+    path = d / f"{res['controller']['name']}.json"
+    path.write_text(json.dumps(res, indent=1))
+    if r is not None:
+        r.save(d / res["controller"]["name"])
+    return path
+
+
+def run_scenario(sc: Scenario, names: Iterable[str], out: Path | None = None,
+                 progress: Callable[[int], None] | None = None) -> list[dict]:
+    """Every named controller on the scenario (one design and scan-loop identification
+    for all), each result written into out (if given) as soon as it is done."""
+    plant = scenarios.build_plant(sc)
+    s = controllers.setup(plant, sc.scan_config())
+    results = []
+    for name in names:
+        ctrl = controller_factory(name)(s)
+        t0 = time.perf_counter()
+        r = run.run_python(sc, s, ctrl, progress)
+        res = result(sc, name, ctrl, r, s, time.perf_counter() - t0)
+        if out is not None:
+            write_result(out, res, r)
+        results.append(res)
+    return results
+
+
+def _task(args: tuple) -> tuple[str, list[dict], list]:
+    sc, names, out = args
+    from afmsim import parallel
+
+    res, caught = parallel.with_warnings(lambda: run_scenario(sc, names, out))
+    return sc.name, res, caught
+
+
+def run_suite(scs: list[Scenario], names: list[str], out: Path, workers: int = 2,
+              on_done: Callable[[str, list[dict]], None] | None = None) -> list[dict]:
+    """The scenarios in `workers` spawned processes, each writing its results into out
+    as it finishes them; on_done(name, results) in the parent after each scenario."""
+    from afmsim import parallel
+
+    allres: list[dict] = []
+    tasks = [(sc, list(names), out) for sc in scs]
+    if workers <= 1:
+        for t in tasks:
+            name, res, caught = _task(t)
+            parallel.warn_again(caught)
+            allres += res
+            if on_done:
+                on_done(name, res)
+        return allres
+    pool = parallel.spawn_pool(min(workers, len(tasks)))
+    try:
+        for name, res, caught in pool.imap_unordered(_task, tasks):
+            parallel.warn_again(caught)
+            allres += res
+            if on_done:
+                on_done(name, res)
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
+    return allres
+
+
+def load_results(out: Path) -> list[dict]:
+    """Every result file under out."""
+    return [json.loads(p.read_text()) for p in sorted(out.glob("*/*.json"))]
+
+
+def _cell(v, scale: float) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, int):
+        return str(v)
+    return f"{v * scale:.3g}"
+
+
+def table(results: list[dict]) -> str:
+    """A Markdown table, a row per scenario and controller, in scenario order."""
+    order = {s.name: i for i, s in enumerate(scenarios.public())}
+    rows = sorted(results, key=lambda r: (order.get(r["scenario"]["name"], 1e9),
+                                          r["scenario"]["name"], r["controller"]["name"]))
+    head = ["scenario", "controller"] + [h for _, h, _ in TABLE]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["scenario"]["name"], r["controller"]["name"]]
+        cells += [_cell(r["metrics"].get(k), sc) for k, _, sc in TABLE]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(results: list[dict], path: Path) -> Path:
+    """Bars of the CSE, the profile error and the force above nominal, scenario by
+    scenario, a bar per controller."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    scen = list(dict.fromkeys(r["scenario"]["name"] for r in results))
+    ctrls = list(dict.fromkeys(r["controller"]["name"] for r in results))
+    val = {(r["scenario"]["name"], r["controller"]["name"]): r["metrics"] for r in results}
+    shown = TABLE[:2] + TABLE[3:4]
+    fig, axes = plt.subplots(len(shown), 1, figsize=(max(6, 1.2 * len(scen)), 8), sharex=True)
+    w = 0.8 / max(len(ctrls), 1)
+    for ax, (key, head, scale) in zip(axes, shown, strict=True):
+        for j, c in enumerate(ctrls):
+            v = [(val.get((s, c), {}).get(key) or 0.0) * scale for s in scen]
+            ax.bar(np.arange(len(scen)) + j * w, v, w, label=c)
+        ax.set_ylabel(head)
+    axes[0].legend()
+    axes[-1].set_xticks(np.arange(len(scen)) + 0.4 - w / 2, scen, rotation=30, ha="right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def update_docs(path: Path, text: str) -> None:
+    """Replace what lies between DOCS_BEGIN and DOCS_END in the file by text."""
+    doc = path.read_text()
+    if DOCS_BEGIN not in doc or DOCS_END not in doc:
+        raise ValueError(f"{path} has no bench table markers ({DOCS_BEGIN!r} ... {DOCS_END!r})")
+    head, rest = doc.split(DOCS_BEGIN, 1)
+    tail = rest.split(DOCS_END, 1)[1]
+    path.write_text(head + DOCS_BEGIN + "\n" + text + DOCS_END + tail)

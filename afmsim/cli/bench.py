@@ -1,0 +1,154 @@
+"""The benchmark command: afmsim bench (--list, --scenario, the suite)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+PATHS = ("python", "gym", "fmu")
+
+
+def _controllers(text: str) -> list[str]:
+    from afmsim.bench import suite
+
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise ValueError(f"--controllers {text!r} names no controller")
+    for n in names:
+        suite.controller_factory(n)  # refuses an unknown one before any work
+    return names
+
+
+def _print_list(hidden_seed: int | None) -> None:
+    from afmsim.bench import scenarios
+
+    scs = scenarios.public() + (scenarios.hidden(hidden_seed) if hidden_seed is not None
+                                else [])
+    width = max(len(s.name) for s in scs)
+    for s in scs:
+        what = "(held out)" if s.hidden else s.description
+        print(f"{s.name:<{width}}  v{s.version} {s.hash}  {what}")
+
+
+def _scenario_set(args: argparse.Namespace) -> list:
+    """The suite's scenarios: the public ones of the chosen instruments, or the hidden
+    set; those this afmsim cannot run yet are left out in one line."""
+    from afmsim.bench import scenarios
+
+    if args.hidden is not None:
+        return scenarios.hidden(args.hidden)
+    chosen = [s for s in scenarios.public() if s.instrument in args.instrument]
+    ok, skipped = [], {}
+    for s in chosen:
+        try:
+            scenarios.check_available(s)
+            ok.append(s)
+        except ValueError as e:
+            if len(args.instrument) == 1:
+                raise
+            skipped.setdefault(s.instrument, str(e).split(": ", 1)[1])
+    for inst, why in skipped.items():
+        print(f"afmsim: note: the {inst} scenarios are left out: {why}", file=sys.stderr)
+    return ok
+
+
+def _run_one(args: argparse.Namespace, names: list[str], out: Path) -> list[dict]:
+    from afmsim.bench import controllers, run, scenarios, suite
+    from afmsim.cli import common
+
+    sc = scenarios.find(args.scenario, args.hidden)
+    scenarios.check_available(sc)
+    if args.path == "python":
+        with common.Progress(sc.lines * len(names), f"bench {sc.name}", "lines") as bar:
+            common.kept.append(f"the finished runs' results in {out}")
+            return suite.run_scenario(sc, names, out, lambda n: bar.update(1))
+    if any(n not in ("pi", "pirc") for n in names):
+        raise ValueError(f"--path {args.path} runs the reference pi and pirc (afmsim's "
+                         "controller, as a policy or its FMU); others run through --path "
+                         "python or their own code (afmsim.bench.run)")
+    s = controllers.setup(scenarios.build_plant(sc), sc.scan_config())
+    fmus = run.build_fmus() if args.path == "fmu" else None
+    results = []
+    for name in names:
+        rc = name == "pirc"
+        t0 = time.perf_counter()
+        if args.path == "gym":
+            r = run.run_gym(sc, s, run.pirc_policy,
+                            (lambda env: env.controller.set_rc(True)) if rc else None)
+        else:
+            r = run.run_fmu(sc, s, fmus[1], run.fmu_parameters(s), fmus[0],
+                            {"rc_enabled": True} if rc else None)
+        ctrl = controllers.reference(name, s)
+        res = suite.result(sc, name, ctrl, r, s, time.perf_counter() - t0)
+        suite.write_result(out, res, r)
+        results.append(res)
+    return results
+
+
+def _write_comparison(results: list[dict], out: Path, docs: str | None) -> None:
+    from afmsim.bench import suite
+
+    text = suite.table(results)
+    (out / "results.md").write_text(text)
+    suite.figure(results, out / "comparison.png")
+    print(text, end="")
+    print(f"results in {out} (a JSON per run, results.md, comparison.png)")
+    if docs:
+        suite.update_docs(Path(docs), text)
+        print(f"the reference table in {docs} is updated")
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """List the scenarios, run one, or run the suite, then print and save the table."""
+    from afmsim.bench import suite
+    from afmsim.cli import common
+
+    if args.list:
+        _print_list(args.hidden)
+        return 0
+    names = _controllers(args.controllers)
+    if args.workers < 1:
+        raise ValueError(f"--workers {args.workers} must be >= 1")
+    if args.path != "python" and args.scenario is None:
+        raise ValueError(f"--path {args.path} runs one scenario: give --scenario")
+    out = common.output_folder(args.out)
+    if args.scenario is not None:
+        results = _run_one(args, names, out)
+    else:
+        scs = _scenario_set(args)
+        t0 = time.perf_counter()
+        common.kept.append(f"the finished scenarios' results in {out}")
+        with common.Progress(len(scs), "bench", "scenarios") as bar:
+            results = suite.run_suite(scs, names, out, args.workers,
+                                      lambda name, res: (bar.set_postfix(done=name),
+                                                         bar.update(1)))
+        print(f"{len(scs)} scenarios x {len(names)} controllers in "
+              f"{time.perf_counter() - t0:.0f} s on {args.workers} processes")
+    _write_comparison(results, out, args.docs)
+    return 0
+
+
+def add_parsers(sub) -> None:
+    b = sub.add_parser("bench", help="benchmark z controllers on seeded scenarios "
+                                     "(docs/bench.md)")
+    b.add_argument("--list", action="store_true", help="list the scenarios and exit")
+    b.add_argument("--scenario", default=None, metavar="NAME",
+                   help="run one scenario (NAME or NAME/INSTRUMENT; default: the suite)")
+    b.add_argument("--controllers", default="pi,pirc,hinf", metavar="LIST",
+                   help="comma-separated: pi, pirc, hinf, or module:function (a function "
+                        "of the bench Setup returning a controller); default pi,pirc,hinf")
+    b.add_argument("--instrument", nargs="+", choices=("ideal", "lab"),
+                   default=["ideal", "lab"], help="the suite's instruments (default both)")
+    b.add_argument("--hidden", type=int, default=None, metavar="SEED",
+                   help="the held-out scenarios drawn from SEED (with --list: list them)")
+    b.add_argument("--path", choices=PATHS, default="python",
+                   help="how the controller runs: python (an object), gym (a Gymnasium "
+                        "policy) or fmu (the controller FMU against the plant FMU); gym "
+                        "and fmu with --scenario and pi or pirc")
+    b.add_argument("--workers", type=int, default=2, help="processes of the suite (default 2)")
+    b.add_argument("--out", default="afmsim-out/bench", help="output folder")
+    b.add_argument("--docs", default=None, metavar="FILE",
+                   help="also write the table into FILE between its bench markers "
+                        "(docs/bench.md)")
