@@ -54,20 +54,14 @@ def _scenario_set(args: argparse.Namespace) -> list:
     return ok
 
 
-def _run_one(args: argparse.Namespace, names: list[str], out: Path) -> list[dict]:
+def _run_one(args: argparse.Namespace, sc, names: list[str], out: Path) -> list[dict]:
     from afmsim.bench import controllers, run, scenarios, suite
     from afmsim.cli import common
 
-    sc = scenarios.find(args.scenario, args.hidden)
-    scenarios.check_available(sc)
     if args.path == "python":
         with common.Progress(sc.lines * len(names), f"bench {sc.name}", "lines") as bar:
             common.kept.append(f"the finished runs' results in {out}")
             return suite.run_scenario(sc, names, out, lambda n: bar.update(1))
-    if any(n not in ("pi", "pirc") for n in names):
-        raise ValueError(f"--path {args.path} runs the reference pi and pirc (afmsim's "
-                         "controller, as a policy or its FMU); others run through --path "
-                         "python or their own code (afmsim.bench.run)")
     s = controllers.setup(scenarios.build_plant(sc), sc.scan_config())
     fmus = run.build_fmus() if args.path == "fmu" else None
     results = []
@@ -102,7 +96,7 @@ def _write_comparison(results: list[dict], out: Path, docs: str | None) -> None:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """List the scenarios, run one, or run the suite, then print and save the table."""
-    from afmsim.bench import suite
+    from afmsim.bench import scenarios, suite
     from afmsim.cli import common
 
     if args.list:
@@ -111,11 +105,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
     names = _controllers(args.controllers)
     if args.workers < 1:
         raise ValueError(f"--workers {args.workers} must be >= 1")
-    if args.path != "python" and args.scenario is None:
-        raise ValueError(f"--path {args.path} runs one scenario: give --scenario")
+    if args.path != "python":
+        if args.scenario is None:
+            raise ValueError(f"--path {args.path} runs one scenario: give --scenario")
+        if any(n not in ("pi", "pirc") for n in names):
+            raise ValueError(f"--path {args.path} runs the reference pi and pirc (afmsim's "
+                             "controller, as a policy or its FMU); others run through "
+                             "--path python or their own code (afmsim.bench.run)")
+    if args.scenario is not None:  # refused before any folder is made
+        sc = scenarios.find(args.scenario, args.hidden)
+        scenarios.check_available(sc)
     out = common.output_folder(args.out)
     if args.scenario is not None:
-        results = _run_one(args, names, out)
+        results = _run_one(args, sc, names, out)
     else:
         scs = _scenario_set(args)
         t0 = time.perf_counter()

@@ -1,0 +1,177 @@
+"""afmsim bench: the metrics against hand-computed values, the same controller through
+Python, Gymnasium and the FMUs giving the same numbers, the scenarios' hashes, the
+held-out set, the result files and the command line's refusals."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from afmsim import cli
+from afmsim.bench import controllers, metrics, run, scenarios, suite
+
+T = 2e-4
+
+
+def _synthetic(n: int = 8, lines: int = 2) -> run.Run:
+    """A run of `lines` lines of n ticks with signals chosen to be summed by hand."""
+    k = n * lines
+    sig = {name: np.zeros(k) for name in run.SIGNALS}
+    sig["error_m"] = np.array([1, -2, 3, -4, 0, 1, -1, 2] * lines, float) * 1e-9
+    sig["x_m"] = np.tile(np.r_[np.arange(n // 2), np.arange(n // 2)[::-1]] * 10e-9, lines)
+    sig["amplitude_m"] = np.full(k, 36.4e-9)
+    sig["amplitude_m"][[3, 4, 5]] = 41e-9          # above 1.1 x the setpoint: 3 ticks
+    sig["min_gap_m"] = np.zeros(k)
+    sig["min_gap_m"][10] = 1e-9                   # no contact in that period: 1 tick
+    sig["mean_force_n"] = np.full(k, 2e-9)
+    sig["peak_force_n"] = np.full(k, 5e-9)
+    sig["peak_indentation_m"] = np.full(k, 1e-9)
+    # the last line's trace (ticks 8..11): measured -stage_z against the truth
+    sig["stage_z_m"][8:12] = -np.array([1.0, 2.0, 4.0, 3.0]) * 1e-9
+    sig["true_height_m"][8:12] = np.array([0.0, 0.0, 0.0, 0.0])
+    meta = {"path": "python", "ticks_per_line": n, "lines": lines, "servo_period_s": T,
+            "setpoint_m": 36.4e-9, "z0_m": 1e-5, "free_amplitude_m": 52e-9, "k_n_m": 42.0,
+            "q": 436.0, "tip_radius_m": 7e-9, "speed_m_s": 21e-6, "cse_height_m": 82.5e-9,
+            "cse_width_m": 1.5e-6, "indentation_limit_ratio": 0.5, "engage_time_s": 0.03,
+            "engage_peak_force_n": 1e-7}
+    return run.Run(sig, np.full(k, 2e-6), meta)
+
+
+def test_metrics_by_hand(tmp_path):
+    r = run.Run.load(_synthetic().save(tmp_path))  # from the saved run
+    m = metrics.compute(r)
+    abs_sum = 2 * 14e-9
+    assert m["cse"] == pytest.approx(abs_sum * T * 21e-6 / (82.5e-9 * 1.5e-6), rel=1e-14)
+    assert m["error_mean_abs_m"] == pytest.approx(abs_sum / 16, rel=1e-14)
+    assert m["error_rms_m"] == pytest.approx(math.sqrt(2 * 36e-18 / 16), rel=1e-14)
+    # trace of the last line: 1, 2, 4, 3 nm above a flat truth; mean 2.5 removed
+    assert m["profile_error_m"] == pytest.approx(math.sqrt((2.25 + .25 + 2.25 + .25) / 4) * 1e-9,
+                                                 rel=1e-12)
+    # parachuting: ticks 3, 4, 5 (amplitude) and 10 (no contact); the longest run is 3
+    assert m["parachute_time_s"] == pytest.approx(4 * T, rel=1e-14)
+    assert m["parachute_longest_s"] == pytest.approx(3 * T, rel=1e-14)
+    # |dx| at those ticks: 10 nm (tick 3, 2 -> 3), 0 (turning point), 10, and tick 10: 10
+    assert m["parachute_length_m"] == pytest.approx(30e-9, rel=1e-12)
+    nom = math.sqrt(52e-9**2 - 36.4e-9**2) * 42 / 436
+    assert m["nominal_force_n"] == pytest.approx(nom, rel=1e-14)
+    assert m["true_mean_force_n"] == pytest.approx(2e-9, rel=1e-14)
+    assert m["true_force_above_nominal_n"] == 0.0 and m["true_peak_force_n"] == 5e-9
+    assert m["contact_guard_periods"] == 0 and m["ticks"] == 16
+    assert m["controller_mean_s"] == pytest.approx(2e-6) and m["engage_time_s"] == 0.03
+
+
+def test_parachuting_threshold_is_the_stated_fraction():
+    a_set = 36.4e-9
+    just = (1 + metrics.PARACHUTE_FRACTION) * a_set
+    p = metrics.parachuting(np.array([just, just * 1.001]), np.zeros(2), np.zeros(2), a_set, T)
+    assert p["parachute_time_s"] == T  # above, not at, the threshold
+
+
+def test_a_scenarios_hash_changes_with_every_field():
+    base = scenarios.find("grating-21um-s")
+    other = {"name": "x", "sample": scenarios.SampleSpec("rough", (("seed", 1),)),
+             "instrument": "lab", "fidelity": "averaged", "size_m": 2e-6, "lines": 4,
+             "pixels": 32, "speed_m_s": 3e-6, "setpoint": 0.6, "start_gap_m": 200e-9,
+             "cse_height_m": 1e-7, "cse_width_m": 1e-6, "seed": 3, "hidden": True,
+             "version": 2, "description": "other"}
+    fields = [f.name for f in dataclasses.fields(scenarios.Scenario)]
+    assert sorted(other) == sorted(fields)  # a new field needs its case here
+    hashes = {base.hash}
+    for name, v in other.items():
+        hashes.add(dataclasses.replace(base, **{name: v}).hash)
+    assert len(hashes) == len(fields) + 1
+    # and a sample's parameter
+    a = scenarios.find("rough")
+    params = tuple((k, 2 if k == "seed" else v) for k, v in a.sample.params)
+    assert dataclasses.replace(a, sample=scenarios.SampleSpec("rough", params)).hash != a.hash
+    assert base.hash == scenarios.find("grating-21um-s").hash  # and is stable
+
+
+def test_hidden_surfaces_are_their_own_and_come_back_from_their_seed():
+    pub = [s.sample.build() for s in scenarios.public()[:len(scenarios.public()) // 2]]
+    a, b = scenarios.hidden(7), scenarios.hidden(7)
+    assert a == b and [s.hash for s in a] == [s.hash for s in b]
+    for sa, sb in zip(a, b, strict=True):
+        ha, hb = sa.sample.build(), sb.sample.build()
+        np.testing.assert_array_equal(ha.heights_m, hb.heights_m)
+        for hp in pub:
+            if hp is not None and hp.heights_m.shape == ha.heights_m.shape:
+                assert not np.array_equal(hp.heights_m, ha.heights_m)
+    assert {s.hash for s in a}.isdisjoint(s.hash for s in scenarios.hidden(8))
+    assert {s.hash for s in a}.isdisjoint(s.hash for s in scenarios.public())
+
+
+@pytest.fixture(scope="module")
+def short():
+    """The default grating at 21 um/s, one 2 um line (over both edges of a raised
+    line), and its setup (the design and the identified scan loop)."""
+    sc = dataclasses.replace(scenarios.find("grating-21um-s"), size_m=2e-6, lines=1)
+    return sc, controllers.setup(scenarios.build_plant(sc), sc.scan_config())
+
+
+def test_the_pi_gives_the_same_numbers_through_python_gymnasium_and_fmus(short, fmus):
+    sc, s = short
+    py = run.run_python(sc, s, controllers.reference("pi", s))
+    gy = run.run_gym(sc, s, run.pirc_policy)
+    fm = run.run_fmu(sc, s, fmus["controller", "3.0"], run.fmu_parameters(s),
+                     fmus["plant", "3.0"])
+    for other in (gy, fm):
+        for k in run.SIGNALS:
+            np.testing.assert_array_equal(other.signals[k], py.signals[k], err_msg=k)
+    mp, mg, mf = (metrics.compute(r) for r in (py, gy, fm))
+    for k in mp.keys() - set(metrics.TIMED):
+        assert mp[k] == mg[k] == mf[k], k
+    # it tapped over the edges: the error is not the rounding floor of a flat
+    assert mp["error_rms_m"] > 1e-9 and mp["engage_time_s"] < 0.1
+
+
+def test_hinf_is_stable_on_the_identified_loop_and_the_result_file(short, tmp_path):
+    sc, s = short
+    h = controllers.reference("hinf", s)
+    assert h.design["pole_radius"] < 1 and h.design["gamma"] > 0
+    mg = metrics.margins(h, s.scan_loop)
+    assert mg["gain_margin"] > 1.5 and mg["phase_margin_deg"] > 30
+    r = run.run_python(sc, s, h)
+    res = suite.result(sc, "hinf", h, r, s, 0.0)
+    path = suite.write_result(tmp_path, res, r)
+    got = json.loads(path.read_text())
+    assert {"scenario", "controller", "afmsim_version", "metrics"} <= got.keys()
+    assert got["scenario"] | {"spec": None} == {"name": sc.name, "version": sc.version,
+                                                "hash": sc.hash, "spec": None}
+    assert got["controller"]["name"] == "hinf" and got["controller"]["design"]["order"] > 0
+    # it holds the setpoint: the engage settled and the error stays well below it
+    assert got["metrics"]["error_rms_m"] < 0.3 * s.a_set_m
+    assert suite.table([got]).count("\n") == 3
+
+
+def test_command_line_lists_and_refuses(capsys, tmp_path):
+    assert cli.main(["bench", "--list"]) == 0
+    out = capsys.readouterr().out
+    assert "grating-21um-s/ideal" in out and "steps/lab" in out and "hidden" not in out
+    out_dir = tmp_path / "out"
+    for argv, said in ((["--scenario", "rough", "--controllers", "pi,lqr"], "'lqr'"),
+                       (["--scenario", "nope"], "--scenario 'nope' is not one of"),
+                       (["--scenario", "rough", "--path", "fmu", "--controllers", "hinf"],
+                        "--path fmu runs the reference pi and pirc")):
+        assert cli.main(["bench", *argv, "--out", str(out_dir)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("afmsim: error:") and said in err
+    assert not out_dir.exists()  # refused before any work
+
+
+def test_lab_and_averaged_are_refused_until_they_exist(capsys):
+    import importlib.util
+
+    if importlib.util.find_spec("afmsim.instrument") is None:
+        assert cli.main(["bench", "--scenario", "rough/lab"]) == 2
+        assert "needs afmsim.instrument" in capsys.readouterr().err
+    sc = dataclasses.replace(scenarios.find("rough"), fidelity="averaged")
+    from afmsim.plant import Plant
+
+    if "fidelity" not in Plant.__init__.__code__.co_varnames:
+        with pytest.raises(ValueError, match="needs Plant.fidelity"):
+            scenarios.plant_kwargs(sc)
