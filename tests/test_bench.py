@@ -42,7 +42,7 @@ def _synthetic(n: int = 8, lines: int = 2) -> run.Run:
 
 
 def test_metrics_by_hand(tmp_path):
-    r = run.Run.load(_synthetic().save(tmp_path))  # from the saved run
+    r = run.Run.load(_synthetic().save(tmp_path / "run.npz"))  # from the saved run
     m = metrics.compute(r)
     abs_sum = 2 * 14e-9
     assert m["cse"] == pytest.approx(abs_sum * T * 21e-6 / (82.5e-9 * 1.5e-6), rel=1e-14)
@@ -74,7 +74,8 @@ def test_parachuting_threshold_is_the_stated_fraction():
 def test_a_scenarios_hash_changes_with_every_field():
     base = scenarios.find("grating-21um-s")
     other = {"name": "x", "sample": scenarios.SampleSpec("rough", (("seed", 1),)),
-             "instrument": "lab", "fidelity": "averaged", "size_m": 2e-6, "lines": 4,
+             "instrument": "lab", "fidelity": "averaged", "size_m": 2e-6, "center_x_m": 1e-7,
+             "lines": 4,
              "pixels": 32, "speed_m_s": 3e-6, "setpoint": 0.6, "start_gap_m": 200e-9,
              "cse_height_m": 1e-7, "cse_width_m": 1e-6, "seed": 3, "hidden": True,
              "version": 2, "description": "other"}
@@ -139,6 +140,8 @@ def test_hinf_is_stable_on_the_identified_loop_and_the_result_file(short, tmp_pa
     res = suite.result(sc, "hinf", h, r, s, 0.0)
     path = suite.write_result(tmp_path, res, r)
     got = json.loads(path.read_text())
+    # the metrics come back from the saved run beside the result
+    assert metrics.compute(run.Run.load(path.with_suffix(".npz"))) == metrics.compute(r)
     assert {"scenario", "controller", "afmsim_version", "metrics"} <= got.keys()
     assert got["scenario"] | {"spec": None} == {"name": sc.name, "version": sc.version,
                                                 "hash": sc.hash, "spec": None}

@@ -47,17 +47,19 @@ class Setup:
     z0_m: float
     u_min_m: float
     u_max_m: float
-    design: StageDesign
-    scan_loop: sysid.FrequencyResponse
+    design: StageDesign | None
+    scan_loop: sysid.FrequencyResponse | None
 
 
-def setup(plant: Plant, cfg: ScanConfig) -> Setup:
-    """The design of afmsim scan and the identified scan loop, for this plant and raster."""
+def setup(plant: Plant, cfg: ScanConfig, identify: bool = True) -> Setup:
+    """The operating point, and (identify) the design of afmsim scan and the identified
+    scan loop, for this plant and raster (about 2 s; without them a controller of one's
+    own runs, with no margins, and the reference ones cannot be designed)."""
     n, a_set, z0 = operating_point(plant, cfg)
     lo, hi = plant.travel_m["stage_z"]
-    d = design_for_scan(plant, cfg)
+    d = design_for_scan(plant, cfg) if identify else None
     return Setup(plant, cfg, n, a_set, z0, z0 - hi, z0 - lo, d,
-                 identify_scan_loop(plant, cfg, d))
+                 identify_scan_loop(plant, cfg, d) if identify else None)
 
 
 class PIRCController:
@@ -113,8 +115,9 @@ def _bilinear_to_s(num_z: np.ndarray, den_z: np.ndarray, dt: float):
 #: the H-infinity design's weights: |S| below 1/M up to the bandwidth (W1, with a
 #: near-integral action of a DC error of A), a small effort weight W2, and |T| rolled
 #: off above about 1 kHz where the scan loop departs from the stage's model (the
-#: probe's amplitude response and the lock-in, W3)
-HINF_BANDWIDTH_HZ = 100.0
+#: probe's amplitude response and the lock-in, W3). 140 Hz: about the PI's crossover
+#: (134 Hz); at 150 Hz mixsyn's controller itself turns unstable (a pole beyond |z| = 1)
+HINF_BANDWIDTH_HZ = 140.0
 HINF_M = 2.0
 HINF_A = 1e-4
 HINF_EFFORT = 0.05
@@ -177,6 +180,9 @@ class HinfController:
 
 def reference(name: str, s: Setup) -> Any:
     """A reference controller (REFERENCE) designed for the setup."""
+    if s.design is None:
+        raise ValueError("the reference controllers are designed on the setup's "
+                         "identification: make it with setup(..., identify=True)")
     if name == "pi":
         return PIRCController(s, rc=False)
     if name == "pirc":

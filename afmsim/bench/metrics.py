@@ -80,9 +80,9 @@ TIMED = ("controller_mean_s", "controller_max_s")
 def margins(ctrl, scan_loop) -> dict[str, float | None]:
     """Gain margin (ratio) and phase margin (deg) of the controller's frequency response
     times the identified scan loop (afmsim.control.margins); None for a controller
-    without frequency_response (not linear, or not saying)."""
+    without frequency_response (not linear, or not saying) or without the loop."""
     fr = getattr(ctrl, "frequency_response", None)
-    if fr is None:
+    if fr is None or scan_loop is None:
         return {"gain_margin": None, "phase_margin_deg": None}
     gm, pm = control.margins(fr(scan_loop.f_hz) * scan_loop.response, scan_loop.f_hz)
     return {"gain_margin": gm, "phase_margin_deg": pm}

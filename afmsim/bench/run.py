@@ -1,5 +1,5 @@
 """A benchmark run: the engage, then the scenario's lines, each tick's signals kept in a
-Run (saved as run.npz), through one of three paths with the same numbers for the same
+Run (saved as one .npz), through one of three paths with the same numbers for the same
 controller:
 
 - run_python: a bench controller object (update(e) -> u) on the Python Plant;
@@ -46,10 +46,10 @@ class Run:
     controller_s: np.ndarray
     meta: dict = field(default_factory=dict)
 
-    def save(self, folder: str | Path) -> Path:
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        path = folder / "run.npz"
+    def save(self, path: str | Path) -> Path:
+        """The run as one .npz file (its folder made if missing)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
         np.savez(path, controller_s=self.controller_s, meta=json.dumps(self.meta),
                  **self.signals)
         return path

@@ -70,6 +70,7 @@ class Scenario:
     instrument: str = "ideal"
     fidelity: str = "full"
     size_m: float = 3e-6
+    center_x_m: float = 0.0       # of the line, over the sample
     lines: int = 3
     pixels: int = 64
     speed_m_s: float = 21e-6
@@ -98,7 +99,8 @@ class Scenario:
 
     def scan_config(self) -> ScanConfig:
         """The raster of the scenario (rc False: the controller under test decides)."""
-        return ScanConfig(size_m=self.size_m, lines=self.lines, pixels=self.pixels,
+        return ScanConfig(size_m=self.size_m, center_m=(self.center_x_m, 0.0),
+                          lines=self.lines, pixels=self.pixels,
                           speed_m_s=self.speed_m_s, setpoint=self.setpoint, rc=False,
                           start_gap_m=self.start_gap_m, step_height_m=self.cse_height_m,
                           step_width_m=self.cse_width_m)
@@ -152,8 +154,9 @@ def _public_ideal() -> list[Scenario]:
     return [
         Scenario("engage-300nm", model, size_m=1e-6, lines=1,
                  description="engage from 300 nm above the default grating, then one line"),
-        Scenario("grating-3um-s", model, size_m=1.5e-6, lines=2, speed_m_s=3e-6,
-                 description="the default grating (3 um pitch, 82.5 nm) at 3 um/s"),
+        Scenario("grating-3um-s", model, size_m=1.5e-6, center_x_m=0.75e-6, lines=2,
+                 speed_m_s=3e-6, description="the default grating (3 um pitch, 82.5 nm) "
+                                             "at 3 um/s, 1.5 um over one edge"),
         Scenario("grating-21um-s", model, description="the default grating at 21 um/s"),
         Scenario("grating-100um-s", model, speed_m_s=100e-6, lines=4,
                  description="the default grating at 100 um/s"),

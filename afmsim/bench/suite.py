@@ -81,7 +81,7 @@ def write_result(out: Path, res: dict, r: run.Run | None = None) -> Path:
     path = d / f"{res['controller']['name']}.json"
     path.write_text(json.dumps(res, indent=1))
     if r is not None:
-        r.save(d / res["controller"]["name"])
+        r.save(d / f"{res['controller']['name']}.npz")
     return path
 
 
@@ -172,7 +172,8 @@ def table(results: list[dict]) -> str:
 
 def figure(results: list[dict], path: Path) -> Path:
     """Bars of the CSE, the profile error and the force above nominal, scenario by
-    scenario, a bar per controller."""
+    scenario, a bar per controller, each as a ratio to the first controller's (the
+    scenarios' scales differ by orders of magnitude)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -185,11 +186,15 @@ def figure(results: list[dict], path: Path) -> Path:
     shown = TABLE[:2] + TABLE[3:4]
     fig, axes = plt.subplots(len(shown), 1, figsize=(max(6, 1.2 * len(scen)), 8), sharex=True)
     w = 0.8 / max(len(ctrls), 1)
-    for ax, (key, head, scale) in zip(axes, shown, strict=True):
+    for ax, (key, head, _) in zip(axes, shown, strict=True):
         for j, c in enumerate(ctrls):
-            v = [(val.get((s, c), {}).get(key) or 0.0) * scale for s in scen]
+            v = []
+            for s in scen:
+                ref, x = (val.get((s, k), {}).get(key) for k in (ctrls[0], c))
+                v.append(x / ref if ref and x is not None else np.nan)  # no ratio to 0
             ax.bar(np.arange(len(scen)) + j * w, v, w, label=c)
-        ax.set_ylabel(head)
+        ax.axhline(1.0, color="k", lw=0.5)
+        ax.set_ylabel(f"{head.split(' (')[0]} / {ctrls[0]}")
     axes[0].legend()
     axes[-1].set_xticks(np.arange(len(scen)) + 0.4 - w / 2, scen, rotation=30, ha="right")
     fig.tight_layout()
