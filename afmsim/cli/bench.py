@@ -81,10 +81,11 @@ def _run_one(args: argparse.Namespace, sc, names: list[str], out: Path) -> list[
     return results
 
 
-def _write_comparison(results: list[dict], out: Path, docs: str | None) -> None:
+def _write_comparison(results: list[dict], out: Path, docs: str | None,
+                      note: str = "") -> None:
     from afmsim.bench import suite
 
-    text = suite.table(results)
+    text = suite.table(results) + (f"\n{note}\n" if note else "")
     (out / "results.md").write_text(text)
     suite.figure(results, out / "comparison.png")
     print(text, end="")
@@ -116,6 +117,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         sc = scenarios.find(args.scenario, args.hidden)
         scenarios.check_available(sc)
     out = common.output_folder(args.out)
+    note = ""
     if args.scenario is not None:
         results = _run_one(args, sc, names, out)
     else:
@@ -126,9 +128,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
             results = suite.run_suite(scs, names, out, args.workers,
                                       lambda name, res: (bar.set_postfix(done=name),
                                                          bar.update(1)))
-        print(f"{len(scs)} scenarios x {len(names)} controllers in "
-              f"{time.perf_counter() - t0:.0f} s on {args.workers} processes")
-    _write_comparison(results, out, args.docs)
+        note = (f"{len(scs)} scenarios x {len(names)} controllers in "
+                f"{time.perf_counter() - t0:.0f} s on {args.workers} processes")
+    _write_comparison(results, out, args.docs, note)
     return 0
 
 
