@@ -54,14 +54,27 @@ def _scenario_set(args: argparse.Namespace) -> list:
     return ok
 
 
+def _note_kept(out: Path, since: float) -> None:
+    """What an interrupted run kept: the result files it wrote (since: its start, s)."""
+    from afmsim.cli import common
+
+    done = sum(1 for p in out.glob("*/*.json") if p.stat().st_mtime >= since)
+    common.kept.append(f"{done} finished runs' results (JSON and .npz) in {out}" if done
+                       else f"no run had finished (nothing written in {out})")
+
+
 def _run_one(args: argparse.Namespace, sc, names: list[str], out: Path) -> list[dict]:
     from afmsim.bench import controllers, run, scenarios, suite
     from afmsim.cli import common
 
     if args.path == "python":
-        with common.Progress(sc.lines * len(names), f"bench {sc.name}", "lines") as bar:
-            common.kept.append(f"the finished runs' results in {out}")
-            return suite.run_scenario(sc, names, out, lambda n: bar.update(1))
+        t0 = int(time.time())  # whole seconds: a coarse file clock still counts
+        try:
+            with common.Progress(sc.lines * len(names), f"bench {sc.name}", "lines") as bar:
+                return suite.run_scenario(sc, names, out, lambda n: bar.update(1))
+        except KeyboardInterrupt:
+            _note_kept(out, t0)
+            raise
     s = controllers.setup(scenarios.build_plant(sc), sc.scan_config())
     fmus = run.build_fmus() if args.path == "fmu" else None
     results = []
@@ -122,12 +135,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
         results = _run_one(args, sc, names, out)
     else:
         scs = _scenario_set(args)
-        t0 = time.perf_counter()
-        common.kept.append(f"the finished scenarios' results in {out}")
-        with common.Progress(len(scs), "bench", "scenarios") as bar:
-            results = suite.run_suite(scs, names, out, args.workers,
-                                      lambda name, res: (bar.set_postfix(done=name),
-                                                         bar.update(1)))
+        t0, started = time.perf_counter(), int(time.time())
+        try:
+            with common.Progress(len(scs), "bench", "scenarios") as bar:
+                results = suite.run_suite(scs, names, out, args.workers,
+                                          lambda name, res: (bar.set_postfix(done=name),
+                                                             bar.update(1)))
+        except KeyboardInterrupt:  # each run's JSON was written as it finished
+            _note_kept(out, started)
+            raise
         note = (f"{len(scs)} scenarios x {len(names)} controllers in "
                 f"{time.perf_counter() - t0:.0f} s on {args.workers} processes")
     _write_comparison(results, out, args.docs, note)
