@@ -75,7 +75,7 @@ def test_a_scenarios_hash_changes_with_every_field():
     base = scenarios.find("grating-21um-s")
     other = {"name": "x", "sample": scenarios.SampleSpec("rough", (("seed", 1),)),
              "instrument": "lab", "fidelity": "averaged", "size_m": 2e-6, "center_x_m": 1e-7,
-             "lines": 4,
+             "height_m": 1e-7, "lines": 4,
              "pixels": 32, "speed_m_s": 3e-6, "setpoint": 0.6, "start_gap_m": 200e-9,
              "cse_height_m": 1e-7, "cse_width_m": 1e-6, "seed": 3, "hidden": True,
              "version": 2, "description": "other"}
@@ -168,6 +168,7 @@ def test_command_line_lists_and_refuses(capsys, tmp_path):
 
 def test_lab_and_averaged_are_refused_until_they_exist(capsys):
     import importlib.util
+    import inspect
 
     if importlib.util.find_spec("afmsim.instrument") is None:
         assert cli.main(["bench", "--scenario", "rough/lab"]) == 2
@@ -175,6 +176,6 @@ def test_lab_and_averaged_are_refused_until_they_exist(capsys):
     sc = dataclasses.replace(scenarios.find("rough"), fidelity="averaged")
     from afmsim.plant import Plant
 
-    if "fidelity" not in Plant.__init__.__code__.co_varnames:
+    if "fidelity" not in inspect.signature(Plant).parameters:
         with pytest.raises(ValueError, match="needs Plant.fidelity"):
             scenarios.plant_kwargs(sc)

@@ -128,10 +128,14 @@ def run_gym(sc: Scenario, s: Setup, make_policy: Callable, start_lines: Callable
     scenario's sample, raster and the setup's design: the env's reset engages with the
     design's PI (env.controller), then start_lines(env) if given, then the policy
     drives every tick of the lines."""
-    from afmsim.env import ZScanEnv
+    _plain(sc, "Gymnasium")
+    try:
+        from afmsim.env import ZScanEnv
+    except ImportError as e:
+        raise ValueError(f"the Gymnasium path needs gymnasium (pip install 'afmsim[rl]'): "
+                         f"{e}") from None
     from afmsim.plant import Plant
 
-    _plain(sc, "Gymnasium")
     hm = sc.sample.build()
     env = ZScanEnv(config=s.cfg, samples=(hm if hm is not None else "grating",),
                    probe={"seed": str(sc.seed)}, design=s.design)

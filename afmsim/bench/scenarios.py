@@ -10,6 +10,7 @@ result names exactly what it was measured on.
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import math
 from dataclasses import asdict, dataclass, field, replace
@@ -71,6 +72,7 @@ class Scenario:
     fidelity: str = "full"
     size_m: float = 3e-6
     center_x_m: float = 0.0       # of the line, over the sample
+    height_m: float = 0.0         # extent along y of the lines (0: one line again and again)
     lines: int = 3
     pixels: int = 64
     speed_m_s: float = 21e-6
@@ -100,7 +102,7 @@ class Scenario:
     def scan_config(self) -> ScanConfig:
         """The raster of the scenario (rc False: the controller under test decides)."""
         return ScanConfig(size_m=self.size_m, center_m=(self.center_x_m, 0.0),
-                          lines=self.lines, pixels=self.pixels,
+                          height_m=self.height_m, lines=self.lines, pixels=self.pixels,
                           speed_m_s=self.speed_m_s, setpoint=self.setpoint, rc=False,
                           start_gap_m=self.start_gap_m, step_height_m=self.cse_height_m,
                           step_width_m=self.cse_width_m)
@@ -122,7 +124,7 @@ def check_available(sc: Scenario) -> None:
         except ImportError:
             raise ValueError(f"scenario {sc.name}: instrument {sc.instrument!r} needs "
                              "afmsim.instrument, which this afmsim does not have yet") from None
-    if sc.fidelity != "full" and "fidelity" not in Plant.__init__.__code__.co_varnames:
+    if sc.fidelity != "full" and "fidelity" not in inspect.signature(Plant).parameters:
         raise ValueError(f"scenario {sc.name}: fidelity {sc.fidelity!r} needs "
                          "Plant(fidelity=...), which this afmsim does not have yet")
 
@@ -160,15 +162,17 @@ def _public_ideal() -> list[Scenario]:
         Scenario("grating-21um-s", model, description="the default grating at 21 um/s"),
         Scenario("grating-100um-s", model, speed_m_s=100e-6, lines=4,
                  description="the default grating at 100 um/s"),
-        Scenario("grating-45deg", _spec("rotated"),
-                 description="the default grating turned by 45 deg, at 21 um/s"),
+        Scenario("grating-45deg", _spec("rotated"), height_m=0.3e-6,
+                 description="the default grating turned by 45 deg, at 21 um/s, the lines "
+                             "0.15 um apart"),
         Scenario("sloped-walls", _spec("grating", sidewall_rad=deg(40.0),
                                        edge_radius_m=20e-9),
                  description="the grating with walls 40 deg from the vertical and corners "
                              "rounded by 20 nm, at 21 um/s"),
         Scenario("rough", _spec("rough", rms_m=5e-9, correlation_m=100e-9, seed=1),
+                 height_m=0.3e-6,
                  description="a Gaussian rough surface, 5 nm RMS, 100 nm correlation, "
-                             "at 21 um/s"),
+                             "at 21 um/s, the lines 0.15 um apart"),
         Scenario("steps", _spec("bars", heights_m=(20e-9, 50e-9, 100e-9), width_m=0.5e-6),
                  size_m=3.5e-6, description="bars 20, 50 and 100 nm high, 0.5 um wide, "
                                             "at 21 um/s"),
@@ -196,17 +200,17 @@ def hidden(seed: int, count: int = 4) -> list[Scenario]:
             spec = _spec("rough", rms_m=float(rng.uniform(2e-9, 8e-9)),
                          correlation_m=float(rng.uniform(50e-9, 300e-9)),
                          seed=int(rng.integers(1000, 2**31)))
-            size = 3e-6
+            size, height = 3e-6, 0.3e-6
         elif kind == "bars":
             hs = tuple(float(v) for v in np.round(rng.uniform(10e-9, 120e-9, 3), 12))
             spec = _spec("bars", heights_m=hs, width_m=0.5e-6)
-            size = 3.5e-6
+            size, height = 3.5e-6, 0.0
         else:
             spec = _spec("grating", pitch_m=float(rng.uniform(2e-6, 4e-6)),
                          step_height_m=float(rng.uniform(40e-9, 120e-9)),
                          sidewall_rad=float(rng.uniform(0.0, math.radians(30))))
-            size = 3e-6
-        out.append(Scenario(f"hidden-{i + 1}", spec, size_m=size, hidden=True,
+            size, height = 3e-6, 0.0
+        out.append(Scenario(f"hidden-{i + 1}", spec, size_m=size, height_m=height, hidden=True,
                             speed_m_s=float(rng.uniform(10e-6, 40e-6)),
                             description=f"held out, drawn from the hidden seed ({kind})"))
     return out
