@@ -166,6 +166,27 @@ def test_command_line_lists_and_refuses(capsys, tmp_path):
     assert not out_dir.exists()  # refused before any work
 
 
+def make_integral(s: controllers.Setup):
+    """A controller of one's own for --controllers test_bench:make_integral."""
+    return Integral()
+
+
+class Integral:
+    def __init__(self) -> None:
+        self.u = 0.0
+
+    def update(self, error_m: float) -> float:
+        self.u += 0.08 * error_m
+        return self.u
+
+
+def test_a_controller_of_ones_own_by_module_and_function(capsys):
+    assert suite.controller_factory("test_bench:make_integral") is make_integral
+    assert cli.main(["bench", "--scenario", "rough", "--controllers", "test_bench:nothing"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cannot load nothing from test_bench" in err
+
+
 def test_lab_and_averaged_are_refused_until_they_exist(capsys):
     import importlib.util
     import inspect
