@@ -159,7 +159,10 @@ def test_command_line_lists_and_refuses(capsys, tmp_path):
     for argv, said in ((["--scenario", "rough", "--controllers", "pi,lqr"], "'lqr'"),
                        (["--scenario", "nope"], "--scenario 'nope' is not one of"),
                        (["--scenario", "rough", "--path", "fmu", "--controllers", "hinf"],
-                        "--path fmu runs the reference pi and pirc")):
+                        "--path fmu runs the reference pi and pirc"),
+                       (["--hidden", "-3"], "--hidden -3 must be >= 0"),
+                       (["--scenario", "rough", "--instrument", "ideal"],
+                        "with --scenario it has no effect")):
         assert cli.main(["bench", *argv, "--out", str(out_dir)]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith("afmsim: error:") and said in err

@@ -39,14 +39,15 @@ def _scenario_set(args: argparse.Namespace) -> list:
 
     if args.hidden is not None:
         return scenarios.hidden(args.hidden)
-    chosen = [s for s in scenarios.public() if s.instrument in args.instrument]
+    instruments = args.instrument or scenarios.INSTRUMENTS
+    chosen = [s for s in scenarios.public() if s.instrument in instruments]
     ok, skipped = [], {}
     for s in chosen:
         try:
             scenarios.check_available(s)
             ok.append(s)
         except ValueError as e:
-            if len(args.instrument) == 1:
+            if len(instruments) == 1:
                 raise
             skipped.setdefault(s.instrument, str(e).split(": ", 1)[1])
     for inst, why in skipped.items():
@@ -113,6 +114,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from afmsim.bench import scenarios, suite
     from afmsim.cli import common
 
+    if args.hidden is not None and args.hidden < 0:
+        raise ValueError(f"--hidden {args.hidden} must be >= 0")
+    clash = [f for f, given in (("--scenario", args.scenario is not None),
+                                ("--hidden", args.hidden is not None),
+                                ("--list", args.list)) if given]
+    if args.instrument is not None and clash:
+        raise ValueError(f"--instrument chooses the public suite's instruments; with "
+                         f"{clash[0]} it has no effect (a scenario's name carries its "
+                         "instrument, the hidden ones are ideal)")
     if args.list:
         _print_list(args.hidden)
         return 0
@@ -159,8 +169,8 @@ def add_parsers(sub) -> None:
     b.add_argument("--controllers", default="pi,pirc,hinf", metavar="LIST",
                    help="comma-separated: pi, pirc, hinf, or module:function (a function "
                         "of the bench Setup returning a controller); default pi,pirc,hinf")
-    b.add_argument("--instrument", nargs="+", choices=("ideal", "lab"),
-                   default=["ideal", "lab"], help="the suite's instruments (default both)")
+    b.add_argument("--instrument", nargs="+", choices=("ideal", "lab"), default=None,
+                   help="the suite's instruments (default both)")
     b.add_argument("--hidden", type=int, default=None, metavar="SEED",
                    help="the held-out scenarios drawn from SEED (with --list: list them)")
     b.add_argument("--path", choices=PATHS, default="python",
