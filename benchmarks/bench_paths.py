@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import tempfile
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -55,8 +56,9 @@ def main() -> None:
     args = ap.parse_args()
     names = args.scenario or ["engage-300nm", "grating-3um-s", "grating-21um-s",
                               "grating-100um-s"]
-    fmus = run.build_fmus()
-    ok = all([compare(n, fmus) for n in names])
+    with tempfile.TemporaryDirectory() as tmp:
+        fmus = run.build_fmus(tmp)
+        ok = all([compare(n, fmus) for n in names])
     print("all paths identical" if ok else "PATHS DIFFER")
     raise SystemExit(0 if ok else 1)
 

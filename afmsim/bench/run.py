@@ -12,6 +12,7 @@ controller:
 from __future__ import annotations
 
 import json
+import shutil
 import tempfile
 import time
 from collections.abc import Callable
@@ -201,8 +202,12 @@ class _Fmu:
         return self.fmu.getFloat64([self.vr[name]])[0]
 
     def close(self) -> None:
-        self.fmu.terminate()
-        self.fmu.freeInstance()
+        """Terminate and free the instance, and remove its extracted copy."""
+        try:
+            self.fmu.terminate()
+            self.fmu.freeInstance()
+        finally:
+            shutil.rmtree(self.dir, ignore_errors=True)
 
 
 class _FmuMeasurement:
@@ -230,7 +235,8 @@ def fmu_parameters(s: Setup) -> dict:
 
 
 def build_fmus(folder: str | Path | None = None) -> tuple[Path, Path]:
-    """The plant and controller FMUs (FMI 3.0), built into folder (a temporary one)."""
+    """The plant and controller FMUs (FMI 3.0), built into folder (without one, a new
+    temporary folder the caller removes)."""
     from afmsim import fmu
 
     out = Path(folder or tempfile.mkdtemp(prefix="afmsim-bench-fmu-"))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -65,34 +66,41 @@ def _note_kept(out: Path, since: float) -> None:
 
 
 def _run_one(args: argparse.Namespace, sc, names: list[str], out: Path) -> list[dict]:
+    """The scenario with each controller through args.path; an interruption says what
+    was kept."""
     from afmsim.bench import controllers, run, scenarios, suite
     from afmsim.cli import common
 
-    if args.path == "python":
-        t0 = int(time.time())  # whole seconds: a coarse file clock still counts
-        try:
+    t0 = int(time.time())  # whole seconds: a coarse file clock still counts
+    try:
+        if args.path == "python":
             with common.Progress(sc.lines * len(names), f"bench {sc.name}", "lines") as bar:
                 return suite.run_scenario(sc, names, out, lambda n: bar.update(1))
-        except KeyboardInterrupt:
-            _note_kept(out, t0)
-            raise
-    s = controllers.setup(scenarios.build_plant(sc), sc.scan_config())
-    fmus = run.build_fmus() if args.path == "fmu" else None
-    results = []
-    for name in names:
-        rc = name == "pirc"
-        t0 = time.perf_counter()
-        if args.path == "gym":
-            r = run.run_gym(sc, s, run.pirc_policy,
-                            (lambda env: env.controller.set_rc(True)) if rc else None)
-        else:
-            r = run.run_fmu(sc, s, fmus[1], run.fmu_parameters(s), fmus[0],
-                            {"rc_enabled": True} if rc else None)
-        ctrl = controllers.reference(name, s)
-        res = suite.result(sc, name, ctrl, r, s, time.perf_counter() - t0)
-        suite.write_result(out, res, r)
-        results.append(res)
-    return results
+        s = controllers.setup(scenarios.build_plant(sc), sc.scan_config())
+        with tempfile.TemporaryDirectory(prefix="afmsim-bench-fmu-") as tmp:
+            fmus = run.build_fmus(tmp) if args.path == "fmu" else None
+            return [_run_path(args.path, sc, s, name, fmus, out) for name in names]
+    except KeyboardInterrupt:
+        _note_kept(out, t0)
+        raise
+
+
+def _run_path(path: str, sc, s, name: str, fmus, out: Path) -> dict:
+    """The reference pi or pirc through Gymnasium or the FMUs, its result written."""
+    from afmsim.bench import controllers, run, suite
+
+    rc = name == "pirc"
+    t0 = time.perf_counter()
+    if path == "gym":
+        r = run.run_gym(sc, s, run.pirc_policy,
+                        (lambda env: env.controller.set_rc(True)) if rc else None)
+    else:
+        r = run.run_fmu(sc, s, fmus[1], run.fmu_parameters(s), fmus[0],
+                        {"rc_enabled": True} if rc else None)
+    ctrl = controllers.reference(name, s)  # its design and margins, for the record
+    res = suite.result(sc, name, ctrl, r, s, time.perf_counter() - t0)
+    suite.write_result(out, res, r)
+    return res
 
 
 def _write_comparison(results: list[dict], out: Path, docs: str | None,
