@@ -149,6 +149,8 @@ def test_hinf_is_stable_on_the_identified_loop_and_the_result_file(short, tmp_pa
     # it holds the setpoint: the engage settled and the error stays well below it
     assert got["metrics"]["error_rms_m"] < 0.3 * s.a_set_m
     assert suite.table([got]).count("\n") == 3
+    # the PI + RC's sufficient condition (Eq. 1) on the identified scan loop
+    assert 0 < controllers.reference("pirc", s).design["rc_max_regeneration_scan_loop"] < 1
 
 
 def test_command_line_lists_and_refuses(capsys, tmp_path):

@@ -76,6 +76,19 @@ class PIRCController:
         if not rc:
             for k in ("q_num", "q_den", "b_num", "b_den", "q", "nb_reading"):
                 self.design.pop(k, None)
+        else:
+            self.design["rc_max_regeneration_scan_loop"] = self._regeneration(s)
+
+    def _regeneration(self, s: Setup) -> float:
+        """max R(w) = |q z^nq (1 - z^nb b T)| (Eq. 1) with T the PI's closed loop on the
+        identified scan loop: below 1, the RC's sufficient condition of stability."""
+        d, f = s.design, s.scan_loop.f_hz
+        z = np.exp(2j * np.pi * f * d.g.dt)
+        loop = self._pi.frequency_response(f) * s.scan_loop.response
+        t = loop / (1 + loop)
+        r = np.abs(d.q.frequency_response(f) * z**d.nq
+                   * (1 - z**d.nb * d.b.frequency_response(f) * t))
+        return float(np.max(r))
 
     def update(self, error_m: float) -> float:
         return self.pirc.update(error_m)
