@@ -185,6 +185,28 @@ class Integral:
         return self.u
 
 
+class Runaway:
+    """Pushes the stage beyond its travel at once."""
+
+    name = "runaway"
+
+    def update(self, error_m: float) -> float:
+        return -1.0
+
+
+def test_a_run_the_controller_loses_is_recorded_as_failed(short, tmp_path):
+    sc, s = short
+    res = suite.run_scenario(sc, ["test_bench:make_runaway"], tmp_path, s=s)[0]
+    assert res["metrics"] == {} and "travel" in res["failed"]
+    got = json.loads((tmp_path / suite.folder_name(sc.name) / "runaway.json").read_text())
+    assert got["failed"] == res["failed"]
+    assert "| runaway | failed: " in suite.table([got])
+
+
+def make_runaway(s: controllers.Setup) -> Runaway:
+    return Runaway()
+
+
 def test_a_controller_of_ones_own_by_module_and_function(capsys):
     assert suite.controller_factory("test_bench:make_integral") is make_integral
     assert cli.main(["bench", "--scenario", "rough", "--controllers", "test_bench:nothing"]) == 2

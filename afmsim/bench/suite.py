@@ -6,7 +6,9 @@ Markdown table and a figure, and the reference table of docs/bench.md.
 A result file (RESULT_SCHEMA) holds: scenario {name, version, hash, spec},
 controller {name, design}, afmsim_version, path (python, gymnasium or fmu), metrics
 (afmsim.bench.metrics.compute and margins; null where a figure does not exist: no
-crossing, or a controller that is not linear) and wall_s.
+crossing, or a controller that is not linear) and wall_s; a run the controller did not
+finish (no engage, a command beyond the travel, a diverged probe) has empty metrics and
+`failed`, saying why.
 """
 
 from __future__ import annotations
@@ -70,13 +72,14 @@ def result(sc: Scenario, name: str, ctrl, r: run.Run, s: controllers.Setup,
             "wall_s": wall_s}
 
 
-def folder_name(sc: Scenario) -> str:
-    return sc.name.replace("/", "@")
+def folder_name(scenario_name: str) -> str:
+    """The results folder of a scenario: NAME@INSTRUMENT."""
+    return scenario_name.replace("/", "@")
 
 
 def write_result(out: Path, res: dict, r: run.Run | None = None) -> Path:
     """OUT/SCENARIO@INSTRUMENT/CONTROLLER.json (and its run's .npz beside it)."""
-    d = out / res["scenario"]["name"].replace("/", "@")
+    d = out / folder_name(res["scenario"]["name"])
     d.mkdir(parents=True, exist_ok=True)
     path = d / f"{res['controller']['name']}.json"
     path.write_text(json.dumps(res, indent=1))
@@ -86,21 +89,39 @@ def write_result(out: Path, res: dict, r: run.Run | None = None) -> Path:
 
 
 def run_scenario(sc: Scenario, names: Iterable[str], out: Path | None = None,
-                 progress: Callable[[int], None] | None = None) -> list[dict]:
+                 progress: Callable[[int], None] | None = None,
+                 s: controllers.Setup | None = None) -> list[dict]:
     """Every named controller on the scenario (one design and scan-loop identification
-    for all), each result written into out (if given) as soon as it is done."""
-    plant = scenarios.build_plant(sc)
-    s = controllers.setup(plant, sc.scan_config())
+    for all: s, made here unless given), each result written into out (if given) as
+    soon as it is done."""
+    if s is None:
+        s = controllers.setup(scenarios.build_plant(sc), sc.scan_config())
     results = []
     for name in names:
         ctrl = controller_factory(name)(s)
         t0 = time.perf_counter()
-        r = run.run_python(sc, s, ctrl, progress)
-        res = result(sc, name, ctrl, r, s, time.perf_counter() - t0)
+        try:
+            r = run.run_python(sc, s, ctrl, progress)
+        except (RuntimeError, FloatingPointError, ValueError) as e:
+            # the controller lost the plant (no engage, a command beyond the travel, a
+            # diverged probe): a result of the benchmark too, recorded as such
+            res = failed(sc, name, ctrl, str(e), time.perf_counter() - t0)
+            r = None
+        else:
+            res = result(sc, name, ctrl, r, s, time.perf_counter() - t0)
         if out is not None:
             write_result(out, res, r)
         results.append(res)
     return results
+
+
+def failed(sc: Scenario, name: str, ctrl, why: str, wall_s: float) -> dict:
+    """The record of a run the controller did not finish: no metrics, and why."""
+    return {"schema": RESULT_SCHEMA, "scenario": {**sc.ident(), "spec": asdict(sc)},
+            "controller": {"name": getattr(ctrl, "name", name),
+                           "design": getattr(ctrl, "design", {})},
+            "afmsim_version": version("afmsim"), "path": "python", "metrics": {},
+            "failed": why, "wall_s": wall_s}
 
 
 def _task(args: tuple) -> tuple[str, list[dict], list]:
@@ -165,7 +186,10 @@ def table(results: list[dict]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [r["scenario"]["name"], r["controller"]["name"]]
-        cells += [_cell(r["metrics"].get(k), sc) for k, _, sc in TABLE]
+        if "failed" in r:
+            cells += ["failed: " + r["failed"].replace("|", "/")] + [""] * (len(TABLE) - 1)
+        else:
+            cells += [_cell(r["metrics"].get(k), sc) for k, _, sc in TABLE]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

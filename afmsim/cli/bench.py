@@ -107,6 +107,10 @@ def _write_comparison(results: list[dict], out: Path, docs: str | None,
                       note: str = "") -> None:
     from afmsim.bench import suite
 
+    for r in results:
+        if "failed" in r:
+            print(f"afmsim: note: {r['controller']['name']} did not finish "
+                  f"{r['scenario']['name']}: {r['failed']}", file=sys.stderr)
     text = suite.table(results) + (f"\n{note}\n" if note else "")
     (out / "results.md").write_text(text)
     suite.figure(results, out / "comparison.png")
