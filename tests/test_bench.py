@@ -164,7 +164,8 @@ def test_command_line_lists_and_refuses(capsys, tmp_path):
                         "--path fmu runs the reference pi and pirc"),
                        (["--hidden", "-3"], "--hidden -3 must be >= 0"),
                        (["--scenario", "rough", "--instrument", "ideal"],
-                        "with --scenario it has no effect")):
+                        "with --scenario it has no effect"),
+                       (["--docs", str(tmp_path / "none.md")], "cannot read it")):
         assert cli.main(["bench", *argv, "--out", str(out_dir)]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith("afmsim: error:") and said in err

@@ -16,6 +16,7 @@ from __future__ import annotations
 import importlib
 import json
 import math
+import os
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict
@@ -227,11 +228,24 @@ def figure(results: list[dict], path: Path) -> Path:
     return path
 
 
+def check_docs(path: Path) -> str:
+    """The file's text, refused (ValueError) without the bench table's markers or
+    unwritable: checked before a suite's minutes of work."""
+    try:
+        doc = path.read_text()
+    except OSError as e:
+        raise ValueError(f"--docs {path}: cannot read it: {e.strerror}") from None
+    if DOCS_BEGIN not in doc or DOCS_END not in doc:
+        raise ValueError(f"--docs {path} has no bench table markers ({DOCS_BEGIN!r} ... "
+                         f"{DOCS_END!r})")
+    if not os.access(path, os.W_OK):
+        raise ValueError(f"--docs {path} is not writable")
+    return doc
+
+
 def update_docs(path: Path, text: str) -> None:
     """Replace what lies between DOCS_BEGIN and DOCS_END in the file by text."""
-    doc = path.read_text()
-    if DOCS_BEGIN not in doc or DOCS_END not in doc:
-        raise ValueError(f"{path} has no bench table markers ({DOCS_BEGIN!r} ... {DOCS_END!r})")
+    doc = check_docs(path)
     head, rest = doc.split(DOCS_BEGIN, 1)
     tail = rest.split(DOCS_END, 1)[1]
     path.write_text(head + DOCS_BEGIN + "\n" + text + DOCS_END + tail)

@@ -151,15 +151,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
             raise ValueError(f"--path {args.path} runs the reference pi and pirc (afmsim's "
                              "controller, as a policy or its FMU); others run through "
                              "--path python or their own code (afmsim.bench.run)")
-    if args.scenario is not None:  # refused before any folder is made
+    # refused before any folder is made or any work done
+    if args.docs:
+        suite.check_docs(Path(args.docs))
+    if args.scenario is not None:
         sc = scenarios.find(args.scenario, args.hidden)
         scenarios.check_available(sc)
+    else:
+        scs = _scenario_set(args)
     out = common.output_folder(args.out)
     note = ""
     if args.scenario is not None:
         results = _run_one(args, sc, names, out)
     else:
-        scs = _scenario_set(args)
         t0, started = time.perf_counter(), int(time.time())
         try:
             with common.Progress(len(scs), "bench", "scenarios") as bar:
@@ -193,7 +197,8 @@ def add_parsers(sub) -> None:
                         "policy) or fmu (the controller FMU against the plant FMU); gym "
                         "and fmu with --scenario and pi or pirc")
     b.add_argument("--workers", type=int, default=2, help="processes of the suite (default 2)")
-    b.add_argument("--out", default="afmsim-out/bench", help="output folder")
+    b.add_argument("--out", default="afmsim-out/bench",
+                   help="output folder (default afmsim-out/bench)")
     b.add_argument("--docs", default=None, metavar="FILE",
                    help="also write the table into FILE between its bench markers "
                         "(docs/bench.md)")
