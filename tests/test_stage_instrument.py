@@ -388,3 +388,29 @@ def test_the_hold_is_at_rest_with_hysteresis_and_creep(servo):
         assert plant.reset(z).stage_z_m == z
         y = np.array([plant.step(z).stage_z_m for _ in range(100)])
         assert np.max(np.abs(y - z)) < 1e-18, (servo, z)  # rounding: 1e-21 m measured
+
+
+def test_compiled_tracking_with_the_instrument_is_the_python_tracking_bit_for_bit():
+    """Every stage effect on: the compiled loop (afm_loop.c) and the Python loop over
+    Plant.step read the same noisy, quantised stage sensor through the plant core, bit
+    for bit (600 ticks: two calls in C)."""
+    from afmsim import control
+    from afmsim import experiments as ex
+    from afmsim.design import Z0_M
+
+    stage = {"sensor_noise_density": 2e-12, "sensor_bandwidth": 2e3,
+             "amplifier_noise_density": 1e-12, "dac_bits": 20, "sensor_adc_bits": 18,
+             "hysteresis_ratio": 0.1, "hysteresis_operators": 9, "creep_ratio": 0.01,
+             "creep_time_min": 0.01, "creep_time_max": 10, "seed": 4}
+    t = np.arange(600)
+    ref = 0.3e-6 * np.sin(2 * np.pi * t / 300)
+    runs = []
+    for compiled in (False, True):
+        plant = Plant(stage=stage)
+        lo, hi = (v - Z0_M for v in plant.travel_m["stage_z"])
+        ctrl = control.PIRC(0.2, 200.0, plant.servo_period_s, u_min=lo, u_max=hi)
+        runs.append(ex.track(plant, ctrl, ref, 300, "pi", compiled=compiled))
+    a, b = runs
+    assert np.array_equal(a.position_m, b.position_m)
+    assert np.array_equal(a.command_m, b.command_m)
+    assert np.abs(a.position_m).max() > 0.2e-6  # it did track
