@@ -158,9 +158,16 @@ def test_noise_is_seeded_and_restored_with_the_state():
 def test_stage_table_and_overrides():
     """Plant(stage=...) is checked against the plugin's table, before anything is built;
     the plugin itself refuses what the table cannot say."""
-    assert {"sensor_noise_density", "dac_bits", "hysteresis_ratio", "creep_ratio", "servo",
-            "seed"} <= set(STAGE_KEYS)
-    assert STAGE_KEYS["sensor_noise_density"][0] == "m/sqrt(Hz)"
+    from afmsim.plant import stage_defaults
+
+    agreed = {"sensor_noise_density": "m/sqrt(Hz)", "sensor_bandwidth": "Hz",
+              "amplifier_noise_density": "m/sqrt(Hz)", "dac_bits": "", "sensor_adc_bits": "",
+              "hysteresis_ratio": "", "hysteresis_operators": "", "creep_ratio": "",
+              "creep_time_min": "s", "creep_time_max": "s", "servo": "", "seed": ""}
+    assert {k: STAGE_KEYS[k][0] for k in agreed} == agreed  # the names the presets set
+    builtin = stage_defaults()
+    assert set(builtin) <= set(STAGE_KEYS) and all(STAGE_KEYS[k][1] for k in builtin)
+    assert all(builtin[k] in ("0", "closed") for k in agreed)  # every effect off
     with pytest.raises(StageParameterError, match=r"dac_bits=2\.5.*whole"):
         Plant(stage={"dac_bits": 2.5})
     with pytest.raises(StageParameterError, match="servo='half'.*closed, open"):
