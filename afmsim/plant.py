@@ -338,8 +338,10 @@ class Plant:
     # ------------------------------------------------------------------ stepping
     def reset(self, stage_z_m: float = 0.0, x_m: float = 0.0, y_m: float = 0.0) -> Measurement:
         """Reset to rest: the stage and scanner held still at the given positions (the
-        z drive in its steady state there), the cantilever at rest, the demodulators
-        empty, time zero. Commands beyond the travel are refused before anything moves."""
+        z drive in its steady state there, its piezo's hysteresis and creep at rest; with
+        a DAC, at the code it rounds stage_z_m to), the cantilever at rest, the
+        demodulators empty, time zero. Commands beyond the travel are refused before
+        anything moves."""
         c = self.check_commands(stage_z_m, x_m, y_m)
         code = self._lib.afm_plant_hold(self.model._address, self.data._address,
                                         self._tick_args[0], c["stage_z"], c["scanner_x"],
