@@ -33,7 +33,10 @@ UNITS = {
     "m": {"m": 1}, "s": {"s": 1}, "rad": {"rad": 1}, "N": {"kg": 1, "m": 1, "s": -2},
     "J": {"kg": 1, "m": 2, "s": -2}, "m/s": {"m": 1, "s": -1}, "Hz": {"s": -1},
     "Pa": {"kg": 1, "m": -1, "s": -2}, "N/m": {"kg": 1, "s": -2}, "K": {"K": 1},
-    "Pa.s": {"kg": 1, "m": -1, "s": -1}, "1/s": {"s": -1},
+    "Pa s": {"kg": 1, "m": -1, "s": -1}, "1/s": {"s": -1}, "J/m^2": {"kg": 1, "s": -2},
+    "1/m": {"m": -1}, "N/(m s)": {"kg": 1, "s": -3},
+    # FMI's base-unit exponents are integers: a noise density's sqrt(Hz) has none
+    "m/sqrt(Hz)": None,
 }
 
 
@@ -221,6 +224,9 @@ def _units_xml(info: ModelInfo) -> list[str]:
     used = sorted({v.unit for v in info.variables if v.unit})
     out = ["  <UnitDefinitions>"]
     for u in used:
+        if UNITS[u] is None:
+            out.append(f"    <Unit name={quoteattr(u)}/>")
+            continue
         base = " ".join(f'{k}="{e}"' for k, e in UNITS[u].items())
         out.append(f"    <Unit name={quoteattr(u)}><BaseUnit {base}/></Unit>")
     out.append("  </UnitDefinitions>")
@@ -384,7 +390,7 @@ def build_all(out_dir: str | Path, models=MODELS, fmi_versions=FMI_VERSIONS,
 
 SSP_NAME = "afmsim_closed_loop.ssp"
 #: the closed loop's connections: (from component, its output, to component, its input)
-SSP_CONNECTIONS = (("plant", "amplitude_m", "controller", "amplitude_m"),
+SSP_CONNECTIONS = (("plant", "lockin_amplitude_m", "controller", "amplitude_m"),
                    ("controller", "z_command_m", "plant", "z_command_m"))
 _SSC = "http://ssp-standard.org/SSP1/SystemStructureCommon"
 _SSD = "http://ssp-standard.org/SSP1/SystemStructureDescription"
@@ -466,7 +472,8 @@ def build_ssp(out_dir: str | Path, fmus: dict[str, Path] | None = None,
 
 CONTAINER_NAME = "afmsim_closed_loop.fmu"
 #: the plant's and the controller's outputs the container exposes (FMU, variable)
-CONTAINER_OUTPUTS = (("plant", "stage_z_m"), ("plant", "amplitude_m"), ("plant", "phase_rad"),
+CONTAINER_OUTPUTS = (("plant", "stage_z_m"), ("plant", "lockin_amplitude_m"),
+                     ("plant", "lockin_phase_rad"),
                      ("plant", "mean_force_n"), ("plant", "peak_force_n"),
                      ("controller", "z_command_m"), ("controller", "error_m"))
 

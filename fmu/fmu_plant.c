@@ -138,31 +138,6 @@ static char* read_file(const char* path, size_t* n) {
   return buf;
 }
 
-/* Replace the value="..." of <config key="key"> inside the probe instance of xml.
- * Returns a new string, or NULL when the key is not there. */
-static char* xml_set_config(const char* xml, const char* key, const char* value) {
-  const char* inst = strstr(xml, "<instance name=\"probe\"");
-  if (!inst) return NULL;
-  const char* end = strstr(inst, "</instance>");
-  char pat[64];
-  snprintf(pat, sizeof(pat), "key=\"%s\"", key);
-  const char* k = strstr(inst, pat);
-  if (!k || (end && k > end)) return NULL;
-  const char* tag_end = strstr(k, "/>");
-  const char* v = strstr(k, "value=\"");
-  if (!v || !tag_end || v > tag_end) return NULL;
-  v += strlen("value=\"");
-  const char* q = strchr(v, '"');
-  if (!q) return NULL;
-  size_t head = (size_t)(v - xml), tail = strlen(q), nv = strlen(value);
-  char* out = (char*)malloc(head + nv + tail + 1);
-  if (!out) return NULL;
-  memcpy(out, xml, head);
-  memcpy(out + head, value, nv);
-  memcpy(out + head + nv, q, tail + 1);
-  return out;
-}
-
 typedef struct {
   const char* xml;
   mjModel* model;
@@ -201,20 +176,8 @@ static int read_defaults(afm_model* p, const mjModel* m) {
     return AFM_ERROR;
   }
   settings* s = &p->defaults;
-  for (int i = 0; i < NPAR; i++) {
-    if (cfg_number(m, inst, kKeys[i], &s->par[i])) {
-      logf_(p, AFM_ERROR, "resources/afm.xml: probe config '%s' is missing", kKeys[i]);
-      return AFM_ERROR;
-    }
-  }
-  const char* fm = mj_getPluginConfig(m, inst, "force_model");
-  snprintf(s->force_model, sizeof(s->force_model), "%s", fm && *fm ? fm : "dmt");
+  if (afm_param_read(p, m) != AFM_OK) return AFM_ERROR;
   snprintf(s->sample, sizeof(s->sample), "grating");
-  const char* ts = mj_getPluginConfig(m, inst, "tip_shape");
-  snprintf(s->tip_shape, sizeof(s->tip_shape), "%s", ts && *ts ? ts : "sphere");
-  double seed = 0;
-  if (cfg_number(m, inst, "seed", &seed)) seed = 0;
-  s->seed = (int)seed;
   if (cfg_number(m, inst, "free_amplitude", &s->in[3])) {
     logf_(p, AFM_ERROR, "resources/afm.xml: probe config 'free_amplitude' is missing");
     return AFM_ERROR;
@@ -304,37 +267,25 @@ void afm_model_free(afm_model* p) {
   free(p);
 }
 
-static int build(afm_model* p, void* arg) {
-  (void)arg;
+/* The MJCF with the parameters set so far (the tables' rows, fmu_plant_params.c) and the
+ * drive. NULL (logged) where it cannot be made. */
+static char* configured_xml(afm_model* p) {
   char value[64];
   char* xml = (char*)malloc(strlen(p->xml) + 1);
+  if (!xml) return NULL;
   strcpy(xml, p->xml);
-  for (int i = 0; i < NPAR + 4; i++) {
-    const char* key;
-    if (i < NPAR) {
-      key = kKeys[i];
-      snprintf(value, sizeof(value), "%.17g", p->cur.par[i]);
-    } else if (i == NPAR) {
-      key = "force_model";
-      snprintf(value, sizeof(value), "%s", p->cur.force_model);
-    } else if (i == NPAR + 1) {
-      key = "seed";
-      snprintf(value, sizeof(value), "%d", p->cur.seed);
-    } else if (i == NPAR + 2) {
-      key = "tip_shape";
-      snprintf(value, sizeof(value), "%s", p->cur.tip_shape);
-    } else {
-      key = "free_amplitude";
-      snprintf(value, sizeof(value), "%.17g", p->cur.in[3]);
-    }
-    char* next = xml_set_config(xml, key, value);
-    free(xml);
-    if (!next) {
-      logf_(p, AFM_ERROR, "resources/afm.xml: probe config '%s' is missing", key);
-      return AFM_ERROR;
-    }
-    xml = next;
-  }
+  if (afm_param_xml(p, &xml) != AFM_OK) return NULL;
+  snprintf(value, sizeof(value), "%.17g", p->cur.in[3]);
+  char* next = afm_xml_set_config(xml, "probe", "free_amplitude", value);
+  free(xml);
+  if (!next) logf_(p, AFM_ERROR, "resources/afm.xml has no afmsim.probe instance 'probe'");
+  return next;
+}
+
+static int build(afm_model* p, void* arg) {
+  (void)arg;
+  char* xml = configured_xml(p);
+  if (!xml) return AFM_ERROR;
   compile_args c = {xml, NULL, ""};
   int rc = do_compile(p, &c);
   free(xml);
@@ -364,9 +315,6 @@ static int build(afm_model* p, void* arg) {
     logf_(p, AFM_ERROR, "resources/afm.xml: %s", why);
     return AFM_ERROR;
   }
-  int inst = m->sensor_plugin[mj_name2id(m, mjOBJ_SENSOR, "probe")];
-  cfg_number(m, inst, "k", &p->k_cfg);
-  cfg_number(m, inst, "q", &p->q_cfg);
   p->timestep = m->opt.timestep;
   p->nstate = mj_stateSize(m, mjSTATE_INTEGRATION);
   return AFM_OK;
@@ -423,7 +371,7 @@ static int do_step(afm_model* p, void* arg) {
   mjData* d = p->d;
   if (p->cur.in[3] != p->drive_applied) {
     d->plugin_state[p->layout.probe_scalars + afmsim_probe_slot("drive_force")] =
-        p->k_cfg * p->cur.in[3] / p->q_cfg;
+        p->layout.k * p->cur.in[3] / p->layout.q;  /* as Plant.set_drive */
     p->drive_applied = p->cur.in[3];
   }
   int which;

@@ -8,34 +8,43 @@
 
 #include "afm_fmu.h"
 #include "afm_plant.h"
+#include "afm_probe_params.h"
 
 /* value references */
 enum {
   VR_TIME = 0,
   /* inputs */
   VR_Z = 1, VR_X = 2, VR_Y = 3, VR_DRIVE = 4,
-  /* outputs: the sensors stage_z, scanner_x, scanner_y, then the probe's 13 */
-  VR_STAGE_Z = 10, VR_XPOS, VR_YPOS, VR_AMP, VR_PHASE, VR_RMS, VR_DEFL, VR_VEL, VR_GAP,
-  VR_FORCE, VR_MEAN_F, VR_PEAK_F, VR_MIN_GAP, VR_INDENT, VR_EDIS, VR_SURFACE,
-  VR_OUT_END,
-  /* Float64 parameters (probe config keys, see kKeys) */
-  VR_PAR0 = 100,
-  VR_FORCE_MODEL = 200, VR_SAMPLE = 201, VR_SEED = 202, VR_TIP_SHAPE = 203,
+  /* outputs: VR_STAGE_Z + the field of the plant core's measurement row (afm_plant.h,
+   * afmsim_measurement: the stage and scanner sensors, then the probe's outputs) */
+  VR_STAGE_Z = 10,
+  VR_OUT_END = VR_STAGE_Z + AFM_PLANT_NMEAS,
+  VR_SAMPLE = 201,
+  /* the plugins' parameters (fmu_plant_params.c): VR_TABLE0 + AFM_TABLE_ROWS x the table
+   * (AFM_TABLE_*) + the row */
+  VR_TABLE0 = 1000,
 };
 
-/* probe config keys of the Float64 parameters, in vr order from VR_PAR0 */
-#define NPAR 14
+/* the plugins' parameter tables the FMU exposes, and the rows each may have at most */
+enum { AFM_TABLE_PROBE = 0, AFM_TABLE_SERVO = 1, AFM_NTABLE = 2 };
+#define AFM_TABLE_ROWS 64
+/* the longest choice a String parameter holds, with its terminator */
+#define AFM_CHOICE_LEN 32
+
+/* one parameter's value: a number (Float64, Int32) or a choice, and whether the MJCF
+ * sets it */
+typedef struct {
+  double num;
+  char text[AFM_CHOICE_LEN];
+  unsigned char given;
+} afm_param_value;
 /* (hidden: tables of this library, not symbols for the host process) */
-extern const char* const kKeys[NPAR] __attribute__((visibility("hidden")));
 /* the actuators, joints and sensors of z, x, y */
 extern const char* const kAxes[3] __attribute__((visibility("hidden")));
 
 typedef struct {
-  double par[NPAR];
-  char force_model[16];
+  afm_param_value par[AFM_NTABLE][AFM_TABLE_ROWS];  /* by table and row */
   char sample[16];
-  char tip_shape[16];
-  int seed;
   double in[4];           /* z, x, y commands, drive amplitude */
 } settings;
 
@@ -53,12 +62,27 @@ struct afm_model {
   long long nstep;        /* MuJoCo steps since initialization */
   double start_time, timestep;
   double drive_applied;   /* drive amplitude in the plugin state */
-  double k_cfg, q_cfg;    /* the compiled cantilever k and Q */
   afm_plant_layout layout;  /* the plant core's (afm_plant.h), as afmsim.Plant's */
   double row[1 + AFM_PLANT_NMEAS];  /* the last tick's measurement row */
   int nstate;
 };
 
 #define logf_(p, status, ...) afm_logf((p)->log, (p)->env, status, __VA_ARGS__)
+
+/* fmu_plant_params.c (hidden: functions of this library, not symbols for the host) */
+#define AFM_HIDDEN __attribute__((visibility("hidden")))
+/* the row the FMU exposes as row i of table t, or NULL; the row of a value reference */
+AFM_HIDDEN const afm_probe_param_row* afm_param_row(int t, int i);
+AFM_HIDDEN const afm_probe_param_row* afm_param_of(unsigned vr, int* t, int* i);
+/* the parameters' variables into out (room for AFM_NTABLE x AFM_TABLE_ROWS); their count */
+AFM_HIDDEN int afm_param_vars(afm_var* out);
+/* whether every table's rows fit AFM_TABLE_ROWS */
+AFM_HIDDEN int afm_param_tables_fit(void);
+/* the start values from the compiled MJCF into p->defaults; the rows set into *xml
+ * (replaced; NULL and AFM_ERROR where it cannot) */
+AFM_HIDDEN int afm_param_read(afm_model* p, const mjModel* m);
+AFM_HIDDEN int afm_param_xml(afm_model* p, char** xml);
+AFM_HIDDEN char* afm_xml_set_config(const char* xml, const char* instance, const char* key,
+                                    const char* value);
 
 #endif  /* AFMSIM_FMU_PLANT_H_ */

@@ -6,7 +6,8 @@
  * (models/afm.xml) holds the default plant's values, not this table. A LIST's limits are
  * each item's. The plugin refuses a value the MJCF gives outside them
  * (afm_probe_config.c, afm_check_table); servo_period's bound keeps one call of the host
- * finite (10 Hz is far below any z servo). */
+ * finite (10 Hz is far below any z servo). A CHOICE the MJCF leaves out takes its first
+ * choice. */
 #ifndef AFM_PROBE_PARAMS_H
 #define AFM_PROBE_PARAMS_H
 
@@ -92,6 +93,10 @@ enum { AFM_PARAM_NUMBER, AFM_PARAM_INTEGER, AFM_PARAM_CHOICE, AFM_PARAM_LIST, AF
     "site at the tip apex")                                                                   \
   X(cantilever_joint, "", NAME, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "",   \
     "reference mode: the cantilever's slide joint")
+
+#define AFM_PARAM_COUNT_ROW(name, ...) +1
+/* the number of rows */
+enum { AFM_PROBE_NPARAM = 0 AFM_PROBE_PARAMS(AFM_PARAM_COUNT_ROW) };
 
 /* One row as hosts read it (afmsim_probe_param). lower_text/upper_text: the limits as
  * written above, so a host can print 1 as 1 and 1e7 as 1e7's value. */
