@@ -158,9 +158,16 @@ def test_noise_is_seeded_and_restored_with_the_state():
 def test_stage_table_and_overrides():
     """Plant(stage=...) is checked against the plugin's table, before anything is built;
     the plugin itself refuses what the table cannot say."""
-    assert {"sensor_noise_density", "dac_bits", "hysteresis_ratio", "creep_ratio", "servo",
-            "seed"} <= set(STAGE_KEYS)
-    assert STAGE_KEYS["sensor_noise_density"][0] == "m/sqrt(Hz)"
+    from afmsim.plant import stage_defaults
+
+    agreed = {"sensor_noise_density": "m/sqrt(Hz)", "sensor_bandwidth": "Hz",
+              "amplifier_noise_density": "m/sqrt(Hz)", "dac_bits": "", "sensor_adc_bits": "",
+              "hysteresis_ratio": "", "hysteresis_operators": "", "creep_ratio": "",
+              "creep_time_min": "s", "creep_time_max": "s", "servo": "", "seed": ""}
+    assert {k: STAGE_KEYS[k][0] for k in agreed} == agreed  # the names the presets set
+    builtin = stage_defaults()
+    assert set(builtin) <= set(STAGE_KEYS) and all(STAGE_KEYS[k][1] for k in builtin)
+    assert all(builtin[k] in ("0", "closed") for k in agreed)  # every effect off
     with pytest.raises(StageParameterError, match=r"dac_bits=2\.5.*whole"):
         Plant(stage={"dac_bits": 2.5})
     with pytest.raises(StageParameterError, match="servo='half'.*closed, open"):
@@ -388,3 +395,29 @@ def test_the_hold_is_at_rest_with_hysteresis_and_creep(servo):
         assert plant.reset(z).stage_z_m == z
         y = np.array([plant.step(z).stage_z_m for _ in range(100)])
         assert np.max(np.abs(y - z)) < 1e-18, (servo, z)  # rounding: 1e-21 m measured
+
+
+def test_compiled_tracking_with_the_instrument_is_the_python_tracking_bit_for_bit():
+    """Every stage effect on: the compiled loop (afm_loop.c) and the Python loop over
+    Plant.step read the same noisy, quantised stage sensor through the plant core, bit
+    for bit (600 ticks: two calls in C)."""
+    from afmsim import control
+    from afmsim import experiments as ex
+    from afmsim.design import Z0_M
+
+    stage = {"sensor_noise_density": 2e-12, "sensor_bandwidth": 2e3,
+             "amplifier_noise_density": 1e-12, "dac_bits": 20, "sensor_adc_bits": 18,
+             "hysteresis_ratio": 0.1, "hysteresis_operators": 9, "creep_ratio": 0.01,
+             "creep_time_min": 0.01, "creep_time_max": 10, "seed": 4}
+    t = np.arange(600)
+    ref = 0.3e-6 * np.sin(2 * np.pi * t / 300)
+    runs = []
+    for compiled in (False, True):
+        plant = Plant(stage=stage)
+        lo, hi = (v - Z0_M for v in plant.travel_m["stage_z"])
+        ctrl = control.PIRC(0.2, 200.0, plant.servo_period_s, u_min=lo, u_max=hi)
+        runs.append(ex.track(plant, ctrl, ref, 300, "pi", compiled=compiled))
+    a, b = runs
+    assert np.array_equal(a.position_m, b.position_m)
+    assert np.array_equal(a.command_m, b.command_m)
+    assert np.abs(a.position_m).max() > 0.2e-6  # it did track
