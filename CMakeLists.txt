@@ -39,7 +39,8 @@ function(afmsim_probe_library target)
   add_library(${target} SHARED afmsim/csrc/afm_physics.c afmsim/csrc/afm_heightfield.c
               afmsim/csrc/afm_noise.c afmsim/csrc/afm_plugin.c
               afmsim/csrc/afm_probe_config.c afmsim/csrc/afm_fast.c afmsim/csrc/afm_servo.c
-              afmsim/csrc/afm_plant.c afmsim/csrc/afm_loop.c)
+              afmsim/csrc/afm_plant.c afmsim/csrc/afm_loop.c afmsim/csrc/afm_averaged.c
+              afmsim/csrc/afm_averaged_probe.c)
   target_include_directories(${target} PRIVATE "${MUJOCO_DIR}/include" afmsim/csrc)
   target_link_libraries(${target} PRIVATE "${MUJOCO_LIBRARY}" m)
   target_compile_options(${target} PRIVATE ${AFM_C_FLAGS})

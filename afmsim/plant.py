@@ -158,6 +158,10 @@ class Plant:
         "rk4-fixed" (the rule before it, per cycle of the highest mode).
     reference: replace the fast cantilever by an ordinary MuJoCo slide joint
         stepped by MuJoCo's RK4 at reference_steps_per_cycle steps per cycle.
+    fidelity: "full" (the default: every cantilever cycle resolved) or "averaged" (the
+        first mode's envelope driven by the tip-sample force's cycle integrals, with the
+        full integrator taking over where averaging fails; docs/physics.md, "The averaged
+        probe"); the same as probe={"fidelity": ...}. None: the model's.
     edit: a function that changes any other parameter of the model before it is
         compiled, given the mujoco.MjSpec (e.g. ``lambda s: setattr(s.joint("stage_z"),
         "stiffness", [4e6, 0, 0])``).
@@ -172,6 +176,7 @@ class Plant:
         reference: bool = False,
         reference_steps_per_cycle: int = 200,
         edit: Callable[[mujoco.MjSpec], None] | None = None,
+        fidelity: str | None = None,
     ) -> None:
         _native.load_plugin()
         path = Path(model) if model is not None else default_model_path()
@@ -184,7 +189,13 @@ class Plant:
         self.model_path = path
         if edit is not None:
             edit(spec)
-        overrides = validate_probe_config(dict(probe or {}))
+        probe = dict(probe or {})
+        if fidelity is not None:
+            if probe.get("fidelity", fidelity) != fidelity:
+                raise ValueError(f"fidelity={fidelity!r} and probe fidelity="
+                                 f"{probe['fidelity']!r} disagree")
+            probe["fidelity"] = fidelity
+        overrides = validate_probe_config(probe)
         plugin = self._probe_plugin(spec)
         config = dict(plugin.config)
         config.update(overrides)
@@ -203,7 +214,7 @@ class Plant:
             self._set_sample_spec(spec, sample)
         hf = spec.hfield("sample")
         if hf is not None and "tip_radius" in config:
-            check_tip_fits(dict(probe or {}).get("tip_radius", config["tip_radius"]),
+            check_tip_fits(probe.get("tip_radius", config["tip_radius"]),
                            float(hf.size[0]), float(hf.size[1]))
         try:
             self.model = spec.compile()
@@ -440,6 +451,18 @@ class Plant:
                                mujoco.mjtState.mjSTATE_INTEGRATION)
             raise ValueError(f"refused state: {why}")
         mujoco.mj_forward(self.model, self.data)
+
+    @property
+    def fidelity(self) -> str:
+        """The probe's fidelity: "full" or "averaged"."""
+        return self.config.get("fidelity", "full")
+
+    @property
+    def full_resolution_steps(self) -> int:
+        """MuJoCo steps since the reset that the averaged probe handed to the full
+        integrator (0 at fidelity full, where every step is at full resolution)."""
+        s = self.data.plugin_state
+        return int(s[self._scalar + _native.state_slot("full_steps")])
 
     # ------------------------------------------------------------------ parameters
     @property

@@ -28,6 +28,7 @@
     <plugin plugin="afmsim.probe">
       <instance name="probe">
         <config key="mode" value="fast"/>
+        <config key="fidelity" value="full"/>
         <config key="force_model" value="dmt"/>
         <config key="tip_radius" value="7e-9"/>
         <!-- a cone of 20 deg half-angle capped by the apex sphere, tangent to it: typical

@@ -100,7 +100,11 @@ static void afm_reset(const mjModel* m, mjtNum* state, void* pdata, int inst) {
 static int afm_init(const mjModel* m, mjData* d, int inst) {
   afm_data* a = (afm_data*)malloc(sizeof(afm_data));
   if (!a) return -1;
-  if (afm_probe_parse(m, inst, a)) { free(a); return -1; }
+  if (afm_probe_parse(m, inst, a)) {
+    afm_cycle_table_release(a->cycles);
+    free(a);
+    return -1;
+  }
   /* heightfield frame must have a vertical z axis */
   mjtNum gq[4], zax[3], ez[3] = {0, 0, 1}, pos[3];
   chain_point(m, d, a->sample_body, m->geom_pos + 3 * a->geom, m->geom_quat + 4 * a->geom, pos,
@@ -122,12 +126,13 @@ static int afm_init(const mjModel* m, mjData* d, int inst) {
     afm_hfield_nblocks(&hf, a->block, &nbr, &nbc);
     a->nblock = nbr * nbc;
     a->block_max = (float*)malloc(sizeof(float) * (size_t)a->nblock);
-    if (!a->block_max) { free(a); return -1; }
+    if (!a->block_max) { afm_cycle_table_release(a->cycles); free(a); return -1; }
     afm_hfield_block_max(&hf, a->block, a->block_max);
     for (int i = 0; i < a->nblock; i++) {
       if (!(a->block_max[i] <= 1.0f)) {
         mju_warning("afmsim.probe: heightfield data must lie in [0, 1] (MuJoCo's normalisation)");
         free(a->block_max);
+        afm_cycle_table_release(a->cycles);
         free(a);
         return -1;
       }
@@ -140,7 +145,10 @@ static int afm_init(const mjModel* m, mjData* d, int inst) {
 
 static void afm_destroy(mjData* d, int inst) {
   afm_data* a = (afm_data*)d->plugin_data[inst];
-  if (a) free(a->block_max);
+  if (a) {
+    free(a->block_max);
+    afm_cycle_table_release(a->cycles);
+  }
   free(a);
   d->plugin_data[inst] = 0;
 }
@@ -155,6 +163,7 @@ static void afm_copy(mjData* dest, const mjModel* m, const mjData* src, int inst
     a->block_max = b;
     if (!b) a->block = 0;  /* falls back to the global bound */
   }
+  if (a) afm_cycle_table_retain(a->cycles);  /* the table is shared, counted */
 }
 
 /* add a vertical force fz on `body` to qfrc_passive: for a slide-only chain the
@@ -295,6 +304,7 @@ static void afm_advance(const mjModel* m, mjData* d, int inst) {
     return;
   }
   if (a->reference) advance_reference(m, d, a, st);
+  else if (a->averaged) afm_probe_advance_averaged(m, d, a, st);
   else afm_probe_advance_fast(m, d, a, st);
 }
 
@@ -410,6 +420,11 @@ static int check_probe(const afm_data* a, const mjtNum* st, char* msg, int n) {
                          "and contact_grid = %g s <= 0, contact_piece = %g s in [0, %g] (> 0 "
                          "in contact)", s[S_CPH_ON], s[S_CPH_TON], s[S_CPH_TGRID], s[S_CPH_HK],
                          a->cant.h);
+  if (!afm_whole_in(s[S_AVG_FULL], 0, max_count) ||
+      !afm_whole_in(s[S_AVG_HOLD], 0, AFM_AVG_HOLD_STEPS) || !afm_whole_in(s[S_AVG_LAST], 0, 1))
+    return afm_bad_state(msg, n, "probe state: full_steps = %g must be a whole number in "
+                         "[0, 2^53], full_hold = %g in [0, %d], full_last = %g 0 or 1",
+                         s[S_AVG_FULL], s[S_AVG_HOLD], AFM_AVG_HOLD_STEPS, s[S_AVG_LAST]);
   return check_demodulators(a, st, msg, n);
 }
 

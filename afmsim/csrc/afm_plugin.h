@@ -5,6 +5,7 @@
  * afm_plugin.c       callbacks, kinematics, the reference mode, registration, states
  * afm_probe_config.c the probe's MJCF attributes, checked and turned into afm_data
  * afm_fast.c         the fast mode's sub-steps over one MuJoCo step
+ * afm_averaged_probe.c the averaged fidelity over one MuJoCo step (afm_averaged.c)
  * afm_servo.c        the stage servo plugin
  */
 #ifndef AFMSIM_AFM_PLUGIN_H_
@@ -20,6 +21,7 @@
 
 #include <mujoco/mujoco.h>
 
+#include "afm_averaged.h"
 #include "afm_physics.h"
 
 #ifndef M_PI
@@ -87,7 +89,15 @@ enum {
   X(S_CPH_TON, "contact_onset") /* its onset, s after the current step's start (<= 0) */ \
   X(S_CPH_TGRID, "contact_grid") /* the origin of its pieces, likewise */               \
   X(S_CPH_HK, "contact_piece")  /* their length, s */                                    \
+  /* fidelity averaged: the hybrid switch to full resolution (afm_averaged_probe.c) */    \
+  X(S_AVG_FULL, "full_steps")   /* MuJoCo steps taken at full resolution */              \
+  X(S_AVG_HOLD, "full_hold")    /* steps still to take at full resolution */             \
+  X(S_AVG_LAST, "full_last")    /* 1 where the last step was at full resolution */       \
   X(S_NSCALAR, "nscalar")       /* their count */
+
+/* fidelity averaged: the MuJoCo steps at full resolution after the averaging last failed,
+ * before it is tried again */
+#define AFM_AVG_HOLD_STEPS 50
 
 #define AFM_SLOT_ENUM(slot, name) slot,
 enum { AFM_PROBE_SLOTS(AFM_SLOT_ENUM) };
@@ -169,6 +179,16 @@ typedef struct {
   int geom, hfield, sample_body, site, tip_body, cant_dof, cant_qpos;
   int sensor_adr;
   int xadr, nscalar_adr, li_adr, rms_adr, burst_adr, burst_n;
+  /* fidelity averaged (afm_averaged_probe.c) */
+  int averaged;
+  afm_cycle_table* cycles;  /* the cycle integrals (shared, counted) */
+  afm_envelope env;         /* the first mode's slow flow (its drive set each step) */
+  double avg_tol;           /* an interval's largest predictor-corrector gap, m */
+  /* the demodulators over one MuJoCo step of a ramp input (afm_lowpass_ramp) */
+  double li_p[AFM_MAX_LP_ORDER * AFM_MAX_LP_ORDER], li_q0[AFM_MAX_LP_ORDER],
+      li_q1[AFM_MAX_LP_ORDER];
+  double rms_p[AFM_MAX_LP_ORDER * AFM_MAX_LP_ORDER], rms_q0[AFM_MAX_LP_ORDER],
+      rms_q1[AFM_MAX_LP_ORDER];
 } afm_data;
 
 typedef struct {
@@ -264,6 +284,10 @@ void afm_probe_geometry(const mjModel* m, const mjData* d, const afm_data* a,
  * end of each MuJoCo step */
 void afm_probe_demodulator_outputs(const afm_data* a, mjtNum* st);
 void afm_probe_servo_tick(const afm_data* a, mjtNum* s);
+/* afm_averaged_probe.c: the averaged probe's constants and table (after the parse; -1
+ * with a warning where it cannot be built), and one MuJoCo step of it */
+int afm_probe_averaged_prepare(afm_data* a);
+void afm_probe_advance_averaged(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st);
 /* afm_fast.c: one MuJoCo step of the fast mode (st: the instance's plugin_state) */
 void afm_probe_advance_fast(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st);
 /* afm_servo.c: registers "afmsim.stage_servo"; checks a restored state of it */

@@ -158,6 +158,11 @@ static int parse_choices(const mjModel* m, int inst, afm_data* a) {
   else if (!strcmp(mode, "reference")) a->reference = 1;
   else FAIL("afmsim.probe: mode='%s' is not one of fast, reference", mode);
 
+  const char* fid = cfg_string(m, inst, "fidelity", "full");
+  if (!strcmp(fid, "full")) a->averaged = 0;
+  else if (!strcmp(fid, "averaged")) a->averaged = 1;
+  else FAIL("afmsim.probe: fidelity='%s' is not one of full, averaged", fid);
+
   const char* integ = cfg_string(m, inst, "integrator", "contact");
   if (!strcmp(integ, "contact")) a->step_rule = AFM_RULE_CONTACT;
   else if (!strcmp(integ, "rk4-fixed")) a->step_rule = AFM_RULE_FIXED;
@@ -438,6 +443,7 @@ int afm_probe_parse(const mjModel* m, int inst, afm_data* a) {
       afm_cfg_double(m, inst, "substeps_per_cycle", 100, &spc) || substeps(a, fr, &spc) ||
       prepare_steps(a, spc))
     return -1;
+  if (a->averaged && afm_probe_averaged_prepare(a)) return -1;
   find_sensor(m, inst, a);
   return 0;
 }

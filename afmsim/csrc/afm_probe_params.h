@@ -22,6 +22,9 @@ enum { AFM_PARAM_NUMBER, AFM_PARAM_INTEGER, AFM_PARAM_CHOICE, AFM_PARAM_LIST, AF
 #define AFM_PROBE_PARAMS(X)                                                                  \
   X(mode, "", CHOICE, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED, "fast reference", \
     "fast (plugin-integrated cantilever) or reference (MuJoCo joint)")                       \
+  X(fidelity, "", CHOICE, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED,             \
+    "full averaged",                                                                          \
+    "full (every cantilever cycle) or averaged (the first mode's envelope, slow flow)")      \
   X(force_model, "", CHOICE, -AFM_UNBOUNDED, AFM_CLOSED, AFM_UNBOUNDED, AFM_CLOSED,          \
     "dmt hertz lj jkr", "tip-sample force model")                                             \
   X(tip_radius, "m", NUMBER, 0, AFM_OPEN, AFM_UNBOUNDED, AFM_CLOSED, "",                      \

@@ -1,0 +1,313 @@
+/* afmsim: the averaged first mode (see afm_averaged.h): the cycle integrals of the
+ * tip-sample force over the harmonic path, their table and its cache, and the
+ * envelope's exponential step. Pure C. */
+#include "afm_averaged.h"
+
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+#ifndef M_PI
+#define M_PI 3.14159265358979323846
+#endif
+
+/* 16-point Gauss-Legendre on [-1, 1]: the positive nodes and their weights */
+static const double kNode[8] = {
+    0.09501250983763744, 0.2816035507792589, 0.45801677765722737, 0.6178762444026438,
+    0.755404408355003, 0.8656312023878318, 0.9445750230732326, 0.9894009349916499};
+static const double kWeight[8] = {
+    0.18945061045506864, 0.18260341504492364, 0.16915651939500265, 0.1495959888165767,
+    0.12462897125553407, 0.0951585116824926, 0.062253523938647456, 0.027152459411754176};
+
+/* amplitudes below this are evaluated at it: K_c and K_s are limits there */
+#define AVG_TINY_AMPLITUDE 1e-14
+/* the table's grid: A in AVG_NA points; D = g_c + AVG_D_SCALE sinh(s), s in steps of
+ * about AVG_DS */
+#define AVG_NA 129
+#define AVG_D_SCALE 0.1e-9
+#define AVG_DS 0.025
+#define AVG_ND_MAX 800
+#define AVG_CACHE 16
+
+/* the gap the force law's contact starts at (its kink, or JKR's snap-in) */
+static double contact_gap(const afm_force_params* p) {
+  return (p->model == AFM_FORCE_DMT || p->model == AFM_FORCE_LJ) ? p->a0 : 0.0;
+}
+
+/* JKR's branch at a point of the steady cycle: contact forms at gap 0 on the way down
+ * and breaks at the pull-off gap on the way up; a cycle that never rises to it stays in */
+static int jkr_branch(const afm_cycle_key* key, double closest, double amp, double gap,
+                      int ascending) {
+  if (key->force.model != AFM_FORCE_JKR || closest > 0.0) return 0;
+  if (closest + 2.0 * amp <= key->pulloff_gap) return 1;
+  return ascending ? gap <= key->pulloff_gap : gap <= 0.0;
+}
+
+typedef struct { double s0, sc, ss, pdis, fmax; } cycle_sums;
+
+/* Gauss-Legendre over psi in [lo, hi], mapped by psi = mid + half (3t - t^3) / 2 so that
+ * the nodes cluster at both ends, where the force's kinks and square-root onsets lie */
+static void piece(const afm_cycle_key* key, double amp, double closest, double lo, double hi,
+                  int ascending, cycle_sums* s) {
+  const afm_force_params* p = &key->force;
+  const double mid = 0.5 * (lo + hi), half = 0.5 * (hi - lo);
+  for (int i = 0; i < 16; i++) {
+    const double t = i < 8 ? -kNode[7 - i] : kNode[i - 8];
+    const double w = kWeight[i < 8 ? 7 - i : i - 8] * half * 1.5 * (1.0 - t * t);
+    const double psi = mid + half * 0.5 * t * (3.0 - t * t);
+    const double c = cos(psi), sn = sin(psi);
+    const double gap = closest + amp * (1.0 + c), rate = -amp * key->omega * sn;
+    const int jc = jkr_branch(key, closest, amp, gap, ascending);
+    const double f = afm_force(p, gap, rate, jc);
+    s->s0 += w * f;
+    s->sc += w * f * c;
+    s->ss += w * f * sn;
+    if (p->viscosity > 0.0) s->pdis += w * afm_dissipated_power(p, gap, rate);
+    if (f > s->fmax) s->fmax = f;
+  }
+}
+
+static int cmp_double(const void* x, const void* y) {
+  const double a = *(const double*)x, b = *(const double*)y;
+  return (a > b) - (a < b);
+}
+
+/* one half of the cycle (down: psi in [0, pi], up: [pi, 2 pi]) in pieces split where
+ * the gap crosses the law's kinks and jumps and a few grading gaps of its attraction */
+static void half_cycle(const afm_cycle_key* key, double amp, double closest, int up,
+                       cycle_sums* s) {
+  const double gc = contact_gap(&key->force);
+  const double gaps[8] = {gc, gc + 0.3e-9, gc + 2e-9, gc + 10e-9, gc - 0.05e-9, gc - 0.2e-9,
+                          0.0, key->pulloff_gap};
+  const int ng = key->force.model == AFM_FORCE_JKR ? 8 : 6;
+  double br[10];
+  int nb = 0;
+  br[nb++] = up ? M_PI : 0.0;
+  br[nb++] = up ? 2.0 * M_PI : M_PI;
+  for (int i = 0; i < ng; i++) {
+    if (!(gaps[i] > closest && gaps[i] < closest + 2.0 * amp)) continue;
+    const double psi = acos((gaps[i] - closest - amp) / amp);
+    br[nb++] = up ? 2.0 * M_PI - psi : psi;
+  }
+  qsort(br, (size_t)nb, sizeof(double), cmp_double);
+  for (int i = 0; i + 1 < nb; i++)
+    if (br[i + 1] > br[i]) piece(key, amp, closest, br[i], br[i + 1], up, s);
+}
+
+void afm_cycle_integrals(const afm_cycle_key* key, double amp, double closest, afm_cycle* out) {
+  const double a = amp > AVG_TINY_AMPLITUDE ? amp : AVG_TINY_AMPLITUDE;
+  cycle_sums s = {0.0, 0.0, 0.0, 0.0, -INFINITY};
+  half_cycle(key, a, closest, 0, &s);
+  half_cycle(key, a, closest, 1, &s);
+  /* the closest approach itself (the nodes miss it): the conservative laws' peak */
+  const double fc = afm_force(&key->force, closest, 0.0, jkr_branch(key, closest, a, closest, 0));
+  if (fc > s.fmax) s.fmax = fc;
+  out->mean = s.s0 / (2.0 * M_PI);
+  out->kc = s.sc / (M_PI * a);
+  out->ks = s.ss / (M_PI * a);
+  out->fmax = s.fmax;
+  out->edis = s.pdis / key->omega;
+  if (key->force.model == AFM_FORCE_JKR && closest <= 0.0 &&
+      closest + 2.0 * a > key->pulloff_gap)
+    out->edis += key->jkr_loop;  /* the loop closes once a cycle */
+}
+
+/* ------------------------------------------------------------------------ */
+/* the table and its cache                                                   */
+
+static afm_cycle_table* g_cache[AVG_CACHE];
+static int g_cache_lock;
+
+static void lock(void) { while (__atomic_test_and_set(&g_cache_lock, __ATOMIC_ACQUIRE)) {} }
+static void unlock(void) { __atomic_clear(&g_cache_lock, __ATOMIC_RELEASE); }
+
+static afm_cycle_table* table_build(const afm_cycle_key* key) {
+  afm_cycle_table* t = (afm_cycle_table*)calloc(1, sizeof(afm_cycle_table));
+  if (!t) return NULL;
+  t->key = *key;
+  t->na = AVG_NA;
+  t->da = key->a_max / (AVG_NA - 1);
+  t->contact_gap = contact_gap(&key->force);
+  t->d_scale = AVG_D_SCALE;
+  /* a node on the contact gap itself (s = 0): no cell straddles its kink or jump */
+  const double s_low = asinh((key->d_low - t->contact_gap) / t->d_scale);
+  const double s_high = asinh((key->d_high - t->contact_gap) / t->d_scale);
+  double ds = AVG_DS;
+  if ((s_high - s_low) / ds > AVG_ND_MAX - 3) ds = (s_high - s_low) / (AVG_ND_MAX - 3);
+  const int nlow = s_low < 0.0 ? (int)ceil(-s_low / ds) : 0;
+  const int nd = nlow + (int)ceil(s_high / ds) + 1;
+  t->s_low = -nlow * ds;
+  t->nd = nd;
+  t->ds = ds;
+  t->j_contact = nlow;
+  t->v = (afm_cycle*)malloc(sizeof(afm_cycle) * (size_t)nd * AVG_NA);
+  if (!t->v) { free(t); return NULL; }
+  for (int j = 0; j < nd; j++) {
+    const double d = t->contact_gap + t->d_scale * sinh(t->s_low + j * t->ds);
+    for (int i = 0; i < AVG_NA; i++) afm_cycle_integrals(key, i * t->da, d, &t->v[j * AVG_NA + i]);
+  }
+  t->refs = 1;
+  return t;
+}
+
+afm_cycle_table* afm_cycle_table_get(const afm_cycle_key* key) {
+  lock();
+  for (int i = 0; i < AVG_CACHE; i++) {
+    if (g_cache[i] && !memcmp(&g_cache[i]->key, key, sizeof(*key))) {
+      g_cache[i]->refs++;
+      unlock();
+      return g_cache[i];
+    }
+  }
+  unlock();
+  afm_cycle_table* t = table_build(key);  /* (outside the lock: it takes a while) */
+  if (!t) return NULL;
+  lock();
+  for (int i = 0; i < AVG_CACHE; i++) {
+    if (!g_cache[i]) {  /* the cache's own reference */
+      g_cache[i] = t;
+      t->cached = 1;
+      t->refs++;
+      break;
+    }
+  }
+  unlock();
+  return t;
+}
+
+void afm_cycle_table_retain(afm_cycle_table* t) {
+  if (!t) return;
+  lock();
+  t->refs++;
+  unlock();
+}
+
+void afm_cycle_table_release(afm_cycle_table* t) {
+  if (!t) return;
+  lock();
+  const int left = --t->refs;
+  unlock();
+  if (left == 0) { free(t->v); free(t); }
+}
+
+int afm_cycle_lookup(const afm_cycle_table* t, double amp, double closest, afm_cycle* out) {
+  const afm_cycle_key* key = &t->key;
+  if (!(amp <= key->a_max && closest >= key->d_low && closest <= key->d_high)) {
+    afm_cycle_integrals(key, amp, closest, out);
+    afm_cycle up;
+    const double dd = 1e-12 + 1e-6 * fabs(closest);
+    afm_cycle_integrals(key, amp, closest + dd, &up);
+    out->dmean = (up.mean - out->mean) / dd;
+    return 0;
+  }
+  double x = amp / t->da, y = (asinh((closest - t->contact_gap) / t->d_scale) - t->s_low) / t->ds;
+  int i = (int)x, j = (int)y;
+  if (i > t->na - 2) i = t->na - 2;
+  if (j > t->nd - 2) j = t->nd - 2;
+  if (j < 0) j = 0;
+  double fx = x - i, fy = y - j;
+  /* JKR's cycle jumps at D = 0 (a contact forms or never does): just above it, the
+   * no-contact side's node alone */
+  if (key->force.model == AFM_FORCE_JKR && j == t->j_contact && closest > t->contact_gap)
+    fy = 1.0;
+  const afm_cycle* c00 = &t->v[j * t->na + i];
+  const afm_cycle* c10 = c00 + 1;
+  const afm_cycle* c01 = c00 + t->na;
+  const afm_cycle* c11 = c01 + 1;
+  const double w00 = (1 - fx) * (1 - fy), w10 = fx * (1 - fy), w01 = (1 - fx) * fy,
+               w11 = fx * fy;
+#define BILINEAR(f) (w00 * c00->f + w10 * c10->f + w01 * c01->f + w11 * c11->f)
+  out->mean = BILINEAR(mean);
+  out->kc = BILINEAR(kc);
+  out->ks = BILINEAR(ks);
+  out->fmax = BILINEAR(fmax);
+  out->edis = BILINEAR(edis);
+#undef BILINEAR
+  const double d0 = t->contact_gap + t->d_scale * sinh(t->s_low + j * t->ds);
+  const double d1 = t->contact_gap + t->d_scale * sinh(t->s_low + (j + 1) * t->ds);
+  out->dmean = ((1 - fx) * (c01->mean - c00->mean) + fx * (c11->mean - c10->mean)) / (d1 - d0);
+  return 1;
+}
+
+/* ------------------------------------------------------------------------ */
+/* the envelope                                                              */
+
+void afm_envelope_of(const afm_envelope* e, double q, double v, double z0, double c, double s,
+                     double* ur, double* ui) {
+  const double x = q - z0, y = -v / e->omega;
+  *ur = x * c + y * s;
+  *ui = y * c - x * s;
+}
+
+/* e^{M h} of M = [[0, 1], [-w2, -2 g]]: under-, critically or over-damped, or unstable
+ * (w2 < 0: an attraction stronger than the lever) */
+static void oscillator_flow(double w2, double g, double h, double out[4]) {
+  const double disc = w2 - g * g;
+  double c, s;  /* the even and odd parts: cos(wd h) and sin(wd h) / wd, or their limits */
+  if (disc > 1e-12 * (fabs(w2) + g * g)) {
+    const double wd = sqrt(disc);
+    c = cos(wd * h);
+    s = sin(wd * h) / wd;
+  } else if (disc < -1e-12 * (fabs(w2) + g * g)) {
+    const double kap = sqrt(-disc);
+    c = cosh(kap * h);
+    s = sinh(kap * h) / kap;
+  } else {
+    c = 1.0;
+    s = h;
+  }
+  const double ex = exp(-g * h);
+  out[0] = ex * (c + g * s);
+  out[1] = ex * s;
+  out[2] = -ex * w2 * s;
+  out[3] = ex * (c - g * s);
+}
+
+void afm_envelope_step(const afm_envelope* e, double kc, double ks, double z0, double h,
+                       double c0, double s0, double c1, double s1, double* q, double* v,
+                       double* e_out) {
+  const double w = e->omega, m = e->m;
+  const double kk = e->k - kc, cc = e->m * e->omega0 / e->q + ks / w;
+  /* the drive's steady response U = F_d / (k' - m w^2 + i w c') */
+  const double dr = kk - m * w * w, di = w * cc, dn = dr * dr + di * di;
+  const double ur = e->fd * dr / dn, ui = -e->fd * di / dn;
+  /* q_p = z0 + Re(U e^{i theta}), v_p = Re(i w U e^{i theta}) */
+  const double qp0 = z0 + ur * c0 - ui * s0, vp0 = -w * (ur * s0 + ui * c0);
+  const double qp1 = z0 + ur * c1 - ui * s1, vp1 = -w * (ur * s1 + ui * c1);
+  double f[4];
+  oscillator_flow(kk / m, 0.5 * cc / m, h, f);
+  const double dq = *q - qp0, dv = *v - vp0;
+  *q = qp1 + f[0] * dq + f[1] * dv;
+  *v = vp1 + f[2] * dq + f[3] * dv;
+  if (e_out) memcpy(e_out, f, sizeof(f));
+}
+
+/* ------------------------------------------------------------------------ */
+/* the demodulators' cascades over n samples of a ramp                       */
+
+void afm_lowpass_ramp(int order, double alpha, int n, double* p, double* q0, double* q1) {
+  double s[AFM_MAX_LP_ORDER];
+  for (int k = 0; k < order; k++) {  /* column k of P: from the unit state k, no input */
+    memset(s, 0, sizeof(s));
+    s[k] = 1.0;
+    for (int j = 0; j < n; j++) afm_lowpass_step(s, order, alpha, 0.0);
+    for (int r = 0; r < order; r++) p[r * order + k] = s[r];
+  }
+  memset(s, 0, sizeof(s));
+  for (int j = 1; j <= n; j++) afm_lowpass_step(s, order, alpha, 1.0 - (double)j / n);
+  memcpy(q0, s, sizeof(double) * (size_t)order);
+  memset(s, 0, sizeof(s));
+  for (int j = 1; j <= n; j++) afm_lowpass_step(s, order, alpha, (double)j / n);
+  memcpy(q1, s, sizeof(double) * (size_t)order);
+}
+
+void afm_lowpass_ramp_apply(int order, const double* p, const double* q0, const double* q1,
+                            double* state, double x0, double x1) {
+  double s[AFM_MAX_LP_ORDER];
+  for (int r = 0; r < order; r++) {
+    double v = q0[r] * x0 + q1[r] * x1;
+    for (int k = 0; k <= r; k++) v += p[r * order + k] * state[k];  /* P is lower */
+    s[r] = v;
+  }
+  memcpy(state, s, sizeof(double) * (size_t)order);
+}

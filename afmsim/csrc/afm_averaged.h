@@ -1,0 +1,105 @@
+/* afmsim: the averaged (slow-flow) first mode, pure C (no MuJoCo).
+ *
+ * Over the harmonic path of the tip, gap(psi) = D + A (1 + cos psi), gap rate
+ * -A w sin psi (psi = 0 at the top of the cycle, D the closest approach, A the
+ * amplitude), the tip-sample force is replaced by its cycle integrals: the mean force,
+ * the in-phase and quadrature first harmonics (per unit amplitude, regular as A -> 0),
+ * the peak force and the energy dissipated per cycle. They are tabulated over (A, D)
+ * once per probe configuration (cached for the process) and interpolated; outside the
+ * table they are computed directly. The first mode's complex envelope u (deflection
+ * Re(u e^{i theta}) + z0, theta the drive phase) then follows
+ *     du/dt = mu (F_d - (L - K) u),  L = k - m w^2 + i w c,  mu = 1 / (m (i w - conj(l))),
+ * K = K_c - i K_s the force's first harmonic per unit amplitude, l = -g + i w_d the
+ * free mode's eigenvalue (so that the free lever's envelope is exact), integrated with
+ * K frozen at the interval's midpoint (exponential integrator). See docs/physics.md,
+ * "The averaged probe". */
+#ifndef AFMSIM_AFM_AVERAGED_H_
+#define AFMSIM_AFM_AVERAGED_H_
+
+#include "afm_physics.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+/* The cycle integrals at one (A, D). */
+typedef struct {
+  double mean;   /* <F>, N */
+  double kc;     /* 2 <F cos psi> / A, N/m (negative: the repulsion stiffens the mode) */
+  double ks;     /* 2 <F sin psi> / A, N/m (positive: the force dissipates) */
+  double fmax;   /* largest force on the path, N */
+  double edis;   /* energy dissipated per cycle (Kelvin-Voigt and JKR's loop), J */
+  double dmean;  /* d<F>/dD, N/m (afm_cycle_lookup only): the mean force's stiffness */
+} afm_cycle;
+
+/* What the cycle integrals depend on besides (A, D). */
+typedef struct {
+  afm_force_params force;  /* prepared */
+  double omega;            /* drive angular frequency the path's rate uses, rad/s */
+  double pulloff_gap;      /* JKR: gap at which contact breaks, m (> 0); else 0 */
+  double jkr_loop;         /* JKR: energy lost per contact cycle, J; else 0 */
+  double a_max;            /* the table's largest amplitude, m */
+  double d_low;            /* its smallest closest approach, m */
+  double d_high;           /* its largest, m */
+} afm_cycle_key;
+
+/* The tabulated integrals over A in [0, a_max] (uniform) and D = g_c + d_scale
+ * sinh(s), s uniform (fine near the force law's contact gap g_c, coarse far from it). */
+typedef struct afm_cycle_table {
+  afm_cycle_key key;
+  int na, nd;
+  double da, contact_gap, d_scale, s_low, ds;
+  int j_contact;  /* the row of D = g_c */
+  afm_cycle* v;  /* nd rows of na */
+  int refs;      /* owners: the cache and the plugin instances (afm_averaged.c) */
+  int cached;
+} afm_cycle_table;
+
+/* The integrals at (amp, closest) by quadrature over the path (Gauss-Legendre on the
+ * pieces between the law's kinks and jumps, clustered at their ends). */
+void afm_cycle_integrals(const afm_cycle_key* key, double amp, double closest, afm_cycle* out);
+
+/* The table of key: from the process's cache, or built (and cached) now; NULL where
+ * memory runs out. Release it with afm_cycle_table_release. */
+afm_cycle_table* afm_cycle_table_get(const afm_cycle_key* key);
+void afm_cycle_table_retain(afm_cycle_table* t);
+void afm_cycle_table_release(afm_cycle_table* t);
+
+/* The integrals at (amp, closest): bilinear in the table, or by quadrature outside it.
+ * Returns 1 where the table gave them, 0 where quadrature did. */
+int afm_cycle_lookup(const afm_cycle_table* t, double amp, double closest, afm_cycle* out);
+
+/* The first mode's slow flow. Over an interval the force is its describing function,
+ * F ~ F0 + K_c (q - z0) - (K_s / w) dq/dt (the harmonic balance of the cycle integrals),
+ * with (F0, K_c, K_s) frozen: the mode is then a linear oscillator of stiffness k - K_c
+ * and damping c + K_s / w under the drive, whose flow is exact. */
+typedef struct {
+  double k, m, omega0, q;     /* the mode: N/m, kg, rad/s, Q */
+  double omega;               /* drive angular frequency, rad/s */
+  double fd;                  /* drive force amplitude, N */
+} afm_envelope;
+
+/* The envelope u = (q - z0 - i v / w) e^{-i theta} of the mode's state (q, v) at drive
+ * phase (c, s) = (cos, sin)(theta): its Cartesian components (ur, ui), m. */
+void afm_envelope_of(const afm_envelope* e, double q, double v, double z0, double c, double s,
+                     double* ur, double* ui);
+
+/* One interval h (s) of the mode's state (q, v) (m, m/s) from drive phase (c0, s0) to
+ * (c1, s1), the cycle integrals (kc, ks) (N/m) and the mean deflection z0 = F0 / k (m)
+ * frozen. e_out (may be NULL): the flow's 2x2 propagator over h, row-major. */
+void afm_envelope_step(const afm_envelope* e, double kc, double ks, double z0, double h,
+                       double c0, double s0, double c1, double s1, double* q, double* v,
+                       double* e_out);
+
+/* A cascade of `order` equal sections (afm_lowpass_step, factor alpha) over n samples
+ * whose input is the ramp x_j = x0 + (x1 - x0) j / n, j = 1..n, in closed form:
+ * state <- P state + q0 x0 + q1 x1 (P: order x order, row-major, lower triangular). */
+void afm_lowpass_ramp(int order, double alpha, int n, double* p, double* q0, double* q1);
+void afm_lowpass_ramp_apply(int order, const double* p, const double* q0, const double* q1,
+                            double* state, double x0, double x1);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif  /* AFMSIM_AFM_AVERAGED_H_ */

@@ -1,0 +1,408 @@
+/* afmsim: the probe plugin's averaged fidelity over one MuJoCo step: the first mode's
+ * envelope by afm_averaged.c, its outputs in the meaning the fast mode gives them (the
+ * instantaneous deflection and velocity from the envelope and the drive phase), the
+ * demodulators as filters on the envelope, thermal noise by stochastic averaging. */
+#include "afm_plugin.h"
+
+/* the largest number of intervals a MuJoCo step is split into */
+#define AVG_MAX_SPLIT 64
+
+int afm_probe_averaged_prepare(afm_data* a) {
+  if (a->reference)
+    FAIL("afmsim.probe: fidelity averaged replaces the fast cantilever; mode=reference "
+         "needs fidelity full");
+  if (a->cant.nmodes != 1)
+    FAIL("afmsim.probe: fidelity averaged models the first mode only (its envelope at the "
+         "drive frequency): nmodes=%d needs fidelity full, as the higher modes answer the "
+         "force within each cycle, which the average over the cycle removes",
+         a->cant.nmodes);
+  const double w0 = a->cant.omega[0];
+  a->env = (afm_envelope){a->k1, a->cant.mass[0], w0, a->q1, w0, 0.0};
+  afm_cycle_key key;
+  memset(&key, 0, sizeof(key));  /* (compared bytewise by the cache: no stray padding) */
+  key.force = a->force;
+  key.omega = 2.0 * M_PI * a->drive_frequency;
+  key.pulloff_gap = a->jkr_pulloff_gap;
+  key.jkr_loop = a->jkr_loop;
+  const double thermal = sqrt(AFM_BOLTZMANN * a->temperature / a->k1);
+  double amax = 2.0 * a->free_amplitude;
+  if (amax < 10.0 * thermal) amax = 10.0 * thermal;
+  if (amax < 1e-9) amax = 1e-9;
+  key.a_max = amax;
+  /* the deepest indentation the table holds: where the elastic force reaches twice
+   * the drive's k A_free (deeper, the cycle is computed by quadrature) */
+  const double fdeep = 2.0 * a->k1 * (a->free_amplitude > 1e-9 ? a->free_amplitude : 1e-9);
+  double deep = a->force.elastic > 0.0 ? pow(fdeep / a->force.elastic, 2.0 / 3.0) : 0.0;
+  if (a->force.model == AFM_FORCE_LJ) {  /* the gap where its repulsion reaches fdeep */
+    double lo = 0.05 * a->force.a0, hi = a->force.a0;
+    for (int i = 0; i < 60; i++) {
+      const double mid = 0.5 * (lo + hi);
+      if (afm_force(&a->force, mid, 0.0, 0) > fdeep) lo = mid; else hi = mid;
+    }
+    deep = a->force.a0 - lo;
+  }
+  if (deep < 1e-9 && a->force.model != AFM_FORCE_LJ) deep = 1e-9;
+  const double gc = (a->force.model == AFM_FORCE_DMT || a->force.model == AFM_FORCE_LJ)
+                        ? a->force.a0 : 0.0;
+  key.d_low = gc - deep;
+  /* the farthest: where the attraction falls below 1e-12 of k A_free (its effect on
+   * the amplitude, Q times that, stays below 1e-9 of it); beyond, quadrature */
+  double far = gc + 20e-9;
+  if (a->force.vdw > 0.0) {
+    const double f_small = 1e-12 * fdeep;
+    const double d = sqrt(a->force.vdw / f_small);
+    if (d > far) far = d;
+  }
+  if (far < a->jkr_pulloff_gap + 5e-9) far = a->jkr_pulloff_gap + 5e-9;
+  key.d_high = far;
+  a->cycles = afm_cycle_table_get(&key);
+  if (!a->cycles) FAIL("afmsim.probe: out of memory for the averaged probe's table");
+  a->avg_tol = 1e-4 * (a->free_amplitude > 1e-9 ? a->free_amplitude : 1e-9);
+  afm_lowpass_ramp(a->lockin_order, a->alpha_lockin, a->ncoarse, a->li_p, a->li_q0, a->li_q1);
+  afm_lowpass_ramp(a->rms_order, a->alpha_rms, a->ncoarse, a->rms_p, a->rms_q0, a->rms_q1);
+  return 0;
+}
+
+/* What one MuJoCo step of the envelope shares. */
+typedef struct {
+  afm_envelope env;
+  double tip_rest, surf0, surf_rate;  /* m, m, m/s */
+  double z0;                          /* mean deflection, m (quasi-static: F0 / k) */
+  double impulse, work, fmax, gmin;   /* the step's sums and extrema */
+  uint64_t ctr;
+  int invalid;                        /* the cycle left the table's validity */
+} avg_step;
+
+/* the cycle at envelope (ur, ui) at interval time t; the mean deflection follows it by
+ * a Newton step on k z0 = F0(D(z0)) (a fixed point would diverge where the repulsion's
+ * mean stiffness exceeds k: LJ's wall) */
+static void cycle_at(const afm_data* a, avg_step* S, double ur, double ui, double t,
+                     afm_cycle* c, double* closest) {
+  const double amp = sqrt(ur * ur + ui * ui);
+  const double rest = S->tip_rest - (S->surf0 + S->surf_rate * t) - amp;
+  for (int it = 0; it < 4; it++) {
+    *closest = rest + S->z0;
+    afm_cycle_lookup(a->cycles, amp, *closest, c);
+    const double slope = a->k1 - (c->dmean < 0.0 ? c->dmean : 0.0);
+    const double dz = (c->mean - a->k1 * S->z0) / slope;
+    S->z0 += dz;
+    if (fabs(dz) <= 1e-3 * a->avg_tol) break;
+  }
+  /* deeper than the table (the contact law's guard) or beyond its amplitudes */
+  if (*closest < a->cycles->key.d_low || amp > a->cycles->key.a_max) S->invalid = 1;
+}
+
+/* the thermal increment of an interval whose flow is f: Gaussian, of covariance
+ * P - f P f^T with P = diag(kT / k, kT / m), the free mode's equipartition (exact for
+ * the free lever: the Ornstein-Uhlenbeck process's own discretisation) */
+static void thermal_kick(const afm_data* a, avg_step* S, const double f[4], double* q,
+                         double* v) {
+  const double kT = AFM_BOLTZMANN * a->temperature;
+  const double pq = kT / a->k1, pv = kT / a->env.m;
+  const double c00 = pq - (f[0] * f[0] * pq + f[1] * f[1] * pv);
+  const double c01 = -(f[0] * f[2] * pq + f[1] * f[3] * pv);
+  const double c11 = pv - (f[2] * f[2] * pq + f[3] * f[3] * pv);
+  const double l11 = c00 > 0.0 ? sqrt(c00) : 0.0;
+  const double l21 = l11 > 0.0 ? c01 / l11 : 0.0;
+  const double r = c11 - l21 * l21, l22 = r > 0.0 ? sqrt(r) : 0.0;
+  double z[2];
+  afm_normal_fill(a->seed, &S->ctr, 2, z);
+  *q += l11 * z[0];
+  *v += l21 * z[0] + l22 * z[1];
+}
+
+/* The step of length dt in n equal intervals from the drive phase (c, sn), each by the
+ * exact flow with the cycle integrals at its midpoint (the predictor's); returns 0, or
+ * -1 where an interval's predictor and corrector differ by more than avg_tol or the
+ * cycle left the table's validity (then S, q and v are to be discarded). */
+static int envelope_steps(const afm_data* a, avg_step* S, double* q, double* v, double dt,
+                          int n, double c, double sn, int thermal) {
+  const double h = dt / n, w = S->env.omega;
+  const double cr = cos(w * h), sr = sin(w * h);
+  for (int i = 0; i < n; i++) {
+    const double t = i * h, c1 = c * cr - sn * sr, s1 = sn * cr + c * sr;
+    afm_cycle c0, cm;
+    double d0, dm, u0r, u0i, u1r, u1i, f[4];
+    afm_envelope_of(&S->env, *q, *v, S->z0, c, sn, &u0r, &u0i);
+    cycle_at(a, S, u0r, u0i, t, &c0, &d0);
+    double pq = *q, pv = *v;
+    afm_envelope_step(&S->env, c0.kc, c0.ks, S->z0, h, c, sn, c1, s1, &pq, &pv, NULL);
+    afm_envelope_of(&S->env, pq, pv, S->z0, c1, s1, &u1r, &u1i);
+    cycle_at(a, S, 0.5 * (u0r + u1r), 0.5 * (u0i + u1i), t + 0.5 * h, &cm, &dm);
+    double nq = *q, nv = *v;
+    afm_envelope_step(&S->env, cm.kc, cm.ks, S->z0, h, c, sn, c1, s1, &nq, &nv, f);
+    if (S->invalid || hypot(nq - pq, (nv - pv) / w) > a->avg_tol) return -1;
+    if (thermal) thermal_kick(a, S, f, &nq, &nv);
+    *q = nq;
+    *v = nv;
+    c = c1;
+    sn = s1;
+    S->impulse += cm.mean * h;
+    S->work += cm.edis * w * h / (2.0 * M_PI);
+    if (c0.fmax > S->fmax) S->fmax = c0.fmax;
+    if (cm.fmax > S->fmax) S->fmax = cm.fmax;
+    if (d0 < S->gmin) S->gmin = d0;
+    if (dm < S->gmin) S->gmin = dm;
+  }
+  return 0;
+}
+
+/* the burst's raw deflections at the demodulators' samples: the envelope and the mean
+ * deflection linear over the step, the drive phase exact */
+static void burst_fill(const afm_data* a, mjtNum* st, double th0, double w, const double u0[3],
+                       const double u1[3]) {
+  mjtNum* s = st + a->nscalar_adr;
+  mjtNum* burst = st + a->burst_adr;
+  const int n = a->ncoarse;
+  double count = s[S_BURST_COUNT];
+  long pos = (long)count % a->burst_n;
+  const double hc = a->timestep / n;
+  const double cr = cos(w * hc), sr = sin(w * hc);
+  double c = cos(th0), sn = sin(th0);
+  for (int j = 1; j <= n; j++) {
+    const double cn = c * cr - sn * sr;
+    sn = sn * cr + c * sr;
+    c = cn;
+    const double f = (double)j / n;
+    const double ur = u0[0] + (u1[0] - u0[0]) * f, ui = u0[1] + (u1[1] - u0[1]) * f;
+    burst[pos] = ur * c - ui * sn + u0[2] + (u1[2] - u0[2]) * f;
+    if (++pos == a->burst_n) pos = 0;
+    count += 1.0;
+  }
+  s[S_BURST_COUNT] = count;
+}
+
+/* The lock-in's products z cos(theta), z sin(theta) low-passed are a/2 and -b/2 of the
+ * envelope u = a + i b; the RMS converter's z^2 is |u|^2 / 2 + z0^2 (the harmonics at
+ * twice the drive, which the filters take out, are left out before them). */
+static void demod_envelope(const afm_data* a, mjtNum* st, const double u0[3],
+                           const double u1[3]) {
+  mjtNum* li = st + a->li_adr;
+  const int lo = a->lockin_order;
+  afm_lowpass_ramp_apply(lo, a->li_p, a->li_q0, a->li_q1, li, 0.5 * u0[0], 0.5 * u1[0]);
+  afm_lowpass_ramp_apply(lo, a->li_p, a->li_q0, a->li_q1, li + lo, -0.5 * u0[1], -0.5 * u1[1]);
+  const double r0 = 0.5 * (u0[0] * u0[0] + u0[1] * u0[1]) + u0[2] * u0[2];
+  const double r1 = 0.5 * (u1[0] * u1[0] + u1[1] * u1[1]) + u1[2] * u1[2];
+  afm_lowpass_ramp_apply(a->rms_order, a->rms_p, a->rms_q0, a->rms_q1, st + a->rms_adr, r0, r1);
+}
+
+/* the response (hr, hi) at the samples of a cascade of `order` sections (factor alpha,
+ * sample step h) to a sinusoid of angular frequency w */
+static void cascade_response(int order, double alpha, double w, double h, double* hr,
+                             double* hi) {
+  const double dr = 1.0 - (1.0 - alpha) * cos(w * h), di = (1.0 - alpha) * sin(w * h);
+  const double n = dr * dr + di * di;
+  const double sr = alpha * dr / n, si = -alpha * di / n;  /* alpha / (1 - (1-alpha) e^-iwh) */
+  double r = 1.0, i = 0.0;
+  for (int k = 0; k < order; k++) {
+    const double t = r * sr - i * si;
+    i = r * si + i * sr;
+    r = t;
+  }
+  *hr = r;
+  *hi = i;
+}
+
+/* The steady ripple the drive's harmonics leave in each section of the demodulators
+ * (the lock-in's (u/2) e^{2 i theta}, the RMS converter's (u^2/2) e^{2 i theta} and
+ * 2 z0 u e^{i theta}), added (sign 1) to their envelope states where the full
+ * integrator takes them over, taken out (-1) where it hands them back: the handover's
+ * continuity. */
+static void ripple_states(const afm_data* a, mjtNum* st, const double u[3], double th,
+                          double w, double sign) {
+  const double hc = a->timestep / a->ncoarse, c2 = cos(2.0 * th), s2 = sin(2.0 * th);
+  const double c1 = cos(th), s1 = sin(th);
+  const double vr = 0.5 * (u[0] * c2 - u[1] * s2), vi = 0.5 * (u[0] * s2 + u[1] * c2);
+  const double qr0 = 0.5 * (u[0] * u[0] - u[1] * u[1]), qi0 = u[0] * u[1];
+  const double qr = qr0 * c2 - qi0 * s2, qi = qr0 * s2 + qi0 * c2;
+  const double pr = 2.0 * u[2] * (u[0] * c1 - u[1] * s1), pi_ = 2.0 * u[2] * (u[0] * s1 + u[1] * c1);
+  mjtNum* li = st + a->li_adr;
+  mjtNum* rms = st + a->rms_adr;
+  for (int k = 1; k <= a->lockin_order; k++) {
+    double hr, hi;
+    cascade_response(k, a->alpha_lockin, 2.0 * w, hc, &hr, &hi);
+    li[k - 1] += sign * (hr * vr - hi * vi);
+    li[a->lockin_order + k - 1] += sign * (hr * vi + hi * vr);
+  }
+  for (int k = 1; k <= a->rms_order; k++) {
+    double hr, hi, gr, gi;
+    cascade_response(k, a->alpha_rms, 2.0 * w, hc, &hr, &hi);
+    cascade_response(k, a->alpha_rms, w, hc, &gr, &gi);
+    rms[k - 1] += sign * (hr * qr - hi * qi + gr * pr - gi * pi_);
+  }
+}
+
+/* The demodulators' outputs: their envelope states plus the steady ripple the filters
+ * leave of the harmonics of the drive in their inputs, as the full plant's samples carry
+ * it (2e-5 of the amplitude at 10 kHz and 350 kHz): the lock-in's (u/2) e^{2 i theta},
+ * the RMS converter's (u^2/2) e^{2 i theta} and 2 z0 u e^{i theta}. */
+static void demod_outputs(const afm_data* a, mjtNum* st, const double u1[3], double th,
+                          double w) {
+  const double hc = a->timestep / a->ncoarse, c2 = cos(2.0 * th), s2 = sin(2.0 * th);
+  double hr, hi;
+  cascade_response(a->lockin_order, a->alpha_lockin, 2.0 * w, hc, &hr, &hi);
+  const double vr = 0.5 * (u1[0] * c2 - u1[1] * s2), vi = 0.5 * (u1[0] * s2 + u1[1] * c2);
+  const mjtNum* li = st + a->li_adr;
+  const double x = li[a->lockin_order - 1] + hr * vr - hi * vi;
+  const double y = li[2 * a->lockin_order - 1] + hr * vi + hi * vr;
+  cascade_response(a->rms_order, a->alpha_rms, 2.0 * w, hc, &hr, &hi);
+  const double qr = 0.5 * (u1[0] * u1[0] - u1[1] * u1[1]), qi = u1[0] * u1[1];
+  double r = st[a->rms_adr + a->rms_order - 1] + hr * (qr * c2 - qi * s2) - hi * (qr * s2 + qi * c2);
+  cascade_response(a->rms_order, a->alpha_rms, w, hc, &hr, &hi);
+  const double c1 = cos(th), s1 = sin(th);
+  r += 2.0 * u1[2] * (hr * (u1[0] * c1 - u1[1] * s1) - hi * (u1[0] * s1 + u1[1] * c1));
+  mjtNum* s = st + a->nscalar_adr;
+  s[S_LI_AMP] = 2.0 * sqrt(x * x + y * y);
+  s[S_LI_PHASE] = atan2(-y, x);
+  s[S_RMS_AMP] = sqrt(2.0 * (r > 0.0 ? r : 0.0));
+}
+
+/* the tip's state at the step's end: the mode's (q, v), the gap, the force there (JKR's
+ * branch from where on the cycle the tip is) */
+static void avg_end(const afm_data* a, avg_step* S, mjtNum* s, const double u1[3], double z,
+                    double zdot, const afm_geometry* g) {
+  const double amp = hypot(u1[0], u1[1]);
+  const double closest = g->tip[2] - g->surface + u1[2] - amp;
+  s[S_Z] = z;
+  s[S_ZDOT] = zdot;
+  s[S_SURF] = g->surface;
+  s[S_RATE] = S->surf_rate;
+  s[S_GAP] = g->tip[2] + z - g->surface;
+  int jc = 0;
+  if (a->force.model == AFM_FORCE_JKR && closest <= 0.0) {
+    const int stuck = closest + 2.0 * amp <= a->jkr_pulloff_gap;
+    jc = stuck || (zdot > 0.0 ? s[S_GAP] <= a->jkr_pulloff_gap : s[S_GAP] <= 0.0);
+  }
+  s[S_JKR] = jc;
+  s[S_F] = afm_force(&a->force, s[S_GAP], zdot - S->surf_rate, jc);
+  if (s[S_F] > S->fmax) S->fmax = s[S_F];
+  s[S_FAVG] = S->impulse / a->timestep;
+  s[S_ACC_IMPULSE] += S->impulse;
+  s[S_ACC_DIS] += S->work;
+  s[S_ACC_FMAX] = S->fmax;
+  s[S_ACC_GMIN] = S->gmin;
+  s[S_NOISE_CTR] = (double)S->ctr;
+  s[S_SURF_PREV] = g->surface;
+}
+
+/* the envelope (u, z0) of the state now, from the mean force of the last step */
+static void envelope_now(const afm_data* a, const mjtNum* st, double u[3]) {
+  const mjtNum* s = st + a->nscalar_adr;
+  const mjtNum* x = st + a->xadr;
+  u[2] = s[S_FAVG] / a->k1;
+  afm_envelope e = a->env;
+  e.omega = s[S_DRIVE_W];
+  afm_envelope_of(&e, x[0], x[1], u[2], cos(s[S_THETA]), sin(s[S_THETA]), &u[0], &u[1]);
+}
+
+/* One MuJoCo step at full resolution (the fast mode's), its demodulator states carrying
+ * the drive's ripple from the averaged steps before it; the count of such steps. */
+static void full_step(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st) {
+  mjtNum* s = st + a->nscalar_adr;
+  if (!s[S_AVG_LAST]) {
+    double u[3];
+    envelope_now(a, st, u);
+    ripple_states(a, st, u, s[S_THETA], s[S_DRIVE_W], 1.0);
+    s[S_CPH_ON] = 0.0;  /* the contact integrator lays out any contact afresh */
+  }
+  afm_probe_advance_fast(m, d, a, st);
+  s[S_AVG_FULL] += 1.0;
+  s[S_AVG_LAST] = 1.0;
+}
+
+/* One averaged MuJoCo step; returns -1 (nothing changed) where the averaging fails. */
+static int averaged_step(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st) {
+  mjtNum* s = st + a->nscalar_adr;
+  mjtNum* x = st + a->xadr;
+  const double dt = a->timestep;
+  afm_geometry g;
+  afm_probe_geometry(m, d, a, &g);
+  const double surf_prev = s[S_VALID] ? s[S_SURF_PREV] : g.surface;
+  avg_step S0;
+  S0.env = a->env;
+  S0.env.omega = s[S_DRIVE_W];
+  S0.env.fd = s[S_DRIVE_F];
+  S0.tip_rest = g.tip[2];
+  S0.surf0 = surf_prev;
+  S0.surf_rate = (g.surface - surf_prev) / dt;
+  S0.z0 = s[S_FAVG] / a->k1;
+  S0.impulse = S0.work = 0.0;
+  S0.fmax = s[S_ACC_FMAX];
+  S0.gmin = s[S_ACC_GMIN];
+  S0.ctr = (uint64_t)s[S_NOISE_CTR];
+  S0.invalid = 0;
+  const double th0 = s[S_THETA], c0 = cos(th0), s0 = sin(th0);
+  double u0[3] = {0.0, 0.0, S0.z0};
+  afm_envelope_of(&S0.env, x[0], x[1], S0.z0, c0, s0, &u0[0], &u0[1]);
+  const int thermal = a->temperature > 0.0;
+  avg_step S;
+  double q, v;
+  for (int n = 1;; n *= 2) {  /* halve the intervals until the predictor agrees */
+    if (n > AVG_MAX_SPLIT) return -1;  /* the envelope moves too fast for the cycle */
+    S = S0;
+    q = x[0];
+    v = x[1];
+    if (!envelope_steps(a, &S, &q, &v, dt, n, c0, s0, thermal)) break;
+    if (S.invalid) return -1;  /* no split can bring it back into the table */
+  }
+  if (s[S_AVG_LAST]) {  /* back from full resolution: the ripple out of the states */
+    double un[3];
+    envelope_now(a, st, un);
+    ripple_states(a, st, un, th0, S.env.omega, -1.0);
+    s[S_AVG_LAST] = 0.0;
+  }
+  s[S_VALID] = 1.0;
+  x[0] = q;
+  x[1] = v;
+  s[S_THETA] = fmod(th0 + S.env.omega * dt, 2.0 * M_PI);
+  const double c1 = cos(s[S_THETA]), s1 = sin(s[S_THETA]);
+  double u1[3];
+  afm_envelope_of(&S.env, q, v, S.z0, c1, s1, &u1[0], &u1[1]);
+  u1[2] = S.z0;
+  demod_envelope(a, st, u0, u1);
+  if (a->burst_n) burst_fill(a, st, th0, S.env.omega, u0, u1);
+  avg_end(a, &S, s, u1, q, v, &g);
+  demod_outputs(a, st, u1, s[S_THETA], S.env.omega);
+  afm_probe_servo_tick(a, s);
+  return 0;
+}
+
+/* The hybrid switch: averaged steps while the averaging holds; where it fails (the cycle
+ * deeper than the table, the contact law's guard; an amplitude beyond it; the envelope
+ * moving too fast for the predictor to agree within AVG_MAX_SPLIT intervals) the fast
+ * mode's full resolution, from the same modal state, for AFM_AVG_HOLD_STEPS steps. */
+void afm_probe_advance_averaged(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st) {
+  mjtNum* s = st + a->nscalar_adr;
+  if (s[S_AVG_HOLD] > 0.0) {
+    s[S_AVG_HOLD] -= 1.0;
+    full_step(m, d, a, st);
+    return;
+  }
+  if (averaged_step(m, d, a, st)) {
+    s[S_AVG_HOLD] = AFM_AVG_HOLD_STEPS - 1;
+    full_step(m, d, a, st);
+  }
+}
+
+/* For hosts' checks of the table: the cycle integrals of the averaged probe of d at
+ * (amp, closest) (m), interpolated (table, 5 values: mean, kc, ks, fmax, edis) and by
+ * direct quadrature (direct). Returns 1 where the table holds the point, 0 where it
+ * does not (both then by quadrature), -1 where d has no averaged probe. */
+int afmsim_cycle_check(const mjModel* m, const mjData* d, double amp, double closest,
+                       double* table, double* direct) {
+  int slot = -1;
+  mjp_getPlugin("afmsim.probe", &slot);
+  for (int i = 0; i < m->nplugin; i++) {
+    const afm_data* a = (const afm_data*)d->plugin_data[i];
+    if (m->plugin[i] != slot || !a || !a->averaged) continue;
+    afm_cycle ct, cd;
+    const int in = afm_cycle_lookup(a->cycles, amp, closest, &ct);
+    afm_cycle_integrals(&a->cycles->key, amp, closest, &cd);
+    const double vt[5] = {ct.mean, ct.kc, ct.ks, ct.fmax, ct.edis};
+    const double vd[5] = {cd.mean, cd.kc, cd.ks, cd.fmax, cd.edis};
+    memcpy(table, vt, sizeof(vt));
+    memcpy(direct, vd, sizeof(vd));
+    return in;
+  }
+  return -1;
+}

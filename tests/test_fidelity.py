@@ -1,0 +1,166 @@
+"""The averaged probe (fidelity "averaged") against the full plant and against physics:
+its table's interpolation error, the energy balance of its cycle integrals, the free
+lever, steady tapping, the hybrid switch, thermal equipartition and its refusals. The
+long comparisons are in benchmarks/bench_fidelity.py."""
+
+from __future__ import annotations
+
+import ctypes
+import math
+
+import numpy as np
+import pytest
+
+from afmsim import _native
+from afmsim.plant import Plant
+
+A_FREE = 52e-9  # the built-in probe's free amplitude, m
+K = 42.0  # its stiffness, N/m
+# the stage height at which the free tip's lowest point meets the default sample
+TOUCH_Z = 9.9175e-6 - A_FREE
+
+
+def _cycle_check():
+    f = _native.load_plugin().afmsim_cycle_check
+    f.restype = ctypes.c_int
+    f.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_double,
+                  ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_double)]
+    return f
+
+
+def _cycles(plant: Plant, amp: float, closest: float) -> tuple[int, np.ndarray, np.ndarray]:
+    """(in the table, interpolated, by quadrature): mean, kc, ks, fmax, edis."""
+    t, d = (ctypes.c_double * 5)(), (ctypes.c_double * 5)()
+    inside = _cycle_check()(plant.model._address, plant.data._address, amp, closest, t, d)
+    return inside, np.array(t[:]), np.array(d[:])
+
+
+@pytest.mark.parametrize("law", ["dmt", "jkr"])
+def test_table_interpolation_error_is_bounded(law):
+    # Over tapping's range (A 20..55 nm, closest approach within 1 nm of the contact) the
+    # bilinear table against direct quadrature. Bounds: the mean force 1e-11 N (1 % of a
+    # 1 nN tapping force, half the shadow comparison's 2 %), the peak force 1e-10 N (0.2 %
+    # of its 50 nN), K_c 2e-3 N/m (5e-5 k: the resonance moves by 9 Hz, 1/90 of its
+    # 800 Hz line width), K_s 1e-5 N/m.
+    p = Plant(fidelity="averaged", probe={"force_model": law})
+    gc = 0.165e-9 if law == "dmt" else 0.0
+    rng = np.random.default_rng(7)
+    err = np.zeros(5)
+    for _ in range(400):
+        inside, tab, quad = _cycles(p, rng.uniform(20e-9, 55e-9), gc + rng.uniform(-1e-9, 1e-9))
+        assert inside == 1
+        err = np.maximum(err, np.abs(tab - quad))
+    assert err[0] < 1e-11 and err[3] < 1e-10
+    assert err[1] < 2e-3 and err[2] < 1e-5
+
+
+def test_outside_the_table_the_cycle_is_computed():
+    p = Plant(fidelity="averaged")
+    inside, tab, quad = _cycles(p, 3 * A_FREE, 0.1e-9)  # beyond the table's amplitudes
+    assert inside == 0 and np.array_equal(tab, quad)
+
+
+@pytest.mark.parametrize("law, extra", [("hertz", {"viscosity": "50"}), ("jkr", {})])
+def test_dissipation_is_the_quadrature_harmonic(law, extra):
+    # On the harmonic path the energy the force takes per cycle is the work of its
+    # quadrature first harmonic: E = pi A^2 K_s (Kelvin-Voigt's power, JKR's loop)
+    p = Plant(fidelity="averaged", probe={"force_model": law, **extra})
+    for amp, closest in [(40e-9, -0.5e-9), (25e-9, -1.0e-9)]:
+        _, _, (_, _, ks, _, edis) = _cycles(p, amp, closest)
+        assert edis > 0
+        assert math.pi * amp**2 * ks == pytest.approx(edis, rel=2e-3)
+
+
+def _run(plant: Plant, zs, n: int) -> np.ndarray:
+    rows = []
+    for z in zs:
+        for _ in range(n):
+            m = plant.step(z)
+        rows.append((m.lockin_amplitude_m, m.lockin_phase_rad, m.mean_force_n,
+                     m.peak_force_n, m.deflection_m, m.tip_velocity_m_s))
+    return np.array(rows)
+
+
+def test_free_lever_is_the_full_plants():
+    # Free flight: the averaged flow of the linear mode is exact, so the tip's deflection
+    # and velocity are the full plant's to rounding (the full plant's free steps are
+    # exact propagators too, with a distant attraction of 1e-18 N), and the lock-in's
+    # steady amplitude, the envelope plus the ripple its filter leaves, within 1e-6.
+    full, avg = (Plant(fidelity=f) for f in ("full", "averaged"))
+    for p in (full, avg):
+        p.reset(0.0)
+    a, b = _run(full, [0.0], 40), _run(avg, [0.0], 40)
+    assert abs(b[0, 4] - a[0, 4]) < 1e-12 * A_FREE
+    assert abs(b[0, 5] - a[0, 5]) < 1e-12 * A_FREE * 2 * math.pi * 350e3
+    assert abs(b[0, 0] - a[0, 0]) < 1e-6 * A_FREE
+    assert abs(b[0, 1] - a[0, 1]) < 1e-6
+    assert avg.full_resolution_steps == 0
+
+
+def test_steady_tapping_matches_the_full_plant():
+    # the issue's tolerances for steady curves: amplitude 0.2 % of A_free, phase 0.2 deg,
+    # mean force 2 %, peak force 5 %
+    zs = [TOUCH_Z - 5e-9, TOUCH_Z + 5e-9, TOUCH_Z + 20e-9]
+    res = {}
+    for fid in ("full", "averaged"):
+        p = Plant(fidelity=fid)
+        p.reset(zs[0])
+        res[fid] = _run(p, zs, 25)
+        if fid == "averaged":  # averaged but for the jumps' transients
+            assert p.full_resolution_steps < 0.1 * 75 * p.steps_per_tick
+    f, a = res["full"], res["averaged"]
+    assert np.all(np.abs(a[:, 0] - f[:, 0]) < 2e-3 * A_FREE)
+    assert np.all(np.degrees(np.abs(a[:, 1] - f[:, 1])) < 0.2)
+    assert np.all(np.abs(a[1:, 2] / f[1:, 2] - 1) < 0.02)
+    assert np.all(np.abs(a[1:, 3] / f[1:, 3] - 1) < 0.05)
+
+
+def test_hybrid_switch_hands_over_and_back():
+    # LJ's steep wall makes the envelope too fast for the averaged step near it: those
+    # steps go to the full integrator, from the same modal state, and come back; the
+    # lock-in amplitude stays within the steady tolerance of the full plant's
+    zs = [TOUCH_Z + 2e-9, TOUCH_Z + 20e-9, TOUCH_Z + 30e-9]
+    res = {}
+    for fid in ("full", "averaged"):
+        p = Plant(fidelity=fid, probe={"force_model": "lj"})
+        p.reset(TOUCH_Z - 5e-9)
+        res[fid] = _run(p, zs, 25)
+        if fid == "averaged":
+            steps = p.full_resolution_steps
+            assert 0 < steps < 0.9 * 75 * p.steps_per_tick
+    f, a = res["full"], res["averaged"]
+    assert np.all(np.abs(a[:, 0] - f[:, 0]) < 2e-3 * A_FREE)
+
+
+def test_thermal_equipartition():
+    # The undriven lever at 300 K: <q^2> = kT/k and <v^2> = kT/m. The ticks (0.2 ms, 70
+    # whole cycles apart) see q^2 correlated as exp(-2 T / tau), tau = 2Q/w0 = 0.4 ms:
+    # over 20000 ticks the estimate's relative standard deviation is 1.5 %; 6 % is 4 of it.
+    p = Plant(fidelity="averaged", probe={"temperature": "300", "free_amplitude": "0",
+                                          "seed": "3"})
+    p.reset(0.0)
+    z, v = np.empty(20000), np.empty(20000)
+    for i in range(z.size):
+        m = p.step(0.0)
+        z[i], v[i] = m.deflection_m, m.tip_velocity_m_s
+    kt = 1.380649e-23 * 300
+    mass = K / (2 * math.pi * 350e3) ** 2
+    assert np.mean(z[100:] ** 2) * K / kt == pytest.approx(1.0, abs=0.06)
+    assert np.mean(v[100:] ** 2) * mass / kt == pytest.approx(1.0, abs=0.06)
+
+
+@pytest.mark.parametrize("probe, words", [
+    ({"nmodes": "2"}, "first mode only"),
+    ({"mode": "reference"}, "mode=reference"),
+])
+def test_refusals(probe, words):
+    with pytest.raises(ValueError, match=words):
+        Plant(fidelity="averaged", probe=probe)
+
+
+def test_fidelity_argument_and_probe_key_must_agree():
+    with pytest.raises(ValueError, match="disagree"):
+        Plant(fidelity="averaged", probe={"fidelity": "full"})
+    with pytest.raises(ValueError, match="fidelity"):
+        Plant(fidelity="fast")
+    assert Plant().fidelity == "full"
