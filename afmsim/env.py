@@ -73,6 +73,8 @@ class ZScanEnv(gym.Env):
     The plant of each sample is built once and kept; the controller design
     (afmsim.design.design_for_stage, about a second) is made once, on the first reset,
     unless given.
+    fidelity: the plants' probe fidelity, "full" (the model's default) or "averaged"
+    (afmsim.Plant's fidelity=).
     """
 
     metadata = {"render_modes": []}
@@ -80,7 +82,7 @@ class ZScanEnv(gym.Env):
     def __init__(self, config: ScanConfig | None = None,
                  samples: Sequence[str | HeightMap] = ("grating",), error_weight: float = 1.0,
                  force_weight: float = 0.1, probe: dict | None = None,
-                 design: StageDesign | None = None) -> None:
+                 design: StageDesign | None = None, fidelity: str | None = None) -> None:
         self.config = config or ScanConfig()
         self.samples = tuple(samples)
         if not self.samples:
@@ -94,6 +96,7 @@ class ZScanEnv(gym.Env):
                 raise ValueError(f"{name}={w!r} must be finite and >= 0")
         self.error_weight, self.force_weight = float(error_weight), float(force_weight)
         self.probe = dict(probe or {})
+        self.fidelity = fidelity
         self.design = design
         self._plants: dict[Any, tuple[str | HeightMap, Plant]] = {}
         self.plant = self._plant(self.samples[0])
@@ -118,7 +121,7 @@ class ZScanEnv(gym.Env):
         key = sample if isinstance(sample, str) else id(sample)
         if key not in self._plants:
             hm = sample if isinstance(sample, HeightMap) else _named_sample(sample)
-            plant = Plant(sample=hm, probe=self.probe)
+            plant = Plant(sample=hm, probe=self.probe, fidelity=self.fidelity)
             self.config.validate(plant)
             self._plants[key] = (sample, plant)  # the map is held, so its id stays its own
         return self._plants[key][1]

@@ -54,14 +54,20 @@ class ScanResult:
     summary: dict[str, float]
     engage: dict[str, float]
     meta: dict = field(default_factory=dict)
+    #: the probe's fidelity, and the share of the scanned lines' MuJoCo steps taken at
+    #: full resolution (1 at fidelity full; the averaged probe's hybrid switch otherwise)
+    fidelity: str = "full"
+    full_resolution_fraction: float = 1.0
 
     def save(self, folder: str | Path) -> Path:
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         np.savez(folder / "profile.npz", **self.profile)
         (folder / "summary.json").write_text(json.dumps(
-            {"config": asdict(self.config), "summary": self.summary, "engage": self.engage,
-             "meta": self.meta}, indent=2, default=float))
+            {"config": asdict(self.config), "fidelity": self.fidelity,
+             "full_resolution_fraction": self.full_resolution_fraction,
+             "summary": self.summary, "engage": self.engage, "meta": self.meta},
+            indent=2, default=float))
         return folder
 
 
@@ -242,6 +248,14 @@ def _summary(cfg: ScanConfig, sig: dict[str, np.ndarray], abs_err_sum: float,
     }
 
 
+def _full_fraction(plant: Plant, steps0: int, ticks: int) -> float:
+    """The share of the MuJoCo steps of `ticks` servo ticks since the averaged probe's
+    count of full-resolution steps read steps0 (1 at fidelity full)."""
+    if plant.fidelity == "full":
+        return 1.0
+    return (plant.full_resolution_steps - steps0) / (ticks * plant.steps_per_tick)
+
+
 def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
          out: str | Path | None = None,
          progress: Callable[[int], None] | None = None,
@@ -269,6 +283,7 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     abs_err_sum = 0.0
     traces: dict[str, list[np.ndarray]] = {k_: [] for k_ in FORCE_TRACES}
     lines_done = 0
+    full_steps0 = plant.full_resolution_steps
     try:
         for line in range(cfg.lines):
             m = run_line(plant, ctrl, a_set, z0, m, x_path, line_y(cfg, line), sig)
@@ -295,7 +310,8 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
                         {k_: np.asarray(v) for k_, v in retrace.items()},
                         {k_: v.copy() for k_, v in sig.items()}, summary, engage,
                         {"ticks_per_line": n, "servo_period_s": T, "kp": ctrl.kp,
-                         "ki": ctrl.ki, "nq": design.nq, "nb": design.nb})
+                         "ki": ctrl.ki, "nq": design.nq, "nb": design.nb},
+                        plant.fidelity, _full_fraction(plant, full_steps0, cfg.lines * n))
     if out is not None:
         result.save(out)
         write_gwy(Path(out) / "images.gwy", cfg, result.trace, result.retrace,

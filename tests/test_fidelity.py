@@ -164,3 +164,25 @@ def test_fidelity_argument_and_probe_key_must_agree():
     with pytest.raises(ValueError, match="fidelity"):
         Plant(fidelity="fast")
     assert Plant().fidelity == "full"
+
+
+@pytest.mark.filterwarnings("ignore:the indentation exceeded")
+def test_scan_records_the_fidelity(tmp_path):
+    import argparse
+    import json
+
+    from afmsim.cli import common
+    from afmsim.design import design_for_stage
+    from afmsim.raster import ScanConfig
+    from afmsim.scan import scan
+
+    ap = argparse.ArgumentParser()
+    common.add_tip_args(ap)
+    probe = common.probe_overrides(ap.parse_args(["--fidelity", "averaged"]))
+    assert probe == {"fidelity": "averaged"}
+    plant = Plant(probe=probe)
+    r = scan(plant, ScanConfig(lines=1, pixels=16), design=design_for_stage(plant))
+    s = json.loads((r.save(tmp_path) / "summary.json").read_text())
+    assert s["fidelity"] == "averaged"
+    assert 0.0 <= s["full_resolution_fraction"] < 0.5  # the grating's edges at most
+    assert s["summary"]["cse"] > 0

@@ -75,6 +75,10 @@ def add_tip_args(p: argparse.ArgumentParser, model: bool = True) -> None:
                    help="set one probe parameter (repeatable), e.g. --probe force_model=hertz "
                         "--probe k=40 --probe q=300 (the cantilever's Q; --q is the q "
                         "filter's kind)")
+    g.add_argument("--fidelity", choices=("full", "averaged"), default=None,
+                   help="full (every cantilever cycle, the default) or averaged (the first "
+                        "mode's envelope, with full resolution where averaging fails; "
+                        "docs/physics.md)")
     g.add_argument("--tip-shape", choices=("cone", "sphere"), default=None,
                    help="cone (capped by the apex sphere, tangent to it) or sphere (the apex "
                         "sphere alone); default: the model's (cone)")
@@ -122,6 +126,8 @@ def _probe_settings(args: argparse.Namespace) -> list[tuple[str, object, str]]:
             raise ValueError(f"--probe {item!r}: give KEY=VALUE (the keys: afmsim "
                              f"{args.command} --help)")
         out.append((key.strip(), value.strip(), f"--probe {item}"))
+    if getattr(args, "fidelity", None) is not None:
+        out.append(("fidelity", args.fidelity, f"--fidelity {args.fidelity}"))
     if getattr(args, "tip_shape", None) is not None:
         out.append(("tip_shape", args.tip_shape, f"--tip-shape {args.tip_shape}"))
     if getattr(args, "cone_angle", None) is not None:
