@@ -82,19 +82,26 @@ def _run(plant: Plant, zs, n: int) -> np.ndarray:
 
 
 def test_free_lever_is_the_full_plants():
-    # Free flight: the averaged flow of the linear mode is exact, so the tip's deflection
-    # and velocity are the full plant's to rounding (the full plant's free steps are
-    # exact propagators too, with a distant attraction of 1e-18 N), and the lock-in's
-    # steady amplitude, the envelope plus the ripple its filter leaves, within 1e-6.
-    full, avg = (Plant(fidelity=f) for f in ("full", "averaged"))
-    for p in (full, avg):
+    # Free flight: the averaged flow of the linear mode is exact, and the lock-in is fed
+    # that flow exactly, so through the ring-up, the drive switched off, a new drive and a
+    # 1 kHz detuning the deflection, velocity and lock-in output are the full plant's (its
+    # free steps are exact propagators too, beside a distant attraction of 1e-18 N): the
+    # issue asks 1e-6 of A_free of the envelope; they agree to rounding, 1e-11 here.
+    traces = {}
+    for fid in ("full", "averaged"):
+        p = Plant(fidelity=fid)
         p.reset(0.0)
-    a, b = _run(full, [0.0], 40), _run(avg, [0.0], 40)
-    assert abs(b[0, 4] - a[0, 4]) < 1e-12 * A_FREE
-    assert abs(b[0, 5] - a[0, 5]) < 1e-12 * A_FREE * 2 * math.pi * 350e3
-    assert abs(b[0, 0] - a[0, 0]) < 1e-6 * A_FREE
-    assert abs(b[0, 1] - a[0, 1]) < 1e-6
-    assert avg.full_resolution_steps == 0
+        rows = [_run(p, [0.0], 20)]
+        for drive in ({"force_n": 0.0}, {"free_amplitude_m": 30e-9}, {"frequency_hz": 351e3}):
+            p.set_drive(**drive)
+            rows.append(_run(p, [0.0] * 20, 1))
+        traces[fid] = np.vstack(rows)
+        if fid == "averaged":
+            assert p.full_resolution_steps == 0
+    d = np.abs(traces["averaged"] - traces["full"])
+    assert d[:, 0].max() < 1e-11 * A_FREE and d[:, 1].max() < 1e-9
+    assert d[:, 4].max() < 1e-11 * A_FREE
+    assert d[:, 5].max() < 1e-11 * A_FREE * 2 * math.pi * 350e3
 
 
 def test_steady_tapping_matches_the_full_plant():

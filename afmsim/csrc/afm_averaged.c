@@ -3,6 +3,7 @@
  * envelope's exponential step. Pure C. */
 #include "afm_averaged.h"
 
+#include <complex.h>
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
@@ -310,4 +311,64 @@ void afm_lowpass_ramp_apply(int order, const double* p, const double* q0, const 
     s[r] = v;
   }
   memcpy(state, s, sizeof(double) * (size_t)order);
+}
+
+/* ------------------------------------------------------------------------ */
+/* the lock-in over an interval of the exact flow                            */
+
+/* the forced response of section r (1..order) to x_j = c rho^j: c (alpha rho /
+ * (rho - beta))^r rho^j, at j = 0 (f0) and j = m (fm), added into f0[], fm[] */
+static void forced(double complex c, double complex rho, double alpha, int order, int m,
+                   double complex* f0, double complex* fm) {
+  const double complex h = alpha * rho / (rho - (1.0 - alpha));
+  const double complex rm = cpow(rho, m);
+  double complex hr = c;
+  for (int r = 0; r < order; r++) {
+    hr *= h;
+    f0[r] += hr;
+    fm[r] += hr * rm;
+  }
+}
+
+void afm_lockin_interval(const afm_envelope* e, double kc, double ks, double z0, double c0,
+                         double s0, double q, double v, int order, double alpha, double hs,
+                         double tau1, int m, double* xs, double* ys) {
+  if (m <= 0) return;
+  const double w = e->omega, mass = e->m;
+  const double kk = e->k - kc, cc = mass * e->omega0 / e->q + ks / w;
+  double w2 = kk / mass;
+  const double g = 0.5 * cc / mass;
+  if (fabs(g * g - w2) < 1e-9 * (g * g + fabs(w2))) w2 *= 1.0 + 1e-6;  /* off the double root */
+  const double complex root = csqrt((double complex)(g * g - w2));
+  const double complex l1 = -g + root, l2 = -g - root;
+  const double complex u = e->fd / (kk - mass * w * w + I * w * cc);  /* the drive's U */
+  const double complex ea = c0 + I * s0;                              /* e^{i theta_a} */
+  const double qp = z0 + creal(u * ea), vp = creal(I * w * u * ea);
+  const double dq = q - qp, dv = v - vp;
+  const double complex c1 = (dv - l2 * dq) / (l1 - l2), c2 = dq - c1;
+  /* q e^{i theta} = z0 E e^{i w t} + (U/2) E^2 e^{2 i w t} + conj(U)/2
+   *                 + c1 E e^{(l1 + i w) t} + c2 E e^{(l2 + i w) t} */
+  const double complex coef[5] = {z0 * ea, 0.5 * u * ea * ea, 0.5 * conj(u), c1 * ea, c2 * ea};
+  const double complex sig[5] = {I * w, 2.0 * I * w, 0.0, l1 + I * w, l2 + I * w};
+  double complex f0[AFM_MAX_LP_ORDER] = {0}, fm[AFM_MAX_LP_ORDER] = {0};
+  for (int k = 0; k < 5; k++) {
+    const double complex rho = cexp(sig[k] * hs);
+    forced(coef[k] * cexp(sig[k] * (tau1 - hs)), rho, alpha, order, m, f0, fm);
+  }
+  /* the homogeneous part over m samples: section r gains beta^m alpha^d C(m+d-1, d) of
+   * section r - d's deviation from the forced response */
+  const double beta = 1.0 - alpha, bm = pow(beta, m);
+  double complex y[AFM_MAX_LP_ORDER];
+  for (int r = 0; r < order; r++) y[r] = xs[r] + I * ys[r] - f0[r];
+  for (int r = order - 1; r >= 0; r--) {
+    double complex acc = 0.0;
+    double coefd = bm;
+    for (int d = 0; d <= r; d++) {
+      acc += coefd * y[r - d];
+      coefd *= alpha * (m + d) / (d + 1);
+    }
+    const double complex s = acc + fm[r];
+    xs[r] = creal(s);
+    ys[r] = cimag(s);
+  }
 }

@@ -91,6 +91,15 @@ void afm_envelope_step(const afm_envelope* e, double kc, double ks, double z0, d
                        double c0, double s0, double c1, double s1, double* q, double* v,
                        double* e_out);
 
+/* The lock-in's cascades (order sections of factor alpha: X in xs, Y in ys) over the m
+ * samples of an interval of the flow of afm_envelope_step (the same kc, ks, z0; the
+ * state (q, v) and phase (c0, s0) at its start), the first tau1 after its start, spaced
+ * hs: fed q cos(theta) and q sin(theta) exactly, in closed form (the flow's five
+ * exponentials through the cascade's forced and free responses). */
+void afm_lockin_interval(const afm_envelope* e, double kc, double ks, double z0, double c0,
+                         double s0, double q, double v, int order, double alpha, double hs,
+                         double tau1, int m, double* xs, double* ys);
+
 /* A cascade of `order` equal sections (afm_lowpass_step, factor alpha) over n samples
  * whose input is the ramp x_j = x0 + (x1 - x0) j / n, j = 1..n, in closed form:
  * state <- P state + q0 x0 + q1 x1 (P: order x order, row-major, lower triangular). */

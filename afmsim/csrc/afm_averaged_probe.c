@@ -58,7 +58,6 @@ int afm_probe_averaged_prepare(afm_data* a) {
   a->cycles = afm_cycle_table_get(&key);
   if (!a->cycles) FAIL("afmsim.probe: out of memory for the averaged probe's table");
   a->avg_tol = 1e-4 * (a->free_amplitude > 1e-9 ? a->free_amplitude : 1e-9);
-  afm_lowpass_ramp(a->lockin_order, a->alpha_lockin, a->ncoarse, a->li_p, a->li_q0, a->li_q1);
   afm_lowpass_ramp(a->rms_order, a->alpha_rms, a->ncoarse, a->rms_p, a->rms_q0, a->rms_q1);
   return 0;
 }
@@ -116,8 +115,8 @@ static void thermal_kick(const afm_data* a, avg_step* S, const double f[4], doub
  * -1 where an interval's predictor and corrector differ by more than avg_tol or the
  * cycle left the table's validity (then S, q and v are to be discarded). */
 static int envelope_steps(const afm_data* a, avg_step* S, double* q, double* v, double dt,
-                          int n, double c, double sn, int thermal) {
-  const double h = dt / n, w = S->env.omega;
+                          int n, double c, double sn, int thermal, double* lx, double* ly) {
+  const double h = dt / n, w = S->env.omega, hc = dt / a->ncoarse;
   const double cr = cos(w * h), sr = sin(w * h);
   for (int i = 0; i < n; i++) {
     const double t = i * h, c1 = c * cr - sn * sr, s1 = sn * cr + c * sr;
@@ -132,6 +131,10 @@ static int envelope_steps(const afm_data* a, avg_step* S, double* q, double* v, 
     double nq = *q, nv = *v;
     afm_envelope_step(&S->env, cm.kc, cm.ks, S->z0, h, c, sn, c1, s1, &nq, &nv, f);
     if (S->invalid || hypot(nq - pq, (nv - pv) / w) > a->avg_tol) return -1;
+    /* the lock-in's samples in (t, t + h]: j in (i N / n, (i + 1) N / n] */
+    const long ja = (long)i * a->ncoarse / n + 1, jb = (long)(i + 1) * a->ncoarse / n;
+    afm_lockin_interval(&S->env, cm.kc, cm.ks, S->z0, c, sn, *q, *v, a->lockin_order,
+                        a->alpha_lockin, hc, ja * hc - t, (int)(jb - ja + 1), lx, ly);
     if (thermal) thermal_kick(a, S, f, &nq, &nv);
     *q = nq;
     *v = nv;
@@ -172,15 +175,11 @@ static void burst_fill(const afm_data* a, mjtNum* st, double th0, double w, cons
   s[S_BURST_COUNT] = count;
 }
 
-/* The lock-in's products z cos(theta), z sin(theta) low-passed are a/2 and -b/2 of the
- * envelope u = a + i b; the RMS converter's z^2 is |u|^2 / 2 + z0^2 (the harmonics at
- * twice the drive, which the filters take out, are left out before them). */
+/* The RMS converter's z^2 is |u|^2 / 2 + z0^2 on the envelope (the harmonics at once
+ * and twice the drive, which its filter takes out, are left out before it), taken
+ * linear over the step. (The lock-in is fed the flow exactly: afm_lockin_interval.) */
 static void demod_envelope(const afm_data* a, mjtNum* st, const double u0[3],
                            const double u1[3]) {
-  mjtNum* li = st + a->li_adr;
-  const int lo = a->lockin_order;
-  afm_lowpass_ramp_apply(lo, a->li_p, a->li_q0, a->li_q1, li, 0.5 * u0[0], 0.5 * u1[0]);
-  afm_lowpass_ramp_apply(lo, a->li_p, a->li_q0, a->li_q1, li + lo, -0.5 * u0[1], -0.5 * u1[1]);
   const double r0 = 0.5 * (u0[0] * u0[0] + u0[1] * u0[1]) + u0[2] * u0[2];
   const double r1 = 0.5 * (u1[0] * u1[0] + u1[1] * u1[1]) + u1[2] * u1[2];
   afm_lowpass_ramp_apply(a->rms_order, a->rms_p, a->rms_q0, a->rms_q1, st + a->rms_adr, r0, r1);
@@ -203,27 +202,18 @@ static void cascade_response(int order, double alpha, double w, double h, double
   *hi = i;
 }
 
-/* The steady ripple the drive's harmonics leave in each section of the demodulators
- * (the lock-in's (u/2) e^{2 i theta}, the RMS converter's (u^2/2) e^{2 i theta} and
- * 2 z0 u e^{i theta}), added (sign 1) to their envelope states where the full
- * integrator takes them over, taken out (-1) where it hands them back: the handover's
- * continuity. */
+/* The steady ripple the drive's harmonics leave in each section of the RMS converter
+ * ((u^2/2) e^{2 i theta} and 2 z0 u e^{i theta}), added (sign 1) to its envelope states
+ * where the full integrator takes them over, taken out (-1) where it hands them back:
+ * the handover's continuity. */
 static void ripple_states(const afm_data* a, mjtNum* st, const double u[3], double th,
                           double w, double sign) {
   const double hc = a->timestep / a->ncoarse, c2 = cos(2.0 * th), s2 = sin(2.0 * th);
   const double c1 = cos(th), s1 = sin(th);
-  const double vr = 0.5 * (u[0] * c2 - u[1] * s2), vi = 0.5 * (u[0] * s2 + u[1] * c2);
   const double qr0 = 0.5 * (u[0] * u[0] - u[1] * u[1]), qi0 = u[0] * u[1];
   const double qr = qr0 * c2 - qi0 * s2, qi = qr0 * s2 + qi0 * c2;
   const double pr = 2.0 * u[2] * (u[0] * c1 - u[1] * s1), pi_ = 2.0 * u[2] * (u[0] * s1 + u[1] * c1);
-  mjtNum* li = st + a->li_adr;
   mjtNum* rms = st + a->rms_adr;
-  for (int k = 1; k <= a->lockin_order; k++) {
-    double hr, hi;
-    cascade_response(k, a->alpha_lockin, 2.0 * w, hc, &hr, &hi);
-    li[k - 1] += sign * (hr * vr - hi * vi);
-    li[a->lockin_order + k - 1] += sign * (hr * vi + hi * vr);
-  }
   for (int k = 1; k <= a->rms_order; k++) {
     double hr, hi, gr, gi;
     cascade_response(k, a->alpha_rms, 2.0 * w, hc, &hr, &hi);
@@ -232,19 +222,16 @@ static void ripple_states(const afm_data* a, mjtNum* st, const double u[3], doub
   }
 }
 
-/* The demodulators' outputs: their envelope states plus the steady ripple the filters
- * leave of the harmonics of the drive in their inputs, as the full plant's samples carry
- * it (2e-5 of the amplitude at 10 kHz and 350 kHz): the lock-in's (u/2) e^{2 i theta},
- * the RMS converter's (u^2/2) e^{2 i theta} and 2 z0 u e^{i theta}. */
+/* The demodulators' outputs: the lock-in's from its states (fed exactly), the RMS
+ * converter's from its envelope state plus the steady ripple its filter leaves of z^2's
+ * harmonics, (u^2/2) e^{2 i theta} and 2 z0 u e^{i theta}, as the full plant's samples
+ * carry it. */
 static void demod_outputs(const afm_data* a, mjtNum* st, const double u1[3], double th,
                           double w) {
   const double hc = a->timestep / a->ncoarse, c2 = cos(2.0 * th), s2 = sin(2.0 * th);
   double hr, hi;
-  cascade_response(a->lockin_order, a->alpha_lockin, 2.0 * w, hc, &hr, &hi);
-  const double vr = 0.5 * (u1[0] * c2 - u1[1] * s2), vi = 0.5 * (u1[0] * s2 + u1[1] * c2);
   const mjtNum* li = st + a->li_adr;
-  const double x = li[a->lockin_order - 1] + hr * vr - hi * vi;
-  const double y = li[2 * a->lockin_order - 1] + hr * vi + hi * vr;
+  const double x = li[a->lockin_order - 1], y = li[2 * a->lockin_order - 1];
   cascade_response(a->rms_order, a->alpha_rms, 2.0 * w, hc, &hr, &hi);
   const double qr = 0.5 * (u1[0] * u1[0] - u1[1] * u1[1]), qi = u1[0] * u1[1];
   double r = st[a->rms_adr + a->rms_order - 1] + hr * (qr * c2 - qi * s2) - hi * (qr * s2 + qi * c2);
@@ -336,13 +323,17 @@ static int averaged_step(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
   afm_envelope_of(&S0.env, x[0], x[1], S0.z0, c0, s0, &u0[0], &u0[1]);
   const int thermal = a->temperature > 0.0;
   avg_step S;
-  double q, v;
+  double q, v, lx[AFM_MAX_LP_ORDER], ly[AFM_MAX_LP_ORDER];
+  mjtNum* li = st + a->li_adr;
+  const int lo = a->lockin_order;
   for (int n = 1;; n *= 2) {  /* halve the intervals until the predictor agrees */
     if (n > AVG_MAX_SPLIT) return -1;  /* the envelope moves too fast for the cycle */
     S = S0;
     q = x[0];
     v = x[1];
-    if (!envelope_steps(a, &S, &q, &v, dt, n, c0, s0, thermal)) break;
+    memcpy(lx, li, sizeof(double) * lo);
+    memcpy(ly, li + lo, sizeof(double) * lo);
+    if (!envelope_steps(a, &S, &q, &v, dt, n, c0, s0, thermal, lx, ly)) break;
     if (S.invalid) return -1;  /* no split can bring it back into the table */
   }
   if (s[S_AVG_LAST]) {  /* back from full resolution: the ripple out of the states */
@@ -354,6 +345,8 @@ static int averaged_step(const mjModel* m, mjData* d, const afm_data* a, mjtNum*
   s[S_VALID] = 1.0;
   x[0] = q;
   x[1] = v;
+  memcpy(li, lx, sizeof(double) * lo);
+  memcpy(li + lo, ly, sizeof(double) * lo);
   s[S_THETA] = fmod(th0 + S.env.omega * dt, 2.0 * M_PI);
   const double c1 = cos(s[S_THETA]), s1 = sin(s[S_THETA]);
   double u1[3];

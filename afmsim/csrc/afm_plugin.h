@@ -184,9 +184,7 @@ typedef struct {
   afm_cycle_table* cycles;  /* the cycle integrals (shared, counted) */
   afm_envelope env;         /* the first mode's slow flow (its drive set each step) */
   double avg_tol;           /* an interval's largest predictor-corrector gap, m */
-  /* the demodulators over one MuJoCo step of a ramp input (afm_lowpass_ramp) */
-  double li_p[AFM_MAX_LP_ORDER * AFM_MAX_LP_ORDER], li_q0[AFM_MAX_LP_ORDER],
-      li_q1[AFM_MAX_LP_ORDER];
+  /* the RMS converter over one MuJoCo step of a ramp input (afm_lowpass_ramp) */
   double rms_p[AFM_MAX_LP_ORDER * AFM_MAX_LP_ORDER], rms_q0[AFM_MAX_LP_ORDER],
       rms_q1[AFM_MAX_LP_ORDER];
 } afm_data;

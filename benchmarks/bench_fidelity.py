@@ -1,0 +1,182 @@
+"""The averaged probe's shadow harness: both fidelities on the same work, each comparison
+printed with its tolerance (issue 33), and the speed-ups of the closed-loop scans through
+the compiled loop (the scanned lines after the same engage) and the Python loop.
+
+    python benchmarks/bench_fidelity.py [--lines 9] [--skip-python]
+
+Last line: `fidelity: all N comparisons within tolerance`, or the ones that are not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+import warnings
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from afmsim import Plant  # noqa: E402
+from afmsim.design import design_for_stage, identify_scan_loop  # noqa: E402
+from afmsim.raster import ScanConfig  # noqa: E402
+from afmsim.scan import scan  # noqa: E402
+
+A_FREE = 52e-9
+TOUCH_Z = 9.9175e-6 - A_FREE  # the stage height where the free tip meets the grating
+RESULTS: list[tuple[str, bool]] = []
+
+
+def check(name: str, value: float, tol: float, unit: str = "") -> None:
+    """Print one comparison and keep whether it holds."""
+    ok = bool(value <= tol)
+    RESULTS.append((name, ok))
+    print(f"  {name:58s} {value:11.4g} {unit:6s} (tolerance {tol:g})  {'ok' if ok else 'NOT'}")
+
+
+def _trace(plant: Plant, zs, n: int, drive=None) -> np.ndarray:
+    rows = []
+    for i, z in enumerate(zs):
+        if drive is not None and drive[i]:
+            plant.set_drive(**drive[i])
+        for _ in range(n):
+            m = plant.step(z)
+            rows.append((m.lockin_amplitude_m, m.lockin_phase_rad, m.mean_force_n,
+                         m.peak_force_n))
+    return np.array(rows)
+
+
+def both(probe: dict, fn) -> tuple[np.ndarray, np.ndarray, Plant]:
+    """fn(plant) at fidelity full and averaged; the averaged plant last."""
+    out = []
+    for fid in ("full", "averaged"):
+        p = Plant(fidelity=fid, probe=probe)
+        out.append(fn(p))
+    return out[0], out[1], p
+
+
+def free_lever() -> None:
+    print("free lever (ring-up, drive off, drive to 30 nm, detuned 1 kHz), lock-in envelope:")
+
+    def run(p: Plant) -> np.ndarray:
+        p.reset(0.0)
+        drive = [None, {"force_n": 0.0}, {"free_amplitude_m": 30e-9},
+                 {"frequency_hz": 351e3}]
+        return _trace(p, [0.0] * 4, 20, drive)
+    f, a, _ = both({}, run)
+    d = np.abs(a[:, 0] - f[:, 0]) / A_FREE
+    check("free lever: steady amplitude / A_free", float(d[19]), 1e-6)
+    check("free lever: transients' amplitude / A_free", float(d.max()), 1e-6)
+
+
+def curves(name: str, probe: dict) -> None:
+    print(f"approach and retract, {name}:")
+    steps = [-5, 0, 2, 5, 10, 20, 30, 20, 10, 5, 2, 0, -5]
+    zs = [TOUCH_Z + s * 1e-9 for s in steps]
+
+    def run(p: Plant) -> np.ndarray:
+        p.reset(zs[0])
+        return _trace(p, zs, 25)[24::25]
+    f, a, p = both(probe, run)
+    check(f"{name}: amplitude / A_free", float(np.max(np.abs(a[:, 0] - f[:, 0])) / A_FREE),
+          2e-3)
+    check(f"{name}: phase", float(np.degrees(np.max(np.abs(a[:, 1] - f[:, 1])))), 0.2, "deg")
+    tap = np.abs(f[:, 2]) > 0.1e-9
+    check(f"{name}: mean force (relative)", float(np.max(np.abs(a[tap, 2] / f[tap, 2] - 1))),
+          0.02)
+    con = f[:, 3] > 1e-9
+    check(f"{name}: peak force (relative)", float(np.max(np.abs(a[con, 3] / f[con, 3] - 1))),
+          0.05)
+    frac = p.full_resolution_steps / (len(zs) * 25 * p.steps_per_tick)
+    print(f"  {name}: share of MuJoCo steps at full resolution {frac:.3f}")
+
+
+def stage_steps() -> None:
+    print("open-loop stage steps in tapping (the lock-in amplitude's response to the step, "
+          "from its value before it):")
+    for step in (1e-9, 5e-9, 20e-9):
+        z = TOUCH_Z + 12e-9
+
+        def run(p: Plant, z=z, step=step) -> np.ndarray:
+            p.reset(z)
+            before = _trace(p, [z], 30)[-1, 0]
+            return _trace(p, [z + step], 30)[:, 0] - before
+        f, a, _ = both({}, run)
+        check(f"step {step * 1e9:g} nm: |trace difference| / step",
+              float(np.max(np.abs(a - f)) / step), 0.01)
+
+
+def scan_loop(design) -> None:
+    print("identify_scan_loop (command to amplitude), to 1 kHz:")
+    cfg = ScanConfig()
+    f, a, _ = both({}, lambda p: identify_scan_loop(p, cfg, design))
+    band = (f.f_hz > 0) & (f.f_hz <= 1000)
+    db = 20 * np.log10(np.abs(a.response[band]) / np.abs(f.response[band]))
+    ph = np.degrees(np.angle(a.response[band] / f.response[band]))
+    check("scan loop: gain", float(np.max(np.abs(db))), 0.2, "dB")
+    check("scan loop: phase", float(np.max(np.abs(ph))), 2.0, "deg")
+
+
+def scans(design, lines: int, python: bool) -> None:
+    print(f"closed-loop scans of the default grating, PI + RC, {lines} lines:")
+    for speed in (3e-6, 21e-6):
+        cfg = ScanConfig(lines=lines, speed_m_s=speed)
+        res, wall, frac = {}, {}, 0.0
+        for fid in ("full", "averaged"):
+            plant = Plant(fidelity=fid)
+            stamps = []
+            r = scan(plant, cfg, design=design,
+                     on_line=lambda *a, s=stamps: s.append(time.perf_counter()))
+            res[fid] = r
+            wall[fid] = stamps[-1] - stamps[0]  # the lines after the first, after the engage
+            frac = r.full_resolution_fraction
+        sim = (lines - 1) * res["full"].meta["ticks_per_line"] * 2e-4
+        f, a = res["full"].summary, res["averaged"].summary
+        tag = f"{speed * 1e6:g} um/s"
+        for key in ("cse", "error_rms_m", "profile_error_m", "true_mean_force_n",
+                    "estimator_mean_force_n"):
+            check(f"{tag}: {key} (relative)", abs(a[key] / f[key] - 1), 0.03)
+        img = res["averaged"].trace["height_sensor_m"] - res["full"].trace["height_sensor_m"]
+        check(f"{tag}: image RMS / step height", float(np.sqrt(np.mean(img ** 2)) / 82.5e-9),
+              0.01)
+        print(f"  averaged speed-up at {tag}: {wall['full'] / wall['averaged']:.1f}x "
+              f"(full {sim / wall['full']:.2f}, averaged {sim / wall['averaged']:.2f} "
+              f"simulated s per wall s; full resolution {frac:.3f} of the steps)")
+        if python:
+            short = ScanConfig(lines=2, speed_m_s=speed)
+            t = {}
+            for fid in ("full", "averaged"):
+                plant = Plant(fidelity=fid)
+                stamps = []
+                scan(plant, short, design=design, compiled=False,
+                     on_line=lambda *a, s=stamps: s.append(time.perf_counter()))
+                t[fid] = stamps[-1] - stamps[0]
+            print(f"  Python loop's averaged speed-up at {tag}: {t['full'] / t['averaged']:.1f}x")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--lines", type=int, default=9, help="lines of each scan (>= 2)")
+    ap.add_argument("--skip-python", action="store_true", help="no Python-loop timing")
+    args = ap.parse_args()
+    warnings.simplefilter("ignore")  # the scans' contact-law warnings are not its output
+    free_lever()
+    for name, probe in (("dmt", {}), ("hertz", {"force_model": "hertz"}),
+                        ("jkr", {"force_model": "jkr"}), ("lj", {"force_model": "lj"}),
+                        ("kelvin-voigt", {"force_model": "hertz", "viscosity": "50"})):
+        curves(name, probe)
+    stage_steps()
+    design = design_for_stage(Plant())
+    scan_loop(design)
+    scans(design, max(args.lines, 2), not args.skip_python)
+    bad = [n for n, ok in RESULTS if not ok]
+    if bad:
+        print(f"fidelity: {len(bad)} of {len(RESULTS)} comparisons outside tolerance: "
+              + "; ".join(bad))
+    else:
+        print(f"fidelity: all {len(RESULTS)} comparisons within tolerance")
+
+
+if __name__ == "__main__":
+    main()
