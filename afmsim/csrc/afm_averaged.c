@@ -317,11 +317,10 @@ void afm_lowpass_ramp_apply(int order, const double* p, const double* q0, const 
 /* the lock-in over an interval of the exact flow                            */
 
 /* the forced response of section r (1..order) to x_j = c rho^j: c (alpha rho /
- * (rho - beta))^r rho^j, at j = 0 (f0) and j = m (fm), added into f0[], fm[] */
-static void forced(double complex c, double complex rho, double alpha, int order, int m,
-                   double complex* f0, double complex* fm) {
+ * (rho - beta))^r rho^j, at j = 0 (f0) and j = m (fm; rm = rho^m), added into f0[], fm[] */
+static void forced(double complex c, double complex rho, double complex rm, double alpha,
+                   int order, double complex* f0, double complex* fm) {
   const double complex h = alpha * rho / (rho - (1.0 - alpha));
-  const double complex rm = cpow(rho, m);
   double complex hr = c;
   for (int r = 0; r < order; r++) {
     hr *= h;
@@ -353,7 +352,8 @@ void afm_lockin_interval(const afm_envelope* e, double kc, double ks, double z0,
   double complex f0[AFM_MAX_LP_ORDER] = {0}, fm[AFM_MAX_LP_ORDER] = {0};
   for (int k = 0; k < 5; k++) {
     const double complex rho = cexp(sig[k] * hs);
-    forced(coef[k] * cexp(sig[k] * (tau1 - hs)), rho, alpha, order, m, f0, fm);
+    forced(coef[k] * cexp(sig[k] * (tau1 - hs)), rho, cexp(sig[k] * (hs * m)), alpha, order,
+           f0, fm);
   }
   /* the homogeneous part over m samples: section r gains beta^m alpha^d C(m+d-1, d) of
    * section r - d's deviation from the forced response */
