@@ -2,7 +2,7 @@
 printed with its tolerance (issue 33), and the speed-ups of the closed-loop scans through
 the compiled loop (the scanned lines after the same engage) and the Python loop.
 
-    python benchmarks/bench_fidelity.py [--lines 9] [--skip-python]
+    python benchmarks/bench_fidelity.py [--lines 9] [--skip-python] [--stage]
 
 Last line: `fidelity: all N comparisons within tolerance`, or the ones that are not.
 """
@@ -118,6 +118,40 @@ def scan_loop(design) -> None:
     check("scan loop: phase", float(np.max(np.abs(ph))), 2.0, "deg")
 
 
+def stage_at_coarser_steps() -> None:
+    """Not a comparison: why the averaged plant keeps MuJoCo's step for the stage. The
+    stage's G (command to z sensor, a PRBS in free flight) with MuJoCo stepped coarser,
+    against the full plant's, to 1 kHz (the issue asks 0.2 dB and 1 deg)."""
+    import mujoco
+
+    from afmsim import sysid
+
+    print("the stage with MuJoCo stepped coarser (averaged probe), G against the full "
+          "plant's to 1 kHz:")
+    n, z0 = 4096, 5e-6
+    w = sysid.prbs(n, 20e-9, seed=0, hold=2)
+    rk4 = mujoco.mjtIntegrator.mjINT_RK4
+    cases = [("full", None, None), ("averaged", None, None), ("averaged", 4e-5, None),
+             ("averaged", 4e-5, rk4), ("averaged", 2e-4, rk4)]
+    res = []
+    for fid, dt, integ in cases:
+        def edit(spec, dt=dt, integ=integ):
+            if dt:
+                spec.option.timestep = dt
+            if integ is not None:
+                spec.option.integrator = integ
+        p = Plant(fidelity=fid, edit=edit)
+        p.reset(z0)
+        y = np.array([p.step(z0 + w[k]).stage_z_m for k in range(n)])
+        res.append(sysid.empirical_frequency_response(w, y - y.mean(), 2e-4, 0.05))
+    band = (res[0].f_hz > 0) & (res[0].f_hz <= 1000)
+    for (fid, dt, integ), fr in zip(cases[1:], res[1:], strict=True):
+        r = fr.response[band] / res[0].response[band]
+        label = f"{fid}, step {dt or 2e-5:g} s{', RK4' if integ is not None else ''}"
+        print(f"  {label:40s} {np.max(np.abs(20 * np.log10(np.abs(r)))):7.3f} dB "
+              f"{np.max(np.abs(np.degrees(np.angle(r)))):7.2f} deg")
+
+
 def scans(design, lines: int, python: bool) -> None:
     print(f"closed-loop scans of the default grating, PI + RC, {lines} lines:")
     for speed in (3e-6, 21e-6):
@@ -159,6 +193,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--lines", type=int, default=9, help="lines of each scan (>= 2)")
     ap.add_argument("--skip-python", action="store_true", help="no Python-loop timing")
+    ap.add_argument("--stage", action="store_true",
+                    help="also the stage's G with MuJoCo stepped coarser (why it is not)")
     args = ap.parse_args()
     warnings.simplefilter("ignore")  # the scans' contact-law warnings are not its output
     free_lever()
@@ -167,6 +203,8 @@ def main() -> None:
                         ("kelvin-voigt", {"force_model": "hertz", "viscosity": "50"})):
         curves(name, probe)
     stage_steps()
+    if args.stage:
+        stage_at_coarser_steps()
     design = design_for_stage(Plant())
     scan_loop(design)
     scans(design, max(args.lines, 2), not args.skip_python)

@@ -1,7 +1,7 @@
 """The plant's cost per servo tick in instructions (valgrind's callgrind), the default
-integrator against rk4-fixed, side by side: a count that does not depend on how busy the
-machine is, beside bench_plant's wall-clock ratios (which scatter by up to 1.5x on a
-shared machine).
+integrator against rk4-fixed and the averaged probe (fidelity averaged), side by side: a
+count that does not depend on how busy the machine is, beside bench_plant's wall-clock
+ratios (which scatter by up to 1.5x on a shared machine).
 
 Counts only what runs inside mj_step (the plant: MuJoCo and the probe plugin), not
 Python's servo loop. Each variant is counted over N and over 2N ticks of the same run
@@ -108,7 +108,8 @@ def main() -> int:
               file=sys.stderr)
         return 2
     variants = [("default (contact, 100/20)", {})] + [
-        (f"rk4-fixed, {s}/20", rk4_probe(s)) for s in steps]
+        (f"rk4-fixed, {s}/20", rk4_probe(s)) for s in steps] + [
+        ("fidelity averaged", {"fidelity": "averaged"})]
     runs = [(label, probe, case) for case in ("tapping", "free") for label, probe in variants]
     print(f"instructions per tick inside mj_step (callgrind, {args.ticks} ticks after "
           f"{args.ticks}), {len(runs)} variants on {args.jobs} processes ...", flush=True)
