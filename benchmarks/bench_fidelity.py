@@ -92,6 +92,24 @@ def curves(name: str, probe: dict) -> None:
     print(f"  {name}: share of MuJoCo steps at full resolution {frac:.3f}")
 
 
+def branch_jumps(name: str, probe: dict) -> None:
+    """The stage heights where the amplitude jumps between the attractive and repulsive
+    branches, approaching and retracting in 0.1 nm steps (10 ticks each, 5 of the
+    envelope's time constants)."""
+    zs = TOUCH_Z + np.arange(-1.0, 3.01, 0.1) * 1e-9
+    path = np.concatenate([zs, zs[::-1]])
+
+    def run(p: Plant) -> np.ndarray:
+        p.reset(path[0])
+        return _trace(p, path, 10)[9::10, 0]
+    f, a, _ = both(probe, run)
+    n = zs.size
+    for label, part in (("approach", slice(0, n)), ("retract", slice(n, 2 * n))):
+        jf, ja = (int(np.argmax(np.abs(np.diff(x[part])))) for x in (f, a))
+        dz = abs(path[part][ja] - path[part][jf])
+        check(f"{name}: the {label} jump's stage height", dz * 1e9, 0.5, "nm")
+
+
 def stage_steps() -> None:
     print("open-loop stage steps in tapping (the lock-in amplitude's response to the step, "
           "from its value before it):")
@@ -202,6 +220,8 @@ def main() -> None:
                         ("jkr", {"force_model": "jkr"}), ("lj", {"force_model": "lj"}),
                         ("kelvin-voigt", {"force_model": "hertz", "viscosity": "50"})):
         curves(name, probe)
+    for name, probe in (("dmt", {}), ("jkr", {"force_model": "jkr"})):
+        branch_jumps(name, probe)
     stage_steps()
     if args.stage:
         stage_at_coarser_steps()

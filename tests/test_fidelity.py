@@ -188,7 +188,8 @@ def test_scan_records_the_fidelity(tmp_path):
     probe = common.probe_overrides(ap.parse_args(["--fidelity", "averaged"]))
     assert probe == {"fidelity": "averaged"}
     plant = Plant(probe=probe)
-    r = scan(plant, ScanConfig(lines=1, pixels=16), design=design_for_stage(plant))
+    r = scan(plant, ScanConfig(size_m=1e-6, lines=1, pixels=16),
+             design=design_for_stage(plant))
     s = json.loads((r.save(tmp_path) / "summary.json").read_text())
     assert s["fidelity"] == "averaged"
     assert 0.0 <= s["full_resolution_fraction"] < 0.5  # the grating's edges at most

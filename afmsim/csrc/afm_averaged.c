@@ -95,14 +95,24 @@ static void half_cycle(const afm_cycle_key* key, double amp, double closest, int
     if (br[i + 1] > br[i]) piece(key, amp, closest, br[i], br[i + 1], up, s);
 }
 
+/* The largest force at the path's ends, the closest approach and the top (at rest): a
+ * conservative law's peak on the path, whose force falls to a minimum and rises again
+ * along the gap (DMT, Hertz, LJ; JKR's contact branch rises with the indentation). */
+static double path_ends_peak(const afm_cycle_key* key, double amp, double closest) {
+  const double top = closest + 2.0 * amp;
+  const double fc = afm_force(&key->force, closest, 0.0, jkr_branch(key, closest, amp, closest, 0));
+  const double ft = afm_force(&key->force, top, 0.0, jkr_branch(key, closest, amp, top, 0));
+  return fc > ft ? fc : ft;
+}
+
 void afm_cycle_integrals(const afm_cycle_key* key, double amp, double closest, afm_cycle* out) {
   const double a = amp > AVG_TINY_AMPLITUDE ? amp : AVG_TINY_AMPLITUDE;
   cycle_sums s = {0.0, 0.0, 0.0, 0.0, -INFINITY};
   half_cycle(key, a, closest, 0, &s);
   half_cycle(key, a, closest, 1, &s);
-  /* the closest approach itself (the nodes miss it): the conservative laws' peak */
-  const double fc = afm_force(&key->force, closest, 0.0, jkr_branch(key, closest, a, closest, 0));
-  if (fc > s.fmax) s.fmax = fc;
+  /* the path's ends (the nodes miss them): a conservative law's peak */
+  const double fe = path_ends_peak(key, a, closest);
+  if (fe > s.fmax) s.fmax = fe;
   out->mean = s.s0 / (2.0 * M_PI);
   out->kc = s.sc / (M_PI * a);
   out->ks = s.ss / (M_PI * a);
@@ -221,7 +231,9 @@ int afm_cycle_lookup(const afm_cycle_table* t, double amp, double closest, afm_c
   out->mean = BILINEAR(mean);
   out->kc = BILINEAR(kc);
   out->ks = BILINEAR(ks);
-  out->fmax = BILINEAR(fmax);
+  /* the peak exactly where it lies at the path's ends (no viscosity), else the table's */
+  const double a = amp > AVG_TINY_AMPLITUDE ? amp : AVG_TINY_AMPLITUDE;
+  out->fmax = key->force.viscosity > 0.0 ? BILINEAR(fmax) : path_ends_peak(key, a, closest);
   out->edis = BILINEAR(edis);
 #undef BILINEAR
   const double d0 = t->contact_gap + t->d_scale * sinh(t->s_low + j * t->ds);
