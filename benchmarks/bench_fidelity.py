@@ -10,6 +10,7 @@ Last line: `fidelity: all N comparisons within tolerance`, or the ones that are 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import time
 import warnings
@@ -21,6 +22,7 @@ import numpy as np  # noqa: E402
 from afmsim import Plant  # noqa: E402
 from afmsim.design import design_for_stage, identify_scan_loop  # noqa: E402
 from afmsim.raster import ScanConfig  # noqa: E402
+from afmsim.samples import HeightMap, grating, rotated_grating  # noqa: E402
 from afmsim.scan import scan  # noqa: E402
 
 A_FREE = 52e-9
@@ -207,10 +209,45 @@ def scans(design, lines: int, python: bool) -> None:
             print(f"  Python loop's averaged speed-up at {tag}: {t['full'] / t['averaged']:.1f}x")
 
 
+def rough_sample(seed: int = 0) -> HeightMap:
+    """A rough surface: white noise smoothed over 50 nm, 20 nm RMS, on 3 x 3 um."""
+    rng = np.random.default_rng(seed)
+    n, pixel = 601, 5e-9
+    k = np.fft.fftfreq(n, pixel)
+    kernel = np.exp(-0.5 * ((k[:, None] ** 2 + k[None, :] ** 2) * (2 * math.pi * 50e-9) ** 2))
+    h = np.real(np.fft.ifft2(np.fft.fft2(rng.standard_normal((n, n))) * kernel))
+    h = 20e-9 * (h - h.mean()) / h.std()
+    return HeightMap(h - h.min(), 1.5e-6, 1.5e-6, name="rough")
+
+
+def other_samples(design) -> None:
+    """Closed-loop scans of the 45 deg grating, sloped walls and a rough sample, 3 lines at
+    21 um/s: the scan's figures within 3 %, the image within 1 % of the step (the rough
+    sample's: of its 20 nm RMS)."""
+    cases = [("45 deg grating", rotated_grating(), 3e-6, 82.5e-9),
+             ("sloped walls (30 deg, 20 nm edges)",
+              grating(sidewall_rad=math.radians(30), edge_radius_m=20e-9), 3e-6, 82.5e-9),
+             ("rough (20 nm RMS)", rough_sample(), 2e-6, 20e-9)]
+    for name, sample, size, height in cases:
+        print(f"closed-loop scan of the {name}, PI + RC, 3 lines at 21 um/s:")
+        cfg = ScanConfig(size_m=size, lines=3, speed_m_s=21e-6)
+        res = {fid: scan(Plant(fidelity=fid, sample=sample), cfg, design=design)
+               for fid in ("full", "averaged")}
+        f, a = res["full"].summary, res["averaged"].summary
+        for key in ("cse", "error_rms_m", "profile_error_m", "true_mean_force_n",
+                    "estimator_mean_force_n"):
+            check(f"{name}: {key} (relative)", abs(a[key] / f[key] - 1), 0.03)
+        img = res["averaged"].trace["height_sensor_m"] - res["full"].trace["height_sensor_m"]
+        check(f"{name}: image RMS / height", float(np.sqrt(np.mean(img ** 2)) / height), 0.01)
+        print(f"  full resolution {res['averaged'].full_resolution_fraction:.3f} of the steps")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--lines", type=int, default=9, help="lines of each scan (>= 2)")
     ap.add_argument("--skip-python", action="store_true", help="no Python-loop timing")
+    ap.add_argument("--skip-samples", action="store_true",
+                    help="no scans of the 45 deg grating, sloped walls and rough sample")
     ap.add_argument("--stage", action="store_true",
                     help="also the stage's G with MuJoCo stepped coarser (why it is not)")
     args = ap.parse_args()
@@ -228,6 +265,8 @@ def main() -> None:
     design = design_for_stage(Plant())
     scan_loop(design)
     scans(design, max(args.lines, 2), not args.skip_python)
+    if not args.skip_samples:
+        other_samples(design)
     bad = [n for n, ok in RESULTS if not ok]
     if bad:
         print(f"fidelity: {len(bad)} of {len(RESULTS)} comparisons outside tolerance: "

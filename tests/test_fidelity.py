@@ -156,6 +156,18 @@ def test_thermal_equipartition():
     assert np.mean(v[100:] ** 2) * mass / kt == pytest.approx(1.0, abs=0.06)
 
 
+def test_state_restore_continues_bit_for_bit():
+    z = TOUCH_Z + 10e-9
+    p = Plant(fidelity="averaged")
+    p.reset(z)
+    for _ in range(30):
+        p.step(z)
+    state = p.get_state()
+    first = [p.step(z + 1e-9 * i) for i in range(20)]
+    p.set_state(state)
+    assert [p.step(z + 1e-9 * i) for i in range(20)] == first
+
+
 @pytest.mark.parametrize("probe, words", [
     ({"nmodes": "2"}, "first mode only"),
     ({"mode": "reference"}, "mode=reference"),
