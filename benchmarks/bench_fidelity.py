@@ -242,12 +242,47 @@ def other_samples(design) -> None:
         print(f"  full resolution {res['averaged'].full_resolution_fraction:.3f} of the steps")
 
 
+def _ranks(v: np.ndarray) -> np.ndarray:
+    r = np.empty(v.size)
+    r[np.argsort(v, kind="stable")] = np.arange(v.size)
+    return r
+
+
+def tune_map(design, half: int) -> None:
+    """afmsim tune's grid of (nq, nb) around the design's pair, the default scan, at both
+    fidelities: the same optimum and the CSE maps' Spearman rank correlation >= 0.98; the
+    times side by side (one worker each)."""
+    from afmsim.tune import tune
+
+    nq_range = (max(1, design.nq - half), design.nq + half)
+    nb_range = (max(0, design.nb - half), design.nb + half)
+    print(f"tune's grid nq {nq_range}, nb {nb_range} on the default scan:")
+    out, wall = {}, {}
+    for fid in ("full", "averaged"):
+        t0 = time.perf_counter()
+        out[fid] = tune(design, ScanConfig(), nq_range, nb_range, grid=True, workers=1,
+                        probe={"fidelity": fid})
+        wall[fid] = time.perf_counter() - t0
+    keys = sorted(out["full"].results)
+    cf = np.array([out["full"].results[k].cse for k in keys])
+    ca = np.array([out["averaged"].results[k].cse for k in keys])
+    rho = float(np.corrcoef(_ranks(cf), _ranks(ca))[0, 1])
+    best_f, best_a = keys[int(np.argmin(cf))], keys[int(np.argmin(ca))]
+    check("tune: 1 - Spearman of the CSE maps", 1.0 - rho, 0.02)
+    check("tune: the optimum (nq, nb) differs (0: the same)", float(best_f != best_a), 0.0)
+    print(f"  optimum full {best_f}, averaged {best_a}; {len(keys)} scans: full "
+          f"{wall['full']:.0f} s, averaged {wall['averaged']:.0f} s "
+          f"({wall['full'] / wall['averaged']:.1f}x)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--lines", type=int, default=9, help="lines of each scan (>= 2)")
     ap.add_argument("--skip-python", action="store_true", help="no Python-loop timing")
     ap.add_argument("--skip-samples", action="store_true",
                     help="no scans of the 45 deg grating, sloped walls and rough sample")
+    ap.add_argument("--tune-half", type=int, default=2, metavar="N",
+                    help="tune's grid: the design's nq and nb +-N (0: no tune comparison)")
     ap.add_argument("--stage", action="store_true",
                     help="also the stage's G with MuJoCo stepped coarser (why it is not)")
     args = ap.parse_args()
@@ -267,6 +302,8 @@ def main() -> None:
     scans(design, max(args.lines, 2), not args.skip_python)
     if not args.skip_samples:
         other_samples(design)
+    if args.tune_half:
+        tune_map(design, args.tune_half)
     bad = [n for n, ok in RESULTS if not ok]
     if bad:
         print(f"fidelity: {len(bad)} of {len(RESULTS)} comparisons outside tolerance: "
