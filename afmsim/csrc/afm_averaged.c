@@ -152,9 +152,10 @@ static afm_cycle_table* table_build(const afm_cycle_key* key) {
   t->ds = ds;
   t->j_contact = nlow;
   t->v = (afm_cycle*)malloc(sizeof(afm_cycle) * (size_t)nd * AVG_NA);
-  if (!t->v) { free(t); return NULL; }
+  t->d = (double*)malloc(sizeof(double) * (size_t)nd);
+  if (!t->v || !t->d) { free(t->v); free(t->d); free(t); return NULL; }
   for (int j = 0; j < nd; j++) {
-    const double d = t->contact_gap + t->d_scale * sinh(t->s_low + j * t->ds);
+    const double d = t->d[j] = t->contact_gap + t->d_scale * sinh(t->s_low + j * t->ds);
     for (int i = 0; i < AVG_NA; i++) afm_cycle_integrals(key, i * t->da, d, &t->v[j * AVG_NA + i]);
   }
   t->refs = 1;
@@ -198,7 +199,7 @@ void afm_cycle_table_release(afm_cycle_table* t) {
   lock();
   const int left = --t->refs;
   unlock();
-  if (left == 0) { free(t->v); free(t); }
+  if (left == 0) { free(t->v); free(t->d); free(t); }
 }
 
 int afm_cycle_lookup(const afm_cycle_table* t, double amp, double closest, afm_cycle* out) {
@@ -236,9 +237,8 @@ int afm_cycle_lookup(const afm_cycle_table* t, double amp, double closest, afm_c
   out->fmax = key->force.viscosity > 0.0 ? BILINEAR(fmax) : path_ends_peak(key, a, closest);
   out->edis = BILINEAR(edis);
 #undef BILINEAR
-  const double d0 = t->contact_gap + t->d_scale * sinh(t->s_low + j * t->ds);
-  const double d1 = t->contact_gap + t->d_scale * sinh(t->s_low + (j + 1) * t->ds);
-  out->dmean = ((1 - fx) * (c01->mean - c00->mean) + fx * (c11->mean - c10->mean)) / (d1 - d0);
+  out->dmean = ((1 - fx) * (c01->mean - c00->mean) + fx * (c11->mean - c10->mean)) /
+               (t->d[j + 1] - t->d[j]);
   return 1;
 }
 

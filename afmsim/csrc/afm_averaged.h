@@ -51,6 +51,7 @@ typedef struct afm_cycle_table {
   double da, contact_gap, d_scale, s_low, ds;
   int j_contact;  /* the row of D = g_c */
   afm_cycle* v;  /* nd rows of na */
+  double* d;     /* the rows' closest approaches D, m */
   int refs;      /* owners: the cache and the plugin instances (afm_averaged.c) */
   int cached;
 } afm_cycle_table;
