@@ -197,9 +197,12 @@ def loop_to_control(g: DiscreteFilter, pi: DiscreteFilter, q: DiscreteFilter | N
     have about n states."""
     import control as pyc  # python-control (afmsim.control is this module)
 
+    def ss(tf):  # scipy's realization: slycot's (python-control's default where it is
+        return pyc.tf2ss(tf, method="scipy")  # installed) loses 1e-5 over the RC's n states
+
     dt = g.dt
     out = {"G": g.to_control(), "PI": pi.to_control()}
-    gs, ps = pyc.ss(out["G"]), pyc.ss(out["PI"])
+    gs, ps = ss(out["G"]), ss(out["PI"])
     lpi = gs * ps
     out |= {"L_pi": lpi, "S_pi": pyc.feedback(1, lpi), "T_pi": pyc.feedback(lpi, 1)}
     if q is None and b is None and not period:
@@ -210,10 +213,10 @@ def loop_to_control(g: DiscreteFilter, pi: DiscreteFilter, q: DiscreteFilter | N
     check_rc_filters(q, b, None)
 
     def delay(n: int):  # z^-n
-        return pyc.ss(pyc.tf([1.0], np.r_[1.0, np.zeros(n)], dt))
+        return ss(pyc.tf([1.0], np.r_[1.0, np.zeros(n)], dt))
 
     out |= {"q": q.to_control(), "b": b.to_control()}
-    qs, bs = pyc.ss(out["q"]), pyc.ss(out["b"])
+    qs, bs = ss(out["q"]), ss(out["b"])
     rc = bs * delay(period - nq - nb) * qs * pyc.feedback(1, -qs * delay(period - nq))
     lrc = gs * (1 + rc) * ps
     return out | {"rc": rc, "L_rc": lrc, "S_rc": pyc.feedback(1, lrc),

@@ -76,6 +76,8 @@ class ZScanEnv(gym.Env):
     (afmsim.design.design_for_stage, about a second) is made once, on the first reset,
     unless given. instrument: afmsim.Plant's (a preset's name, a JSON file or an
     Instrument; default ideal), for every sample's plant.
+    fidelity: the plants' probe fidelity, "full" (the model's default) or "averaged"
+    (afmsim.Plant's fidelity=).
     """
 
     metadata = {"render_modes": []}
@@ -84,7 +86,8 @@ class ZScanEnv(gym.Env):
                  samples: Sequence[str | HeightMap] = ("grating",), error_weight: float = 1.0,
                  force_weight: float = 0.1, probe: dict | None = None,
                  design: StageDesign | None = None,
-                 instrument: str | Instrument | None = None) -> None:
+                 instrument: str | Instrument | None = None,
+                 fidelity: str | None = None) -> None:
         self.config = config or ScanConfig()
         self.samples = tuple(samples)
         if not self.samples:
@@ -99,6 +102,7 @@ class ZScanEnv(gym.Env):
         self.error_weight, self.force_weight = float(error_weight), float(force_weight)
         self.probe = dict(probe or {})
         self.instrument = load_instrument(instrument)
+        self.fidelity = fidelity
         self.design = design
         self._plants: dict[Any, tuple[str | HeightMap, Plant]] = {}
         self.plant = self._plant(self.samples[0])
@@ -123,7 +127,8 @@ class ZScanEnv(gym.Env):
         key = sample if isinstance(sample, str) else id(sample)
         if key not in self._plants:
             hm = sample if isinstance(sample, HeightMap) else _named_sample(sample)
-            plant = Plant(sample=hm, probe=self.probe, instrument=self.instrument)
+            plant = Plant(sample=hm, probe=self.probe, instrument=self.instrument,
+                          fidelity=self.fidelity)
             self.config.validate(plant)
             self._plants[key] = (sample, plant)  # the map is held, so its id stays its own
         return self._plants[key][1]

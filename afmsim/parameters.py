@@ -107,6 +107,13 @@ PROBE_KEYS: Mapping[str, tuple[str, str, Any]] = _ProbeKeys()
 STAGE_KEYS: Mapping[str, tuple[str, str, Any]] = _ProbeKeys(_native.servo_param_rows)
 
 
+def first_choice(key: str) -> str:
+    """The probe's choice a model that leaves key out gets: the table's first
+    (afm_probe_params.h)."""
+    row = next(r for r in _native.probe_param_rows() if r.name.decode() == key)
+    return row.choices.decode().split()[0]
+
+
 def describe_tip(tip_radius_m: float, cone_half_angle_rad: float | None = None) -> str:
     """One line on a tip: the apex sphere of tip_radius_m, on a cone of that half-angle
     where one is given (Plant.tip_description gives the simulated tip's)."""

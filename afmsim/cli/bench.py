@@ -19,7 +19,9 @@ def _controllers(text: str) -> list[str]:
     if not names:
         raise ValueError(f"--controllers {text!r} names no controller")
     if any(":" in n for n in names) and os.getcwd() not in sys.path:
-        sys.path.insert(0, os.getcwd())  # module:function from the working folder, as python -m
+        # module:function from the working folder; last, so that a source tree there does
+        # not shadow the installed afmsim (here and in the spawned workers, which inherit it)
+        sys.path.append(os.getcwd())
     for n in names:
         suite.controller_factory(n)  # refuses an unknown one before any work
     return names
