@@ -215,16 +215,42 @@ def test_a_controller_of_ones_own_by_module_and_function(capsys):
     assert err.count("\n") == 1 and "cannot load nothing from test_bench" in err
 
 
-def test_lab_and_averaged_are_refused_until_they_exist(capsys):
-    import importlib.util
+def test_averaged_is_refused_until_it_exists():
     import inspect
 
-    if importlib.util.find_spec("afmsim.instrument") is None:
-        assert cli.main(["bench", "--scenario", "rough/lab"]) == 2
-        assert "needs afmsim.instrument" in capsys.readouterr().err
     sc = dataclasses.replace(scenarios.find("rough"), fidelity="averaged")
     from afmsim.plant import Plant
 
     if "fidelity" not in inspect.signature(Plant).parameters:
         with pytest.raises(ValueError, match="needs Plant.fidelity"):
             scenarios.plant_kwargs(sc)
+
+
+def test_a_lab_scenario_comes_back_from_its_seed_and_the_seed_reaches_every_noise(short):
+    """The lab instrument's run, one 1 um line after the engage, with the PI of the short
+    setup's design (designed once: the seed's effect is the plant's, not the design's)."""
+    from afmsim.plant import Plant
+
+    def pi_metrics(sc, kw=None) -> dict:
+        plant = Plant(**(kw or scenarios.plant_kwargs(sc)))
+        s = dataclasses.replace(controllers.setup(plant, sc.scan_config(), identify=False),
+                                design=short[1].design, scan_loop=short[1].scan_loop)
+        m = metrics.compute(run.run_python(sc, s, controllers.reference("pi", s)))
+        return {k: v for k, v in m.items() if k not in metrics.TIMED}
+
+    lab = scenarios.find("engage-300nm/lab")
+    assert lab.seed == 0
+    first = pi_metrics(lab)
+    assert pi_metrics(lab) == first                    # bit for bit from the same seed
+    other = dataclasses.replace(lab, seed=1)
+    kw = scenarios.plant_kwargs(other)
+    assert kw["probe"]["seed"] == kw["stage"]["seed"] == "1"
+    seeded = pi_metrics(other)
+    assert seeded["error_rms_m"] != first["error_rms_m"]
+    kw["stage"] = {"seed": "0"}                       # the probe's seed alone is not all
+    assert pi_metrics(other, kw)["error_rms_m"] not in (first["error_rms_m"],
+                                                        seeded["error_rms_m"])
+    # the lab's noise and converters set an error floor far above the ideal plant's
+    # rounding floor (a fraction of a pm on this flat)
+    ideal = pi_metrics(scenarios.find("engage-300nm"))
+    assert first["error_rms_m"] > 10 * ideal["error_rms_m"]

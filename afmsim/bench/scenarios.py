@@ -80,7 +80,7 @@ class Scenario:
     start_gap_m: float = 300e-9
     cse_height_m: float = 82.5e-9
     cse_width_m: float = 1.5e-6
-    seed: int = 0                 # the plant's noise seed (the probe's `seed`)
+    seed: int = 0                 # every noise's seed: the probe's and the stage's `seed`
     hidden: bool = False
     version: int = VERSION
     description: str = ""
@@ -110,30 +110,26 @@ class Scenario:
 
 def check_available(sc: Scenario) -> None:
     """Refuse (ValueError, one line) an instrument or fidelity this plant lacks: the
-    presets ("lab") and the averaged probe come with afmsim.instrument and Plant's
-    `fidelity`, which this installation may not have yet."""
+    averaged probe comes with Plant's `fidelity`, which this installation may not have
+    yet (the instruments are afmsim.instrument's presets)."""
     if sc.instrument not in INSTRUMENTS:
         raise ValueError(f"scenario {sc.name}: instrument {sc.instrument!r} is not one of "
                          f"{', '.join(INSTRUMENTS)}")
     if sc.fidelity not in FIDELITIES:
         raise ValueError(f"scenario {sc.name}: fidelity {sc.fidelity!r} is not one of "
                          f"{', '.join(FIDELITIES)}")
-    if sc.instrument != "ideal":
-        try:
-            import afmsim.instrument  # noqa: F401
-        except ImportError:
-            raise ValueError(f"scenario {sc.name}: instrument {sc.instrument!r} needs "
-                             "afmsim.instrument, which this afmsim does not have yet") from None
     if sc.fidelity != "full" and "fidelity" not in inspect.signature(Plant).parameters:
         raise ValueError(f"scenario {sc.name}: fidelity {sc.fidelity!r} needs "
                          "Plant(fidelity=...), which this afmsim does not have yet")
 
 
 def plant_kwargs(sc: Scenario) -> dict:
-    """Plant's keywords for the scenario: the sample, the probe's seed, and instrument
-    and fidelity where they are not the defaults (checked by check_available)."""
+    """Plant's keywords for the scenario: the sample, its seed as the probe's and the
+    stage's (the stage's wins over the instrument's stage_seed), and instrument and
+    fidelity where they are not the defaults (checked by check_available)."""
     check_available(sc)
-    kw: dict = {"sample": sc.sample.build(), "probe": {"seed": str(sc.seed)}}
+    kw: dict = {"sample": sc.sample.build(), "probe": {"seed": str(sc.seed)},
+                "stage": {"seed": str(sc.seed)}}
     if sc.instrument != "ideal":
         kw["instrument"] = sc.instrument
     if sc.fidelity != "full":
