@@ -179,6 +179,13 @@ def design_for_scan(plant: Plant, cfg: ScanConfig, **kwargs) -> StageDesign:
     closed loop of the scan (identify_scan_loop: the stage, the probe's amplitude
     response and the demodulator) unless nb is given; the PI's margins on that loop are
     added to the design's notes."""
+    return design_and_scan_loop(plant, cfg, **kwargs)[0]
+
+
+def design_and_scan_loop(plant: Plant, cfg: ScanConfig, **kwargs
+                         ) -> tuple[StageDesign, sysid.FrequencyResponse]:
+    """design_for_scan's design and the scan loop it identified (identify_scan_loop with
+    the design's PI), for a caller that needs both without identifying it again."""
     d = design_for_stage(plant, **kwargs)
     fr = identify_scan_loop(plant, cfg, d)
     pi = control.pi_filter(d.kp, d.ki, d.g.dt).frequency_response(fr.f_hz)
@@ -190,4 +197,4 @@ def design_for_scan(plant: Plant, cfg: ScanConfig, **kwargs) -> StageDesign:
              f"{pm:.1f} deg", f"stage-only reading: {d.nb_reading.describe()}"]
     nb = kwargs.get("nb")
     return replace(d, nb=reading.nb if nb is None else nb, nb_reading=reading,
-                   notes=d.notes + notes)
+                   notes=d.notes + notes), fr

@@ -151,6 +151,11 @@ def test_hinf_is_stable_on_the_identified_loop_and_the_result_file(short, tmp_pa
     assert suite.table([got]).count("\n") == 3
     # the PI + RC's sufficient condition (Eq. 1) on the identified scan loop
     assert 0 < controllers.reference("pirc", s).design["rc_max_regeneration_scan_loop"] < 1
+    # the setup's scan loop is the one the design read its nb and margins off (not
+    # identified again): the PI's margins on it are those of the design's notes
+    pm = metrics.margins(controllers.reference("pi", s), s.scan_loop)
+    assert (f"gain margin {pm['gain_margin']:.3g}, phase margin {pm['phase_margin_deg']:.1f} "
+            "deg") in " ".join(s.design.notes)
 
 
 def test_command_line_lists_and_refuses(capsys, tmp_path):

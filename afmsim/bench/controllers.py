@@ -21,7 +21,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from afmsim import control, sysid
-from afmsim.design import StageDesign, design_for_scan, identify_scan_loop
+from afmsim.design import StageDesign, design_and_scan_loop
 from afmsim.plant import Plant
 from afmsim.raster import ScanConfig, operating_point
 
@@ -37,8 +37,8 @@ class Setup:
     """What a controller is designed from, per scenario: the plant, the raster, the
     ticks per line n, the amplitude setpoint a_set_m and engage height z0_m (m), the
     output limits u_min_m, u_max_m (the stage's travel as u = z0 - z), the PI + RC
-    design of afmsim scan (design_for_scan) and the identified scan loop (u to the
-    lock-in amplitude, afmsim.design.identify_scan_loop)."""
+    design of afmsim scan and the scan loop it identified (u to the lock-in amplitude:
+    afmsim.design.design_and_scan_loop)."""
 
     plant: Plant
     cfg: ScanConfig
@@ -57,9 +57,8 @@ def setup(plant: Plant, cfg: ScanConfig, identify: bool = True) -> Setup:
     own runs, with no margins, and the reference ones cannot be designed)."""
     n, a_set, z0 = operating_point(plant, cfg)
     lo, hi = plant.travel_m["stage_z"]
-    d = design_for_scan(plant, cfg) if identify else None
-    return Setup(plant, cfg, n, a_set, z0, z0 - hi, z0 - lo, d,
-                 identify_scan_loop(plant, cfg, d) if identify else None)
+    d, loop = design_and_scan_loop(plant, cfg) if identify else (None, None)
+    return Setup(plant, cfg, n, a_set, z0, z0 - hi, z0 - lo, d, loop)
 
 
 class PIRCController:
