@@ -259,3 +259,32 @@ def test_a_lab_scenario_comes_back_from_its_seed_and_the_seed_reaches_every_nois
     # rounding floor (a fraction of a pm on this flat)
     ideal = pi_metrics(scenarios.find("engage-300nm"))
     assert first["error_rms_m"] > 10 * ideal["error_rms_m"]
+
+
+def test_ctrl_c_during_the_suite_writes_the_table_of_the_runs_kept(capsys, tmp_path,
+                                                                    monkeypatch):
+    """The suite interrupted after one run: results.md tables that run (not an older
+    result left in the folder), and one line says so; exit status 130."""
+    import os
+    import types
+
+    sc = scenarios.find("grating-21um-s")
+    res = suite.result(sc, "pi", Integral(), _synthetic(), types.SimpleNamespace(scan_loop=None),
+                       0.0)
+    old = suite.write_result(tmp_path, dict(res, controller={"name": "older", "design": {}}))
+    os.utime(old, (1e9, 1e9))  # written by an earlier run
+
+    def one_then_ctrl_c(scs, names, out, *a, **k):
+        suite.write_result(out, res, _synthetic())
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(suite, "run_suite", one_then_ctrl_c)
+    assert cli.main(["bench", "--instrument", "ideal", "--controllers", "pi",
+                     "--out", str(tmp_path)]) == 130
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("afmsim:")]
+    assert len(err) == 1 and "1 finished runs' results" in err[0]
+    assert str(tmp_path / "results.md") in err[0]
+    table = (tmp_path / "results.md").read_text()
+    assert suite.table([res]).splitlines()[2] in table  # the run's row, as the suite's
+    assert "older" not in table and "interrupted" in table
+

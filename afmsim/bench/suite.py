@@ -83,9 +83,11 @@ def write_result(out: Path, res: dict, r: run.Run | None = None) -> Path:
     d = out / folder_name(res["scenario"]["name"])
     d.mkdir(parents=True, exist_ok=True)
     path = d / f"{res['controller']['name']}.json"
-    path.write_text(json.dumps(res, indent=1))
     if r is not None:
         r.save(d / f"{res['controller']['name']}.npz")
+    part = path.with_suffix(".json.part")  # renamed whole: Ctrl-C leaves no half file
+    part.write_text(json.dumps(res, indent=1))
+    part.replace(path)
     return path
 
 
@@ -165,9 +167,10 @@ def run_suite(scs: list[Scenario], names: list[str], out: Path, workers: int = 2
     return allres
 
 
-def load_results(out: Path) -> list[dict]:
-    """Every result file under out."""
-    return [json.loads(p.read_text()) for p in sorted(out.glob("*/*.json"))]
+def load_results(out: Path, since: float | None = None) -> list[dict]:
+    """Every result file under out (since: those written at or after that time.time())."""
+    return [json.loads(p.read_text()) for p in sorted(out.glob("*/*.json"))
+            if since is None or p.stat().st_mtime >= since]
 
 
 def _cell(v, scale: float) -> str:

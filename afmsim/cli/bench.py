@@ -60,12 +60,19 @@ def _scenario_set(args: argparse.Namespace) -> list:
 
 
 def _note_kept(out: Path, since: float) -> None:
-    """What an interrupted run kept: the result files it wrote (since: its start, s)."""
+    """What an interrupted run kept: the result files it wrote (since: its start, s),
+    and their table in results.md (the figure is left out: it would keep Ctrl-C waiting)."""
+    from afmsim.bench import suite
     from afmsim.cli import common
 
-    done = sum(1 for p in out.glob("*/*.json") if p.stat().st_mtime >= since)
-    common.kept.append(f"{done} finished runs' results (JSON and .npz) in {out}" if done
-                       else f"no run had finished (nothing written in {out})")
+    done = suite.load_results(out, since)
+    if not done:
+        common.kept.append(f"no run had finished (nothing written in {out})")
+        return
+    (out / "results.md").write_text(suite.table(done) + f"\ninterrupted: the {len(done)} "
+                                    "runs that had finished\n")
+    common.kept.append(f"{len(done)} finished runs' results (JSON and .npz) and their table "
+                       f"{out / 'results.md'}")
 
 
 def _run_one(args: argparse.Namespace, sc, names: list[str], out: Path) -> list[dict]:
