@@ -2,7 +2,7 @@
 scans and images, scan --compare), one kind of pool for all three: spawned, not forked,
 since the parent may hold threads (rerun's) that a fork would copy in whatever state they
 are in; and deaf to Ctrl-C from birth, so that the parent alone decides what an
-interruption keeps."""
+interruption keeps. A Dask cluster instead (tune's and bench's --scheduler): dask_client."""
 
 from __future__ import annotations
 
@@ -32,6 +32,22 @@ def spawn_pool(workers: int, initializer: Callable | None = None,
         return CONTEXT.Pool(workers, initializer=initializer, initargs=initargs)
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def dask_client(scheduler: str, timeout_s: float = 10.0):
+    """A dask.distributed Client of the scheduler at that address (tcp://host:port);
+    ValueError in one line where Dask is missing (naming the extra that installs it)
+    or no scheduler answers within timeout_s."""
+    try:
+        from dask.distributed import Client
+    except ImportError:
+        raise ValueError("a Dask scheduler needs the cluster extra: pip install "
+                         "'afmsim[cluster]'") from None
+    try:
+        return Client(scheduler, timeout=timeout_s)
+    except (OSError, TimeoutError) as e:
+        raise ValueError(f"no Dask scheduler answers at {scheduler} (waited "
+                         f"{timeout_s:g} s: {e})") from None
 
 
 def with_warnings(fn: Callable[[], T]) -> tuple[T, list[tuple[str, type]]]:

@@ -93,29 +93,11 @@ def check_lines(lines: int) -> None:
                          "acts from the second line on, so one line cannot tell advances apart")
 
 
-def _dask_client():
-    """dask.distributed's Client, or a clear error naming the extra that installs it."""
-    try:
-        from dask.distributed import Client
-    except ImportError:
-        raise ValueError("a Dask scheduler needs the cluster extra: pip install "
-                         "'afmsim[cluster]'") from None
-    return Client
-
-
-def _connect(scheduler: str, timeout_s: float):
-    try:
-        return _dask_client()(scheduler, timeout=timeout_s)
-    except (OSError, TimeoutError) as e:
-        raise ValueError(f"no Dask scheduler answers at {scheduler} (waited "
-                         f"{timeout_s:g} s: {e})") from None
-
-
 def check_scheduler(scheduler: str | None, timeout_s: float = 10.0) -> None:
     """A Dask scheduler's address that answers (None: local processes, nothing to check),
     checked before any work: Dask installed, and a client connects and closes."""
     if scheduler:
-        _connect(scheduler, timeout_s).close()
+        parallel.dask_client(scheduler, timeout_s).close()
 
 
 class _Runner:
@@ -130,7 +112,7 @@ class _Runner:
 
     def __enter__(self) -> _Runner:
         if self.scheduler:
-            self._client = _connect(self.scheduler, self.timeout_s)
+            self._client = parallel.dask_client(self.scheduler, self.timeout_s)
         else:  # spawned, deaf to Ctrl-C: the parent stops the search and keeps the results
             self._pool = parallel.spawn_pool(self.workers)
         return self

@@ -288,3 +288,40 @@ def test_ctrl_c_during_the_suite_writes_the_table_of_the_runs_kept(capsys, tmp_p
     assert suite.table([res]).splitlines()[2] in table  # the run's row, as the suite's
     assert "older" not in table and "interrupted" in table
 
+
+def test_the_suite_on_a_dask_cluster_writes_what_its_workers_return(capsys, tmp_path,
+                                                                    monkeypatch):
+    """--scheduler: the scenarios go to the cluster's workers, which write nothing (their
+    disk is not ours) and return each result with its run; this process writes them
+    (a failed run's record too). The scenario's work is stood in for (the suite's
+    plumbing is under test; run_scenario's numbers are the local path's)."""
+    import types
+
+    distributed = pytest.importorskip("dask.distributed")
+    calls = []
+
+    def stand_in(sc, names, out, progress=None, s=None, runs=None):
+        calls.append((sc.name, out))
+        ok = suite.result(sc, "pi", Integral(), _synthetic(),
+                          types.SimpleNamespace(scan_loop=None), 0.0)
+        lost = suite.failed(sc, "runaway", Runaway(), "beyond the travel", 0.0)
+        runs += [(ok, _synthetic()), (lost, None)]
+        return [ok, lost]
+
+    monkeypatch.setattr(suite, "run_scenario", stand_in)
+    with distributed.LocalCluster(n_workers=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        assert cli.main(["bench", "--instrument", "ideal", "--controllers", "pi",
+                         "--scheduler", cluster.scheduler_address,
+                         "--out", str(tmp_path)]) == 0
+    ideal = [s.name for s in scenarios.public() if s.instrument == "ideal"]
+    assert sorted(calls) == sorted((n, None) for n in ideal)  # out None: written here
+    for n in ideal:
+        d = tmp_path / suite.folder_name(n)
+        assert sorted(p.name for p in d.iterdir()) == ["pi.json", "pi.npz", "runaway.json"]
+    out = capsys.readouterr().out
+    assert f"on the Dask cluster at {cluster.scheduler_address}" in out
+    for argv in (["--scenario", "rough"], ["--workers", "3"]):
+        assert cli.main(["bench", "--scheduler", "tcp://127.0.0.1:1", *argv,
+                         "--out", str(tmp_path / "none")]) == 2
+        assert "--scheduler" in capsys.readouterr().err

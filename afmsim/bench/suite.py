@@ -1,7 +1,7 @@
 """Running the benchmark: one scenario with several controllers (the design made once),
 the results as one JSON per run, the suite over scenarios in spawned processes
-(afmsim.parallel) with each result written as it comes, and the comparison: a
-Markdown table and a figure, and the reference table of docs/bench.md.
+(afmsim.parallel) or on a Dask cluster, with each result written as it comes, and the
+comparison: a Markdown table and a figure, and the reference table of docs/bench.md.
 
 A result file (RESULT_SCHEMA) holds: scenario {name, version, hash, spec},
 controller {name, design}, afmsim_version, path (python, gymnasium or fmu), metrics
@@ -13,12 +13,13 @@ finish (no engage, a command beyond the travel, a diverged probe) has empty metr
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import math
 import os
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict
 from importlib.metadata import version
 from pathlib import Path
@@ -93,10 +94,11 @@ def write_result(out: Path, res: dict, r: run.Run | None = None) -> Path:
 
 def run_scenario(sc: Scenario, names: Iterable[str], out: Path | None = None,
                  progress: Callable[[int], None] | None = None,
-                 s: controllers.Setup | None = None) -> list[dict]:
+                 s: controllers.Setup | None = None,
+                 runs: list | None = None) -> list[dict]:
     """Every named controller on the scenario (one design and scan-loop identification
     for all: s, made here unless given), each result written into out (if given) as
-    soon as it is done."""
+    soon as it is done, and (runs: a list) appended to runs as (result, Run or None)."""
     if s is None:
         s = controllers.setup(scenarios.build_plant(sc), sc.scan_config())
     results = []
@@ -114,6 +116,8 @@ def run_scenario(sc: Scenario, names: Iterable[str], out: Path | None = None,
             res = result(sc, name, ctrl, r, s, time.perf_counter() - t0)
         if out is not None:
             write_result(out, res, r)
+        if runs is not None:
+            runs.append((res, r))
         results.append(res)
     return results
 
@@ -127,43 +131,70 @@ def failed(sc: Scenario, name: str, ctrl, why: str, wall_s: float) -> dict:
             "failed": why, "wall_s": wall_s}
 
 
-def _task(args: tuple) -> tuple[str, list[dict], list]:
+def _task(args: tuple) -> tuple[str, list, list]:
+    """A scenario in a worker: its results written into out, or (out None: a cluster's
+    worker, whose disk is not the caller's) returned with their runs for the caller to
+    write; the (result, Run) pairs, and the warnings caught."""
     sc, names, out = args
     from afmsim import parallel
 
-    res, caught = parallel.with_warnings(lambda: run_scenario(sc, names, out))
-    return sc.name, res, caught
+    runs: list = []
+    _, caught = parallel.with_warnings(lambda: run_scenario(sc, names, out, runs=runs))
+    return sc.name, runs if out is None else [(res, None) for res, _ in runs], caught
 
 
-def run_suite(scs: list[Scenario], names: list[str], out: Path, workers: int = 2,
-              on_done: Callable[[str, list[dict]], None] | None = None) -> list[dict]:
-    """The scenarios in `workers` spawned processes, each writing its results into out
-    as it finishes them; on_done(name, results) in the parent after each scenario."""
+def _completed(scs: list[Scenario], names: list[str], out: Path, workers: int,
+               scheduler: str | None) -> Iterator[tuple[str, list, list]]:
+    """_task's answers as the scenarios finish: here (workers 1), on spawned processes,
+    or on the Dask cluster at scheduler; an interruption stops the work not finished."""
     from afmsim import parallel
 
-    allres: list[dict] = []
+    if scheduler:
+        from dask.distributed import as_completed
+
+        client = parallel.dask_client(scheduler)
+        futures = client.map(_task, [(sc, list(names), None) for sc in scs], pure=False)
+        try:
+            for fut in as_completed(futures):
+                yield fut.result()
+        finally:
+            client.cancel(futures)
+            client.close()
+        return
     tasks = [(sc, list(names), out) for sc in scs]
     if workers <= 1:
-        for t in tasks:
-            name, res, caught = _task(t)
-            parallel.warn_again(caught)
-            allres += res
-            if on_done:
-                on_done(name, res)
-        return allres
+        yield from map(_task, tasks)
+        return
     pool = parallel.spawn_pool(min(workers, len(tasks)))
     try:
-        for name, res, caught in pool.imap_unordered(_task, tasks):
-            parallel.warn_again(caught)
-            allres += res
-            if on_done:
-                on_done(name, res)
+        yield from pool.imap_unordered(_task, tasks)
         pool.close()
     except BaseException:
         pool.terminate()
         raise
     finally:
         pool.join()
+
+
+def run_suite(scs: list[Scenario], names: list[str], out: Path, workers: int = 2,
+              on_done: Callable[[str, list[dict]], None] | None = None,
+              scheduler: str | None = None) -> list[dict]:
+    """The scenarios in `workers` spawned processes, each writing its results into out
+    as it finishes them, or (scheduler: a Dask scheduler's address, tcp://host:port) on
+    that cluster's workers, whose results and runs this process writes as each scenario
+    comes back; on_done(name, results) in the parent after each scenario."""
+    from afmsim import parallel
+
+    allres: list[dict] = []
+    with contextlib.closing(_completed(scs, names, out, workers, scheduler)) as done:
+        for name, runs, caught in done:
+            parallel.warn_again(caught)
+            for res, r in runs if scheduler else ():  # a cluster's worker's: written here
+                write_result(out, res, r)
+            res = [res for res, _ in runs]
+            allres += res
+            if on_done:
+                on_done(name, res)
     return allres
 
 

@@ -149,7 +149,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         _print_list(args.hidden)
         return 0
     names = _controllers(args.controllers)
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers {args.workers} must be >= 1")
     if args.path != "python":
         if args.scenario is None:
@@ -158,7 +158,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
             raise ValueError(f"--path {args.path} runs the reference pi and pirc (afmsim's "
                              "controller, as a policy or its FMU); others run through "
                              "--path python or their own code (afmsim.bench.run)")
+    if args.scheduler is not None and args.scenario is not None:
+        raise ValueError("--scheduler runs the suite on a Dask cluster; --scenario runs one "
+                         "scenario here")
+    if args.scheduler is not None and args.workers is not None:
+        raise ValueError("--workers sets the local processes; with --scheduler the "
+                         "cluster's workers run the suite")
+    workers = 2 if args.workers is None else args.workers
     # refused before any folder is made or any work done
+    if args.scheduler is not None:
+        from afmsim.tune import check_scheduler
+
+        check_scheduler(args.scheduler)
     if args.docs:
         suite.check_docs(Path(args.docs))
     if args.scenario is not None:
@@ -174,14 +185,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
         t0, started = time.perf_counter(), int(time.time())
         try:
             with common.Progress(len(scs), "bench", "scenarios") as bar:
-                results = suite.run_suite(scs, names, out, args.workers,
+                results = suite.run_suite(scs, names, out, workers,
                                           lambda name, res: (bar.set_postfix(done=name),
-                                                             bar.update(1)))
+                                                             bar.update(1)), args.scheduler)
         except KeyboardInterrupt:  # each run's JSON was written as it finished
             _note_kept(out, started)
             raise
+        where = (f"the Dask cluster at {args.scheduler}" if args.scheduler
+                 else f"{workers} processes")
         note = (f"{len(scs)} scenarios x {len(names)} controllers in "
-                f"{time.perf_counter() - t0:.0f} s on {args.workers} processes")
+                f"{time.perf_counter() - t0:.0f} s on {where}")
     _write_comparison(results, out, args.docs, note)
     return 0
 
@@ -203,7 +216,12 @@ def add_parsers(sub) -> None:
                    help="how the controller runs: python (an object), gym (a Gymnasium "
                         "policy) or fmu (the controller FMU against the plant FMU); gym "
                         "and fmu with --scenario and pi or pirc")
-    b.add_argument("--workers", type=int, default=2, help="processes of the suite (default 2)")
+    b.add_argument("--workers", type=int, default=None,
+                   help="processes of the suite (default 2)")
+    b.add_argument("--scheduler", default=None,
+                   help="run the suite on the Dask distributed scheduler at this address "
+                        "(e.g. tcp://host:8786; extra afmsim[cluster]) instead of --workers "
+                        "local processes; the results are written here")
     b.add_argument("--out", default="afmsim-out/bench",
                    help="output folder (default afmsim-out/bench)")
     b.add_argument("--docs", default=None, metavar="FILE",
