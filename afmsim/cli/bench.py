@@ -121,6 +121,13 @@ def _write_comparison(results: list[dict], out: Path, docs: str | None,
         if "failed" in r:
             print(f"afmsim: note: {r['controller']['name']} did not finish "
                   f"{r['scenario']['name']}: {r['failed']}", file=sys.stderr)
+    noisy = sorted({r["scenario"]["spec"]["instrument"] for r in results
+                    if r["scenario"]["spec"]["instrument"] != "ideal" and "failed" not in r})
+    if noisy:  # docs/bench.md: the identified loop carries the instrument's noise and tones
+        print(f"afmsim: note: the {', '.join(noisy)} rows' GM and PM (and the PI + RC's max "
+              "R) are read off a scan loop identified through that instrument's noise and "
+              "floor vibration: the identification's, not the loop's (docs/bench.md)",
+              file=sys.stderr)
     text = suite.table(results) + (f"\n{note}\n" if note else "")
     (out / "results.md").write_text(text)
     suite.figure(results, out / "comparison.png")
