@@ -151,6 +151,11 @@ def test_hinf_is_stable_on_the_identified_loop_and_the_result_file(short, tmp_pa
     assert suite.table([got]).count("\n") == 3
     # the PI + RC's sufficient condition (Eq. 1) on the identified scan loop
     assert 0 < controllers.reference("pirc", s).design["rc_max_regeneration_scan_loop"] < 1
+    # the setup's scan loop is the one the design read its nb and margins off (not
+    # identified again): the PI's margins on it are those of the design's notes
+    pm = metrics.margins(controllers.reference("pi", s), s.scan_loop)
+    assert (f"gain margin {pm['gain_margin']:.3g}, phase margin {pm['phase_margin_deg']:.1f} "
+            "deg") in " ".join(s.design.notes)
 
 
 def test_command_line_lists_and_refuses(capsys, tmp_path):
@@ -215,16 +220,108 @@ def test_a_controller_of_ones_own_by_module_and_function(capsys):
     assert err.count("\n") == 1 and "cannot load nothing from test_bench" in err
 
 
-def test_lab_and_averaged_are_refused_until_they_exist(capsys):
-    import importlib.util
+def test_averaged_is_refused_until_it_exists():
     import inspect
 
-    if importlib.util.find_spec("afmsim.instrument") is None:
-        assert cli.main(["bench", "--scenario", "rough/lab"]) == 2
-        assert "needs afmsim.instrument" in capsys.readouterr().err
     sc = dataclasses.replace(scenarios.find("rough"), fidelity="averaged")
     from afmsim.plant import Plant
 
     if "fidelity" not in inspect.signature(Plant).parameters:
         with pytest.raises(ValueError, match="needs Plant.fidelity"):
             scenarios.plant_kwargs(sc)
+
+
+def test_a_lab_scenario_comes_back_from_its_seed_and_the_seed_reaches_every_noise(short):
+    """The lab instrument's run, one 1 um line after the engage, with the PI of the short
+    setup's design (designed once: the seed's effect is the plant's, not the design's)."""
+    from afmsim.plant import Plant
+
+    def pi_metrics(sc, kw=None) -> dict:
+        plant = Plant(**(kw or scenarios.plant_kwargs(sc)))
+        s = dataclasses.replace(controllers.setup(plant, sc.scan_config(), identify=False),
+                                design=short[1].design, scan_loop=short[1].scan_loop)
+        m = metrics.compute(run.run_python(sc, s, controllers.reference("pi", s)))
+        return {k: v for k, v in m.items() if k not in metrics.TIMED}
+
+    lab = scenarios.find("engage-300nm/lab")
+    assert lab.seed == 0
+    first = pi_metrics(lab)
+    assert pi_metrics(lab) == first                    # bit for bit from the same seed
+    other = dataclasses.replace(lab, seed=1)
+    kw = scenarios.plant_kwargs(other)
+    assert kw["probe"]["seed"] == kw["stage"]["seed"] == "1"
+    seeded = pi_metrics(other)
+    assert seeded["error_rms_m"] != first["error_rms_m"]
+    kw["stage"] = {"seed": "0"}                       # the probe's seed alone is not all
+    assert pi_metrics(other, kw)["error_rms_m"] not in (first["error_rms_m"],
+                                                        seeded["error_rms_m"])
+    # the lab's noise and converters set an error floor far above the ideal plant's
+    # rounding floor (a fraction of a pm on this flat)
+    ideal = pi_metrics(scenarios.find("engage-300nm"))
+    assert first["error_rms_m"] > 10 * ideal["error_rms_m"]
+
+
+def test_ctrl_c_during_the_suite_writes_the_table_of_the_runs_kept(capsys, tmp_path,
+                                                                    monkeypatch):
+    """The suite interrupted after one run: results.md tables that run (not an older
+    result left in the folder), and one line says so; exit status 130."""
+    import os
+    import types
+
+    sc = scenarios.find("grating-21um-s")
+    res = suite.result(sc, "pi", Integral(), _synthetic(), types.SimpleNamespace(scan_loop=None),
+                       0.0)
+    old = suite.write_result(tmp_path, dict(res, controller={"name": "older", "design": {}}))
+    os.utime(old, (1e9, 1e9))  # written by an earlier run
+
+    def one_then_ctrl_c(scs, names, out, *a, **k):
+        suite.write_result(out, res, _synthetic())
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(suite, "run_suite", one_then_ctrl_c)
+    assert cli.main(["bench", "--instrument", "ideal", "--controllers", "pi",
+                     "--out", str(tmp_path)]) == 130
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("afmsim:")]
+    assert len(err) == 1 and "1 finished runs' results" in err[0]
+    assert str(tmp_path / "results.md") in err[0]
+    table = (tmp_path / "results.md").read_text()
+    assert suite.table([res]).splitlines()[2] in table  # the run's row, as the suite's
+    assert "older" not in table and "interrupted" in table
+
+
+def test_the_suite_on_a_dask_cluster_writes_what_its_workers_return(capsys, tmp_path,
+                                                                    monkeypatch):
+    """--scheduler: the scenarios go to the cluster's workers, which write nothing (their
+    disk is not ours) and return each result with its run; this process writes them
+    (a failed run's record too). The scenario's work is stood in for (the suite's
+    plumbing is under test; run_scenario's numbers are the local path's)."""
+    import types
+
+    distributed = pytest.importorskip("dask.distributed")
+    calls = []
+
+    def stand_in(sc, names, out, progress=None, s=None, runs=None):
+        calls.append((sc.name, out))
+        ok = suite.result(sc, "pi", Integral(), _synthetic(),
+                          types.SimpleNamespace(scan_loop=None), 0.0)
+        lost = suite.failed(sc, "runaway", Runaway(), "beyond the travel", 0.0)
+        runs += [(ok, _synthetic()), (lost, None)]
+        return [ok, lost]
+
+    monkeypatch.setattr(suite, "run_scenario", stand_in)
+    with distributed.LocalCluster(n_workers=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        assert cli.main(["bench", "--instrument", "ideal", "--controllers", "pi",
+                         "--scheduler", cluster.scheduler_address,
+                         "--out", str(tmp_path)]) == 0
+    ideal = [s.name for s in scenarios.public() if s.instrument == "ideal"]
+    assert sorted(calls) == sorted((n, None) for n in ideal)  # out None: written here
+    for n in ideal:
+        d = tmp_path / suite.folder_name(n)
+        assert sorted(p.name for p in d.iterdir()) == ["pi.json", "pi.npz", "runaway.json"]
+    out = capsys.readouterr().out
+    assert f"on the Dask cluster at {cluster.scheduler_address}" in out
+    for argv in (["--scenario", "rough"], ["--workers", "3"]):
+        assert cli.main(["bench", "--scheduler", "tcp://127.0.0.1:1", *argv,
+                         "--out", str(tmp_path / "none")]) == 2
+        assert "--scheduler" in capsys.readouterr().err
