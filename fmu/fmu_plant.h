@@ -8,33 +8,41 @@
 
 #include "afm_fmu.h"
 #include "afm_plant.h"
+#include "afm_probe_params.h"
 
 /* value references */
 enum {
   VR_TIME = 0,
   /* inputs */
   VR_Z = 1, VR_X = 2, VR_Y = 3, VR_DRIVE = 4,
-  /* outputs: the sensors stage_z, scanner_x, scanner_y, then the probe's 13 */
-  VR_STAGE_Z = 10, VR_XPOS, VR_YPOS, VR_AMP, VR_PHASE, VR_RMS, VR_DEFL, VR_VEL, VR_GAP,
-  VR_FORCE, VR_MEAN_F, VR_PEAK_F, VR_MIN_GAP, VR_INDENT, VR_EDIS, VR_SURFACE,
-  VR_OUT_END,
-  /* Float64 parameters (probe config keys, see kKeys) */
+  /* outputs: VR_STAGE_Z + the field of the plant core's measurement row (afm_plant.h,
+   * afmsim_measurement: the stage and scanner sensors, then the probe's outputs) */
+  VR_STAGE_Z = 10,
+  VR_OUT_END = VR_STAGE_Z + AFM_PLANT_NMEAS,
+  /* Float64 parameters: VR_PAR0 + the row of the probe's parameter table
+   * (afm_probe_params.h) for each NUMBER row but free_amplitude (the drive input) */
   VR_PAR0 = 100,
-  VR_FORCE_MODEL = 200, VR_SAMPLE = 201, VR_SEED = 202, VR_TIP_SHAPE = 203,
+  VR_SAMPLE = 201, VR_SEED = 202,
+  /* String parameters: VR_STR0 + the row of each CHOICE row but mode (the FMU runs the
+   * fast mode: the reference mode's joint is built in Python) */
+  VR_STR0 = 300,
 };
 
-/* probe config keys of the Float64 parameters, in vr order from VR_PAR0 */
-#define NPAR 14
+/* the rows of the probe's parameter table, and whether row i is a Float64 parameter */
+#define NPAR AFM_PROBE_NPARAM
+int afm_fmu_is_parameter(int i) __attribute__((visibility("hidden")));
+int afm_fmu_is_choice(int i) __attribute__((visibility("hidden")));
+/* the longest choice a String parameter holds, with its terminator */
+#define AFM_CHOICE_LEN 32
 /* (hidden: tables of this library, not symbols for the host process) */
-extern const char* const kKeys[NPAR] __attribute__((visibility("hidden")));
 /* the actuators, joints and sensors of z, x, y */
 extern const char* const kAxes[3] __attribute__((visibility("hidden")));
 
 typedef struct {
-  double par[NPAR];
-  char force_model[16];
+  double par[NPAR];       /* by table row; 0 where the MJCF leaves the row to the plugin */
+  unsigned char given[NPAR];  /* whether the MJCF sets the row */
+  char choice[NPAR][AFM_CHOICE_LEN];  /* CHOICE rows: the MJCF's, or the first choice */
   char sample[16];
-  char tip_shape[16];
   int seed;
   double in[4];           /* z, x, y commands, drive amplitude */
 } settings;
@@ -53,7 +61,6 @@ struct afm_model {
   long long nstep;        /* MuJoCo steps since initialization */
   double start_time, timestep;
   double drive_applied;   /* drive amplitude in the plugin state */
-  double k_cfg, q_cfg;    /* the compiled cantilever k and Q */
   afm_plant_layout layout;  /* the plant core's (afm_plant.h), as afmsim.Plant's */
   double row[1 + AFM_PLANT_NMEAS];  /* the last tick's measurement row */
   int nstate;

@@ -23,7 +23,6 @@ from fmpy.fmi2 import FMU2Slave
 from fmpy.fmi3 import FMU3Slave
 from fmpy.validation import validate_fmu
 
-from afmsim import _native
 from afmsim import fmu as afmfmu
 from afmsim.design import design_for_scan
 from afmsim.parameters import PROBE_KEYS
@@ -162,12 +161,12 @@ def test_start_values_are_the_models(fmus):
     md = read_model_description(str(fmus["plant", "3.0"]))
     start = {v.name: v.start for v in md.modelVariables}
     plant = Plant()
-    assert float(start["f0_hz"]) == float(plant.config["f0"])
+    assert float(start["f0"]) == float(plant.config["f0"])
     assert float(start["q"]) == float(plant.config["q"])
     assert float(start["drive_amplitude_m"]) == float(plant.config["free_amplitude"])
     assert start["force_model"] == plant.config["force_model"]
     assert start["tip_shape"] == plant.config["tip_shape"] == "cone"
-    assert float(start["cone_half_angle_rad"]) == float(plant.config["cone_half_angle"])
+    assert float(start["cone_half_angle"]) == float(plant.config["cone_half_angle"])
     z = next(v for v in md.modelVariables if v.name == "z_command_m")
     assert (float(z.min), float(z.max)) == plant.travel_m["stage_z"]
     cmd = read_model_description(str(fmus["controller", "2.0"]))
@@ -413,14 +412,14 @@ def test_parameters_take_effect(fmus):
     h_f = flat.get("surface_height_m")[0] - flat.get("stage_z_m")[0]
     assert h_g - h_f == pytest.approx(82.5e-9, rel=1e-6)
     stiff = Instance(fmus["plant", "2.0"], "s")
-    stiff.init(z_command_m=Z_TAP, k_n_per_m=84.0)
+    stiff.init(z_command_m=Z_TAP, k=84.0)
     assert stiff.run(0, 20)[-1, 1] != python_open_loop(20)[-1, 1]
     for x in (grating, flat, stiff):
         x.free()
 
 
-@pytest.mark.parametrize("tip", [{"tip_shape": "sphere"}, {"cone_half_angle_rad": 0.2},
-                                 {"tip_shape": "cone", "cone_half_angle_rad": 0.6}])
+@pytest.mark.parametrize("tip", [{"tip_shape": "sphere"}, {"cone_half_angle": 0.2},
+                                 {"tip_shape": "cone", "cone_half_angle": 0.6}])
 def test_tip_parameters_match_the_python_plant(fmus, tip):
     """10 nm off a line's edge the cone's flank raises the surface under the apex: the
     FMU's tip parameters give the Python plant's surface there, bit for bit."""
@@ -431,8 +430,8 @@ def test_tip_parameters_match_the_python_plant(fmus, tip):
     got = f.get("surface_height_m")[0] - f.get("stage_z_m")[0]
     f.free()
     probe = {"tip_shape": tip.get("tip_shape", "cone")}
-    if "cone_half_angle_rad" in tip:
-        probe["cone_half_angle"] = tip["cone_half_angle_rad"]
+    if "cone_half_angle" in tip:
+        probe["cone_half_angle"] = tip["cone_half_angle"]
     plant = Plant(probe=probe)
     plant.reset(5e-6, x, 0.0)
     m = plant.step(5e-6, x, 0.0)
@@ -463,7 +462,6 @@ def test_mujoco_error_becomes_a_status(tmp_path):
     """The guard around every MuJoCo call: a mju_error inside it returns AFM_ERROR with
     the message, restores the host's handlers, and the process goes on to build and
     step a plant (tests/c/guard_test.c, compiled against the package's FMU binaries)."""
-    import mujoco
 
     cc = shutil.which("cc") or shutil.which("gcc")
     assert cc, "a C compiler is needed (the package build needs one too)"
@@ -548,16 +546,10 @@ def _plant_offsets() -> dict[str, int]:
     mjSTATE_INTEGRATION, whose plugin states come last) of slots a tampered state
     would use to write out of bounds."""
     plant = Plant()
-    m = plant.model
-    n = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)
-    plugins = 72 + 8 * (n - mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_PLUGIN))
-    servo = int(m.actuator_plugin[m.actuator("stage_z").id])
-    probe = int(m.sensor_plugin[m.sensor("probe").id])
-    scalars = plugins + 8 * (int(m.plugin_stateadr[probe]) + 2 * plant.nmodes)
-    return {"servo ring index": plugins + 8 * (int(m.plugin_stateadr[servo]) + 2),
-            "burst counter": scalars + 8 * _native.state_slot("burst_count"),
-            "step in the servo period": scalars + 8 * _native.state_slot("step"),
-            "modal coordinate": plugins + 8 * int(m.plugin_stateadr[probe])}
+    return {"servo ring index": 72 + 8 * (plant.state_index("servo") + 2),
+            "burst counter": 72 + 8 * plant.state_index("burst_count"),
+            "step in the servo period": 72 + 8 * plant.state_index("step"),
+            "modal coordinate": 72 + 8 * plant.state_index("modal")}
 
 
 @pytest.mark.parametrize("fmi", afmfmu.FMI_VERSIONS)
@@ -603,12 +595,8 @@ def test_plant_set_state_refuses_a_tampered_state():
     plant.reset(Z_TAP)
     plant.step(Z_TAP)
     good = plant.get_state()
-    m = plant.model
-    n = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)
-    base = n - mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_PLUGIN)
-    servo = int(m.actuator_plugin[m.actuator("stage_z").id])
     bad = good.copy()
-    bad[base + int(m.plugin_stateadr[servo]) + 2] = 2e9
+    bad[plant.state_index("servo") + 2] = 2e9  # its ring index
     with pytest.raises(ValueError, match="ring index"):
         plant.set_state(bad)
     np.testing.assert_array_equal(plant.get_state(), good)  # kept its state

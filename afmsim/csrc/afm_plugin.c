@@ -27,7 +27,8 @@ static const char* kAttributes[] = {AFM_PROBE_PARAMS(AFM_PARAM_ATTRIBUTE)};
 #define NATTR ((int)(sizeof(kAttributes) / sizeof(kAttributes[0])))
 
 /* ------------------------------------------------------------------------ */
-/* kinematics of slide-only chains, from qpos/qvel (valid inside `advance`)  */
+/* kinematics of slide-only chains, from qpos/qvel (valid inside `advance`); d NULL:
+ * every joint at rest (qpos0), the only pose known before mjData's qpos is set (init) */
 
 static void chain_point(const mjModel* m, const mjData* d, int body, const mjtNum local[3],
                         const mjtNum lquat[4], mjtNum pos[3], mjtNum* zdot, mjtNum quat[4]) {
@@ -40,7 +41,7 @@ static void chain_point(const mjModel* m, const mjData* d, int body, const mjtNu
     mju_addTo3(p, tmp);
     mju_mulQuat(tq, q, m->body_quat + 4 * b);
     mju_copy4(q, tq);
-    for (int j = m->body_jntadr[b]; j < m->body_jntadr[b] + m->body_jntnum[b]; j++) {
+    for (int j = m->body_jntadr[b]; d && j < m->body_jntadr[b] + m->body_jntnum[b]; j++) {
       mjtNum axis[3];
       mju_rotVecQuat(axis, m->jnt_axis + 3 * j, q);
       int qa = m->jnt_qposadr[j];
@@ -109,10 +110,10 @@ static int afm_init(const mjModel* m, mjData* d, int inst) {
   afm_data* a = (afm_data*)malloc(sizeof(afm_data));
   if (!a) return -1;
   if (afm_probe_parse(m, inst, a)) { free(a); return -1; }
-  /* heightfield frame must have a vertical z axis */
+  /* heightfield frame must have a vertical z axis (slide joints do not turn it) */
   mjtNum gq[4], zax[3], ez[3] = {0, 0, 1}, pos[3];
-  chain_point(m, d, a->sample_body, m->geom_pos + 3 * a->geom, m->geom_quat + 4 * a->geom, pos,
-              NULL, gq);
+  chain_point(m, NULL, a->sample_body, m->geom_pos + 3 * a->geom, m->geom_quat + 4 * a->geom,
+              pos, NULL, gq);
   mju_rotVecQuat(zax, ez, gq);
   a->inst.origin_x = pos[0];  /* the scanner at rest: its bow and coupling are 0 there */
   a->inst.origin_y = pos[1];
