@@ -79,6 +79,17 @@ class Instrument:
     # what it is and where each value comes from
     name: str = "custom"
     sources: Mapping[str, str] = field(default_factory=dict, compare=False)
+    file: str = field(default="", compare=False)  # the JSON file it was read from
+
+    @property
+    def is_ideal(self) -> bool:
+        """Whether it sets nothing (every value the ideal's: the model as it is)."""
+        return not (self.attributes(PROBE) or self.attributes(STAGE))
+
+    @property
+    def label(self) -> str:
+        """What summaries and recordings call it: the preset's name, or the file."""
+        return self.file or self.name
 
     def __post_init__(self) -> None:
         for f in value_fields():
@@ -122,7 +133,7 @@ class Instrument:
 
     def describe(self) -> list[str]:
         """One line a value: field, value, unit, what it is and its source."""
-        lines = [f"instrument: {self.name}"]
+        lines = [f"instrument: {self.name}" + (f" ({self.file})" if self.file else "")]
         for f in value_fields():
             v = getattr(self, f.name)
             shown = " ".join(f"{x:g}" for x in v) if isinstance(v, tuple) else (
@@ -266,4 +277,5 @@ def load(name_or_path: str | Path | Instrument | None) -> Instrument:
         raise ValueError(f"instrument file {key}: sources must be an object of field: source")
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
               if k in known}
-    return Instrument(name=str(data.get("name", key)), sources=dict(sources), **values)
+    return Instrument(name=str(data.get("name", path.stem)), sources=dict(sources), file=key,
+                      **values)

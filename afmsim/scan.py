@@ -120,7 +120,7 @@ def _keep_interrupted(folder: Path, cfg: ScanConfig, engage: dict, lines_done: i
         done = {k: v[:lines_done] for k, v in traces.items()}
         summary |= {"cse": cse, **_force_figures(done, plant, a_set, cfg)[0]}
     (folder / "summary.json").write_text(json.dumps(
-        {"config": asdict(cfg), "instrument": plant.instrument.name, "summary": summary,
+        {"config": asdict(cfg), "instrument": plant.instrument.label, "summary": summary,
          "engage": engage}, indent=2, default=float))
     if lines_done:
         write_gwy(folder / "images.gwy", cfg, trace, retrace,
@@ -296,7 +296,7 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     result = ScanResult(cfg, {k_: np.asarray(v) for k_, v in trace.items()},
                         {k_: np.asarray(v) for k_, v in retrace.items()},
                         {k_: v.copy() for k_, v in sig.items()}, summary, engage,
-                        {"instrument": plant.instrument.name,
+                        {"instrument": plant.instrument.label,
                          "ticks_per_line": n, "servo_period_s": T, "kp": ctrl.kp,
                          "ki": ctrl.ki, "nq": design.nq, "nb": design.nb})
     if out is not None:

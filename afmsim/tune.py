@@ -313,8 +313,8 @@ def tune(design: StageDesign, cfg: ScanConfig, nq_range: tuple[int, int] | None 
     probe = dict(probe or {})
     header = {"scan": cfg_dict, "design": design.as_dict(), "probe": probe}
     inst = load_instrument(instrument)
-    if inst.name != "ideal":  # (a results file of the ideal instrument keeps its header)
-        header["instrument"] = inst.name
+    if not inst.is_ideal:  # (a results file of the ideal instrument keeps its header)
+        header["instrument"] = inst.label
     store = Store(results, header)
     with _Runner(workers, scheduler) as runner:
         search = _Search(store, runner, (cfg_dict, design, model, probe, inst), progress)

@@ -58,7 +58,7 @@ def test_detector_noise_white_floor(plant_cls):
 def test_detector_noise_one_over_f_corner(plant_cls):
     """With a corner fc the PSD is density^2 (1 + fc / f): 1/f below fc, white above. The
     corner fitted to the bands' excess over the white floor (weighted least squares) is fc
-    within 5 sigma of the fit and the 1/f shaping's ripple (0.2 dB, 4.7 %: afm_instrument.c);
+    within 5 sigma of the fit and the 1/f shaping's ripple (0.25 dB, 5.9 %: afm_instrument.c);
     each band within its own 5 sigma and the ripple."""
     d, fc = 1e-13, 5e3
     _, z = _burst(plant_cls, 2**20, detector_noise_density=d, detector_noise_corner=fc)
@@ -66,13 +66,13 @@ def test_detector_noise_one_over_f_corner(plant_cls):
     num = den = 0.0
     for f, p, rel in _bands(z, 32, list(zip(edges[:-1], edges[1:], strict=True))):
         want, m = np.mean(1 + fc / f), np.mean(1 / f)
-        ripple = 0.047 * (want - 1) / want
+        ripple = 0.059 * (want - 1) / want
         assert abs(p / d**2 / want - 1) < 5 * rel + ripple, (f[0], p / d**2, want, rel)
         w = 1 / (rel * want) ** 2  # the band's excess p / d^2 - 1 has std rel * want
         num += w * (p / d**2 - 1) * m
         den += w * m * m
     fit, sigma = num / den, 1 / math.sqrt(den)
-    assert abs(fit / fc - 1) < 5 * sigma / fc + 0.047, (fit, sigma)
+    assert abs(fit / fc - 1) < 5 * sigma / fc + 0.059, (fit, sigma)
 
 
 def test_detector_noise_spares_the_motion_and_the_thermal_stream(plant_cls):
@@ -384,6 +384,7 @@ def test_instrument_file_round_trip_and_refusals(tmp_path):
                                 "sources": {"detector_noise_density_m_rthz": "measured"}}))
     inst = instrument.load(good)
     assert inst.name == "bench" and inst.detector_noise_density_m_rthz == 2e-13
+    assert inst.label == str(good) and not inst.is_ideal and instrument.IDEAL.is_ideal
     assert inst.attributes(instrument.PROBE) == {"detector_noise_density": "2e-13",
                                                  "floor_vibration_amplitudes": "1e-10",
                                                  "floor_vibration_frequencies": "50.0"}

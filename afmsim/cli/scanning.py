@@ -192,7 +192,7 @@ def _recorded_scan(plant, cfg, design, out, rrd, spawn: bool, options: dict, pro
     a_free = plant.probe_constants.free_amplitude_m
     recorder = ScanRecorder(rrd, {"scan": options | {"command": "scan"},
                                   "probe": dict(plant.config),
-                                  "instrument": plant.instrument.name,
+                                  "instrument": plant.instrument.label,
                                   "tip": plant.tip_description},
                             height_range_m=2.5 * cfg.step_height_m, force_range_n=(0.0, 50e-9),
                             error_range_m=(-0.3 * a_free, 0.3 * a_free), spawn=spawn,
@@ -518,7 +518,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from afmsim.tune import check_workers
 
     check_workers(args.workers)  # before the folder is made
-    if common.instrument(args).name != "ideal":
+    if not common.instrument(args).is_ideal:
         raise ValueError(f"--instrument {args.instrument}: reproduce runs the ideal "
                          "instrument only so far (its ideal and lab columns are to come)")
     mode = reproduce.FULL if args.full else reproduce.QUICK

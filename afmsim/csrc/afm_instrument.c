@@ -8,9 +8,9 @@
 #define M_PI 3.14159265358979323846
 #endif
 
-/* sections a decade: r = sqrt(10) between poles, each zero half-way (in log) to the next
- * pole, so that the cascade falls 10 dB a decade on average (ripple 0.16 dB) */
-#define SECTIONS_PER_DECADE 2.0
+/* sections a decade: r = 10 between poles, each zero half-way (in log) to the next pole,
+ * so that the cascade falls 10 dB a decade on average (ripple 0.25 dB) */
+#define SECTIONS_PER_DECADE 1.0
 
 int afm_detector_state_size(double density, double corner) {
   if (!(density > 0.0)) return 0;

@@ -9,13 +9,17 @@
 
 #include "afm_physics.h"
 
-/* the 1/f part: a cascade of first-order shelves, 2 a decade over 7 decades */
-#define AFM_DET_SECTIONS 14
+/* the 1/f part: a cascade of first-order shelves, 1 a decade over 7 decades (2 a decade
+ * cost 62 instructions a sample more, for a ripple of 0.16 dB instead of 0.25) */
+#define AFM_DET_SECTIONS 7
+/* the detector's normals are drawn this many samples at a time (one by one they cost 101
+ * instructions each, 64 at a time 42) */
+#define AFM_DET_BATCH 64
 /* the 1/f cascade's flat top, relative to the white floor: it shapes this fraction of the
  * white power, so that 1/f reaches 100 corners before it flattens into the white */
 #define AFM_DET_PINK_TOP 0.01
 /* the corner at most this fraction of the demodulators' sample rate (the cascade's top
- * zero, 75 corners, then stays below a fifth of it) */
+ * zero, 56 corners, then stays below a seventh of it) */
 #define AFM_DET_MAX_CORNER_RATIO (1.0 / 400.0)
 /* the detector's state: the counter of its normals, then the cascade's last input and
  * each section's last output */
@@ -46,12 +50,15 @@ int afm_detector_state_size(double density, double corner);
 
 /* The detector for a one-sided density (m/sqrt(Hz)) and a 1/f corner (Hz, 0: white
  * only) sampled every dt (s), seeded from seed: its PSD is density^2 (1 + corner / f)
- * from about 1e-5 corner up (within 0.2 dB; flat below). */
+ * from about 2e-5 corner up (within 0.25 dB; flat below). */
 void afm_detector_design(afm_instrument* in, double density, double corner, double dt,
                          uint64_t seed);
 
-/* One sample of the detector's noise (m); st its state (afm_detector_state_size). */
-static inline double afm_detector_sample(const afm_instrument* in, double* st);
+/* One sample of the detector's noise (m) from its standard normals w (1, or 2 with the
+ * 1/f part: afm_detector_normals); st its state (afm_detector_state_size), st[0] the
+ * counter of the normals drawn, which the caller keeps. */
+static inline double afm_detector_sample(const afm_instrument* in, double* st,
+                                         const double* w);
 
 /* The ADC's reading of a value v in [0, range): its nearest code's value. */
 static inline double afm_adc(const afm_instrument* in, double v) {
@@ -69,11 +76,8 @@ double afm_instrument_height(const afm_instrument* in, double t, double u, doubl
 
 /* ------------------------------------------------------------------------ */
 
-static inline double afm_detector_sample(const afm_instrument* in, double* st) {
-  uint64_t ctr = (uint64_t)st[0];
-  double w[2];
-  afm_normal_fill(in->det_seed, &ctr, in->det_pink ? 2 : 1, w);
-  st[0] = (double)ctr;
+static inline double afm_detector_sample(const afm_instrument* in, double* st,
+                                         const double* w) {
   double n = in->det_white * w[0];
   if (in->det_pink) {
     /* st[1 + k]: section k's last input (section k - 1's last output) */

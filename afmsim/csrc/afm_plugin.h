@@ -200,6 +200,11 @@ typedef struct {
   long pos;      /* where the next one goes: count mod the ring's length */
   mjtNum* burst;
   double det[AFM_DET_STATE_PINK];  /* the detector's state */
+  /* its normals, drawn in batches of at most the step's samples left (det_left), so
+   * that the counter stored at the step's end counts the normals used */
+  double nrm[2 * AFM_DET_BATCH];
+  int nrm_pos, nrm_len;
+  long det_left;
 } afm_demod;
 
 static inline void demod_load(const afm_data* a, mjtNum* st, afm_demod* dm) {
@@ -209,6 +214,8 @@ static inline void demod_load(const afm_data* a, mjtNum* st, afm_demod* dm) {
   dm->burst = a->burst_n ? st + a->burst_adr : NULL;
   dm->pos = a->burst_n ? (long)dm->count % a->burst_n : 0;
   if (a->det_n) memcpy(dm->det, st + a->det_adr, sizeof(double) * a->det_n);
+  dm->nrm_pos = dm->nrm_len = 0;
+  dm->det_left = a->ncoarse;  /* one sample a coarse interval */
 }
 
 static inline void demod_store(const afm_data* a, mjtNum* st, const afm_demod* dm) {
@@ -218,11 +225,30 @@ static inline void demod_store(const afm_data* a, mjtNum* st, const afm_demod* d
   if (a->det_n) memcpy(st + a->det_adr, dm->det, sizeof(double) * a->det_n);
 }
 
+/* one sample of the detector's noise: its normals from the batch, refilled with those of
+ * the step's samples left (at least one: the same stream in any case) */
+static inline double detector_noise(const afm_data* a, afm_demod* dm) {
+  const int k = a->inst.det_pink ? 2 : 1;
+  if (dm->nrm_pos == dm->nrm_len) {
+    long m = dm->det_left < AFM_DET_BATCH ? dm->det_left : AFM_DET_BATCH;
+    if (m < 1) m = 1;
+    uint64_t ctr = (uint64_t)dm->det[0];
+    afm_normal_fill(a->inst.det_seed, &ctr, (int)(k * m), dm->nrm);
+    dm->det[0] = (double)ctr;
+    dm->nrm_pos = 0;
+    dm->nrm_len = (int)(k * m);
+  }
+  dm->det_left--;
+  const double* w = dm->nrm + dm->nrm_pos;
+  dm->nrm_pos += k;
+  return afm_detector_sample(&a->inst, dm->det, w);
+}
+
 /* one sample of the deflection z at drive phase (c, sn) through the detector (its noise
  * floor) and the demodulators */
 static inline void demodulate(const afm_data* a, afm_demod* dm, double z, double c,
                               double sn) {
-  if (a->inst.det_on) z += afm_detector_sample(&a->inst, dm->det);
+  if (a->inst.det_on) z += detector_noise(a, dm);
   afm_lowpass_step(dm->li, a->lockin_order, a->alpha_lockin, z * c);
   afm_lowpass_step(dm->li + a->lockin_order, a->lockin_order, a->alpha_lockin, z * sn);
   afm_lowpass_step(dm->rms, a->rms_order, a->alpha_rms, z * z);
