@@ -15,6 +15,7 @@ import errno
 import functools
 import math
 import numbers
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -207,8 +208,9 @@ class Plant:
             self.model = spec.compile()
         except Exception as e:
             msg = str(e)
-            if "afmsim." in msg:  # the plugin's own words say what is wrong
-                msg = msg[msg.index("afmsim."):]
+            own = re.search(r"afmsim\.\w+: ", msg)  # the plugin's own words say what is wrong
+            if own:  # (not MuJoCo's naming of a plugin, "for plugin afmsim.stage_servo")
+                msg = msg[own.start():]
             lines = list(dict.fromkeys(ln.strip() for ln in msg.splitlines() if ln.strip()))
             msg = lines[0] if lines and lines[0].startswith("afmsim.") else "; ".join(lines)
             raise ValueError(f"cannot build the plant from {path}: {msg}") from None
