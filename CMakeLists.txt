@@ -39,6 +39,7 @@ function(afmsim_probe_library target)
   add_library(${target} SHARED afmsim/csrc/afm_physics.c afmsim/csrc/afm_heightfield.c
               afmsim/csrc/afm_noise.c afmsim/csrc/afm_instrument.c afmsim/csrc/afm_plugin.c
               afmsim/csrc/afm_probe_config.c afmsim/csrc/afm_fast.c afmsim/csrc/afm_servo.c
+              afmsim/csrc/afm_piezo.c
               afmsim/csrc/afm_plant.c afmsim/csrc/afm_loop.c)
   target_include_directories(${target} PRIVATE "${MUJOCO_DIR}/include" afmsim/csrc)
   target_link_libraries(${target} PRIVATE "${MUJOCO_LIBRARY}" m)
@@ -82,7 +83,7 @@ foreach(model plant controller)
     NO_SONAME TRUE PREFIX "" LIBRARY_OUTPUT_DIRECTORY "${CMAKE_BINARY_DIR}/fmu"
     BUILD_WITH_INSTALL_RPATH TRUE INSTALL_RPATH "$ORIGIN")
 endforeach()
-target_sources(afmsim_plant PRIVATE fmu/fmu_plant_vars.c)
+target_sources(afmsim_plant PRIVATE fmu/fmu_plant_vars.c fmu/fmu_plant_params.c)
 target_include_directories(afmsim_plant PRIVATE "${MUJOCO_DIR}/include")
 target_link_libraries(afmsim_plant PRIVATE afmsim_probe_fmu "${MUJOCO_LIBRARY}" m ${CMAKE_DL_LIBS})
 target_sources(afmsim_controller PRIVATE afmsim/csrc/afm_control.c)

@@ -34,7 +34,7 @@ UNITS = {
     "J": {"kg": 1, "m": 2, "s": -2}, "m/s": {"m": 1, "s": -1}, "Hz": {"s": -1},
     "Pa": {"kg": 1, "m": -1, "s": -2}, "N/m": {"kg": 1, "s": -2}, "K": {"K": 1},
     "Pa s": {"kg": 1, "m": -1, "s": -1}, "1/s": {"s": -1}, "J/m^2": {"kg": 1, "s": -2},
-    "1/m": {"m": -1},
+    "1/m": {"m": -1}, "N/(m s)": {"kg": 1, "s": -3},
     # FMI's base-unit exponents are integers: a noise density's sqrt(Hz) has none
     "m/sqrt(Hz)": None,
 }

@@ -19,31 +19,32 @@ enum {
    * afmsim_measurement: the stage and scanner sensors, then the probe's outputs) */
   VR_STAGE_Z = 10,
   VR_OUT_END = VR_STAGE_Z + AFM_PLANT_NMEAS,
-  /* Float64 parameters: VR_PAR0 + the row of the probe's parameter table
-   * (afm_probe_params.h) for each NUMBER row but free_amplitude (the drive input) */
-  VR_PAR0 = 100,
-  VR_SAMPLE = 201, VR_SEED = 202,
-  /* String parameters: VR_STR0 + the row of each CHOICE row but mode (the FMU runs the
-   * fast mode: the reference mode's joint is built in Python) */
-  VR_STR0 = 300,
+  VR_SAMPLE = 201,
+  /* the plugins' parameters (fmu_plant_params.c): VR_TABLE0 + AFM_TABLE_ROWS x the table
+   * (AFM_TABLE_*) + the row */
+  VR_TABLE0 = 1000,
 };
 
-/* the rows of the probe's parameter table, and whether row i is a Float64 parameter */
-#define NPAR AFM_PROBE_NPARAM
-int afm_fmu_is_parameter(int i) __attribute__((visibility("hidden")));
-int afm_fmu_is_choice(int i) __attribute__((visibility("hidden")));
+/* the plugins' parameter tables the FMU exposes, and the rows each may have at most */
+enum { AFM_TABLE_PROBE = 0, AFM_TABLE_SERVO = 1, AFM_NTABLE = 2 };
+#define AFM_TABLE_ROWS 64
 /* the longest choice a String parameter holds, with its terminator */
 #define AFM_CHOICE_LEN 32
+
+/* one parameter's value: a number (Float64, Int32) or a choice, and whether the MJCF
+ * sets it */
+typedef struct {
+  double num;
+  char text[AFM_CHOICE_LEN];
+  unsigned char given;
+} afm_param_value;
 /* (hidden: tables of this library, not symbols for the host process) */
 /* the actuators, joints and sensors of z, x, y */
 extern const char* const kAxes[3] __attribute__((visibility("hidden")));
 
 typedef struct {
-  double par[NPAR];       /* by table row; 0 where the MJCF leaves the row to the plugin */
-  unsigned char given[NPAR];  /* whether the MJCF sets the row */
-  char choice[NPAR][AFM_CHOICE_LEN];  /* CHOICE rows: the MJCF's, or the first choice */
+  afm_param_value par[AFM_NTABLE][AFM_TABLE_ROWS];  /* by table and row */
   char sample[16];
-  int seed;
   double in[4];           /* z, x, y commands, drive amplitude */
 } settings;
 
@@ -67,5 +68,21 @@ struct afm_model {
 };
 
 #define logf_(p, status, ...) afm_logf((p)->log, (p)->env, status, __VA_ARGS__)
+
+/* fmu_plant_params.c (hidden: functions of this library, not symbols for the host) */
+#define AFM_HIDDEN __attribute__((visibility("hidden")))
+/* the row the FMU exposes as row i of table t, or NULL; the row of a value reference */
+AFM_HIDDEN const afm_probe_param_row* afm_param_row(int t, int i);
+AFM_HIDDEN const afm_probe_param_row* afm_param_of(unsigned vr, int* t, int* i);
+/* the parameters' variables into out (room for AFM_NTABLE x AFM_TABLE_ROWS); their count */
+AFM_HIDDEN int afm_param_vars(afm_var* out);
+/* whether every table's rows fit AFM_TABLE_ROWS */
+AFM_HIDDEN int afm_param_tables_fit(void);
+/* the start values from the compiled MJCF into p->defaults; the rows set into *xml
+ * (replaced; NULL and AFM_ERROR where it cannot) */
+AFM_HIDDEN int afm_param_read(afm_model* p, const mjModel* m);
+AFM_HIDDEN int afm_param_xml(afm_model* p, char** xml);
+AFM_HIDDEN char* afm_xml_set_config(const char* xml, const char* instance, const char* key,
+                                    const char* value);
 
 #endif  /* AFMSIM_FMU_PLANT_H_ */

@@ -364,9 +364,6 @@ def test_lab_probe_side_reaches_the_probe(plant_cls):
     assert abs(m.surface_height_m - m0.surface_height_m - want) < 2e-10  # + drift, tones
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="the stage's attributes (sensor_noise_density, ...) are refused until "
-                          "wt-stage's afm_servo.c lands (issue 32); remove this mark then")
 def test_lab_builds_with_its_stage_side(plant_cls):
     plant = plant_cls(instrument="lab")
     for attr, text in instrument.LAB.attributes(instrument.STAGE).items():

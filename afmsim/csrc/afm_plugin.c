@@ -27,8 +27,7 @@ static const char* kAttributes[] = {AFM_PROBE_PARAMS(AFM_PARAM_ATTRIBUTE)};
 #define NATTR ((int)(sizeof(kAttributes) / sizeof(kAttributes[0])))
 
 /* ------------------------------------------------------------------------ */
-/* kinematics of slide-only chains, from qpos/qvel (valid inside `advance`); d NULL:
- * every joint at rest (qpos0), the only pose known before mjData's qpos is set (init) */
+/* kinematics of slide-only chains, from qpos/qvel (valid inside `advance`; d = NULL: at qpos0) */
 
 static void chain_point(const mjModel* m, const mjData* d, int body, const mjtNum local[3],
                         const mjtNum lquat[4], mjtNum pos[3], mjtNum* zdot, mjtNum quat[4]) {
@@ -112,6 +111,7 @@ static int afm_init(const mjModel* m, mjData* d, int inst) {
   if (afm_probe_parse(m, inst, a)) { free(a); return -1; }
   /* heightfield frame must have a vertical z axis (slide joints do not turn it) */
   mjtNum gq[4], zax[3], ez[3] = {0, 0, 1}, pos[3];
+  /* with the joints at qpos0 (d = NULL: d->qpos is not yet set when MuJoCo makes the data) */
   chain_point(m, NULL, a->sample_body, m->geom_pos + 3 * a->geom, m->geom_quat + 4 * a->geom,
               pos, NULL, gq);
   mju_rotVecQuat(zax, ez, gq);
@@ -349,10 +349,7 @@ int afmsim_probe_nsensor(void) { return AFM_NSENSOR; }
 
 /* The parameter table (afm_probe_params.h) for hosts: row i, or NULL past its end. */
 const afm_probe_param_row* afmsim_probe_param(int i) {
-#define AFM_PARAM_ROW(name, unit, kind, lo, lo_open, hi, hi_open, choices, doc) \
-  {#name, unit, AFM_PARAM_##kind, lo, hi, lo_open, hi_open, #lo, #hi, choices, doc},
   static const afm_probe_param_row rows[] = {AFM_PROBE_PARAMS(AFM_PARAM_ROW)};
-#undef AFM_PARAM_ROW
   return (i >= 0 && i < (int)(sizeof(rows) / sizeof(rows[0]))) ? &rows[i] : NULL;
 }
 

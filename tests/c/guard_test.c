@@ -6,6 +6,7 @@
 #include "../../fmu/afm_fmu_common.c"
 #include "../../fmu/fmu_plant.c"
 #include "../../fmu/fmu_plant_vars.c"
+#include "../../fmu/fmu_plant_params.c"
 #include "afm_plugin.h"
 
 static char logged[2048];
