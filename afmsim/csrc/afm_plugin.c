@@ -113,7 +113,7 @@ static int afm_init(const mjModel* m, mjData* d, int inst) {
     free(a);
     return -1;
   }
-  /* heightfield frame must have a vertical z axis */
+  /* heightfield frame must have a vertical z axis (slide joints do not turn it) */
   mjtNum gq[4], zax[3], ez[3] = {0, 0, 1}, pos[3];
   /* with the joints at qpos0 (d = NULL: d->qpos is not yet set when MuJoCo makes the data) */
   chain_point(m, NULL, a->sample_body, m->geom_pos + 3 * a->geom, m->geom_quat + 4 * a->geom,
