@@ -26,7 +26,7 @@ from gymnasium import spaces
 from afmsim import samples
 from afmsim.design import StageDesign, design_for_stage
 from afmsim.plant import Plant
-from afmsim.raster import ScanConfig, engage_probe, line_path, line_y, operating_point
+from afmsim.raster import ScanConfig, engage_probe, line_path, line_y_path, operating_point
 from afmsim.samples import HeightMap
 
 ENV_ID = "afmsim/ZScan-v0"
@@ -110,7 +110,8 @@ class ZScanEnv(gym.Env):
         self._tick = 0
         self._x = line_path(self.config, self.n)
         cfg = self.config
-        self._y = np.array([line_y(cfg, i) for i in range(cfg.lines)])  # the scan's own
+        # the scan's own slow axis: y of each tick of each line
+        self._y = np.array([line_y_path(cfg, i, self.n) for i in range(cfg.lines)])
 
     # ------------------------------------------------------------------ plants
     def _plant(self, sample: str | HeightMap) -> Plant:
@@ -144,7 +145,7 @@ class ZScanEnv(gym.Env):
         lo, hi = p.travel_m["stage_z"]
         self.controller = d.controller(self.n, False, self.z0_m - hi, self.z0_m - lo)
         m, self.engage = engage_probe(p, self.controller, cfg, self.setpoint_m, self.z0_m,
-                                 -self._x[0], -self._y[0])
+                                 -self._x[0], -self._y[0, 0])
         self._tick = 0
         self._last = m
         self._z = float(self.engage["z_m"])
@@ -157,7 +158,7 @@ class ZScanEnv(gym.Env):
             raise RuntimeError("the episode has ended: call reset()")
         z = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
         line, i = divmod(self._tick, self.n)
-        m = self.plant.step(z, -self._x[i], -self._y[line])
+        m = self.plant.step(z, -self._x[i], -self._y[line, i])
         self._tick += 1
         self._last, self._z = m, z
         e = self.setpoint_m - m.lockin_amplitude_m
@@ -172,7 +173,7 @@ class ZScanEnv(gym.Env):
         """After the last tick: its error, phase, z command and scan position."""
         line, i = divmod(max(self._tick - 1, 0), self.n)
         return np.array([self.setpoint_m - m.lockin_amplitude_m, m.lockin_phase_rad, z,
-                         self._x[i], self._y[line]], dtype=np.float64)
+                         self._x[i], self._y[line, i]], dtype=np.float64)
 
     def _info(self, m) -> dict[str, Any]:
         return {"tick": self._tick, "line": self._tick // self.n, "time_s": m.time_s,

@@ -18,6 +18,13 @@ import numpy as np
 from afmsim import control
 from afmsim.plant import Plant
 
+#: how the slow axis (y) reaches the next line: "retrace" at constant speed during the
+#: retrace (the trace at the line's y, as most instruments), "continuous" at constant
+#: speed over the whole line (trace and retrace each half a pitch), "step" in the first
+#: servo tick of the next trace (a jump of a whole pitch: the tip crashes on a sample
+#: that varies along y; kept to compare with)
+SLOW_AXIS_MODES = ("retrace", "continuous", "step")
+
 
 @dataclass(frozen=True)
 class ScanConfig:
@@ -38,6 +45,7 @@ class ScanConfig:
     step_height_m: float = 82.5e-9  # for the CSE (Eq. 11)
     step_width_m: float = 1.5e-6
     indentation_limit_ratio: float = 0.5  # the contact-law guard: peak indentation / R
+    slow_axis: str = "retrace"      # how y moves to the next line: SLOW_AXIS_MODES
 
     def ticks_per_line(self, servo_period_s: float) -> int:
         """Servo ticks of one line, trace and retrace (the RC's period)."""
@@ -52,6 +60,9 @@ class ScanConfig:
         if not (math.isfinite(self.indentation_limit_ratio) and self.indentation_limit_ratio > 0):
             raise ValueError(f"indentation_limit_ratio {self.indentation_limit_ratio!r} must be "
                              "> 0 (of the tip radius)")
+        if self.slow_axis not in SLOW_AXIS_MODES:
+            raise ValueError(f"slow_axis {self.slow_axis!r} must be one of "
+                             f"{', '.join(SLOW_AXIS_MODES)}")
         if self.lines < 1 or self.pixels < 2:
             raise ValueError(f"lines={self.lines} must be >= 1 and pixels={self.pixels} >= 2")
         if not (self.size_m > 0 and self.height_m >= 0):
@@ -103,6 +114,21 @@ def line_y(cfg: ScanConfig, line: int) -> float:
     else:
         y = line * step + lo
     return y + cfg.center_m[1]
+
+
+def line_y_path(cfg: ScanConfig, line: int, n: int) -> np.ndarray:
+    """y (m) of the tip over the sample for the n ticks of line `line` (trace then
+    retrace), moved to the next line's y as cfg.slow_axis says; the last line, and a
+    scan without extent along y, hold their y (the same numbers as a constant y)."""
+    y0 = line_y(cfg, line)
+    y1 = line_y(cfg, line + 1) if line + 1 < cfg.lines else y0
+    if cfg.slow_axis == "step" or y1 == y0:
+        return np.full(n, y0)  # "step": the next line's first tick jumps to its y
+    if cfg.slow_axis == "continuous":
+        return y0 + (y1 - y0) * (np.arange(n) + 1.0) / n
+    half = n // 2
+    ramp = y0 + (y1 - y0) * (np.arange(n - half) + 1.0) / (n - half)
+    return np.concatenate([np.full(half, y0), ramp])
 
 
 def operating_point(plant: Plant, cfg: ScanConfig) -> tuple[int, float, float]:

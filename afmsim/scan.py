@@ -23,7 +23,7 @@ import numpy as np
 from afmsim import control, loop, metrics
 from afmsim.design import StageDesign, design_for_scan
 from afmsim.plant import Plant
-from afmsim.raster import ScanConfig, engage_probe, line_path, line_y, operating_point
+from afmsim.raster import ScanConfig, engage_probe, line_path, line_y, line_y_path, operating_point
 
 # isort: split
 # kept for compatibility (users' code): identify_scan_loop moved to afmsim.design, as did
@@ -169,11 +169,10 @@ def _image_arrays(cfg: ScanConfig, out: str | Path | None
 
 
 def _line_compiled(plant: Plant, ctrl: control.PIRC, a_set: float, z0: float, m,
-                   x_path: np.ndarray, yv: float, sig: dict[str, np.ndarray]):
+                   x_path: np.ndarray, y_path: np.ndarray, sig: dict[str, np.ndarray]):
     """One line in one call of afm_loop.c (the same numbers as _line_python), its tick
     signals into sig; returns the last measurement."""
-    run = loop.run_line(plant, ctrl, a_set, z0, m.lockin_amplitude_m, -x_path,
-                        np.full(x_path.size, -yv))
+    run = loop.run_line(plant, ctrl, a_set, z0, m.lockin_amplitude_m, -x_path, -y_path)
     sig["x_m"][:] = x_path
     sig["z_command_m"][:] = run.z_command_m
     sig["error_m"][:] = run.error_m
@@ -187,13 +186,13 @@ def _line_compiled(plant: Plant, ctrl: control.PIRC, a_set: float, z0: float, m,
 
 
 def _line_python(plant: Plant, ctrl: control.PIRC, a_set: float, z0: float, m,
-                 x_path: np.ndarray, yv: float, sig: dict[str, np.ndarray]):
+                 x_path: np.ndarray, y_path: np.ndarray, sig: dict[str, np.ndarray]):
     """One line, Python stepping the plant tick by tick (the reference), its tick
     signals into sig; returns the last measurement."""
     for i in range(x_path.size):
         e = a_set - m.lockin_amplitude_m
         z = z0 - ctrl.update(e)
-        m = plant.step(z, -x_path[i], -yv)
+        m = plant.step(z, -x_path[i], -y_path[i])
         sig["x_m"][i] = x_path[i]
         sig["z_command_m"][i] = z
         sig["stage_z_m"][i] = m.stage_z_m
@@ -271,7 +270,7 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     lines_done = 0
     try:
         for line in range(cfg.lines):
-            m = run_line(plant, ctrl, a_set, z0, m, x_path, line_y(cfg, line), sig)
+            m = run_line(plant, ctrl, a_set, z0, m, x_path, line_y_path(cfg, line, n), sig)
             abs_err_sum += float(np.sum(np.abs(sig["error_m"])))
             for k_, v in traces.items():
                 v.append(sig[k_].copy())

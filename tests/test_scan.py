@@ -187,3 +187,66 @@ def test_user_height_maps(tmp_path):
     np.save(tmp_path / "inf.npy", bad)
     with pytest.raises(ValueError, match="NaN or infinite"):
         load_height_map(tmp_path / "inf.npy", 10e-9)
+
+
+def test_slow_axis_paths():
+    """The slow axis: "retrace" holds the line's y over the trace and reaches the next
+    line's y at the retrace's end, "continuous" over the whole line, "step" jumps a
+    pitch in the next line's first tick; the first two never move y by more than a
+    pitch over the ticks they spread it over."""
+    from afmsim.raster import SLOW_AXIS_MODES, line_y, line_y_path
+
+    n = 101  # odd: the retrace has the one tick more
+    for mode in SLOW_AXIS_MODES:
+        cfg = ScanConfig(lines=3, height_m=2e-6, slow_axis=mode)
+        pitch = line_y(cfg, 1) - line_y(cfg, 0)
+        y = np.concatenate([line_y_path(cfg, i, n) for i in range(cfg.lines)])
+        largest = np.max(np.abs(np.diff(np.r_[line_y(cfg, 0), y])))
+        spread = {"retrace": n - n // 2, "continuous": n, "step": 1}[mode]
+        assert largest == pytest.approx(pitch / spread, rel=1e-9)
+        assert y[-1] == line_y(cfg, 2)  # the last line holds its y
+        for i in range(cfg.lines - 1):
+            line = y[i * n:(i + 1) * n]
+            assert line[-1] == pytest.approx(line_y(cfg, i + (mode != "step")), abs=1e-18)
+            if mode == "retrace":
+                assert np.all(line[:n // 2] == line_y(cfg, i))
+    with pytest.raises(ValueError, match="slow_axis 'jump'"):
+        ScanConfig(slow_axis="jump").validate(None)
+
+
+def _first_pixels(k_pixels, pixels, first, rest, line, sig, _images):
+    """on_line: the largest peak indentation of the trace's first k_pixels, and of the
+    rest of it, after line 0 (which follows the engage)."""
+    half = sig["x_m"].size // 2
+    k = k_pixels * half // pixels
+    if line:
+        first.append(sig["peak_indentation_m"][:k].max())
+        rest.append(sig["peak_indentation_m"][k:half].max())
+
+
+def test_first_pixels_of_a_trace_no_worse_than_the_rest(plant_design):
+    """On the 45 deg grating a step edge crosses the trace's start between lines 1 and
+    2 (0.2 um pitch): a slow axis that jumps the pitch in one tick drives the tip into
+    it (over 0.5 R = 3.5 nm of indentation there, several times the rest of the
+    traces), while y moved during the retrace leaves the first pixels of every trace
+    within the indentation of the other pixels."""
+    import functools
+    import warnings
+
+    from afmsim import Plant, metrics
+    from afmsim.samples import rotated_grating
+
+    plant = Plant(sample=rotated_grating())
+    worst = {}
+    for mode in ("step", "retrace"):
+        cfg = ScanConfig(size_m=1.5e-6, lines=4, height_m=0.6e-6, pixels=32, rc=False,
+                         center_m=(-0.4e-6, 0.0), slow_axis=mode)
+        first, rest = [], []
+        on_line = functools.partial(_first_pixels, 2, cfg.pixels, first, rest)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", metrics.ContactLawWarning)
+            scan(plant, cfg, design=plant_design[1], on_line=on_line)
+        worst[mode] = max(first), max(rest)
+    limit = 0.5 * plant.probe_constants.tip_radius_m
+    assert worst["step"][0] > max(limit, 2 * worst["step"][1]), worst
+    assert worst["retrace"][0] <= worst["retrace"][1] < limit, worst

@@ -118,6 +118,12 @@ def _check_scan_flags(args: argparse.Namespace) -> None:
         raise ValueError(f"--indentation-limit {limit:g} must be > 0 (of the tip radius)")
     if args.lines < 1:
         raise ValueError(f"--lines {args.lines} must be >= 1")
+    if hasattr(args, "slow_axis"):
+        from afmsim.raster import SLOW_AXIS_MODES
+
+        if args.slow_axis not in SLOW_AXIS_MODES:
+            raise ValueError(f"--slow-axis {args.slow_axis!r} must be one of "
+                             f"{', '.join(SLOW_AXIS_MODES)}")
     if args.pixels < 2:
         raise ValueError(f"--pixels {args.pixels} must be >= 2")
 
@@ -149,6 +155,8 @@ def _scan_config(args: argparse.Namespace, plant, **extra):
                          f"--pixels {args.pixels}: lower the speed or the pixel count")
     kw = {"indentation_limit_ratio": args.indentation_limit} if hasattr(
         args, "indentation_limit") else {}
+    if hasattr(args, "slow_axis"):
+        kw["slow_axis"] = args.slow_axis
     cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
                      speed_m_s=args.speed, height_m=height, setpoint=args.setpoint,
                      **kw, **extra)
@@ -572,6 +580,11 @@ def add_parsers(sub) -> None:
     sc.add_argument("--height", type=float, default=0.0,
                     help="extent along y, m (default 0: the same line)")
     sc.add_argument("--lines", type=int, default=4, help="number of lines (default 4)")
+    sc.add_argument("--slow-axis", default="retrace", metavar="MODE",
+                    help="how y reaches the next line: retrace (during the retrace, the "
+                         "default), continuous (over the whole line), or step (in one tick "
+                         "at the next trace's start: the tip crashes on a sample that varies "
+                         "along y)")
     sc.add_argument("--pixels", type=int, default=128, help="pixels per trace (default 128)")
     sc.add_argument("--setpoint", type=float, default=0.7,
                     help="amplitude setpoint, fraction of the free amplitude (default 0.7)")
