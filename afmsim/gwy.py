@@ -1,8 +1,12 @@
 """Gwyddion files (.gwy, Gwyddion's native format) through the gwyfile library.
 
 A scan's images are written as one file, one channel per image (trace and retrace),
-each with its physical size, offsets and SI units, and the scan's parameters as the
-channel's metadata. Gwyddion shows row 0 at the top (the largest y), so rows are
+each with its physical size, offsets and SI units, the scan's parameters as the
+channel's metadata (every value a string, typed as one: gwyfile would write a
+one-character value as a character code, which reads back as a number and cannot be
+saved again), its palette, its colour range where it has one (an error symmetric
+about 0) and `realsquare` set (pixels drawn at their physical aspect: a 32 x 128 image
+is not a 4:1 strip). Gwyddion shows row 0 at the top (the largest y), so rows are
 stored from +y down; read_channel turns them back (row 0 at -y, afmsim's order).
 """
 
@@ -17,12 +21,18 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Channel:
-    """One image: values (rows from -y to +y), its unit (SI symbol, e.g. 'm', 'N') and
-    its title."""
+    """One image: values (rows from -y to +y), its unit (SI symbol, e.g. 'm', 'N',
+    'deg') and its title; palette: one of Gwyddion's gradients by name; symmetric: the
+    colour range fixed to +-the largest |value| (an error about 0), else Gwyddion's
+    full range; offset: what was subtracted from the values (heights made relative to
+    their lowest level), said in the metadata."""
 
     title: str
     data: np.ndarray
     unit: str
+    palette: str = "Gray"
+    symmetric: bool = False
+    offset: float = 0.0
 
 
 def write(path: str | Path, channels: list[Channel], x_range_m: tuple[float, float],
@@ -63,11 +73,13 @@ def write(path: str | Path, channels: list[Channel], x_range_m: tuple[float, flo
                              xoff=x_range_m[0] - dx / 2, yoff=-(y_top + dy / 2),
                              si_unit_xy=GwySIUnit(unitstr="m"),
                              si_unit_z=GwySIUnit(unitstr=ch.unit))
-        c[f"/{i}/data"] = field
-        c[f"/{i}/data/title"] = ch.title
+        if ch.offset:
+            m["afmsim: offset subtracted"] = f"{ch.offset:.9g} {ch.unit}"
+        _channel_keys(c, i, field, ch, float(np.max(np.abs(a))))
         meta_c = GwyContainer()
         for k, v in m.items():
             meta_c[k] = v
+            meta_c.typecodes[k] = "s"
         c[f"/{i}/meta"] = meta_c
     if not any(k.endswith("/data") for k in c.keys()):
         raise ValueError("no channel has a scanned row to write")
@@ -75,6 +87,20 @@ def write(path: str | Path, channels: list[Channel], x_range_m: tuple[float, flo
     c.tofile(str(tmp))
     tmp.replace(path)
     return path
+
+
+def _channel_keys(c, i: int, field, ch: Channel, largest: float) -> None:
+    """Channel i's data, title, palette, square pixels and colour range in container c,
+    each with its type (so that a file read back saves again unchanged)."""
+    c[f"/{i}/data"] = field
+    keys = {f"/{i}/data/title": (ch.title, "s"), f"/{i}/base/palette": (ch.palette, "s"),
+            f"/{i}/data/realsquare": (True, "b")}
+    if ch.symmetric and largest > 0:  # range-type 1: GWY_LAYER_BASIC_RANGE_FIXED
+        keys |= {f"/{i}/base/range-type": (1, "i"), f"/{i}/base/min": (-largest, "d"),
+                 f"/{i}/base/max": (largest, "d")}
+    for k, (v, code) in keys.items():
+        c[k] = v
+        c.typecodes[k] = code
 
 
 def _text(v: object) -> str:

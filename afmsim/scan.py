@@ -81,24 +81,70 @@ def _force_figures(traces: dict[str, list[np.ndarray]], plant: Plant, a_set: flo
         c.free_amplitude_m, a_set, c.k_n_m, c.q, c.tip_radius_m, cfg.indentation_limit_ratio)
 
 
+#: how the Gwyddion file shows each image: its palette (heights in Gwyddion's "Gold",
+#: forces "Warm", the others grey), whether its colour range is symmetric about 0 (the
+#: error), and whether it is a height made relative to its lowest level
+GWY_STYLE = {"height_command_m": ("Gold", False, True),
+             "height_sensor_m": ("Gold", False, True),
+             "true_height_m": ("Gold", False, True), "error_m": ("Gray", True, False),
+             "mean_force_n": ("Warm", False, False), "peak_force_n": ("Warm", False, False)}
+
+
 def write_gwy(path: str | Path, cfg: ScanConfig, trace: dict[str, np.ndarray],
               retrace: dict[str, np.ndarray], meta: dict | None = None) -> Path:
     """The scan's images as one Gwyddion file: a channel per image, trace and retrace
     (unscanned lines left out), over the scanned rectangle, with the scan's parameters
-    as metadata."""
+    as metadata. Heights are relative to the lowest point of their trace and retrace
+    (the offset said in the metadata), the phase in degrees."""
     from afmsim import gwy
 
     chans = []
     for name in IMAGES:
         title, unit = IMAGE_TITLES[name]
-        chans.append(gwy.Channel(f"{title}, trace", trace[name], unit))
-        chans.append(gwy.Channel(f"{title}, retrace", retrace[name], unit))
+        palette, symmetric, relative = GWY_STYLE.get(name, ("Gray", False, False))
+        pair = {"trace": np.asarray(trace[name]), "retrace": np.asarray(retrace[name])}
+        offset = 0.0
+        if relative and np.isfinite(pair["trace"]).any():
+            offset = float(min(np.nanmin(v) for v in pair.values() if np.isfinite(v).any()))
+        if name == "phase_rad":
+            pair = {k: np.degrees(v) for k, v in pair.items()}
+            unit = "deg"
+        for side, img in pair.items():
+            chans.append(gwy.Channel(f"{title}, {side}", img - offset, unit, palette,
+                                     symmetric, offset))
     px = cfg.size_m / cfg.pixels
     x0 = cfg.center_m[0] - cfg.size_m / 2 + px / 2
     y0 = cfg.center_m[1] - cfg.height_m / 2
     info = {f"scan {k}": v for k, v in asdict(cfg).items()} | dict(meta or {})
     return gwy.write(path, chans, (x0, x0 + (cfg.pixels - 1) * px),
                      (y0, y0 + cfg.height_m), info)
+
+
+def scan_parameters(cfg: ScanConfig, meta: dict) -> dict[str, str]:
+    """The scan's parameters in an instrument's terms, each with its unit: size, samples
+    per line, lines, line rate, speed, angle, slow axis, setpoint (nm and as a fraction
+    of the free amplitude), controller, gains and the RC's advances. meta: a
+    ScanResult.meta (ticks per line, servo period, free amplitude, gains, advances)."""
+    line_s = meta["ticks_per_line"] * meta["servo_period_s"]
+    a_free = meta["free_amplitude_m"]
+    p = {"scan size": f"{cfg.size_m * 1e6:.4g} x {cfg.height_m * 1e6:.4g} um",
+         "samples per line": str(cfg.pixels), "lines": str(cfg.lines),
+         "line rate": f"{1 / line_s:.4g} Hz (trace and retrace)",
+         "scan speed": f"{cfg.speed_m_s * 1e6:.4g} um/s",
+         "scan angle": "0 deg (fast axis along x)",
+         "slow axis": {"retrace": "moved during the retrace",
+                       "continuous": "moved continuously",
+                       "step": "stepped at the trace's start"}[cfg.slow_axis],
+         "setpoint": f"{cfg.setpoint * a_free * 1e9:.4g} nm ({cfg.setpoint:g} of the free "
+                     f"amplitude {a_free * 1e9:.4g} nm)",
+         "controller": "PI + RC" if cfg.rc else "PI",
+         "gains": f"kp {meta['kp']:.4g}, ki {meta['ki']:.4g} /s",
+         "servo rate": f"{1 / meta['servo_period_s']:.6g} Hz"}
+    if cfg.rc:
+        p["RC advances"] = f"nq {meta['nq']}, nb {meta['nb']} servo periods"
+    if cfg.height_m == 0 and cfg.lines > 1:
+        p["lines"] += " passes over the same line (no extent along y)"
+    return p
 
 
 #: the tick signals of a line (ScanResult.profile, on_line's signals)
@@ -294,10 +340,13 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
                         {k_: np.asarray(v) for k_, v in retrace.items()},
                         {k_: v.copy() for k_, v in sig.items()}, summary, engage,
                         {"ticks_per_line": n, "servo_period_s": T, "kp": ctrl.kp,
-                         "ki": ctrl.ki, "nq": design.nq, "nb": design.nb})
+                         "ki": ctrl.ki, "nq": design.nq, "nb": design.nb,
+                         "free_amplitude_m": plant.probe_constants.free_amplitude_m})
+    result.meta["scan_parameters"] = scan_parameters(cfg, result.meta)
     if out is not None:
         result.save(out)
         write_gwy(Path(out) / "images.gwy", cfg, result.trace, result.retrace,
-                  {f"probe {k}": v for k, v in plant.config.items()}
+                  result.meta["scan_parameters"]
+                  | {f"probe {k}": v for k, v in plant.config.items()}
                   | {f"result {k}": v for k, v in summary.items()})
     return result
