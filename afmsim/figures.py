@@ -182,7 +182,7 @@ def scan_profiles(path: str | Path, profiles: dict[str, dict[str, np.ndarray]],
             axes[2, j].plot(x, f, lw=0.6, label=label)
             steady.append(np.percentile(f, 90))
             k = int(np.argmax(f))
-            peaks.append(f"{label} {f[k]:.3g} nN at x = {x[k]:.2f} um")
+            peaks.append(f"{label} {f[k]:.3g} nN at x = {x[k]:.2f} um")  # of the mean
             if ctrl == "pi":
                 axes[0, j].plot(x, t * 1e9, "k--", lw=0.8, label="true (dilated)")
         if nominal_force_n is not None:
@@ -190,7 +190,8 @@ def scan_profiles(path: str | Path, profiles: dict[str, dict[str, np.ndarray]],
                                label=f"nominal {nominal_force_n * 1e9:.3g} nN")
             top = max(3 * nominal_force_n * 1e9, 1.5 * max(steady or [0]))
             axes[2, j].set_ylim(0, top)
-            axes[2, j].text(0.02, 0.96, "peaks: " + "; ".join(peaks), fontsize=7, va="top",
+            axes[2, j].text(0.02, 0.96, "largest per-period mean: " + "; ".join(peaks),
+                            fontsize=7, va="top",
                             transform=axes[2, j].transAxes,
                             bbox={"facecolor": "white", "alpha": 0.8, "lw": 0})
         axes[0, j].set_title(f"grating at {sp} um/s (last trace)")
@@ -232,11 +233,13 @@ def line_profile(sig: dict[str, np.ndarray], line: int, nominal_force_n: float |
     if nominal_force_n is not None:
         axes[2].axhline(nominal_force_n * 1e9, color="r", lw=0.8, label="nominal")
         axes[2].set_ylim(0, max(3 * nominal_force_n * 1e9, 1.5 * np.percentile(f, 90)))
-    for ax, label in zip(axes, ("height (nm)", "error (nm)", "force (nN)"), strict=True):
+    for ax, label in zip(axes, ("height (nm)", "error (nm)", "mean force (nN)"), strict=True):
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.25)
         ax.legend(fontsize=6, loc="upper right")
-    axes[0].set_title(f"line {line} against x (peak force {f.max():.3g} nN)", fontsize=9)
+    peak = sig["peak_force_n"][:2 * n].max() * 1e9 if "peak_force_n" in sig else np.nan
+    axes[0].set_title(f"line {line} against x (largest mean force {f.max():.3g} nN, peak "
+                      f"force {peak:.4g} nN)", fontsize=9)
     axes[2].set_xlabel("x (um)")
     fig.tight_layout()
     buf = io.BytesIO()

@@ -112,6 +112,8 @@ def display_name(name: str) -> tuple[str, float]:
     lengths in nm, forces in nN (afmsim's SI names end in _m and _n)."""
     if name in ("z_command_m", "stage_z_m"):
         return name[:-2] + "_um", 1e6
+    if name.endswith("_rad"):
+        return name[:-4] + "_deg", 180 / np.pi
     if name.endswith("_m"):
         return name[:-2] + "_nm", 1e9
     if name.endswith("_n"):
@@ -141,33 +143,52 @@ def display_repeats(lines: int, pixels: int,
 
 
 class ScanRecorder:
-    """Writes one .rrd file for one scan; use as a context manager."""
+    """Writes one .rrd file for one scan; use as a context manager.
+
+    Images are drawn +y up (the last line on top, as Gwyddion and the figures), each
+    channel auto-ranged as afmsim.imaging says, with a colour scale in its unit and a
+    scale bar in um beside it; unscanned pixels are no data (transparent). Per-tick
+    signals keep every tick up to max_points a line, beyond it the least and the largest
+    value of each run of ticks (drawn as min/max envelopes: no peak is lost)."""
 
     def __init__(self, path: str | Path, parameters: dict,
-                 height_range_m: tuple[float, float] | float,
-                 force_range_n: tuple[float, float], error_range_m: tuple[float, float],
-                 spawn: bool = False, max_points: int = 2000,
-                 scan_size_m: tuple[float, float] | None = None):
-        """height_range_m: (lo, hi) in m, or a span in m placed at the first line's
-        lowest point (the absolute height depends on where the engage ends).
-        max_points: per-tick signals kept per line (decimated beyond).
-        scan_size_m: the scanned rectangle (along x, along y), so that the images are
-        drawn at its aspect; None, or 0 along y (the same line again), draws each line
-        as rows enough to make the image at least half as tall as it is wide."""
+                 scan_size_m: tuple[float, float] | None = None, spawn: bool = False,
+                 max_points: int = 2000, contact_limit_m: float | None = None,
+                 profiles: bool = False):
+        """scan_size_m: the scanned rectangle (along x, along y), so that the images are
+        drawn at its aspect; None, or 0 along y (the same line again), draws the passes
+        over one line as rows enough to make the image at least half as tall as it is
+        wide, and says so in the views' names. contact_limit_m: the contact-law guard's
+        indentation (marked on the peak indentation's series). profiles: the layout has
+        a panel for the line profiles (ScanRecorder.profile)."""
         import rerun as rr
 
         self._rr = rr
         self.path = Path(path)
         self.rec = _open(self.path, spawn, parameters)
-        self.ranges = {"height": height_range_m, "force": force_range_n, "error": error_range_m}
-        self.rec.send_blueprint(scan_blueprint(self.ranges))
+        self.scan_size_m = scan_size_m
+        self.passes = scan_size_m is None or not scan_size_m[1] > 0
+        self.rec.send_blueprint(scan_blueprint(self.passes, profiles))
         self._tick = 0
         self.max_points = max(2, int(max_points))
-        self.scan_size_m = scan_size_m
+        self.contact_limit_m = contact_limit_m
+        self._styled: set[str] = set()
 
     def model3d(self, model) -> None:
         """The plant's geometry from the MjModel, in body frames (static)."""
-        log_model(self.rec, model)
+        self._sample = log_model(self.rec, model)
+
+    def scan_area(self, center_m: tuple[float, float], size_m: tuple[float, float]) -> None:
+        """The scanned rectangle on the sample's top, in the 3D view (static)."""
+        if getattr(self, "_sample", None) is None:
+            return
+        entity, top = self._sample
+        (cx, cy), (w, h) = center_m, size_m
+        xs = np.array([-w, w, w, -w, -w]) / 2 + cx
+        ys = np.array([-h, -h, h, h, -h]) / 2 + cy
+        pts = np.stack([xs * UM, ys * UM, np.full(5, top + 0.05)], axis=1)
+        self.rec.log(f"{entity}/scan_area", self._rr.LineStrips3D(
+            [pts], colors=[[80, 200, 255]], radii=[0.03], labels=["scanned area"]), static=True)
 
     def poses(self, model, data) -> None:
         """Body poses at the current time (after a line)."""
@@ -180,50 +201,111 @@ class ScanRecorder:
         self.close()
 
     def line(self, line: int, t0_s: float, dt_s: float, signals: dict[str, np.ndarray],
-             images: dict[str, np.ndarray],
-             burst: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        """Signals of one finished line (arrays of equal length, SI), the images so far,
-        and optionally a burst of the raw deflection (times in s, values in m)."""
-        rr = self._rr
+             images: dict[str, tuple[np.ndarray, np.ndarray | None]],
+             burst: tuple[np.ndarray, np.ndarray] | None = None,
+             tip_path_m: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Signals of one finished line (arrays of equal length, SI), the images so far
+        (by afmsim.imaging's channel names: (trace, retrace or None)), optionally a
+        burst of the raw deflection (times in s, values in m) and the tip's path over
+        the sample along the line (x, y in m)."""
         n = len(next(iter(signals.values())))
         if burst is not None:
-            # the plant's clock also counts the engage: the burst ends with the line
-            b_t = np.asarray(burst[0], dtype=float)
-            b_t = b_t - b_t[-1] + t0_s + dt_s * (n - 1) if b_t.size else b_t
-            bt = np.round(b_t * 1e9).astype(np.int64)
-            self.rec.send_columns("signals/deflection_burst_nm",
-                                  indexes=[rr.TimeColumn("sim_time",
-                                                         duration=bt.astype("timedelta64[ns]"))],
-                                  columns=rr.Scalars.columns(
-                                      scalars=np.asarray(burst[1], float) * 1e9))
-        # long lines are decimated to max_points per line (the images and the profile
-        # files keep every tick); the last tick of each line is always kept
-        step = max(1, -(-n // self.max_points))
-        keep = np.unique(np.r_[np.arange(0, n, step), n - 1])
-        t_ns = np.round((t0_s + dt_s * keep) * 1e9).astype(np.int64)
-        ticks = self._tick + keep
-        self._tick += n
-        idx = [rr.TimeColumn("sim_time", duration=t_ns.astype("timedelta64[ns]")),
-               rr.TimeColumn("tick", sequence=ticks)]
-        for name, v in signals.items():
-            shown, scale = display_name(name)
-            self.rec.send_columns(f"signals/{shown}", indexes=idx,
-                                  columns=rr.Scalars.columns(
-                                      scalars=np.asarray(v, float)[keep] * scale))
-        self.rec.set_time("sim_time", duration=np.timedelta64(int(t_ns[-1]), "ns"))
+            self._burst(burst, t0_s + dt_s * (n - 1))
+        self._signals(t0_s, dt_s, signals, n)
+        self.rec.set_time("sim_time", duration=np.timedelta64(
+            int(round((t0_s + dt_s * (n - 1)) * 1e9)), "ns"))
         self.rec.set_time("line", sequence=line)
-        for name, key in (("height_m", "height"), ("mean_force_n", "force"),
-                          ("error_m", "error")):
-            img = np.asarray(images[name], dtype=np.float64)
-            if not isinstance(self.ranges[key], tuple):
-                low = float(np.nanmin(img))
-                self.ranges[key] = (low, low + float(self.ranges[key]))
-            lo, hi = self.ranges[key]
-            img = np.where(np.isfinite(img), img - lo, 0.0).astype(np.float32)
-            rows, cols = display_repeats(img.shape[0], img.shape[1], self.scan_size_m)
-            img = np.repeat(np.repeat(img, rows, axis=0), cols, axis=1)
-            self.rec.log(f"images/{name}", rr.DepthImage(img, meter=1.0,
-                                                         depth_range=[0.0, hi - lo]))
+        for name, pair in images.items():
+            for side, img in zip(("trace", "retrace"), pair, strict=True):
+                if img is not None:
+                    self._image(f"images/{name}/{side}", name, img)
+        if tip_path_m is not None and getattr(self, "_sample", None) is not None:
+            entity, top = self._sample
+            x, y = (np.asarray(v, float) for v in tip_path_m)
+            k = np.unique(np.linspace(0, x.size - 1, min(x.size, 400)).astype(int))
+            pts = np.stack([x[k] * UM, y[k] * UM, np.full(k.size, top + 0.04)], axis=1)
+            self.rec.log(f"{entity}/tip_path/line_{line}", self._rr.LineStrips3D(
+                [pts], colors=[[255, 90, 60]], radii=[0.015]))
+
+    def _burst(self, burst, t_end_s: float) -> None:
+        rr = self._rr
+        # the plant's clock also counts the engage: the burst ends with the line
+        b_t = np.asarray(burst[0], dtype=float)
+        b_t = b_t - b_t[-1] + t_end_s if b_t.size else b_t
+        bt = np.round(b_t * 1e9).astype(np.int64)
+        self.rec.send_columns("signals/deflection_burst_nm",
+                              indexes=[rr.TimeColumn("sim_time",
+                                                     duration=bt.astype("timedelta64[ns]"))],
+                              columns=rr.Scalars.columns(
+                                  scalars=np.asarray(burst[1], float) * 1e9))
+
+    def _signals(self, t0_s: float, dt_s: float, signals: dict[str, np.ndarray],
+                 n: int) -> None:
+        """The line's per-tick signals: every tick, or each run's least and largest."""
+        rr = self._rr
+        keep_all = n <= self.max_points
+        run = -(-n // (self.max_points // 2))  # ticks per run: two points each
+        for name, v in signals.items():
+            v = np.asarray(v, float)
+            keep = np.arange(n) if keep_all else _min_max_ticks(v, run)
+            shown, scale = display_name(name)
+            if shown not in self._styled:  # min/max envelopes where the viewer thins out
+                self._styled.add(shown)
+                self.rec.log(f"signals/{shown}", rr.SeriesLines(
+                    aggregation_policy="MinMax", names=[shown]), static=True)
+            t_ns = np.round((t0_s + dt_s * keep) * 1e9).astype(np.int64)
+            idx = [rr.TimeColumn("sim_time", duration=t_ns.astype("timedelta64[ns]")),
+                   rr.TimeColumn("tick", sequence=self._tick + keep)]
+            self.rec.send_columns(f"signals/{shown}", indexes=idx,
+                                  columns=rr.Scalars.columns(scalars=v[keep] * scale))
+            if name == "peak_indentation_m" and self.contact_limit_m:
+                over = keep[v[keep] > self.contact_limit_m]
+                if over.size:
+                    self._beyond(t0_s, dt_s, over, v[over] * scale)
+        self._tick += n
+
+    def _beyond(self, t0_s: float, dt_s: float, ticks: np.ndarray, values: np.ndarray) -> None:
+        """Markers at the servo periods beyond the contact law."""
+        rr = self._rr
+        path = "signals/peak_indentation_nm/beyond_contact_law"
+        if path not in self._styled:
+            self._styled.add(path)
+            self.rec.log(path, rr.SeriesPoints(colors=[[255, 40, 40]], markers=["cross"],
+                                               marker_sizes=[4.0],
+                                               names=["beyond the contact law"]), static=True)
+        t_ns = np.round((t0_s + dt_s * ticks) * 1e9).astype(np.int64)
+        self.rec.send_columns(path, indexes=[
+            rr.TimeColumn("sim_time", duration=t_ns.astype("timedelta64[ns]")),
+            rr.TimeColumn("tick", sequence=self._tick + ticks)],
+            columns=rr.Scalars.columns(scalars=values))
+
+    def _image(self, entity: str, name: str, img: np.ndarray) -> None:
+        """One image panel: the image (+y up), its colour scale and its um scale bar."""
+        from afmsim import imaging
+
+        rr = self._rr
+        st = imaging.STYLES[name]
+        v, lo, hi = imaging.shown(name, img)
+        rows, cols = display_repeats(v.shape[0], v.shape[1], self.scan_size_m)
+        rgba = imaging.colours(st.cmap, v[::-1], lo, hi)  # row 0 at the top: +y up
+        rgba = np.repeat(np.repeat(rgba, rows, axis=0), cols, axis=1)
+        h, w = rgba.shape[:2]
+        self.rec.log(f"{entity}/image", rr.Image(rgba, color_model="RGBA"))
+        bar_w = max(2, w // 24)
+        ramp = np.linspace(hi, lo, h)[:, None].repeat(bar_w, axis=1)
+        self.rec.log(f"{entity}/colour_scale", rr.Image(imaging.colours(st.cmap, ramp, lo, hi),
+                                                        color_model="RGBA"))
+        self.rec.log(f"{entity}/colour_scale", rr.Transform3D(translation=[w + w / 40, 0, 0]))
+        self.rec.log(f"{entity}/labels", rr.Points2D(
+            [[w + w / 40 + bar_w, 0], [w + w / 40 + bar_w, h]], radii=[0.0],
+            labels=[f"{hi:.3g} {st.unit}", f"{lo:.3g} {st.unit}"], show_labels=True))
+        if self.scan_size_m is not None:
+            um = self.scan_size_m[0] * 1e6
+            bar = imaging.nice_length(um)
+            px = bar / um * w
+            self.rec.log(f"{entity}/scale_bar", rr.LineStrips2D(
+                [[[0, h + h / 30 + 2], [px, h + h / 30 + 2]]], colors=[[255, 255, 255]],
+                radii=[max(1.0, h / 150)], labels=[f"{bar:g} um"], show_labels=True))
 
     def profile(self, line: int, png: bytes) -> None:
         """A figure of one line against the scan position (PNG bytes), on the line
@@ -238,6 +320,16 @@ class ScanRecorder:
 
     def close(self) -> None:
         _close(self.rec, self.path)
+
+
+def _min_max_ticks(v: np.ndarray, run: int) -> np.ndarray:
+    """The ticks of the least and the largest value of each run of `run` ticks, and
+    the last tick, in order."""
+    n = v.size
+    starts = np.arange(0, n, run)
+    lo = np.array([s + int(np.argmin(v[s:s + run])) for s in starts])
+    hi = np.array([s + int(np.argmax(v[s:s + run])) for s in starts])
+    return np.unique(np.r_[lo, hi, n - 1])
 
 
 def record_curves(path: str | Path, title: str, f_hz: np.ndarray,
@@ -261,16 +353,27 @@ def record_curves(path: str | Path, title: str, f_hz: np.ndarray,
     return path
 
 
+def _track_key(name: str) -> str:
+    """A tracking run's entity name: its name without spaces, commas, '>' or '+'."""
+    return name.replace(" ", "_").replace(",", "").replace(">", "to").replace("+", "")
+
+
 class TrackRecorder:
     """One recording of the tracking experiments: per run, reference, position, command
     and error on the sim_time timeline (runs under tracking/<name>/)."""
 
-    def __init__(self, path: str | Path, parameters: dict, spawn: bool = False):
+    def __init__(self, path: str | Path, parameters: dict, spawn: bool = False,
+                 runs: list | None = None, figures: tuple[str, ...] = ()):
+        """runs: the runs to be recorded (their names) and figures: the names of the
+        figures to be attached, for the layout; no runs: rerun's own layout."""
         import rerun as rr
 
         self._rr = rr
         self.path = Path(path)
         self.rec = _open(self.path, spawn, parameters)
+        if runs:
+            self.rec.send_blueprint(tracking_blueprint([_track_key(r.name) for r in runs],
+                                                       figures))
 
     def __enter__(self) -> TrackRecorder:
         return self
@@ -282,7 +385,7 @@ class TrackRecorder:
         rr = self._rr
         t_ns = np.round(r.time_s * 1e9).astype(np.int64).astype("timedelta64[ns]")
         idx = [rr.TimeColumn("sim_time", duration=t_ns)]
-        key = r.name.replace(" ", "_").replace(",", "").replace(">", "to").replace("+", "")
+        key = _track_key(r.name)
         for name, v in (("reference_nm", r.reference_m), ("position_nm", r.position_m),
                         ("command_nm", r.command_m), ("error_nm", r.error_m)):
             self.rec.send_columns(f"tracking/{key}/{name}", indexes=idx,
@@ -294,42 +397,65 @@ class TrackRecorder:
             self.rec.log(f"figures/{name}", self._rr.EncodedImage(path=str(png)), static=True)
 
 
-def _span(r, scale: float, unit: str) -> str:
-    if isinstance(r, tuple):
-        return f"{r[0] * scale:.3g} .. {r[1] * scale:.3g} {unit}"
-    return f"a span of {r * scale:.3g} {unit}"
-
-
-def scan_blueprint(ranges: dict | None = None):
-    """The layout a scan recording opens with: signals left, images (with their colour
-    ranges in the names) and the 3D model right."""
+def scan_blueprint(passes: bool = False, profiles: bool = False):
+    """The layout a scan recording opens with: the signals left (z command and height,
+    amplitude and its error, phase, forces, indentation), the images right (height,
+    amplitude error and phase, trace beside retrace; the peak force), the 3D plant, the
+    line profiles where recorded, parameters and metrics. passes: the images are passes
+    over one line (no extent along y), and their names say so."""
     import rerun.blueprint as rrb
 
-    r = ranges or {}
-    names = {k: f"{label} ({_span(r[k], 1e9, unit)})" if k in r else label
-             for k, label, unit in (("height", "topography", "nm"), ("error", "error", "nm"),
-                                    ("force", "mean force", "nN"))}
+    what = " (passes over one line, not an area)" if passes else ""
 
+    def img(name: str, title: str, sides=("trace", "retrace")):
+        return [rrb.Spatial2DView(origin=f"/images/{name}/{side}",
+                                  name=f"{title}, {side}{what}") for side in sides]
+
+    series = [("z_command_um", "z command (um)"), ("stage_z_um", "height: z sensor (um)"),
+              ("amplitude_nm", "amplitude (nm)"), ("error_nm", "amplitude error (nm)"),
+              ("phase_deg", "phase (deg)"), ("mean_force_nN", "mean force (nN)"),
+              ("peak_force_nN", "peak force (nN)"),
+              ("peak_indentation_nm", "peak indentation (nm; x: beyond the contact law)")]
+    left = [rrb.TimeSeriesView(origin=f"/signals/{k}", name=t) for k, t in series]
+    bottom = [rrb.Spatial3DView(origin="/model", name=f"plant (um; the sample's relief "
+                                                      f"x{RELIEF:g}, the scanned area and "
+                                                      f"the tip's path)")]
+    if profiles:
+        bottom.append(rrb.Spatial2DView(origin="/profiles", name="the line against x (um)"))
     return rrb.Blueprint(rrb.Horizontal(
+        rrb.Vertical(*left),
         rrb.Vertical(
-            rrb.TimeSeriesView(origin="/signals/amplitude_nm", name="amplitude (nm)"),
-            rrb.TimeSeriesView(origin="/signals/error_nm", name="amplitude error (nm)"),
-            rrb.TimeSeriesView(origin="/signals/z_command_um", name="z command (um)"),
-            rrb.TimeSeriesView(origin="/signals/mean_force_nN", name="mean force (nN)"),
-        ),
-        rrb.Vertical(
-            rrb.Horizontal(rrb.Spatial2DView(origin="/images/height_m", name=names["height"]),
-                           rrb.Spatial2DView(origin="/images/error_m", name=names["error"]),
-                           rrb.Spatial2DView(origin="/images/mean_force_n",
-                                             name=names["force"])),
-            rrb.Horizontal(
-                rrb.Spatial3DView(origin="/model",
-                                  name=f"plant (um; the sample's relief x{RELIEF:g})"),
-                rrb.Spatial2DView(origin="/profiles", name="the line against x (um)")),
+            rrb.Horizontal(*img("height_sensor_m", "height"), *img("error_m", "error")),
+            rrb.Horizontal(*img("phase_rad", "phase"),
+                           *img("peak_force_n", "peak force", ("trace",)),
+                           *img("height_command_m", "z command", ("trace",))),
+            rrb.Horizontal(*bottom),
             rrb.Horizontal(rrb.TextDocumentView(origin="/run/parameters", name="parameters"),
                            rrb.TextDocumentView(origin="/run/metrics", name="metrics")),
-        ),
-    ), collapse_panels=True)
+            row_shares=[3, 3, 3, 2]),
+        column_shares=[1, 2]), collapse_panels=True)
+
+
+def tracking_blueprint(keys: list[str], figures: tuple[str, ...] = ()):
+    """The layout of a tracking recording: per run, reference and position over each
+    other and the error below; the figures named (TrackRecorder.figures); the
+    parameters."""
+    import rerun.blueprint as rrb
+
+    views = []
+    for k in keys:
+        views.append(rrb.Vertical(
+            rrb.TimeSeriesView(origin=f"/tracking/{k}",
+                               contents=[f"/tracking/{k}/reference_nm",
+                                         f"/tracking/{k}/position_nm"],
+                               name=f"{k}: reference and position (nm)"),
+            rrb.TimeSeriesView(origin=f"/tracking/{k}", contents=[f"/tracking/{k}/error_nm"],
+                               name=f"{k}: error (nm)")))
+    side = [rrb.Spatial2DView(origin=f"/figures/{f}", name=f) for f in figures]
+    return rrb.Blueprint(rrb.Horizontal(
+        rrb.Grid(*views),
+        rrb.Vertical(*side, rrb.TextDocumentView(origin="/run/parameters", name="parameters")),
+        column_shares=[3, 1]), collapse_panels=True)
 
 
 #: the 3D view is in micrometres (the plant is micrometre-sized: in metres the viewer's
@@ -341,6 +467,11 @@ RELIEF = 10.0
 
 
 def _hfield_mesh(model, h: int, max_side: int = 200):
+    """The heightfield as a mesh in um (its relief exaggerated RELIEF times below its
+    top): vertices, triangles, normals (for the viewer's lighting) and colours (the
+    height through the heights' palette); and the top's height, um."""
+    from afmsim import imaging
+
     nrow, ncol = int(model.hfield_nrow[h]), int(model.hfield_ncol[h])
     sx, sy, sz = (float(v) for v in model.hfield_size[h][:3])
     data = model.hfield_data[model.hfield_adr[h]:model.hfield_adr[h] + nrow * ncol]
@@ -358,15 +489,25 @@ def _hfield_mesh(model, h: int, max_side: int = 200):
     i = i.ravel()
     tris = np.concatenate([np.stack([i, i + 1, i + nc + 1], 1),
                            np.stack([i, i + nc + 1, i + nc], 1)])
-    return verts, tris
+    zu = z * UM
+    gy, gx = (np.gradient(zu, axis=0) / np.gradient(y * UM)[:, None] if nr > 1
+              else np.zeros_like(zu), np.gradient(zu, axis=1) / np.gradient(x * UM)[None, :])
+    normals = np.stack([-gx.ravel(), -gy.ravel(), np.ones(zu.size)], axis=1)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    span = float(zu.max() - zu.min())
+    rgba = imaging.colours("afmhot", zu.ravel() - zu.min(), -0.15 * span, 1.1 * span or 1.0)
+    return verts, tris, normals, rgba, float(zu.max())
 
 
-def log_model(rec, model) -> None:
+def log_model(rec, model) -> tuple[str, float] | None:
     """Geoms of the MjModel under model/<body>/<geom>, in their body's frame, in um (the
-    heightfield's relief exaggerated RELIEF times below its top)."""
+    heightfield's relief exaggerated RELIEF times below its top, lit and coloured by its
+    height). Returns the heightfield's entity path and its top's height in its frame
+    (um), or None without one."""
     import mujoco
     import rerun as rr
 
+    sample = None
     for g in range(model.ngeom):
         geom = model.geom(g)
         body = model.body(int(model.geom_bodyid[g]))
@@ -378,16 +519,20 @@ def log_model(rec, model) -> None:
         size = [float(v) * UM for v in model.geom_size[g]]
         kind = int(model.geom_type[g])
         if kind == mujoco.mjtGeom.mjGEOM_BOX:
-            shape = rr.Boxes3D(half_sizes=[size], colors=[rgba])
+            shape = rr.Boxes3D(half_sizes=[size], colors=[rgba], fill_mode="solid")
         elif kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
-            shape = rr.Cylinders3D(lengths=[2 * size[1]], radii=[size[0]], colors=[rgba])
+            shape = rr.Cylinders3D(lengths=[2 * size[1]], radii=[size[0]], colors=[rgba],
+                                   fill_mode="solid")
         elif kind == mujoco.mjtGeom.mjGEOM_HFIELD:
-            v, f = _hfield_mesh(model, int(model.geom_dataid[g]))
-            shape = rr.Mesh3D(vertex_positions=v, triangle_indices=f, albedo_factor=rgba)
+            v, f, nrm, col, top = _hfield_mesh(model, int(model.geom_dataid[g]))
+            shape = rr.Mesh3D(vertex_positions=v, triangle_indices=f, vertex_normals=nrm,
+                              vertex_colors=col)
+            sample = (path, top)
         else:
             continue
         rec.log(path, t, static=True)
         rec.log(path, shape, static=True)
+    return sample
 
 
 def log_poses(rec, model, data) -> None:

@@ -30,7 +30,7 @@ from afmsim.parameters import describe_tip
 from afmsim.plant import Plant
 from afmsim.raster import ScanConfig
 from afmsim.samples import HeightMap, rotated_grating
-from afmsim.scan import scan
+from afmsim.scan import recorded_scan
 
 
 @dataclass(frozen=True)
@@ -188,7 +188,7 @@ class _Reproduction:
                                                periods=self.mode.periods)
         figures.tracking(self.out / "fig_tracking.png", res)
         with TrackRecorder(self.out / "recordings" / "tracking.rrd",
-                           {"mode": asdict(self.mode)}) as rec:
+                           {"mode": asdict(self.mode)}, runs=list(res.values())) as rec:
             for r in res.values():
                 rec.run(r)
         arrays, info = {}, {}
@@ -405,35 +405,22 @@ def _load_run(data: Path, name: str, config: dict) -> tuple[dict, dict] | None:
 
 def _recorded_scan(plant: Plant, cfg: ScanConfig, design, path: Path,
                    say: Callable[[str], None] | None = None):
-    from afmsim.recording import ScanRecorder
+    """The run's scan, recorded to path (afmsim.scan.recorded_scan, four line profiles),
+    its progress said every 10 s."""
+    t0 = last = time.perf_counter()
 
-    T = plant.servo_period_s
-    n = cfg.ticks_per_line(T)
-    with ScanRecorder(path, {"scan": asdict(cfg), "probe": dict(plant.config),
-                             "tip": describe_tip(plant.config)},
-                      2.5 * cfg.step_height_m, (0.0, 5e-8),
-                      (-2e-8, 2e-8), scan_size_m=(cfg.size_m, cfg.height_m)) as rec:
-        rec.model3d(plant.model)
+    def on_line(line, sig, images):
+        nonlocal last
+        now = time.perf_counter()
+        if say and (now - last > 10.0 or line + 1 == cfg.lines) and cfg.lines > 1:
+            last = now
+            left = (now - t0) / (line + 1) * (cfg.lines - line - 1)
+            say(f"    {path.stem}: line {line + 1}/{cfg.lines}, {now - t0:.0f} s, "
+                f"{left:.0f} s left")
 
-        t0 = last = time.perf_counter()
-
-        def on_line(line, sig, images):
-            nonlocal last
-            now = time.perf_counter()
-            if say and (now - last > 10.0 or line + 1 == cfg.lines) and cfg.lines > 1:
-                last = now
-                left = (now - t0) / (line + 1) * (cfg.lines - line - 1)
-                say(f"    {path.stem}: line {line + 1}/{cfg.lines}, {now - t0:.0f} s, "
-                    f"{left:.0f} s left")
-            rec.line(line, line * n * T, T, {k: sig[k] for k in (
-                "amplitude_m", "error_m", "z_command_m", "mean_force_n")},
-                {"height_m": images["height_sensor_m"], "mean_force_n": images["mean_force_n"],
-                 "error_m": images["error_m"]}, burst=plant.deflection_burst())
-            rec.poses(plant.model, plant.data)
-
-        r = scan(plant, cfg, design=design, on_line=on_line)
-        rec.metrics(r.summary)
-    return r
+    return recorded_scan(plant, cfg, path, {"scan": asdict(cfg), "probe": dict(plant.config),
+                                            "tip": describe_tip(plant.config)},
+                         design=design, on_line=on_line, profiles=4)
 
 
 def _published() -> sysid.IdentifiedModel:

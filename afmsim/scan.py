@@ -32,13 +32,15 @@ from afmsim.design import identify_scan_loop  # noqa: F401
 
 IMAGES = ("height_command_m", "height_sensor_m", "error_m", "amplitude_m", "phase_rad",
           "mean_force_n", "peak_force_n", "peak_indentation_m", "true_height_m")
+#: the images whose pixel is the largest of its servo periods (the others: their mean)
+PEAK_IMAGES = ("peak_force_n", "peak_indentation_m")
 #: the images' titles and SI units in the Gwyddion file
 IMAGE_TITLES = {"height_command_m": ("height (z command)", "m"),
                 "height_sensor_m": ("height (z sensor)", "m"),
                 "error_m": ("amplitude error", "m"), "amplitude_m": ("amplitude", "m"),
                 "phase_rad": ("phase", "rad"), "mean_force_n": ("mean force (true)", "N"),
-                "peak_force_n": ("peak force (true)", "N"),
-                "peak_indentation_m": ("peak indentation", "m"),
+                "peak_force_n": ("peak force (true, largest in the pixel)", "N"),
+                "peak_indentation_m": ("peak indentation (largest in the pixel)", "m"),
                 "true_height_m": ("true height (tip-dilated)", "m")}
 
 
@@ -255,8 +257,9 @@ def _line_python(plant: Plant, ctrl: control.PIRC, a_set: float, z0: float, m,
 def _bin_line(line: int, sig: dict[str, np.ndarray], pix: np.ndarray, pixels: int,
               trace: dict[str, np.ndarray], retrace: dict[str, np.ndarray],
               flush: bool) -> None:
-    """Row `line` of each image: its line's ticks averaged per pixel, trace (the first
-    half of the line) and retrace (the second, reversed); flushed to disk if flush."""
+    """Row `line` of each image: its line's ticks averaged per pixel (the peak images:
+    their largest), trace (the first half of the line) and retrace (the second,
+    reversed); flushed to disk if flush."""
     half = pix.size
     vals = {"height_command_m": -sig["z_command_m"], "height_sensor_m": -sig["stage_z_m"],
             "error_m": sig["error_m"], "amplitude_m": sig["amplitude_m"],
@@ -265,7 +268,12 @@ def _bin_line(line: int, sig: dict[str, np.ndarray], pix: np.ndarray, pixels: in
             "peak_indentation_m": sig["peak_indentation_m"],
             "true_height_m": sig["true_height_m"]}
     counts = np.bincount(pix, minlength=pixels)
+    starts = np.r_[0, np.cumsum(counts)[:-1]]  # pix rises: each pixel's first tick
     for name, v in vals.items():
+        if name in PEAK_IMAGES:  # a peak is the largest of the pixel's periods
+            trace[name][line] = np.maximum.reduceat(v[:half], starts)
+            retrace[name][line] = np.maximum.reduceat(v[half:2 * half][::-1], starts)
+            continue
         trace[name][line] = np.bincount(pix, v[:half], pixels) / counts
         retrace[name][line] = np.bincount(pix, v[half:2 * half][::-1], pixels) / counts
         if flush:
@@ -294,8 +302,9 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
          = None, compiled: bool = True) -> ScanResult:
     """Engage, then scan cfg.lines lines; returns images, the last line and metrics.
 
-    on_line(line, signals, trace_images) is called after each line with its tick
-    signals and the trace images so far (for recordings and progress displays).
+    on_line(line, signals, images) is called after each line with its tick signals and
+    the images so far, the trace's by name and the retrace's as retrace_<name> (for
+    recordings and progress displays).
     compiled runs each line in C (afmsim.loop); False steps the plant from Python
     tick by tick, with the same numbers bit for bit (slower: the reference)."""
     cfg.validate(plant)
@@ -322,7 +331,7 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
                 v.append(sig[k_].copy())
             _bin_line(line, sig, pix, cfg.pixels, trace, retrace, out is not None)
             if on_line:
-                on_line(line, sig, trace)
+                on_line(line, sig, trace | {f"retrace_{k_}": v for k_, v in retrace.items()})
             lines_done = line + 1
             if progress:  # after the line is kept: an interrupt raised in it loses nothing shown
                 progress(n)
@@ -350,3 +359,53 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
                   | {f"probe {k}": v for k, v in plant.config.items()}
                   | {f"result {k}": v for k, v in summary.items()})
     return result
+
+
+#: what a scan recording shows: the per-tick signals, and the images (trace and
+#: retrace, or the trace alone)
+RECORDED_SIGNALS = ("z_command_m", "stage_z_m", "amplitude_m", "error_m", "phase_rad",
+                    "mean_force_n", "peak_force_n", "peak_indentation_m")
+RECORDED_IMAGES = {"height_sensor_m": True, "error_m": True, "phase_rad": True,
+                   "peak_force_n": False, "height_command_m": False}
+
+
+def recorded_scan(plant: Plant, cfg: ScanConfig, rrd: str | Path, parameters: dict,
+                  design: StageDesign | None = None, out: str | Path | None = None,
+                  progress: Callable[[int], None] | None = None,
+                  on_line: Callable | None = None, spawn: bool = False,
+                  profiles: int = 16) -> ScanResult:
+    """scan() recorded to rrd as it goes (afmsim.recording.ScanRecorder): each line's
+    signals, images, poses and the tip's path, up to `profiles` line profiles (about
+    evenly spaced, the last line's among them), then the metrics. parameters: the
+    recording's parameters document (the scan's in instrument terms are added)."""
+    from afmsim import figures
+    from afmsim.recording import ScanRecorder
+
+    T, n = plant.servo_period_s, cfg.ticks_per_line(plant.servo_period_s)
+    c = plant.probe_constants
+    a_set = cfg.setpoint * c.free_amplitude_m
+    every = max(1, -(-cfg.lines // max(1, profiles)))
+    rec = ScanRecorder(rrd, parameters, scan_size_m=(cfg.size_m, cfg.height_m), spawn=spawn,
+                       contact_limit_m=cfg.indentation_limit_ratio * c.tip_radius_m,
+                       profiles=profiles > 0)
+    try:
+        rec.model3d(plant.model)
+        rec.scan_area(cfg.center_m, (cfg.size_m, cfg.height_m))
+
+        def record(line, sig, images):
+            rec.line(line, line * n * T, T, {k: sig[k] for k in RECORDED_SIGNALS},
+                     {k: (images[k], images[f"retrace_{k}"] if both else None)
+                      for k, both in RECORDED_IMAGES.items()},
+                     burst=plant.deflection_burst(),
+                     tip_path_m=(sig["x_m"], line_y_path(cfg, line, n)))
+            rec.poses(plant.model, plant.data)
+            if profiles > 0 and (line % every == 0 or line == cfg.lines - 1):
+                rec.profile(line, figures.line_profile(sig, line, c.nominal_force_n(a_set)))
+            if on_line:
+                on_line(line, sig, images)
+
+        r = scan(plant, cfg, design=design, out=out, progress=progress, on_line=record)
+        rec.metrics(r.meta["scan_parameters"] | r.summary)
+    finally:
+        rec.close()
+    return r

@@ -122,3 +122,12 @@ def test_gwyddion_opens_the_file(scanned, tmp_path):
     r = subprocess.run(["gwyddion-thumbnailer", "gnome2", "256", str(bad),
                         str(tmp_path / "bad.png")], capture_output=True, text=True, timeout=120)
     assert r.returncode != 0
+
+
+def test_peak_images_hold_each_pixels_largest_period(scanned):
+    """A peak image's pixel is the largest of its servo periods: the scan's peak force is
+    the largest pixel of its trace or retrace, and no pixel's peak is below the mean."""
+    _, _, r = scanned
+    peak = np.maximum(r.trace["peak_force_n"], r.retrace["peak_force_n"])
+    assert np.max(peak) == r.summary["true_peak_force_n"]
+    assert np.all(r.trace["peak_force_n"] >= r.trace["mean_force_n"])

@@ -15,33 +15,21 @@ def recorded(tmp_path_factory):
     from afmsim import Plant
     from afmsim.design import design_for_stage
     from afmsim.raster import ScanConfig
-    from afmsim.recording import ScanRecorder
-    from afmsim.scan import scan
+    from afmsim.scan import recorded_scan
 
     path = tmp_path_factory.mktemp("rec") / "scan.rrd"
     plant = Plant()
-    cfg = ScanConfig(lines=2, size_m=1.5e-6, pixels=32)
-    rec = ScanRecorder(path, {"test": True}, height_range_m=200e-9, force_range_n=(0, 5e-8),
-                       error_range_m=(-2e-8, 2e-8))
-    rec.model3d(plant.model)
-    T = plant.servo_period_s
-    n = int(round(2 * cfg.size_m / cfg.speed_m_s / T))
-
-    def on_line(line, sig, images):
-        rec.line(line, line * n * T, T, {"amplitude_m": sig["amplitude_m"]},
-                 {"height_m": images["height_sensor_m"], "mean_force_n": images["mean_force_n"],
-                  "error_m": images["error_m"]})
-        rec.poses(plant.model, plant.data)
-
-    r = scan(plant, cfg, design=design_for_stage(plant), on_line=on_line)
-    rec.metrics(r.summary)
-    rec.close()
-    return path, r, n, T, rec.ranges["height"][0]
+    cfg = ScanConfig(lines=2, size_m=3e-6, height_m=1e-6, pixels=32)
+    r = recorded_scan(plant, cfg, path, {"test": True}, design=design_for_stage(plant),
+                      profiles=0)
+    return path, r, r.meta["ticks_per_line"], plant.servo_period_s
 
 
-def batches(path, entity):
+def batches(path, entity, field=None):
+    """The record batches logged at entity (those with the field, if named)."""
     chunks = rerun_chunk.RrdReader(path).store().stream().to_chunks()
-    return [c.to_record_batch() for c in chunks if str(c.entity_path) == entity]
+    out = [c.to_record_batch() for c in chunks if str(c.entity_path) == entity]
+    return [b for b in out if field is None or b.schema.get_field_index(field) >= 0]
 
 
 def test_recording_verifies(recorded):
@@ -52,8 +40,8 @@ def test_recording_verifies(recorded):
 
 
 def test_signals_read_back_as_logged(recorded):
-    path, r, n, T, _ = recorded
-    rbs = batches(path, "/signals/amplitude_nm")
+    path, r, n, T = recorded
+    rbs = batches(path, "/signals/amplitude_nm", "sim_time")
     t = np.concatenate([b.column(b.schema.get_field_index("sim_time")).cast("int64")
                         .to_numpy() for b in rbs])
     v = np.concatenate([np.concatenate(b.column(b.schema.get_field_index("Scalars:scalars"))
@@ -64,33 +52,61 @@ def test_signals_read_back_as_logged(recorded):
     assert np.array_equal(v[order][-n:], r.profile["amplitude_m"] * 1e9)  # shown in nm
 
 
-def test_final_image_equals_the_scan_result(recorded):
-    path, r, n, T, lo = recorded
-    # the image logged after the last line (the store does not keep chunks in order)
-    rows = []
-    for b in batches(path, "/images/height_m"):
+def _images(path, entity):
+    """(line, RGBA array) of each image logged at entity."""
+    out = []
+    for b in batches(path, entity, "line"):
         lines = b.column(b.schema.get_field_index("line")).cast("int64").to_pylist()
-        bufs = b.column(b.schema.get_field_index("DepthImage:buffer")).to_pylist()
-        rows += [(ln, buf) for ln, buf in zip(lines, bufs, strict=True) if buf is not None]
+        bufs = b.column(b.schema.get_field_index("Image:buffer")).to_pylist()
+        fmts = b.column(b.schema.get_field_index("Image:format")).to_pylist()
+        for ln, buf, fmt in zip(lines, bufs, fmts, strict=True):
+            if buf is None:
+                continue
+            while isinstance(buf, list) and buf and isinstance(buf[0], list):
+                buf = buf[0]
+            f = fmt[0]
+            out.append((ln, np.frombuffer(bytes(buf), np.uint8).reshape(f["height"],
+                                                                         f["width"], 4)))
+    return out
+
+
+def test_final_image_is_the_scan_result_drawn_plus_y_up(recorded):
+    """The image after the last line is the scan's height, levelled, from its lowest
+    level, through the heights' palette, with the last line (+y) in the top rows."""
+    from afmsim import imaging
+    from afmsim.recording import display_repeats
+
+    path, r, n, T = recorded
+    rows = _images(path, "/images/height_sensor_m/trace/image")
     assert sorted(ln for ln, _ in rows) == list(range(r.config.lines))  # one per line
-    last_line, raw = max(rows, key=lambda x: x[0])
-    assert last_line == r.config.lines - 1
-    while isinstance(raw, list) and raw and isinstance(raw[0], list):
-        raw = raw[0]
-    buf = np.frombuffer(bytes(raw), dtype=np.float32)
-    lines, pixels = r.trace["height_sensor_m"].shape
-    rows = max(1, pixels // (2 * lines))  # each line drawn as rows, for a readable aspect
-    img = buf.reshape(lines * rows, pixels)
-    expected = (r.trace["height_sensor_m"] - lo).astype(np.float32)
-    assert np.array_equal(img, np.repeat(expected, rows, axis=0))
+    last_line, img = max(rows, key=lambda x: x[0])
+    h = r.trace["height_sensor_m"]
+    v, lo, hi = imaging.shown("height_sensor_m", h)
+    assert lo == 0.0 and hi > 0.5 * 82.5  # nm, relative to the lowest level
+    rr, cc = display_repeats(*h.shape, (r.config.size_m, r.config.height_m))
+    want = np.repeat(np.repeat(imaging.colours("afmhot", v[::-1], lo, hi), rr, 0), cc, 1)
+    assert np.array_equal(img, want)
+    top = imaging.colours("afmhot", v[-1:], lo, hi)
+    assert np.array_equal(img[0], np.repeat(top[0], cc, 0))  # the last line on top
+    # the first line alone: the second row is no data (transparent), drawn at the bottom
+    first = min(rows, key=lambda x: x[0])[1]
+    assert np.all(first[:rr, :, 3] == 0) and np.all(first[rr:, :, 3] == 255)
 
 
-def test_model_geometry_is_in_the_recording(recorded):
-    path = recorded[0]
-    store = rerun_chunk.RrdReader(path).store().stream().to_chunks()
-    entities = {str(c.entity_path) for c in store}
-    assert "/model/stage/sample" in entities and "/model/cantilever_base/chip" in entities
-    assert "/model/stage" in entities                   # poses over time
+def test_long_lines_keep_their_peaks(tmp_path):
+    """Beyond max_points ticks a line, each run of ticks keeps its least and largest
+    value: a one-tick spike in 10 000 ticks is in the recording."""
+    from afmsim.recording import ScanRecorder
+
+    v = np.zeros(10_000)
+    v[6_789] = 5e-9
+    path = tmp_path / "peaks.rrd"
+    with ScanRecorder(path, {}, max_points=200) as rec:
+        rec.line(0, 0.0, 1e-4, {"error_m": v}, {})
+    vals = np.concatenate([np.concatenate(b.column(b.schema.get_field_index(
+        "Scalars:scalars")).to_pylist()) for b in batches(path, "/signals/error_nm",
+                                                        "sim_time")])
+    assert vals.size <= 202 and vals.max() == pytest.approx(5.0)
 
 
 def test_images_are_drawn_at_the_scanned_rectangles_aspect():
@@ -120,7 +136,7 @@ def test_scan_command_draws_its_image_square_over_a_square(tmp_path):
     subprocess.run([sys.executable, "-m", "afmsim.cli", "scan", "--lines", "2", "--pixels",
                     "16", "--size", "1.5e-6", "--height", "1.5e-6", "--out", str(out)],
                    check=True, capture_output=True, cwd=tmp_path)
-    for name in ("height_m", "error_m", "mean_force_n"):
-        fmt = [f for b in batches(out / "scan.rrd", f"/images/{name}")
-               for f in b.column(b.schema.get_field_index("DepthImage:format")).to_pylist()]
+    for name in ("height_sensor_m/trace", "error_m/retrace", "peak_force_n/trace"):
+        fmt = [f for b in batches(out / "scan.rrd", f"/images/{name}/image")
+               for f in b.column(b.schema.get_field_index("Image:format")).to_pylist()]
         assert fmt and all(f[0]["width"] == 16 and f[0]["height"] == 16 for f in fmt), fmt

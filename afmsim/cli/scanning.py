@@ -187,45 +187,17 @@ def _check_scan_size(args: argparse.Namespace, plant, cfg, out, scans: int = 1,
 
 
 def _recorded_scan(plant, cfg, design, out, rrd, spawn: bool, options: dict, progress):
-    """scan() into the folder out, recorded to rrd (None: not recorded) as the scan goes:
-    each line's signals, images and poses, about 16 line profiles, then the metrics.
-    options: the command's options, for the recording's parameters."""
-    from afmsim import figures
-    from afmsim.scan import scan
+    """scan() into the folder out, recorded to rrd (None: not recorded) as the scan goes
+    (afmsim.scan.recorded_scan). options: the command's options, for the recording's
+    parameters."""
+    from afmsim.scan import recorded_scan, scan
 
     if rrd is None:
         return scan(plant, cfg, design=design, out=out, progress=progress)
-    from afmsim.recording import ScanRecorder
-
-    a_free = plant.probe_constants.free_amplitude_m
-    recorder = ScanRecorder(rrd, {"scan": options | {"command": "scan"},
-                                  "probe": dict(plant.config),
-                                  "tip": common.describe_tip(plant.config)},
-                            height_range_m=2.5 * cfg.step_height_m, force_range_n=(0.0, 50e-9),
-                            error_range_m=(-0.3 * a_free, 0.3 * a_free), spawn=spawn,
-                            scan_size_m=(cfg.size_m, cfg.height_m))
-    recorder.model3d(plant.model)
-    T, n = plant.servo_period_s, cfg.ticks_per_line(plant.servo_period_s)
-    every = max(1, -(-cfg.lines // 16))
-    nominal = plant.probe_constants.nominal_force_n(cfg.setpoint * a_free)
-
-    def on_line(line, sig, images):
-        recorder.line(line, line * n * T, T,
-                      {k: sig[k] for k in ("amplitude_m", "error_m", "z_command_m",
-                                           "stage_z_m", "mean_force_n", "peak_force_n")},
-                      {"height_m": images["height_sensor_m"],
-                       "mean_force_n": images["mean_force_n"], "error_m": images["error_m"]},
-                      burst=plant.deflection_burst())
-        recorder.poses(plant.model, plant.data)
-        if line % every == 0 or line == cfg.lines - 1:  # at most about 16 figures
-            recorder.profile(line, figures.line_profile(sig, line, nominal))
-
-    try:
-        r = scan(plant, cfg, design=design, out=out, progress=progress, on_line=on_line)
-        recorder.metrics(r.summary)
-    finally:
-        recorder.close()
-    return r
+    return recorded_scan(plant, cfg, rrd, {"scan": options | {"command": "scan"},
+                                           "probe": dict(plant.config),
+                                           "tip": common.describe_tip(plant.config)},
+                         design=design, out=out, progress=progress, spawn=spawn)
 
 
 def _kept_lines(label: str, folder, done: int, lines: int, rrd) -> str:

@@ -174,8 +174,8 @@ def cmd_track(args: argparse.Namespace) -> int:
     if rrd is not None:
         from afmsim.recording import TrackRecorder
 
-        with TrackRecorder(rrd, vars(args) | {"kp": d.kp, "ki": d.ki},
-                           spawn=args.spawn) as rec:
+        with TrackRecorder(rrd, vars(args) | {"kp": d.kp, "ki": d.ki}, spawn=args.spawn,
+                           runs=list(res.values()), figures=("loop_analysis", "tracking")) as rec:
             for r in res.values():
                 rec.run(r)
             rec.figures({"loop_analysis": png_loop, "tracking": png_track})
