@@ -250,3 +250,20 @@ def test_first_pixels_of_a_trace_no_worse_than_the_rest(plant_design):
     limit = 0.5 * plant.probe_constants.tip_radius_m
     assert worst["step"][0] > max(limit, 2 * worst["step"][1]), worst
     assert worst["retrace"][0] <= worst["retrace"][1] < limit, worst
+
+
+def test_lines_without_height_say_they_are_passes(capsys, tmp_path):
+    """`scan --lines N` without --height scans one line N times: a warning says so before
+    any work (here before the refusal of --pixels 1); with --height it images an area
+    and says nothing."""
+    from afmsim import cli
+
+    out = str(tmp_path / "o")
+    assert cli.main(["scan", "--lines", "3", "--pixels", "1", "--out", out]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("afmsim: warning: --lines 3 without --height scans the same "
+                             "line 3 times, not an area"), err
+    assert err[1].startswith("afmsim: error: --pixels 1"), err
+    assert cli.main(["scan", "--lines", "3", "--height", "1e-7", "--pixels", "1",
+                     "--out", out]) == 2
+    assert "warning" not in capsys.readouterr().err

@@ -356,11 +356,35 @@ def _scan_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+#: the scan's lines when --lines is not given
+SCAN_LINES = 4
+
+
+def _lines_or_passes(args: argparse.Namespace) -> None:
+    """--lines N (N > 1) typed without --height scans one line N times, not an area:
+    said in one line on stderr before any work. Without --lines, the default's
+    SCAN_LINES passes are said as passes where the scan is described."""
+    if args.lines is None:
+        args.lines = SCAN_LINES
+    elif args.lines > 1 and args.height == 0:
+        print(f"afmsim: warning: --lines {args.lines} without --height scans the same line "
+              f"{args.lines} times, not an area: give --height M to image {args.lines} lines "
+              "over M", file=sys.stderr)
+
+
+def _lines_text(cfg) -> str:
+    """The scan's lines as the summary says them: lines, or passes over one line."""
+    if cfg.height_m == 0 and cfg.lines > 1:
+        return f"{cfg.lines} passes over one line (no --height)"
+    return f"{cfg.lines} lines over {cfg.height_m * 1e6:g} um" if cfg.lines > 1 else "1 line"
+
+
 def cmd_scan(args: argparse.Namespace) -> int:
     """The main job: a tapping-mode scan of the grating in closed loop."""
     from afmsim.design import design_for_scan
     from afmsim.plant import Plant
 
+    _lines_or_passes(args)
     if args.compare:
         return _scan_compare(args)
     out = common.output_folder(args.out)
@@ -389,7 +413,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
     name = "PI+RC" if cfg.rc else "PI"
     what = plant.sample.name if plant.sample is not None else "the default grating"
     print(common.describe_tip(plant.config))
-    print(f"{name} scan of {what}: {cfg.lines} lines x {cfg.pixels} px, "
+    print(f"{name} scan of {what}: {_lines_text(cfg)} x {cfg.pixels} px, "
           f"{cfg.size_m * 1e6:g} um at {cfg.speed_m_s * 1e6:g} um/s, setpoint "
           f"{cfg.setpoint:g} of the free amplitude")
     print(f"engage: {r.engage['time_s'] * 1e3:.1f} ms, peak force "
@@ -551,7 +575,9 @@ def add_parsers(sub) -> None:
     sc.add_argument("--size", type=float, default=3e-6, help="trace length, m (default 3e-6)")
     sc.add_argument("--height", type=float, default=0.0,
                     help="extent along y, m (default 0: the same line)")
-    sc.add_argument("--lines", type=int, default=4, help="number of lines (default 4)")
+    sc.add_argument("--lines", type=int, default=None,
+                    help=f"number of lines (default {SCAN_LINES}; without --height, passes "
+                         "over the same line: a warning says so when --lines is given)")
     sc.add_argument("--slow-axis", default="retrace", metavar="MODE",
                     help="how y reaches the next line: retrace (during the retrace, the "
                          "default), continuous (over the whole line), or step (in one tick "
