@@ -130,27 +130,48 @@ def loop_analysis(path: str | Path, a) -> Path:
 
 
 def tracking(path: str | Path, runs: dict) -> Path:
-    """Reference, position and error of tracking runs (one row per experiment)."""
+    """The tracking runs, a row per experiment (PI against PI + RC): the position over
+    the reference around the last period's rising edge, the error there, and the RMS
+    error of every period (the table's last-period RMS is the last bar pair)."""
     plt = _plt()
     names = list(runs)
     rows = len(names) // 2
-    fig, axes = plt.subplots(rows, 2, figsize=(11, 2.6 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, 3, figsize=(14, 2.7 * rows), squeeze=False)
     for i in range(rows):
         pi, rc = runs[names[2 * i]], runs[names[2 * i + 1]]
+        n = pi.period
+        k0 = (pi.reference_m.size // n - 1) * n  # the last period's start
+        up = k0 + int(np.argmax(np.diff(pi.reference_m[k0:k0 + n]) > 0))
+        dt = float(pi.time_s[1] - pi.time_s[0])
+        # 4 ms before the edge to 20 ms after: the loops settle within it at 1 and 7 Hz
+        w = slice(max(0, up - int(0.004 / dt)), min(pi.reference_m.size, up + int(0.02 / dt)))
+        t_ms = (pi.time_s[w] - pi.time_s[up]) * 1e3
         ax = axes[i, 0]
-        ax.plot(pi.time_s, pi.reference_m * 1e9, "k", lw=0.8, label="reference")
-        ax.plot(pi.time_s, pi.position_m * 1e9, lw=0.8, label="PI")
-        ax.plot(rc.time_s, rc.position_m * 1e9, lw=0.8, label="PI + RC")
+        ax.plot(t_ms, pi.reference_m[w] * 1e9, "k", lw=0.8, label="reference")
+        ax.plot(t_ms, pi.position_m[w] * 1e9, lw=0.9, label="PI")
+        ax.plot(t_ms, rc.position_m[w] * 1e9, lw=0.9, label="PI + RC")
         ax.set_ylabel("z (nm)")
-        ax.set_title(names[2 * i].split(",")[0])
+        ax.set_title(f"{names[2 * i].split(',')[0]}: the last period's rising edge", fontsize=9)
         ax.legend(fontsize=7)
         ax = axes[i, 1]
-        ax.plot(pi.time_s, pi.error_m * 1e9, lw=0.6, label="PI")
-        ax.plot(rc.time_s, rc.error_m * 1e9, lw=0.6, label="PI + RC")
+        ax.plot(t_ms, pi.error_m[w] * 1e9, lw=0.8, label="PI")
+        ax.plot(t_ms, rc.error_m[w] * 1e9, lw=0.8, label="PI + RC")
+        ax.axhline(0, color="k", lw=0.5)
         ax.set_ylabel("error (nm)")
         ax.legend(fontsize=7)
-    for ax in axes[-1]:
-        ax.set_xlabel("time (s)")
+        ax = axes[i, 2]
+        k = np.arange(pi.rms_per_period_m.size)
+        ax.bar(k - 0.2, pi.rms_per_period_m * 1e9, 0.4, label="PI")
+        ax.bar(k + 0.2, rc.rms_per_period_m * 1e9, 0.4, label="PI + RC")
+        g = 1 - rc.rms_per_period_m[-1] / pi.rms_per_period_m[-1]
+        ax.set_title(f"RMS error per period (last: RC {100 * g:+.1f} % against PI)",
+                     fontsize=9)
+        ax.set_ylabel("RMS error (nm)")
+        ax.set_xticks(k)
+        ax.legend(fontsize=7)
+    axes[-1, 0].set_xlabel("time from the edge (ms)")
+    axes[-1, 1].set_xlabel("time from the edge (ms)")
+    axes[-1, 2].set_xlabel("period")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -248,58 +269,86 @@ def line_profile(sig: dict[str, np.ndarray], line: int, nominal_force_n: float |
     return buf.getvalue()
 
 
-def images(path: str | Path, imgs: dict[str, np.ndarray], extent_um: float) -> Path:
+def images(path: str | Path, imgs: dict[str, np.ndarray], size_um: tuple[float, float],
+           caption: str = "") -> Path:
     """Height images as the paper shows them: a row per speed, PI | PI + RC in columns,
-    one colour scale per row (shared by the pair; each image's floor, its 1st percentile,
-    at 0) with its colour bar in nm."""
+    +y up, each line's row centred at its y and each pixel at its x over the scanned
+    size_um (x, y); heights levelled on their lowest level and relative to it
+    (afmsim.imaging), one colour scale per row (shared by the pair) with its bar in nm;
+    caption under the figure."""
+    from afmsim import imaging
+
     plt = _plt()
     speeds = sorted({k.split("_")[1] for k in imgs}, key=float)
-    fig, axes = plt.subplots(len(speeds), 2, figsize=(9, 4 * len(speeds)), squeeze=False)
-    ext = [-extent_um / 2, extent_um / 2, -extent_um / 2, extent_um / 2]
+    fig, axes = plt.subplots(len(speeds), 2, figsize=(9, 4 * len(speeds) + 0.5),
+                             squeeze=False)
     for i, sp in enumerate(speeds):
         pair = {c: imgs.get(f"{c}_{sp}") for c in ("pi", "pirc")}
-        shown = {c: (im - np.nanpercentile(im, 1)) * 1e9 for c, im in pair.items()
+        shown = {c: imaging.shown("height_sensor_m", im) for c, im in pair.items()
                  if im is not None}
-        lo = min(np.nanpercentile(v, 0.5) for v in shown.values())
-        hi = max(np.nanpercentile(v, 99.5) for v in shown.values())
+        hi = max(v[2] for v in shown.values())
         for j, (c, title) in enumerate((("pi", "PI"), ("pirc", "PI + RC"))):
             ax = axes[i, j]
             if c not in shown:
                 ax.set_axis_off()
                 continue
-            h = ax.imshow(shown[c], origin="lower", cmap="afmhot", vmin=lo, vmax=hi,
-                          extent=ext, aspect="equal", interpolation="nearest")
-            ax.set_title(f"{title}, {sp} um/s")
+            v = shown[c][0]
+            lines = v.shape[0]
+            pitch = size_um[1] / max(lines - 1, 1)
+            ext = [-size_um[0] / 2, size_um[0] / 2, -size_um[1] / 2 - pitch / 2,
+                   size_um[1] / 2 + pitch / 2]
+            h = ax.imshow(v, origin="lower", cmap="afmhot", vmin=0.0, vmax=hi, extent=ext,
+                          aspect="equal", interpolation="nearest")
+            ax.set_title(f"{title}, {sp} um/s, {lines} lines ({pitch:.3g} um apart)",
+                         fontsize=9)
             ax.set_xlabel("x (um)")
             ax.set_ylabel("y (um)")
-        fig.colorbar(h, ax=list(axes[i]), label="height (nm)", shrink=0.9)
+        fig.colorbar(h, ax=list(axes[i]), label="height (nm, from the lowest level)",
+                     shrink=0.9)
+    if caption:
+        fig.text(0.02, 0.01, caption, fontsize=8, wrap=True)
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return Path(path)
 
 
 def tune_map(path: str | Path, results: dict, best: tuple[int, int],
-             search_path: list[tuple[int, int]] | None = None) -> Path:
-    """The CSE over (nq, nb) as the paper's Fig. 12: evaluated pairs coloured, the
-    search path and the optimum marked."""
+             search_path: list[tuple[int, int]] | None = None,
+             design: tuple[int, int] | None = None) -> Path:
+    """The CSE over (nq, nb) as the paper's Fig. 12: each evaluated pair a cell at its
+    integer advances (blank: not evaluated), the search's path (the best pair after
+    each sweep, numbered), the optimum and the design's pair marked."""
+    from matplotlib.ticker import MaxNLocator
+
     plt = _plt()
     nqs = sorted({p[0] for p in results})
     nbs = sorted({p[1] for p in results})
-    grid = np.full((len(nbs), len(nqs)), np.nan)
+    q0, q1, b0, b1 = nqs[0], nqs[-1], nbs[0], nbs[-1]
+    grid = np.full((b1 - b0 + 1, q1 - q0 + 1), np.nan)
     for (nq, nb), r in results.items():
-        grid[nbs.index(nb), nqs.index(nq)] = r.cse
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+        grid[nb - b0, nq - q0] = r.cse
+    fig, ax = plt.subplots(figsize=(7, 4.8))
     im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis",
-                   extent=[nqs[0] - 0.5, nqs[-1] + 0.5, nbs[0] - 0.5, nbs[-1] + 0.5])
+                   extent=[q0 - 0.5, q1 + 0.5, b0 - 0.5, b1 + 0.5], interpolation="nearest")
     fig.colorbar(im, ax=ax, label="CSE (Eq. 11)")
     if search_path:
-        ax.plot([p[0] for p in search_path], [p[1] for p in search_path], "w.--", lw=1,
-                label="search (best after each round)")
-    ax.plot([best[0]], [best[1]], "r*", ms=14, label=f"optimum nq = {best[0]}, nb = {best[1]}")
+        xs, ys = [p[0] for p in search_path], [p[1] for p in search_path]
+        ax.plot(xs, ys, "-o", color="orangered", mec="white", lw=1.6, ms=6,
+                label="search (best after each sweep)")
+        for k, (x, y) in enumerate(zip(xs, ys, strict=True)):
+            ax.annotate(str(k + 1), (x, y), textcoords="offset points", xytext=(5, 5),
+                        color="white", fontsize=8, weight="bold")
+    if design is not None:
+        ax.plot([design[0]], [design[1]], "s", mfc="none", mec="cyan", ms=12, mew=2,
+                label=f"the design's nq = {design[0]}, nb = {design[1]} (the scans')")
+    ax.plot([best[0]], [best[1]], "r*", ms=16, mec="white",
+            label=f"optimum nq = {best[0]}, nb = {best[1]}")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("nq (samples)")
     ax.set_ylabel("nb (samples)")
     ax.set_title("CSE over the RC advances (blank: not evaluated)")
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="upper right", framealpha=0.8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

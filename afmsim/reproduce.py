@@ -42,18 +42,22 @@ class Mode:
     image_speeds: tuple[float, ...]
     tune_span: int | None      # nq, nb searched within +-span of the design; None: tune's
     tune_lines: int
+    image_height_m: float      # the images' extent along y (6 um along x)
 
 
+# quick mode's images: 4 lines over 6 x 1.5 um, 0.5 um apart (8.5 lines a period of the
+# 45 deg grating along y, 4.24 um): over 6 x 6 um, 4 lines 2 um apart alias the period
+# into a checkerboard; full mode's 64 lines over 6 x 6 um are 0.095 um apart
 QUICK = Mode("quick", periods=3, scan_lines=2, image_lines=4, image_speeds=(21e-6,),
-             tune_span=1, tune_lines=2)
+             tune_span=1, tune_lines=2, image_height_m=1.5e-6)
 FULL = Mode("full", periods=8, scan_lines=8, image_lines=64, image_speeds=(3e-6, 21e-6),
-            tune_span=None, tune_lines=3)
+            tune_span=None, tune_lines=3, image_height_m=6e-6)
 
 
 # the mode's settings each experiment reads (its saved results depend on these alone)
 READS = {"sysid": (), "design": (), "tracking": ("periods",),
          "tune": ("tune_span", "tune_lines"), "scans": ("scan_lines",),
-         "images": ("image_lines", "image_speeds")}
+         "images": ("image_lines", "image_speeds", "image_height_m")}
 
 
 def _save(data_dir: Path, name: str, arrays: dict, info: dict, config: dict) -> None:
@@ -75,7 +79,7 @@ def _saved_config(data_dir: Path, name: str) -> dict | None:
 
 
 # the layout of the saved data; results saved in another layout are recomputed
-DATA_VERSION = 4
+DATA_VERSION = 5
 
 
 def run(out: str | Path, mode: Mode = QUICK,
@@ -251,15 +255,22 @@ class _Reproduction:
 
     def do_images(self, cfg: dict) -> float:
         jobs = [ScanJob("images", f"{'pirc' if rc else 'pi'}_{speed * 1e6:g}",
-                        ScanConfig(size_m=6e-6, height_m=6e-6, lines=self.mode.image_lines,
+                        ScanConfig(size_m=6e-6, height_m=self.mode.image_height_m,
+                                   lines=self.mode.image_lines,
                                    pixels=128, speed_m_s=speed, rc=rc), self.scan_design(),
                         self.probe, self.out)
                 for speed in self.mode.image_speeds for rc in (False, True)]
         res, sim_s = self.runs("images", cfg, jobs)
         arrays = {k: v for a, _ in res.values() for k, v in a.items()}
-        info = {key: {"summary": i["summary"]} for key, (_, i) in res.items()}
+        info = {key: {"summary": i["summary"], "lines": self.mode.image_lines}
+                for key, (_, i) in res.items()}
+        h_um = self.mode.image_height_m * 1e6
+        pitch = h_um / max(self.mode.image_lines - 1, 1)
         figures.images(self.out / "fig_images.png",
-                       {k: arrays[f"{k}_height"] for k in info}, 6.0)
+                       {k: arrays[f"{k}_height"] for k in info}, (6.0, h_um),
+                       f"{self.mode.image_lines} lines {pitch:.3g} um apart over 6 x {h_um:g} "
+                       f"um: {4.24 / pitch:.1f} lines a period of the grating along y "
+                       "(4.24 um). Heights from the z sensor, levelled on their lowest level.")
         _save(self.data, "images", arrays, {"runs": info}, cfg)
         self.forget_runs("images", jobs)
         return sim_s
@@ -276,12 +287,13 @@ class _Reproduction:
                       "nb_range": (max(0, d.nb - w), d.nb + w)}
         results = self.data / "tune.jsonl"
         results.unlink(missing_ok=True)  # its results belong to the configuration saved
-        o = tune.tune(d, sc, results=results, widen=self.mode.tune_span is None, **ranges,
+        # widened as the search needs, so that the optimum lies inside the range searched
+        o = tune.tune(d, sc, results=results, widen=True, **ranges,
                       workers=self.workers, probe=self.probe,
                       progress=lambda r, done, planned: r and self.say(
                           f"  tune: {done}/{planned} scans (nq = {r.nq}, nb = {r.nb}, "
                           f"CSE {r.cse:.4g})"))
-        figures.tune_map(self.out / "fig_tune.png", o.results, o.best, o.path)
+        figures.tune_map(self.out / "fig_tune.png", o.results, o.best, o.path, (d.nq, d.nb))
         n = sc.ticks_per_line(self.T)
         _save(self.data, "tune", {"nq": np.array([p[0] for p in o.results]),
                                   "nb": np.array([p[1] for p in o.results]),
@@ -452,6 +464,8 @@ def report_numbers(out: str | Path) -> dict[str, float]:
         label, ctrl = v["name"].split(", ")
         nums[f"tracking {label}: last-period RMS error (nm) [{ctrl}]"] = float(
             np.sqrt(np.mean(last**2)) * 1e9)
+        nums[f"tracking {label}: last-period overshoot (% of the step) [{ctrl}]"] = (
+            _overshoot_percent(tr[f"{key}_ref"], tr[f"{key}_pos"], n))
     sc = np.load(data / "scans.npz")
     sinfo = json.loads((data / "scans.json").read_text())["runs"]
     for key, v in sinfo.items():
@@ -478,7 +492,138 @@ def report_numbers(out: str | Path) -> dict[str, float]:
         nums[f"{where}: profile error, last trace (nm) [{ctrl}]"] = metrics.profile_error(
             sc[f"{key}_height"][:sc[f"{key}_height"].size // 2],
             sc[f"{key}_true"][:sc[f"{key}_true"].size // 2]) * 1e9
+    nums |= _image_numbers(data)
     return nums
+
+
+#: the 45 deg images' figures in the metrics table: (summary key, label, scale)
+IMAGE_ROWS = (("cse", "CSE, all lines", 1.0),
+              ("true_force_deviation_rms_n", "true force deviation RMS, all lines (nN)", 1e9),
+              ("true_peak_force_n", "true peak force, all lines (nN)", 1e9),
+              ("contact_guard_worst_indentation_m", "worst peak indentation (nm)", 1e9),
+              ("contact_guard_periods", "servo periods beyond the contact law", 1.0))
+
+
+def _image_numbers(data: Path) -> dict[str, float]:
+    """The 45 deg images' rows of the metrics table, from their saved summaries."""
+    nums = {}
+    runs = json.loads((data / "images.json").read_text())["runs"]
+    for key, v in runs.items():
+        ctrl = "PI+RC" if key.startswith("pirc") else "PI"
+        where = f"45 deg images at {key.split('_')[1]} um/s, {v['lines']} lines"
+        for skey, label, scale in IMAGE_ROWS:
+            nums[f"{where}: {label} [{ctrl}]"] = float(v["summary"][skey]) * scale
+    return nums
+
+
+def _overshoot_percent(ref: np.ndarray, pos: np.ndarray, period: int) -> float:
+    """The position's largest excursion beyond the reference's upper level over the last
+    period, in % of the reference's step there (0 if it stays below)."""
+    k0 = (ref.size // period - 1) * period
+    r, y = ref[k0:k0 + period], pos[k0:k0 + period]
+    return float(max(0.0, (y.max() - r.max()) / (r.max() - r.min()) * 100))
+
+
+#: the metrics table's columns: the controllers compared (wt-inst's presets may add more)
+COLUMNS = ("PI", "PI+RC")
+#: how each column is headed
+HEADERS = {"PI": "PI", "PI+RC": "PI + RC"}
+
+
+def metrics_table(nums: dict[str, float], columns: tuple[str, ...] | list[str] = COLUMNS
+                  ) -> list[str]:
+    """The metrics table as Markdown lines: a row per metric ("label [column]" keys of
+    nums), a column per entry of columns ("-" where a metric has no value there), and
+    the RC's improvement where both PI and PI+RC are among them (lower is better)."""
+    rows: dict[str, dict[str, float]] = {}
+    for k, v in nums.items():
+        label, col = k.rsplit(" [", 1)
+        rows.setdefault(label, {})[col.rstrip("]")] = v
+    gain = "PI" in columns and "PI+RC" in columns
+    head = [HEADERS.get(c, c) for c in columns] + (["RC improvement"] if gain else [])
+    lines = ["| metric | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]
+    for label, v in rows.items():
+        cells = [f"{v[c]:.4g}" if c in v else "-" for c in columns]
+        if gain:
+            cells.append(metrics.rc_gain_text(v["PI"], v["PI+RC"]) if "PI" in v and
+                         "PI+RC" in v else "-")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
+#: why the RC does worse where the report has measured it (physics.md's evidence)
+WHY_WORSE = {"45 deg images": "on the 45 deg grating the pattern moves by the line pitch "
+                              "along x from one line to the next, so the RC's correction, "
+                              "learnt one line earlier, arrives beside the edge it was "
+                              "learnt on (docs/physics.md, \"The slow axis\": the RC's "
+                              "gain holds for pitches of a few nm and turns into a loss "
+                              "near 100 nm)"}
+
+
+#: PI + RC counts as worse than PI where it is higher by more than this fraction
+WORSE_BY = 0.01
+
+
+def rc_worse_notes(nums: dict[str, float]) -> list[str]:
+    """A sentence for each metric where PI + RC is worse (higher) than PI by more than
+    WORSE_BY of it, with its reason where the report has measured one."""
+    out = []
+    for k, pi in nums.items():
+        if not k.endswith(" [PI]"):
+            continue
+        label = k[:-len(" [PI]")]
+        rc = nums.get(f"{label} [PI+RC]")
+        if rc is None or not rc > pi * (1 + WORSE_BY):
+            continue
+        why = next((w for key, w in WHY_WORSE.items() if key in label), "")
+        out.append(f"- The RC does worse than the PI on {label}: {rc:.4g} against "
+                   f"{pi:.4g}" + (f"; {why}." if why else "."))
+    return out
+
+
+def _design_lines(des: dict) -> list[str]:
+    lines = []
+    for key, title in (("stage", "stage tracking (the stage's closed loop)"),
+                       ("scan", "scans (the loop with the probe, identified)")):
+        d = des[key]
+        lines += [f"Design for {title}:", ""]
+        lines += [f"- {line}" for line in d["describe"]]
+        lines += [f"- PI loop: gain margin {d['gain_margin_pi']:.3g}, phase margin "
+                  f"{d['phase_margin_pi_deg']:.1f} deg; max R(w) = "
+                  f"{d['max_regeneration']:.3g} (Eq. 1: stable below 1)", ""]
+    return lines
+
+
+def _tuning_lines(tune_info: dict, scan_design: dict) -> list[str]:
+    """The tuning's section: the best pair over the ranges searched, and the design's
+    pair the scans and images use beside it."""
+    best, (q0, q1), (b0, b1) = (tune_info["best"], tune_info["nq_range"],
+                                tune_info["nb_range"])
+    used = (scan_design["nq"], scan_design["nb"])
+    same = tuple(best) == used
+    lines = ["## Tuning of the advances", "",
+             f"Best advances over nq in {q0} .. {q1}, nb in {b0} .. {b1}: nq = {best[0]}, "
+             f"nb = {best[1]} (all results: `data/tune.jsonl`). The scans and the images "
+             f"use the design's nq = {used[0]}, nb = {used[1]}" +
+             (", the tuned pair." if same else
+              ": the tuning runs beside them, on its own shorter scans (the paper's "
+              "search), and its best pair is reported, not fed back."), ""]
+    lines += [f"- {note}" for note in tune_info["edge_notes"]]
+    return lines + ["", "![tune](fig_tune.png)", ""]
+
+
+def _benchmark_lines(timing: list[dict]) -> list[str]:
+    lines = ["## Benchmark", "", "Every run of an experiment into this folder, in order "
+             "(- where an experiment simulates no plant time):", "",
+             "| experiment | mode | wall s | simulated s | sim s / wall s |",
+             "|---|---|---|---|---|"]
+    for t in timing:
+        rate = (f"{t['sim_s'] / t['wall_s']:.3g}" if t["wall_s"] > 0 and t["sim_s"]
+                else "-")
+        lines.append(f"| {t['experiment']} | {t['mode']} | {t['wall_s']:.1f} | "
+                     f"{t['sim_s']:.2f} | {rate} |")
+    total = sum(t["wall_s"] for t in timing)
+    return lines + ["", f"Total wall time of these runs: {total:.0f} s.", ""]
 
 
 def write_report(out: Path, mode: Mode, timing: list[dict]) -> None:
@@ -486,58 +631,37 @@ def write_report(out: Path, mode: Mode, timing: list[dict]) -> None:
     nums = report_numbers(out)
     des = json.loads((data / "design.json").read_text())
     tune_info = json.loads((data / "tune.json").read_text())
-    tune_best = tune_info["best"]
-    design_lines = []
-    for key, title in (("stage", "stage tracking (the stage's closed loop)"),
-                       ("scan", "scans (the loop with the probe, identified)")):
-        d = des[key]
-        design_lines += [f"Design for {title}:", ""]
-        design_lines += [f"- {line}" for line in d["describe"]]
-        design_lines += [f"- PI loop: gain margin {d['gain_margin_pi']:.3g}, phase margin "
-                         f"{d['phase_margin_pi_deg']:.1f} deg; max R(w) = "
-                         f"{d['max_regeneration']:.3g} (Eq. 1: stable below 1)", ""]
+    worse = rc_worse_notes(nums)
     lines = [f"# afmsim: the reference paper reproduced ({mode.name} mode)", "",
              "Necipoglu et al., *A Robust Repetitive Controller for Fast AFM Imaging*: every "
              "experiment run on the simulated plant. Numbers below are recomputed from "
              "`data/` by `afmsim.reproduce.report_numbers`.", "",
              "## Stage identification (ARX 3/7)", "", "![Bode](fig_bode.png)", "",
              "![step response](fig_step.png)", "",
-             "## Filters and loop analysis", "", *design_lines,
+             "## Filters and loop analysis", "", *_design_lines(des),
              "![q and b](fig_filters.png)", "", "![loop](fig_loop.png)", "",
              "nb read off the phase of b T, for tracking and for scans:", "",
              "![nb stage](fig_nb_stage.png) ![nb scan](fig_nb_scan.png)", "",
-             "## Tracking", "", "![tracking](fig_tracking.png)", "",
+             "## Tracking", "", "Around the last period's rising edge, and the RMS error "
+             "of every period (its overshoot and last-period RMS are in the metrics "
+             "table):", "", "![tracking](fig_tracking.png)", "",
              "## Grating scans (profiles, error, tapping forces)", "",
              "![scans](fig_scans.png)", "",
              "## The grating rotated by 45 degrees", "", "![images](fig_images.png)", "",
              "## Metrics: PI against PI + RC", "",
-             "| metric | PI | PI + RC | RC improvement |", "|---|---|---|---|"]
-    pairs: dict[str, dict[str, float]] = {}
-    for k, v in nums.items():
-        label, ctrl = k.rsplit(" [", 1)
-        pairs.setdefault(label, {})[ctrl.rstrip("]")] = v
-    for label, v in pairs.items():
-        if "PI" in v and "PI+RC" in v:
-            lines.append(f"| {label} | {v['PI']:.4g} | {v['PI+RC']:.4g} | "
-                         f"{metrics.rc_gain_text(v['PI'], v['PI+RC'])} |")
+             "Every experiment's runs: tracking, the grating scans and the 45 deg images. "
+             "Forces are the true tip-sample force per servo period; a peak force is the "
+             "largest instantaneous force of any period.", "",
+             *metrics_table(nums), ""]
+    if worse:
+        lines += [f"Where the RC does worse (by more than {100 * WORSE_BY:g} %):", "", *worse,
+                  ""]
     recs = sorted((out / "recordings").glob("*.rrd")) if (out / "recordings").is_dir() else []
-    lines += ["", "## Recordings", "", "Open with `rerun FILE`:", ""]
+    lines += ["## Recordings", "", "Open with `rerun FILE`:", ""]
     lines += [f"- [`{p.relative_to(out)}`]({p.relative_to(out)})" for p in recs]
-    nq_r, nb_r = tune_info["nq_range"], tune_info["nb_range"]
-    lines += ["", "## Tuning of the advances", "",
-              f"Best advances over nq in {nq_r[0]} .. {nq_r[1]}, nb in {nb_r[0]} .. {nb_r[1]}: "
-              f"nq = {tune_best[0]}, nb = {tune_best[1]} (all results: `data/tune.jsonl`).", ""]
-    lines += [f"- {note}" for note in tune_info["edge_notes"]]
-    lines += ["", "![tune](fig_tune.png)", "",
-              "## Benchmark", "", "Every run of an experiment into this folder, in order:", "",
-              "| experiment | mode | wall s | simulated s | sim s / wall s |",
-              "|---|---|---|---|---|"]
-    for t in timing:
-        rate = t["sim_s"] / t["wall_s"] if t["wall_s"] > 0 and t["sim_s"] else float("nan")
-        lines.append(f"| {t['experiment']} | {t['mode']} | {t['wall_s']:.1f} | "
-                     f"{t['sim_s']:.2f} | {rate:.3g} |")
+    lines += ["", *_tuning_lines(tune_info, des["scan"]), *_benchmark_lines(timing)]
     probe = json.loads((data / "scans.json").read_text())["config"].get("probe", {})
-    lines += ["", "## Parameters", "", describe_tip(probe) + " (the scans' and the images')",
+    lines += ["## Parameters", "", describe_tip(probe) + " (the scans' and the images')",
               "", "```json", json.dumps({"mode": asdict(mode), "probe": probe}, indent=2),
               "```", ""]
     (out / "report.md").write_text("\n".join(lines))

@@ -59,6 +59,48 @@ def test_report_numbers_agree_with_the_saved_data(report):
                 rms_nm, rel=1e-3)
 
 
+def test_report_tables_contain_every_experiment_it_runs(report):
+    """The metrics table has a row for every tracking run (its RMS and overshoot), every
+    grating scan speed and every image speed (the 45 deg images' CSE and forces); a
+    sentence says where the RC does worse; the design the scans use is named beside the
+    tuned best; no number is left as nan."""
+    out, md_path = report
+    md = md_path.read_text()
+    rows = table(md)
+    info = json.loads((out / "data" / "tracking.json").read_text())
+    for key, v in info.items():
+        if key != "config":
+            label = v["name"].split(", ")[0]
+            for what in ("last-period RMS error (nm)", "last-period overshoot (% of the step)"):
+                assert f"tracking {label}: {what}" in rows
+    for sp in ("3", "21"):
+        assert f"grating at {sp} um/s: CSE of the last line" in rows
+    lines = reproduce.QUICK.image_lines
+    for sp in reproduce.QUICK.image_speeds:
+        for what in ("CSE, all lines", "true peak force, all lines (nN)",
+                     "servo periods beyond the contact law"):
+            assert f"45 deg images at {sp * 1e6:g} um/s, {lines} lines: {what}" in rows
+    nums = reproduce.report_numbers(out)
+    for label in rows:
+        pi, rc = nums[f"{label} [PI]"], nums[f"{label} [PI+RC]"]
+        worse = rc > pi * (1 + reproduce.WORSE_BY)
+        assert (f"The RC does worse than the PI on {label}:" in md) == worse, label
+    scan_design = json.loads((out / "data" / "design.json").read_text())["scan"]
+    assert (f"use the design's nq = {scan_design['nq']}, nb = {scan_design['nb']}") in md
+    assert not re.search(r"\bnan\b", md, re.I)
+
+
+def test_metrics_table_takes_its_columns():
+    """One function builds the table from the columns it is given: a column without a
+    value for a metric shows "-", and the RC's improvement needs both PI and PI + RC."""
+    nums = {"CSE [PI]": 2.0, "CSE [PI+RC]": 1.0, "CSE [lab]": 3.0, "force (nN) [PI]": 4.0}
+    md = reproduce.metrics_table(nums, ["PI", "PI+RC", "lab"])
+    assert md[0] == "| metric | PI | PI + RC | lab | RC improvement |"
+    assert md[2] == "| CSE | 2 | 1 | 3 | +50.0 % |"
+    assert md[3] == "| force (nN) | 4 | - | - | - |"
+    assert reproduce.metrics_table(nums, ["PI", "lab"])[2] == "| CSE | 2 | 3 |"
+
+
 def test_rerun_resumes_without_running_anything(report):
     out, _ = report
     said = []
