@@ -417,8 +417,8 @@ def _load_run(data: Path, name: str, config: dict) -> tuple[dict, dict] | None:
 
 def _recorded_scan(plant: Plant, cfg: ScanConfig, design, path: Path,
                    say: Callable[[str], None] | None = None):
-    """The run's scan, recorded to path (afmsim.scan.recorded_scan, four line profiles),
-    its progress said every 10 s."""
+    """The run's scan, recorded to path (afmsim.scan.recorded_scan, the last line's
+    profile), its progress said every 10 s."""
     t0 = last = time.perf_counter()
 
     def on_line(line, sig, images):
@@ -432,7 +432,7 @@ def _recorded_scan(plant: Plant, cfg: ScanConfig, design, path: Path,
 
     return recorded_scan(plant, cfg, path, {"scan": asdict(cfg), "probe": dict(plant.config),
                                             "tip": describe_tip(plant.config)},
-                         design=design, on_line=on_line, profiles=4)
+                         design=design, on_line=on_line, profiles=1)
 
 
 def _published() -> sysid.IdentifiedModel:

@@ -375,8 +375,8 @@ def recorded_scan(plant: Plant, cfg: ScanConfig, rrd: str | Path, parameters: di
                   on_line: Callable | None = None, spawn: bool = False,
                   profiles: int = 16) -> ScanResult:
     """scan() recorded to rrd as it goes (afmsim.recording.ScanRecorder): each line's
-    signals, images, poses and the tip's path, up to `profiles` line profiles (about
-    evenly spaced, the last line's among them), then the metrics. parameters: the
+    signals, images, poses and the tip's path, up to `profiles` line profiles (evenly
+    spaced back from the last line's), then the metrics. parameters: the
     recording's parameters document (the scan's in instrument terms are added)."""
     from afmsim import figures
     from afmsim.recording import ScanRecorder
@@ -399,7 +399,7 @@ def recorded_scan(plant: Plant, cfg: ScanConfig, rrd: str | Path, parameters: di
                      burst=plant.deflection_burst(),
                      tip_path_m=(sig["x_m"], line_y_path(cfg, line, n)))
             rec.poses(plant.model, plant.data)
-            if profiles > 0 and (line % every == 0 or line == cfg.lines - 1):
+            if profiles > 0 and (cfg.lines - 1 - line) % every == 0:  # the last among them
                 rec.profile(line, figures.line_profile(sig, line, c.nominal_force_n(a_set)))
             if on_line:
                 on_line(line, sig, images)

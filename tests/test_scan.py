@@ -252,18 +252,24 @@ def test_first_pixels_of_a_trace_no_worse_than_the_rest(plant_design):
     assert worst["retrace"][0] <= worst["retrace"][1] < limit, worst
 
 
-def test_lines_without_height_say_they_are_passes(capsys, tmp_path):
-    """`scan --lines N` without --height scans one line N times: a warning says so before
-    any work (here before the refusal of --pixels 1); with --height it images an area
-    and says nothing."""
+def test_lines_without_height_say_they_are_passes(capsys, tmp_path, monkeypatch):
+    """`scan --lines N` without --height scans one line N times: a warning says so once
+    the input is checked, before any work (here the design, interrupted); bad input is
+    still its one error line; with --height the scan images an area and says nothing."""
+    import afmsim.design
     from afmsim import cli
 
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(afmsim.design, "design_for_scan", stop)
     out = str(tmp_path / "o")
-    assert cli.main(["scan", "--lines", "3", "--pixels", "1", "--out", out]) == 2
+    assert cli.main(["scan", "--lines", "3", "--rrd", "none", "--out", out]) == 130
     err = capsys.readouterr().err.splitlines()
-    assert err[0].startswith("afmsim: warning: --lines 3 without --height scans the same "
-                             "line 3 times, not an area"), err
-    assert err[1].startswith("afmsim: error: --pixels 1"), err
-    assert cli.main(["scan", "--lines", "3", "--height", "1e-7", "--pixels", "1",
-                     "--out", out]) == 2
+    assert err[0] == ("afmsim: warning: --lines 3 without --height scans the same line 3 "
+                      "times, not an area: give --height M to image 3 lines over M"), err
+    assert cli.main(["scan", "--lines", "3", "--pixels", "1", "--out", out]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert cli.main(["scan", "--lines", "3", "--height", "1e-7", "--rrd", "none",
+                     "--out", out]) == 130
     assert "warning" not in capsys.readouterr().err

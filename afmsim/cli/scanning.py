@@ -320,6 +320,7 @@ def _scan_compare(args: argparse.Namespace) -> int:
     parallel = (os.cpu_count() or 1) >= 2 and cfg0.lines * n >= COMPARE_PARALLEL_TICKS
     _check_scan_size(args, plant, cfg0, out, scans=2, at_once=2 if parallel else 1,
                      which=" (two scans)")
+    _warn_passes(args)
     design = design_for_scan(plant, cfg0, **common.design_kwargs(args))
     common.print_design(design)
     results, options = {}, vars(args)
@@ -361,12 +362,18 @@ SCAN_LINES = 4
 
 
 def _lines_or_passes(args: argparse.Namespace) -> None:
-    """--lines N (N > 1) typed without --height scans one line N times, not an area:
-    said in one line on stderr before any work. Without --lines, the default's
-    SCAN_LINES passes are said as passes where the scan is described."""
+    """The scan's lines: SCAN_LINES where --lines is not given (args.lines_typed says
+    whether it was)."""
+    args.lines_typed = args.lines is not None
     if args.lines is None:
         args.lines = SCAN_LINES
-    elif args.lines > 1 and args.height == 0:
+
+
+def _warn_passes(args: argparse.Namespace) -> None:
+    """--lines N (N > 1) typed without --height scans one line N times, not an area: said
+    in one line on stderr once the input is checked, before any work. (Without --lines,
+    the default's SCAN_LINES passes are said as passes where the scan is described.)"""
+    if args.lines_typed and args.lines > 1 and args.height == 0:
         print(f"afmsim: warning: --lines {args.lines} without --height scans the same line "
               f"{args.lines} times, not an area: give --height M to image {args.lines} lines "
               "over M", file=sys.stderr)
@@ -393,6 +400,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
     controller = args.controller or "pirc"
     cfg = _scan_config(args, plant, rc=controller == "pirc")
     _check_scan_size(args, plant, cfg, out)
+    _warn_passes(args)
     design = design_for_scan(plant, cfg, **common.design_kwargs(args))
     common.print_design(design)
     if design.nb_reading is not None:
