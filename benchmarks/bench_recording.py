@@ -26,19 +26,26 @@ def main() -> None:
     times = {}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "scan.rrd"
-        for mode in ("plain", "recorded", "plain ", "recorded "):
+        # "recorded" as `afmsim scan` records (a profile figure per line here), "images"
+        # without the profile figures
+        for mode in ("plain", "recorded", "images", "plain ", "recorded ", "images "):
             t0 = time.perf_counter()
-            if mode.startswith("recorded"):
-                recorded_scan(plant, cfg, path, {}, design=design)
-            else:
+            if mode.startswith("plain"):
                 scan(plant, cfg, design=design)
+            else:
+                recorded_scan(plant, cfg, path, {}, design=design,
+                              profiles=16 if mode.startswith("recorded") else 0)
             times.setdefault(mode.strip(), []).append(time.perf_counter() - t0)
-        size = path.stat().st_size
+            if mode.startswith("recorded"):
+                size = path.stat().st_size
     plain, recorded = min(times["plain"]), min(times["recorded"])
     print(f"{'default scan':24s} {'wall s':>8s}")
     print(f"{'without recording':24s} {plain:8.3f}")
     print(f"{'with recording':24s} {recorded:8.3f}")
     print(f"{'logging overhead':24s} {100 * (recorded / plain - 1):7.1f} %")
+    images = min(times["images"])
+    print(f"{'without profile figures':24s} {images:8.3f}  "
+          f"({100 * (images / plain - 1):.1f} % overhead)")
     print(f"{'recording size':24s} {size / 1e6:8.2f} MB")
 
 
