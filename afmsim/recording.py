@@ -38,19 +38,23 @@ _UNITS = (("_m_s", "m/s", 1.0), ("_n_m", "N/m", 1.0), ("_rad", "rad", 1.0), ("_h
           ("_s", "s", 1.0), ("_n", "nN", 1e9), ("_m", "nm", 1e9), ("_j", "J", 1.0))
 
 
-def _value(key: str, v) -> tuple[str, str]:
-    """(value text, unit) of one entry: numbers to 4 significant digits, in nm and nN
-    where the name ends in _m or _n."""
+def _value(key: str, v) -> tuple[str, str, str]:
+    """(name, value text, unit) of one entry: numbers to 4 significant digits, in nm and
+    nN where the name ends in _m or _n; a name whose unit the table gives loses its unit
+    suffix (a name ending in _m holds metres: shown in nm, it is shown without _m)."""
     if isinstance(v, bool) or v is None:
-        return str(v), ""
+        return key, str(v), ""
     if isinstance(v, (int, float)) and not isinstance(v, bool):
         for suffix, unit, scale in _UNITS:
             if key.endswith(suffix):
-                return f"{float(v) * scale:.4g}", unit
-        return (f"{v:.4g}" if isinstance(v, float) else str(v)), ""
+                return key[:-len(suffix)], f"{float(v) * scale:.4g}", unit
+        return key, (f"{v:.4g}" if isinstance(v, float) else str(v)), ""
     if isinstance(v, (list, tuple)) and all(isinstance(x, (int, float)) for x in v):
-        return ", ".join(f"{x:.4g}" for x in v), ""
-    return str(v).replace("|", "/"), ""
+        for suffix, unit, scale in _UNITS:
+            if key.endswith(suffix):
+                return key[:-len(suffix)], ", ".join(f"{x * scale:.4g}" for x in v), unit
+        return key, ", ".join(f"{x:.4g}" for x in v), ""
+    return key, str(v).replace("|", "/"), ""
 
 
 def markdown_table(entries: dict, title: str = "") -> str:
@@ -61,7 +65,7 @@ def markdown_table(entries: dict, title: str = "") -> str:
         if isinstance(v, dict):
             groups.append((k, v))
         elif v not in (None, ""):
-            flat.append((k, *_value(k, v)))
+            flat.append(_value(k, v))
     out = [f"## {title}", ""] if title else []
     if flat:
         out += ["| name | value | unit |", "|---|---|---|"]

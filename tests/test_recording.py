@@ -140,3 +140,13 @@ def test_scan_command_draws_its_image_square_over_a_square(tmp_path):
         fmt = [f for b in batches(out / "scan.rrd", f"/images/{name}/image")
                for f in b.column(b.schema.get_field_index("Image:format")).to_pylist()]
         assert fmt and all(f[0]["width"] == 16 and f[0]["height"] == 16 for f in fmt), fmt
+
+
+def test_parameter_tables_give_each_name_one_meaning():
+    """A name ending in _m holds metres: where the table shows it in nm, the name loses
+    its suffix and the unit column says nm (so no "size_m" reads 3000)."""
+    from afmsim.recording import markdown_table
+
+    md = markdown_table({"size_m": 3e-6, "speed_m_s": 2.1e-5, "lines": 4, "center_m": (0.0, 1e-7)})
+    assert md.splitlines()[2:] == ["| size | 3000 | nm |", "| speed | 2.1e-05 | m/s |",
+                                   "| lines | 4 |  |", "| center | 0, 100 | nm |"]
