@@ -23,7 +23,7 @@ import numpy as np
 from afmsim import control, loop, metrics
 from afmsim.design import StageDesign, design_for_scan
 from afmsim.plant import Plant
-from afmsim.raster import ScanConfig, engage_probe, line_path, line_y, operating_point
+from afmsim.raster import ScanConfig, engage_probe, line_path, line_y, line_y_path, operating_point
 
 # isort: split
 # kept for compatibility (users' code): identify_scan_loop moved to afmsim.design, as did
@@ -32,13 +32,15 @@ from afmsim.design import identify_scan_loop  # noqa: F401
 
 IMAGES = ("height_command_m", "height_sensor_m", "error_m", "amplitude_m", "phase_rad",
           "mean_force_n", "peak_force_n", "peak_indentation_m", "true_height_m")
+#: the images whose pixel is the largest of its servo periods (the others: their mean)
+PEAK_IMAGES = ("peak_force_n", "peak_indentation_m")
 #: the images' titles and SI units in the Gwyddion file
 IMAGE_TITLES = {"height_command_m": ("height (z command)", "m"),
                 "height_sensor_m": ("height (z sensor)", "m"),
                 "error_m": ("amplitude error", "m"), "amplitude_m": ("amplitude", "m"),
                 "phase_rad": ("phase", "rad"), "mean_force_n": ("mean force (true)", "N"),
-                "peak_force_n": ("peak force (true)", "N"),
-                "peak_indentation_m": ("peak indentation", "m"),
+                "peak_force_n": ("peak force (true, largest in the pixel)", "N"),
+                "peak_indentation_m": ("peak indentation (largest in the pixel)", "m"),
                 "true_height_m": ("true height (tip-dilated)", "m")}
 
 
@@ -88,24 +90,70 @@ def _force_figures(traces: dict[str, list[np.ndarray]], plant: Plant, a_set: flo
         c.free_amplitude_m, a_set, c.k_n_m, c.q, c.tip_radius_m, cfg.indentation_limit_ratio)
 
 
+#: how the Gwyddion file shows each image: its palette (heights in Gwyddion's "Gold",
+#: forces "Warm", the others grey), whether its colour range is symmetric about 0 (the
+#: error), and whether it is a height made relative to its lowest level
+GWY_STYLE = {"height_command_m": ("Gold", False, True),
+             "height_sensor_m": ("Gold", False, True),
+             "true_height_m": ("Gold", False, True), "error_m": ("Gray", True, False),
+             "mean_force_n": ("Warm", False, False), "peak_force_n": ("Warm", False, False)}
+
+
 def write_gwy(path: str | Path, cfg: ScanConfig, trace: dict[str, np.ndarray],
               retrace: dict[str, np.ndarray], meta: dict | None = None) -> Path:
     """The scan's images as one Gwyddion file: a channel per image, trace and retrace
     (unscanned lines left out), over the scanned rectangle, with the scan's parameters
-    as metadata."""
+    as metadata. Heights are relative to the lowest point of their trace and retrace
+    (the offset said in the metadata), the phase in degrees."""
     from afmsim import gwy
 
     chans = []
     for name in IMAGES:
         title, unit = IMAGE_TITLES[name]
-        chans.append(gwy.Channel(f"{title}, trace", trace[name], unit))
-        chans.append(gwy.Channel(f"{title}, retrace", retrace[name], unit))
+        palette, symmetric, relative = GWY_STYLE.get(name, ("Gray", False, False))
+        pair = {"trace": np.asarray(trace[name]), "retrace": np.asarray(retrace[name])}
+        offset = 0.0
+        if relative and np.isfinite(pair["trace"]).any():
+            offset = float(min(np.nanmin(v) for v in pair.values() if np.isfinite(v).any()))
+        if name == "phase_rad":
+            pair = {k: np.degrees(v) for k, v in pair.items()}
+            unit = "deg"
+        for side, img in pair.items():
+            chans.append(gwy.Channel(f"{title}, {side}", img - offset, unit, palette,
+                                     symmetric, offset))
     px = cfg.size_m / cfg.pixels
     x0 = cfg.center_m[0] - cfg.size_m / 2 + px / 2
     y0 = cfg.center_m[1] - cfg.height_m / 2
     info = {f"scan {k}": v for k, v in asdict(cfg).items()} | dict(meta or {})
     return gwy.write(path, chans, (x0, x0 + (cfg.pixels - 1) * px),
                      (y0, y0 + cfg.height_m), info)
+
+
+def scan_parameters(cfg: ScanConfig, meta: dict) -> dict[str, str]:
+    """The scan's parameters in an instrument's terms, each with its unit: size, samples
+    per line, lines, line rate, speed, angle, slow axis, setpoint (nm and as a fraction
+    of the free amplitude), controller, gains and the RC's advances. meta: a
+    ScanResult.meta (ticks per line, servo period, free amplitude, gains, advances)."""
+    line_s = meta["ticks_per_line"] * meta["servo_period_s"]
+    a_free = meta["free_amplitude_m"]
+    p = {"scan size": f"{cfg.size_m * 1e6:.4g} x {cfg.height_m * 1e6:.4g} um",
+         "samples per line": str(cfg.pixels), "lines": str(cfg.lines),
+         "line rate": f"{1 / line_s:.4g} Hz (trace and retrace)",
+         "scan speed": f"{cfg.speed_m_s * 1e6:.4g} um/s",
+         "scan angle": "0 deg (fast axis along x)",
+         "slow axis": {"retrace": "moved during the retrace",
+                       "continuous": "moved continuously",
+                       "step": "stepped at the trace's start"}[cfg.slow_axis],
+         "setpoint": f"{cfg.setpoint * a_free * 1e9:.4g} nm ({cfg.setpoint:g} of the free "
+                     f"amplitude {a_free * 1e9:.4g} nm)",
+         "controller": "PI + RC" if cfg.rc else "PI",
+         "gains": f"kp {meta['kp']:.4g}, ki {meta['ki']:.4g} /s",
+         "servo rate": f"{1 / meta['servo_period_s']:.6g} Hz"}
+    if cfg.rc:
+        p["RC advances"] = f"nq {meta['nq']}, nb {meta['nb']} servo periods"
+    if cfg.height_m == 0 and cfg.lines > 1:
+        p["lines"] += " passes over the same line (no extent along y)"
+    return p
 
 
 #: the tick signals of a line (ScanResult.profile, on_line's signals)
@@ -177,11 +225,10 @@ def _image_arrays(cfg: ScanConfig, out: str | Path | None
 
 
 def _line_compiled(plant: Plant, ctrl: control.PIRC, a_set: float, z0: float, m,
-                   x_path: np.ndarray, yv: float, sig: dict[str, np.ndarray]):
+                   x_path: np.ndarray, y_path: np.ndarray, sig: dict[str, np.ndarray]):
     """One line in one call of afm_loop.c (the same numbers as _line_python), its tick
     signals into sig; returns the last measurement."""
-    run = loop.run_line(plant, ctrl, a_set, z0, m.lockin_amplitude_m, -x_path,
-                        np.full(x_path.size, -yv))
+    run = loop.run_line(plant, ctrl, a_set, z0, m.lockin_amplitude_m, -x_path, -y_path)
     sig["x_m"][:] = x_path
     sig["z_command_m"][:] = run.z_command_m
     sig["error_m"][:] = run.error_m
@@ -195,13 +242,13 @@ def _line_compiled(plant: Plant, ctrl: control.PIRC, a_set: float, z0: float, m,
 
 
 def _line_python(plant: Plant, ctrl: control.PIRC, a_set: float, z0: float, m,
-                 x_path: np.ndarray, yv: float, sig: dict[str, np.ndarray]):
+                 x_path: np.ndarray, y_path: np.ndarray, sig: dict[str, np.ndarray]):
     """One line, Python stepping the plant tick by tick (the reference), its tick
     signals into sig; returns the last measurement."""
     for i in range(x_path.size):
         e = a_set - m.lockin_amplitude_m
         z = z0 - ctrl.update(e)
-        m = plant.step(z, -x_path[i], -yv)
+        m = plant.step(z, -x_path[i], -y_path[i])
         sig["x_m"][i] = x_path[i]
         sig["z_command_m"][i] = z
         sig["stage_z_m"][i] = m.stage_z_m
@@ -218,8 +265,9 @@ def _line_python(plant: Plant, ctrl: control.PIRC, a_set: float, z0: float, m,
 def _bin_line(line: int, sig: dict[str, np.ndarray], pix: np.ndarray, pixels: int,
               trace: dict[str, np.ndarray], retrace: dict[str, np.ndarray],
               flush: bool) -> None:
-    """Row `line` of each image: its line's ticks averaged per pixel, trace (the first
-    half of the line) and retrace (the second, reversed); flushed to disk if flush."""
+    """Row `line` of each image: its line's ticks averaged per pixel (the peak images:
+    their largest), trace (the first half of the line) and retrace (the second,
+    reversed); flushed to disk if flush."""
     half = pix.size
     vals = {"height_command_m": -sig["z_command_m"], "height_sensor_m": -sig["stage_z_m"],
             "error_m": sig["error_m"], "amplitude_m": sig["amplitude_m"],
@@ -228,7 +276,12 @@ def _bin_line(line: int, sig: dict[str, np.ndarray], pix: np.ndarray, pixels: in
             "peak_indentation_m": sig["peak_indentation_m"],
             "true_height_m": sig["true_height_m"]}
     counts = np.bincount(pix, minlength=pixels)
+    starts = np.r_[0, np.cumsum(counts)[:-1]]  # pix rises: each pixel's first tick
     for name, v in vals.items():
+        if name in PEAK_IMAGES:  # a peak is the largest of the pixel's periods
+            trace[name][line] = np.maximum.reduceat(v[:half], starts)
+            retrace[name][line] = np.maximum.reduceat(v[half:2 * half][::-1], starts)
+            continue
         trace[name][line] = np.bincount(pix, v[:half], pixels) / counts
         retrace[name][line] = np.bincount(pix, v[half:2 * half][::-1], pixels) / counts
         if flush:
@@ -265,8 +318,9 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
          = None, compiled: bool = True) -> ScanResult:
     """Engage, then scan cfg.lines lines; returns images, the last line and metrics.
 
-    on_line(line, signals, trace_images) is called after each line with its tick
-    signals and the trace images so far (for recordings and progress displays).
+    on_line(line, signals, images) is called after each line with its tick signals and
+    the images so far, the trace's by name and the retrace's as retrace_<name> (for
+    recordings and progress displays).
     compiled runs each line in C (afmsim.loop); False steps the plant from Python
     tick by tick, with the same numbers bit for bit (slower: the reference)."""
     cfg.validate(plant)
@@ -288,13 +342,13 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
     full_steps0 = plant.full_resolution_steps
     try:
         for line in range(cfg.lines):
-            m = run_line(plant, ctrl, a_set, z0, m, x_path, line_y(cfg, line), sig)
+            m = run_line(plant, ctrl, a_set, z0, m, x_path, line_y_path(cfg, line, n), sig)
             abs_err_sum += float(np.sum(np.abs(sig["error_m"])))
             for k_, v in traces.items():
                 v.append(sig[k_].copy())
             _bin_line(line, sig, pix, cfg.pixels, trace, retrace, out is not None)
             if on_line:
-                on_line(line, sig, trace)
+                on_line(line, sig, trace | {f"retrace_{k_}": v for k_, v in retrace.items()})
             lines_done = line + 1
             if progress:  # after the line is kept: an interrupt raised in it loses nothing shown
                 progress(n)
@@ -313,11 +367,64 @@ def scan(plant: Plant, cfg: ScanConfig, design: StageDesign | None = None,
                         {k_: v.copy() for k_, v in sig.items()}, summary, engage,
                         {"instrument": plant.instrument.label,
                          "ticks_per_line": n, "servo_period_s": T, "kp": ctrl.kp,
-                         "ki": ctrl.ki, "nq": design.nq, "nb": design.nb},
+                         "ki": ctrl.ki, "nq": design.nq, "nb": design.nb,
+                         "free_amplitude_m": plant.probe_constants.free_amplitude_m},
                         plant.fidelity, _full_fraction(plant, full_steps0, cfg.lines * n))
+    result.meta["scan_parameters"] = scan_parameters(cfg, result.meta)
     if out is not None:
         result.save(out)
         write_gwy(Path(out) / "images.gwy", cfg, result.trace, result.retrace,
-                  {f"probe {k}": v for k, v in plant.config.items()}
+                  result.meta["scan_parameters"]
+                  | {f"probe {k}": v for k, v in plant.config.items()}
                   | {f"result {k}": v for k, v in summary.items()})
     return result
+
+
+#: what a scan recording shows: the per-tick signals, and the images (trace and
+#: retrace, or the trace alone)
+RECORDED_SIGNALS = ("z_command_m", "stage_z_m", "amplitude_m", "error_m", "phase_rad",
+                    "mean_force_n", "peak_force_n", "peak_indentation_m")
+RECORDED_IMAGES = {"height_sensor_m": True, "error_m": True, "phase_rad": True,
+                   "peak_force_n": False, "height_command_m": False}
+
+
+def recorded_scan(plant: Plant, cfg: ScanConfig, rrd: str | Path, parameters: dict,
+                  design: StageDesign | None = None, out: str | Path | None = None,
+                  progress: Callable[[int], None] | None = None,
+                  on_line: Callable | None = None, spawn: bool = False,
+                  profiles: int = 16) -> ScanResult:
+    """scan() recorded to rrd as it goes (afmsim.recording.ScanRecorder): each line's
+    signals, images, poses and the tip's path, up to `profiles` line profiles (evenly
+    spaced back from the last line's), then the metrics. parameters: the
+    recording's parameters document (the scan's in instrument terms are added)."""
+    from afmsim import figures
+    from afmsim.recording import ScanRecorder
+
+    T, n = plant.servo_period_s, cfg.ticks_per_line(plant.servo_period_s)
+    c = plant.probe_constants
+    a_set = cfg.setpoint * c.free_amplitude_m
+    every = max(1, -(-cfg.lines // max(1, profiles)))
+    rec = ScanRecorder(rrd, parameters, scan_size_m=(cfg.size_m, cfg.height_m), spawn=spawn,
+                       contact_limit_m=cfg.indentation_limit_ratio * c.tip_radius_m,
+                       profiles=profiles > 0)
+    try:
+        rec.model3d(plant.model)
+        rec.scan_area(cfg.center_m, (cfg.size_m, cfg.height_m))
+
+        def record(line, sig, images):
+            rec.line(line, line * n * T, T, {k: sig[k] for k in RECORDED_SIGNALS},
+                     {k: (images[k], images[f"retrace_{k}"] if both else None)
+                      for k, both in RECORDED_IMAGES.items()},
+                     burst=plant.deflection_burst(),
+                     tip_path_m=(sig["x_m"], line_y_path(cfg, line, n)))
+            rec.poses(plant.model, plant.data)
+            if profiles > 0 and (cfg.lines - 1 - line) % every == 0:  # the last among them
+                rec.profile(line, figures.line_profile(sig, line, c.nominal_force_n(a_set)))
+            if on_line:
+                on_line(line, sig, images)
+
+        r = scan(plant, cfg, design=design, out=out, progress=progress, on_line=record)
+        rec.metrics(r.meta["scan_parameters"] | r.summary)
+    finally:
+        rec.close()
+    return r

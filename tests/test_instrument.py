@@ -184,7 +184,8 @@ def test_plane_fit_of_a_scanned_image_recovers_the_tilt(plant_cls, stage_design)
     """A flat sample tilted by (tx, ty), scanned in closed loop: the plane fit of the
     height image (the stage sensor's) gives (tx, ty) within 5 sigma of the fit's residuals.
     The two pixels after each turnaround are left out: the scanner's and the servo's
-    transients there are not the sample's."""
+    transients there are not the sample's. The trace's: the retrace carries the slow axis
+    to the next line (ScanConfig.slow_axis "retrace"), so its pixels lie between lines."""
     tilt = (1e-2, -5e-3)
     plant = plant_cls(sample=flat(), probe={"sample_tilt_x": tilt[0], "sample_tilt_y": tilt[1]})
     cfg = ScanConfig(rc=False, lines=6, size_m=1e-6, height_m=1e-6, pixels=16,
@@ -192,10 +193,9 @@ def test_plane_fit_of_a_scanned_image_recovers_the_tilt(plant_cls, stage_design)
     r = scan(plant, cfg, design=stage_design)
     x = -cfg.size_m / 2 + (np.arange(cfg.pixels) + 0.5) * cfg.size_m / cfg.pixels
     y = np.array([line_y(cfg, i) for i in range(cfg.lines)])
-    for img, keep in ((r.trace["height_sensor_m"], slice(2, None)),
-                      (r.retrace["height_sensor_m"], slice(0, -2))):
-        (a, b), (sa, sb) = _plane(img[:, keep], x[keep], y)
-        assert abs(a - tilt[0]) < 5 * sa and abs(b - tilt[1]) < 5 * sb, (a, b, sa, sb)
+    keep = slice(2, None)
+    (a, b), (sa, sb) = _plane(r.trace["height_sensor_m"][:, keep], x[keep], y)
+    assert abs(a - tilt[0]) < 5 * sa and abs(b - tilt[1]) < 5 * sb, (a, b, sa, sb)
 
 
 def test_drift_rate_between_lines_of_the_same_area(plant_cls, stage_design, tmp_path):

@@ -118,6 +118,12 @@ def _check_scan_flags(args: argparse.Namespace) -> None:
         raise ValueError(f"--indentation-limit {limit:g} must be > 0 (of the tip radius)")
     if args.lines < 1:
         raise ValueError(f"--lines {args.lines} must be >= 1")
+    if hasattr(args, "slow_axis"):
+        from afmsim.raster import SLOW_AXIS_MODES
+
+        if args.slow_axis not in SLOW_AXIS_MODES:
+            raise ValueError(f"--slow-axis {args.slow_axis!r} must be one of "
+                             f"{', '.join(SLOW_AXIS_MODES)}")
     if args.pixels < 2:
         raise ValueError(f"--pixels {args.pixels} must be >= 2")
 
@@ -149,6 +155,8 @@ def _scan_config(args: argparse.Namespace, plant, **extra):
                          f"--pixels {args.pixels}: lower the speed or the pixel count")
     kw = {"indentation_limit_ratio": args.indentation_limit} if hasattr(
         args, "indentation_limit") else {}
+    if hasattr(args, "slow_axis"):
+        kw["slow_axis"] = args.slow_axis
     cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
                      speed_m_s=args.speed, height_m=height, setpoint=args.setpoint,
                      **kw, **extra)
@@ -179,46 +187,18 @@ def _check_scan_size(args: argparse.Namespace, plant, cfg, out, scans: int = 1,
 
 
 def _recorded_scan(plant, cfg, design, out, rrd, spawn: bool, options: dict, progress):
-    """scan() into the folder out, recorded to rrd (None: not recorded) as the scan goes:
-    each line's signals, images and poses, about 16 line profiles, then the metrics.
-    options: the command's options, for the recording's parameters."""
-    from afmsim import figures
-    from afmsim.scan import scan
+    """scan() into the folder out, recorded to rrd (None: not recorded) as the scan goes
+    (afmsim.scan.recorded_scan). options: the command's options, for the recording's
+    parameters."""
+    from afmsim.scan import recorded_scan, scan
 
     if rrd is None:
         return scan(plant, cfg, design=design, out=out, progress=progress)
-    from afmsim.recording import ScanRecorder
-
-    a_free = plant.probe_constants.free_amplitude_m
-    recorder = ScanRecorder(rrd, {"scan": options | {"command": "scan"},
-                                  "probe": dict(plant.config),
-                                  "instrument": plant.instrument.label,
-                                  "tip": plant.tip_description},
-                            height_range_m=2.5 * cfg.step_height_m, force_range_n=(0.0, 50e-9),
-                            error_range_m=(-0.3 * a_free, 0.3 * a_free), spawn=spawn,
-                            scan_size_m=(cfg.size_m, cfg.height_m))
-    recorder.model3d(plant.model)
-    T, n = plant.servo_period_s, cfg.ticks_per_line(plant.servo_period_s)
-    every = max(1, -(-cfg.lines // 16))
-    nominal = plant.probe_constants.nominal_force_n(cfg.setpoint * a_free)
-
-    def on_line(line, sig, images):
-        recorder.line(line, line * n * T, T,
-                      {k: sig[k] for k in ("amplitude_m", "error_m", "z_command_m",
-                                           "stage_z_m", "mean_force_n", "peak_force_n")},
-                      {"height_m": images["height_sensor_m"],
-                       "mean_force_n": images["mean_force_n"], "error_m": images["error_m"]},
-                      burst=plant.deflection_burst())
-        recorder.poses(plant.model, plant.data)
-        if line % every == 0 or line == cfg.lines - 1:  # at most about 16 figures
-            recorder.profile(line, figures.line_profile(sig, line, nominal))
-
-    try:
-        r = scan(plant, cfg, design=design, out=out, progress=progress, on_line=on_line)
-        recorder.metrics(r.summary)
-    finally:
-        recorder.close()
-    return r
+    return recorded_scan(plant, cfg, rrd, {"scan": options | {"command": "scan"},
+                                           "probe": dict(plant.config),
+                                           "instrument": plant.instrument.label,
+                                           "tip": plant.tip_description},
+                         design=design, out=out, progress=progress, spawn=spawn)
 
 
 def _kept_lines(label: str, folder, done: int, lines: int, rrd) -> str:
@@ -341,6 +321,7 @@ def _scan_compare(args: argparse.Namespace) -> int:
     parallel = (os.cpu_count() or 1) >= 2 and cfg0.lines * n >= COMPARE_PARALLEL_TICKS
     _check_scan_size(args, plant, cfg0, out, scans=2, at_once=2 if parallel else 1,
                      which=" (two scans)")
+    _warn_passes(args)
     design = design_for_scan(plant, cfg0, **common.design_kwargs(args))
     common.print_design(design)
     results, options = {}, vars(args)
@@ -377,11 +358,41 @@ def _scan_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+#: the scan's lines when --lines is not given
+SCAN_LINES = 4
+
+
+def _lines_or_passes(args: argparse.Namespace) -> None:
+    """The scan's lines: SCAN_LINES where --lines is not given (args.lines_typed says
+    whether it was)."""
+    args.lines_typed = args.lines is not None
+    if args.lines is None:
+        args.lines = SCAN_LINES
+
+
+def _warn_passes(args: argparse.Namespace) -> None:
+    """--lines N (N > 1) typed without --height scans one line N times, not an area: said
+    in one line on stderr once the input is checked, before any work. (Without --lines,
+    the default's SCAN_LINES passes are said as passes where the scan is described.)"""
+    if args.lines_typed and args.lines > 1 and args.height == 0:
+        print(f"afmsim: warning: --lines {args.lines} without --height scans the same line "
+              f"{args.lines} times, not an area: give --height M to image {args.lines} lines "
+              "over M", file=sys.stderr)
+
+
+def _lines_text(cfg) -> str:
+    """The scan's lines as the summary says them: lines, or passes over one line."""
+    if cfg.height_m == 0 and cfg.lines > 1:
+        return f"{cfg.lines} passes over one line (no --height)"
+    return f"{cfg.lines} lines over {cfg.height_m * 1e6:g} um" if cfg.lines > 1 else "1 line"
+
+
 def cmd_scan(args: argparse.Namespace) -> int:
     """The main job: a tapping-mode scan of the grating in closed loop."""
     from afmsim.design import design_for_scan
     from afmsim.plant import Plant
 
+    _lines_or_passes(args)
     if args.compare:
         return _scan_compare(args)
     out = common.output_folder(args.out)
@@ -390,6 +401,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
     controller = args.controller or "pirc"
     cfg = _scan_config(args, plant, rc=controller == "pirc")
     _check_scan_size(args, plant, cfg, out)
+    _warn_passes(args)
     design = design_for_scan(plant, cfg, **common.design_kwargs(args))
     common.print_design(design)
     if design.nb_reading is not None:
@@ -410,7 +422,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
     name = "PI+RC" if cfg.rc else "PI"
     what = plant.sample.name if plant.sample is not None else "the default grating"
     print(plant.tip_description)
-    print(f"{name} scan of {what}: {cfg.lines} lines x {cfg.pixels} px, "
+    print(f"{name} scan of {what}: {_lines_text(cfg)} x {cfg.pixels} px, "
           f"{cfg.size_m * 1e6:g} um at {cfg.speed_m_s * 1e6:g} um/s, setpoint "
           f"{cfg.setpoint:g} of the free amplitude")
     print(f"engage: {r.engage['time_s'] * 1e3:.1f} ms, peak force "
@@ -575,7 +587,14 @@ def add_parsers(sub) -> None:
     sc.add_argument("--size", type=float, default=3e-6, help="trace length, m (default 3e-6)")
     sc.add_argument("--height", type=float, default=0.0,
                     help="extent along y, m (default 0: the same line)")
-    sc.add_argument("--lines", type=int, default=4, help="number of lines (default 4)")
+    sc.add_argument("--lines", type=int, default=None,
+                    help=f"number of lines (default {SCAN_LINES}; without --height, passes "
+                         "over the same line: a warning says so when --lines is given)")
+    sc.add_argument("--slow-axis", default="retrace", metavar="MODE",
+                    help="how y reaches the next line: retrace (during the retrace, the "
+                         "default), continuous (over the whole line), or step (in one tick "
+                         "at the next trace's start: the tip crashes on a sample that varies "
+                         "along y)")
     sc.add_argument("--pixels", type=int, default=128, help="pixels per trace (default 128)")
     sc.add_argument("--setpoint", type=float, default=0.7,
                     help="amplitude setpoint, fraction of the free amplitude (default 0.7)")
