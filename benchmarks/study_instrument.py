@@ -83,6 +83,19 @@ def _scanning(plant, speed_m_s: float, cutoff_hz: float | None, lines: int) -> d
     return out
 
 
+def design_row(instrument: str) -> dict:
+    """The stage's design on an instrument, as `afmsim track` prints it: the identified
+    stage (ARX 3/7 on the PRBS: DC gain, bandwidth, resonance) and the PI tuned on it."""
+    from afmsim import control
+    from afmsim.design import design_for_stage, identify_stage_data
+
+    plant = _plant(instrument)
+    m = identify_stage_data(plant)[2]
+    g = control.DiscreteFilter(m.num, m.den, plant.servo_period_s, name="G (identified)")
+    d = design_for_stage(plant, g=g)
+    return {"instrument": instrument, "stage": m.summary(), "pi": d.pi_tuning.describe()}
+
+
 def run_one(job: tuple[str, str, float | None, int, int]) -> dict:
     """A job in a worker: (instrument, experiment, cutoff or None for the PI, periods,
     lines) -> its row, with the warnings it gave, the error it raised and its wall time."""
@@ -213,6 +226,8 @@ def main() -> int:
     ap.add_argument("--lines", type=int, default=4, help="scan lines (default 4)")
     ap.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     ap.add_argument("--out", default="study-instrument", help="output folder")
+    ap.add_argument("--designs-only", action="store_true",
+                    help="only the stage's identification and PI on each instrument")
     args = ap.parse_args()
     for flag, v in (("--periods", args.periods), ("--lines", args.lines),
                     ("--workers", args.workers)):
@@ -230,6 +245,16 @@ def main() -> int:
     jobs = _jobs(args.instruments, args.experiments, args.cutoffs, args.periods, args.lines)
     rows: list[dict] = []
     t0 = time.perf_counter()
+    with parallel.spawn_pool(args.workers) as pool:
+        designs = pool.map(design_row, args.instruments)
+    for d in designs:
+        s = d["stage"]
+        print(f"{d['instrument']:9s} identified stage: DC gain {s['dc_gain']:.4g}, bandwidth "
+              f"{s['bandwidth_hz']:.4g} Hz, resonance {s['resonance_hz']:.4g} Hz, fit error "
+              f"{s['fit_error']:.3g}; {d['pi']}", flush=True)
+    (out / "designs.json").write_text(json.dumps(designs, indent=2))
+    if args.designs_only:
+        return 0
     with (out / "runs.jsonl").open("w") as log, parallel.spawn_pool(args.workers) as pool:
         try:
             for row in pool.imap_unordered(run_one, jobs):
