@@ -25,8 +25,25 @@ import time
 import warnings
 from pathlib import Path
 
-INSTRUMENTS = {"ideal": ("ideal", None), "lab": ("lab", None),
-               "lab-open": ("lab", {"servo": "open"})}
+#: instrument -> (preset, the stage's overrides, the preset's groups of fields set off)
+INSTRUMENTS = {"ideal": ("ideal", None, ()), "lab": ("lab", None, ()),
+               "lab-open": ("lab", {"servo": "open"}, ()),
+               # lab less one group of effects: which of them moves a figure
+               "lab-no-detector": ("lab", None, ("detector",)),
+               "lab-no-geometry": ("lab", None, ("geometry",)),
+               "lab-no-drift": ("lab", None, ("drift",)),
+               "lab-no-floor": ("lab", None, ("floor",)),
+               "lab-no-stage": ("lab", None, ("stage",)),
+               "lab-open-no-hysteresis": ("lab", {"servo": "open"}, ("hysteresis",)),
+               "lab-open-no-creep": ("lab", {"servo": "open"}, ("creep",))}
+GROUPS = {"detector": ("detector_noise_density_m_rthz", "detector_noise_corner_hz",
+                       "amplitude_adc_bits", "amplitude_adc_range_m"),
+          "geometry": ("sample_tilt_x", "sample_tilt_y", "scanner_bow_per_m", "xz_coupling"),
+          "drift": ("drift_x_m_s", "drift_y_m_s", "drift_z_m_s"),
+          "floor": ("floor_vibration_amplitudes_m", "floor_vibration_frequencies_hz"),
+          "hysteresis": ("hysteresis_ratio", "hysteresis_operators"),
+          "creep": ("creep_ratio", "creep_time_min_s", "creep_time_max_s")}
+MAIN_INSTRUMENTS = ["ideal", "lab", "lab-open"]
 #: experiment -> (kind, square wave frequency (Hz) or scan speed (m/s))
 EXPERIMENTS = {"track1": ("track", 1.0), "track7": ("track", 7.0),
                "scan3": ("scan", 3e-6), "scan21": ("scan", 21e-6)}
@@ -37,19 +54,31 @@ SCAN_KEYS = ("cse", "profile_error_m", "true_mean_force_n", "estimator_mean_forc
 
 
 def _plant(instrument: str):
+    import dataclasses
+
+    from afmsim import instrument as presets
     from afmsim.plant import Plant
 
-    preset, stage = INSTRUMENTS[instrument]
-    return Plant(instrument=preset, stage=stage)
+    name, stage, off = INSTRUMENTS[instrument]
+    inst = presets.preset(name)
+    if off:
+        fields = {f.name: f for f in presets.value_fields()}
+        names = [n for g in off if g != "stage" for n in GROUPS[g]]
+        if "stage" in off:  # the whole stage side, its servo closed
+            names += [n for n, f in fields.items() if f.metadata["plugin"] == presets.STAGE]
+        inst = dataclasses.replace(inst, name=instrument,
+                                   **{n: fields[n].default for n in names})
+    return Plant(instrument=inst, stage=stage)
 
 
-def _tracking(plant, f_hz: float, cutoff_hz: float | None, periods: int) -> dict:
+def _tracking(plant, f_hz: float, cutoff_hz: float | None, periods: int,
+              nb: int | None) -> dict:
     """One tracking run as afmsim.experiments.tracking_experiments runs it: PI (cutoff
     None) or PI + RC with q at cutoff_hz; the RMS error per period (m) and the design."""
     from afmsim import control, experiments
     from afmsim.design import Z0_M, design_for_stage
 
-    d = design_for_stage(plant, q_cutoff_hz=cutoff_hz)
+    d = design_for_stage(plant, q_cutoff_hz=cutoff_hz, nb=nb)
     dt = plant.servo_period_s
     n = int(round(1 / (f_hz * dt)))
     travel = plant.travel_m["stage_z"]
@@ -66,7 +95,8 @@ def _tracking(plant, f_hz: float, cutoff_hz: float | None, periods: int) -> dict
     return out
 
 
-def _scanning(plant, speed_m_s: float, cutoff_hz: float | None, lines: int) -> dict:
+def _scanning(plant, speed_m_s: float, cutoff_hz: float | None, lines: int,
+              nb: int | None) -> dict:
     """One scan of the default grating as `afmsim scan` runs it (its defaults: 3 um lines,
     128 pixels, setpoint 0.7), PI (cutoff None) or PI + RC with q at cutoff_hz."""
     from afmsim import scan
@@ -75,9 +105,10 @@ def _scanning(plant, speed_m_s: float, cutoff_hz: float | None, lines: int) -> d
 
     rc = cutoff_hz is not None
     cfg = ScanConfig(lines=lines, speed_m_s=speed_m_s, rc=rc)
-    d = design_for_scan(plant, cfg, q_cutoff_hz=cutoff_hz)
+    d = design_for_scan(plant, cfg, q_cutoff_hz=cutoff_hz, nb=nb)
     s = scan.scan(plant, cfg, d).summary
-    out = {"kp": d.kp, "ki": d.ki, **{k: s[k] for k in SCAN_KEYS}}
+    out = {"kp": d.kp, "ki": d.ki, **{k: s[k] for k in SCAN_KEYS},
+           "nb_delay_samples": d.nb_reading.delay_samples, "design_notes": d.notes}
     if rc:
         out |= {"nq": d.nq, "nb": d.nb}
     return out
@@ -96,10 +127,11 @@ def design_row(instrument: str) -> dict:
     return {"instrument": instrument, "stage": m.summary(), "pi": d.pi_tuning.describe()}
 
 
-def run_one(job: tuple[str, str, float | None, int, int]) -> dict:
+def run_one(job: tuple[str, str, float | None, int, int, int | None]) -> dict:
     """A job in a worker: (instrument, experiment, cutoff or None for the PI, periods,
-    lines) -> its row, with the warnings it gave, the error it raised and its wall time."""
-    instrument, experiment, cutoff, periods, lines = job
+    lines, nb or None for the design's) -> its row, with the warnings it gave, the error
+    it raised and its wall time."""
+    instrument, experiment, cutoff, periods, lines, nb = job
     row: dict = {"instrument": instrument, "experiment": experiment, "cutoff_hz": cutoff}
     t0 = time.perf_counter()
     kind, value = EXPERIMENTS[experiment]
@@ -107,8 +139,8 @@ def run_one(job: tuple[str, str, float | None, int, int]) -> dict:
         warnings.simplefilter("always")
         try:
             plant = _plant(instrument)
-            row |= (_tracking(plant, value, cutoff, periods) if kind == "track"
-                    else _scanning(plant, value, cutoff, lines))
+            row |= (_tracking(plant, value, cutoff, periods, nb) if kind == "track"
+                    else _scanning(plant, value, cutoff, lines, nb))
         except Exception as e:  # an unstable design or a diverged plant: said, not filled
             row["error"] = f"{type(e).__name__}: {e}"
     row["warnings"] = [str(w.message) for w in caught]
@@ -198,7 +230,7 @@ def markdown(rows: list[dict], instruments: list[str], experiments: list[str],
                         f"{gain(pi, r, 'profile_error_m') if c is not None else ''} | "
                         f"{_cell(r, 'true_mean_force_n', 1e9, '.3f')} | "
                         f"{_cell(r, 'estimator_mean_force_n', 1e9, '.3f')} |")
-    missing = [j for j in _jobs(instruments, experiments, cutoffs, 0, 0)
+    missing = [j for j in _jobs(instruments, experiments, cutoffs, 0, 0, None)
                if (j[0], j[1], j[2]) not in at]
     if missing:
         out += ["", "Not run: " + ", ".join(
@@ -207,32 +239,37 @@ def markdown(rows: list[dict], instruments: list[str], experiments: list[str],
     return "\n".join(out) + "\n"
 
 
-def _jobs(instruments, experiments, cutoffs, periods, lines) -> list[tuple]:
+def _jobs(instruments, experiments, cutoffs, periods, lines, nb) -> list[tuple]:
     """The PIs first (the RC rows are read against them), the long scans early."""
     order = sorted(experiments, key=lambda e: e != "scan3")
-    return [(i, e, c, periods, lines) for c in (None, *cutoffs) for e in order
+    return [(i, e, c, periods, lines, nb) for c in (None, *cutoffs) for e in order
             for i in instruments]
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--instruments", nargs="+", choices=list(INSTRUMENTS),
-                    default=list(INSTRUMENTS))
+                    default=MAIN_INSTRUMENTS,
+                    help="default: ideal lab lab-open; lab-no-GROUP is lab with one group "
+                         "of effects off, lab-open-no-GROUP the open stage's")
     ap.add_argument("--cutoffs", nargs="+", type=float, default=[80.0, 150.0, 300.0],
                     help="q cut-offs, Hz (default 80 150 300)")
     ap.add_argument("--experiments", nargs="+", choices=list(EXPERIMENTS),
                     default=list(EXPERIMENTS))
     ap.add_argument("--periods", type=int, default=6, help="tracking periods (default 6)")
     ap.add_argument("--lines", type=int, default=4, help="scan lines (default 4)")
+    ap.add_argument("--nb", type=int, default=None,
+                    help="the RC's b advance, samples (default: the design's reading)")
     ap.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     ap.add_argument("--out", default="study-instrument", help="output folder")
     ap.add_argument("--designs-only", action="store_true",
                     help="only the stage's identification and PI on each instrument")
     args = ap.parse_args()
-    for flag, v in (("--periods", args.periods), ("--lines", args.lines),
-                    ("--workers", args.workers)):
-        if v < 1:
-            print(f"study_instrument: error: {flag} {v} must be >= 1", file=sys.stderr)
+    for flag, v, least in (("--periods", args.periods, 1), ("--lines", args.lines, 1),
+                           ("--workers", args.workers, 1),
+                           ("--nb", 0 if args.nb is None else args.nb, 0)):
+        if v < least:
+            print(f"study_instrument: error: {flag} {v} must be >= {least}", file=sys.stderr)
             return 2
     if not all(0 < c < 2500 for c in args.cutoffs):
         print(f"study_instrument: error: --cutoffs {args.cutoffs} must lie in (0, 2500) Hz "
@@ -242,7 +279,8 @@ def main() -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = _jobs(args.instruments, args.experiments, args.cutoffs, args.periods, args.lines)
+    jobs = _jobs(args.instruments, args.experiments, args.cutoffs, args.periods, args.lines,
+                 args.nb)
     rows: list[dict] = []
     t0 = time.perf_counter()
     with parallel.spawn_pool(args.workers) as pool:
