@@ -34,6 +34,8 @@ INSTRUMENTS = {"ideal": ("ideal", None, ()), "lab": ("lab", None, ()),
                "lab-no-drift": ("lab", None, ("drift",)),
                "lab-no-floor": ("lab", None, ("floor",)),
                "lab-no-stage": ("lab", None, ("stage",)),
+               "lab-no-hysteresis": ("lab", None, ("hysteresis",)),
+               "lab-no-creep": ("lab", None, ("creep",)),
                "lab-open-no-hysteresis": ("lab", {"servo": "open"}, ("hysteresis",)),
                "lab-open-no-creep": ("lab", {"servo": "open"}, ("creep",))}
 GROUPS = {"detector": ("detector_noise_density_m_rthz", "detector_noise_corner_hz",
