@@ -277,26 +277,36 @@ def main() -> int:
         print(f"study_instrument: error: --cutoffs {args.cutoffs} must lie in (0, 2500) Hz "
               "(below Nyquist)", file=sys.stderr)
         return 2
-    from afmsim import parallel
-
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    try:
+        return _run(args, out, rows)
+    except KeyboardInterrupt:
+        print(f"study_instrument: interrupted: {len(rows)} runs kept in "
+              f"{out / 'runs.jsonl'}", file=sys.stderr)
+        return 130
+
+
+def _run(args: argparse.Namespace, out: Path, rows: list[dict]) -> int:
+    """The designs, then the runs on one spawned pool, each row printed and appended to
+    OUT/runs.jsonl as it ends (into rows too), then OUT/study.md."""
+    from afmsim import parallel
+
     jobs = _jobs(args.instruments, args.experiments, args.cutoffs, args.periods, args.lines,
                  args.nb)
-    rows: list[dict] = []
     t0 = time.perf_counter()
     with parallel.spawn_pool(args.workers) as pool:
         designs = pool.map(design_row, args.instruments)
-    for d in designs:
-        s = d["stage"]
-        print(f"{d['instrument']:9s} identified stage: DC gain {s['dc_gain']:.4g}, bandwidth "
-              f"{s['bandwidth_hz']:.4g} Hz, resonance {s['resonance_hz']:.4g} Hz, fit error "
-              f"{s['fit_error']:.3g}; {d['pi']}", flush=True)
-    (out / "designs.json").write_text(json.dumps(designs, indent=2))
-    if args.designs_only:
-        return 0
-    with (out / "runs.jsonl").open("w") as log, parallel.spawn_pool(args.workers) as pool:
-        try:
+        for d in designs:
+            s = d["stage"]
+            print(f"{d['instrument']:9s} identified stage: DC gain {s['dc_gain']:.4g}, "
+                  f"bandwidth {s['bandwidth_hz']:.4g} Hz, resonance {s['resonance_hz']:.4g} "
+                  f"Hz, fit error {s['fit_error']:.3g}; {d['pi']}", flush=True)
+        (out / "designs.json").write_text(json.dumps(designs, indent=2))
+        if args.designs_only:
+            return 0
+        with (out / "runs.jsonl").open("w") as log:
             for row in pool.imap_unordered(run_one, jobs):
                 rows.append(row)
                 log.write(json.dumps(row) + "\n")
@@ -304,17 +314,11 @@ def main() -> int:
                 print(describe(row), flush=True)
                 for w in row["warnings"]:
                     print(f"    warning: {w}", flush=True)
-        except KeyboardInterrupt:
-            pool.terminate()
-            print(f"study_instrument: interrupted: {len(rows)} of {len(jobs)} runs kept in "
-                  f"{out / 'runs.jsonl'}", file=sys.stderr)
-            return 130
     table = markdown(rows, args.instruments, args.experiments, args.cutoffs)
     (out / "study.md").write_text(table)
     print(f"\n{table}\n{len(rows)} runs in {time.perf_counter() - t0:.0f} s; tables: "
           f"{out / 'study.md'}")
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())
