@@ -36,7 +36,7 @@ class ScanConfig:
     speed_m_s: float = 21e-6
     height_m: float = 0.0           # extent along y (0: the same line again and again)
     center_m: tuple[float, float] = (0.0, 0.0)
-    setpoint: float = 0.7           # of the free amplitude
+    setpoint_ratio: float = 0.7     # the amplitude setpoint over the free amplitude
     rc: bool = True
     nq: int | None = None           # RC advances (samples); None: the design's
     nb: int | None = None
@@ -54,9 +54,9 @@ class ScanConfig:
     def validate(self, plant: Plant) -> None:
         if not (math.isfinite(self.speed_m_s) and self.speed_m_s > 0):
             raise ValueError(f"scan speed {self.speed_m_s!r} m/s must be > 0")
-        if not 0 < self.setpoint < 1:
-            raise ValueError(f"setpoint {self.setpoint!r} must be in (0, 1) of the free "
-                             "amplitude")
+        if not 0 < self.setpoint_ratio < 1:
+            raise ValueError(f"setpoint_ratio {self.setpoint_ratio!r} must be in (0, 1) of the "
+                             "free amplitude")
         if not (math.isfinite(self.indentation_limit_ratio) and self.indentation_limit_ratio > 0):
             raise ValueError(f"indentation_limit_ratio {self.indentation_limit_ratio!r} must be "
                              "> 0 (of the tip radius)")
@@ -139,7 +139,7 @@ def operating_point(plant: Plant, cfg: ScanConfig) -> tuple[int, float, float]:
     a_free = plant.probe_constants.free_amplitude_m
     top = float(plant.model.hfield("sample").size[2])
     site_z = float(plant.model.body("cantilever_base").pos[2] + plant.model.site("tip").pos[2])
-    return n, cfg.setpoint * a_free, site_z - a_free - cfg.start_gap_m - top
+    return n, cfg.setpoint_ratio * a_free, site_z - a_free - cfg.start_gap_m - top
 
 
 def engage_probe(plant: Plant, ctrl: control.PIRC, cfg: ScanConfig, a_set: float, z0: float,

@@ -78,7 +78,7 @@ def _saved_config(data_dir: Path, name: str) -> dict | None:
 
 
 # the layout of the saved data; results saved in another layout are recomputed
-DATA_VERSION = 5
+DATA_VERSION = 6
 
 
 def run(out: str | Path, mode: Mode = QUICK,
@@ -443,7 +443,8 @@ def _published() -> sysid.IdentifiedModel:
 def _force_constants(plant: Plant, sc: ScanConfig) -> dict[str, float]:
     """What the force figures of a scan need besides its traces."""
     c = plant.probe_constants
-    return {"free_amplitude_m": c.free_amplitude_m, "setpoint_m": sc.setpoint * c.free_amplitude_m,
+    return {"free_amplitude_m": c.free_amplitude_m,
+            "setpoint_m": sc.setpoint_ratio * c.free_amplitude_m,
             "k_n_m": c.k_n_m, "q": c.q, "tip_radius_m": c.tip_radius_m,
             "indentation_limit_ratio": sc.indentation_limit_ratio}
 

@@ -443,18 +443,19 @@ def dilate(hm: HeightMap, tip_radius_m: float, x_m: np.ndarray, y_m: float = 0.0
     return out
 
 
-def tip_image(hm: HeightMap, x_m: np.ndarray, y_m: np.ndarray | float = 0.0,
-              tip_radius_m: float = 7e-9, tip_shape: str = "cone",
-              cone_half_angle_rad: float = math.radians(20.0)) -> np.ndarray:
+def tip_image(hm: HeightMap, x_m: np.ndarray, y_m: np.ndarray | float, tip_radius_m: float,
+              tip_shape: str, cone_half_angle_rad: float | None = None) -> np.ndarray:
     """The sample as the tip images it (m), by the probe plugin's exact computation:
     image(x) = max_u [s(x + u) - tip(u)] for the apex sphere (tip_shape 'sphere') or the
-    sphere-capped cone ('cone'), over the map's triangulated surface (float32 heights,
-    as MuJoCo stores them)."""
+    sphere-capped cone ('cone', of cone_half_angle_rad), over the map's triangulated
+    surface (float32 heights, as MuJoCo stores them). The tip's values are the caller's
+    (Plant.probe_constants, Plant.layout): no default stands in for the model's."""
     from afmsim import _native
 
     if tip_shape not in ("sphere", "cone"):
         raise ValueError(f"tip_shape={tip_shape!r} is not one of sphere, cone")
-    if tip_shape == "cone" and not 0 < cone_half_angle_rad < 0.5 * math.pi:
+    if tip_shape == "cone" and not (cone_half_angle_rad is not None
+                                    and 0 < cone_half_angle_rad < 0.5 * math.pi):
         raise ValueError(f"cone_half_angle_rad={cone_half_angle_rad!r} must be in (0, pi/2)")
     return _native.dilated_heights(hm.normalized(), hm.half_x_m, hm.half_y_m,
                                    max(hm.elevation_m, 1e-12), x_m, y_m, tip_radius_m,

@@ -144,8 +144,8 @@ def scan_parameters(cfg: ScanConfig, meta: dict) -> dict[str, str]:
          "slow axis": {"retrace": "moved during the retrace",
                        "continuous": "moved continuously",
                        "step": "stepped at the trace's start"}[cfg.slow_axis],
-         "setpoint": f"{cfg.setpoint * a_free * 1e9:.4g} nm ({cfg.setpoint:g} of the free "
-                     f"amplitude {a_free * 1e9:.4g} nm)",
+         "setpoint": f"{cfg.setpoint_ratio * a_free * 1e9:.4g} nm ({cfg.setpoint_ratio:g} of "
+                     f"the free amplitude {a_free * 1e9:.4g} nm)",
          "controller": "PI + RC" if cfg.rc else "PI",
          "gains": f"kp {meta['kp']:.4g}, ki {meta['ki']:.4g} /s",
          "servo rate": f"{1 / meta['servo_period_s']:.6g} Hz"}
@@ -402,7 +402,7 @@ def recorded_scan(plant: Plant, cfg: ScanConfig, rrd: str | Path, parameters: di
 
     T, n = plant.servo_period_s, cfg.ticks_per_line(plant.servo_period_s)
     c = plant.probe_constants
-    a_set = cfg.setpoint * c.free_amplitude_m
+    a_set = cfg.setpoint_ratio * c.free_amplitude_m
     every = max(1, -(-cfg.lines // max(1, profiles)))
     rec = ScanRecorder(rrd, parameters, scan_size_m=(cfg.size_m, cfg.height_m), spawn=spawn,
                        contact_limit_m=cfg.indentation_limit_ratio * c.tip_radius_m,

@@ -76,9 +76,9 @@ def test_a_scenarios_hash_changes_with_every_field():
     other = {"name": "x", "sample": scenarios.SampleSpec("rough", (("seed", 1),)),
              "instrument": "lab", "fidelity": "averaged", "size_m": 2e-6, "center_x_m": 1e-7,
              "height_m": 1e-7, "lines": 4,
-             "pixels": 32, "speed_m_s": 3e-6, "setpoint": 0.6, "start_gap_m": 200e-9,
+             "pixels": 32, "speed_m_s": 3e-6, "setpoint_ratio": 0.6, "start_gap_m": 200e-9,
              "cse_height_m": 1e-7, "cse_width_m": 1e-6, "seed": 3, "hidden": True,
-             "version": 2, "description": "other"}
+             "version": scenarios.VERSION + 1, "description": "other"}
     fields = [f.name for f in dataclasses.fields(scenarios.Scenario)]
     assert sorted(other) == sorted(fields)  # a new field needs its case here
     hashes = {base.hash}

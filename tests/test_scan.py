@@ -98,8 +98,8 @@ def test_an_interrupt_from_progress_keeps_the_line_it_reported(plant_design, tmp
 @pytest.mark.parametrize("kwargs,fragment", [
     ({"speed_m_s": 0.0}, "speed"),
     ({"speed_m_s": -1e-6}, "speed"),
-    ({"setpoint": 1.0}, "setpoint"),
-    ({"setpoint": 0.0}, "setpoint"),
+    ({"setpoint_ratio": 1.0}, "setpoint_ratio"),
+    ({"setpoint_ratio": 0.0}, "setpoint_ratio"),
     ({"size_m": 200e-6}, "travel"),
     ({"size_m": 20e-6}, "heightfield"),
 ])

@@ -23,7 +23,7 @@ from afmsim.raster import ScanConfig
 
 #: the scenarios' version: raise it whenever a scenario's meaning changes (its fields
 #: are hashed; the version says that a scenario of the same name is another one)
-VERSION = 1
+VERSION = 2  # 2: setpoint renamed setpoint_ratio
 INSTRUMENTS = ("ideal", "lab")
 FIDELITIES = ("full", "averaged")
 #: sample kinds: the model's own grating, or one of afmsim.samples' generators
@@ -76,7 +76,7 @@ class Scenario:
     lines: int = 3
     pixels: int = 64
     speed_m_s: float = 21e-6
-    setpoint: float = 0.7
+    setpoint_ratio: float = 0.7
     start_gap_m: float = 300e-9
     cse_height_m: float = 82.5e-9
     cse_width_m: float = 1.5e-6
@@ -103,7 +103,7 @@ class Scenario:
         """The raster of the scenario (rc False: the controller under test decides)."""
         return ScanConfig(size_m=self.size_m, center_m=(self.center_x_m, 0.0),
                           height_m=self.height_m, lines=self.lines, pixels=self.pixels,
-                          speed_m_s=self.speed_m_s, setpoint=self.setpoint, rc=False,
+                          speed_m_s=self.speed_m_s, setpoint_ratio=self.setpoint_ratio, rc=False,
                           start_gap_m=self.start_gap_m, step_height_m=self.cse_height_m,
                           step_width_m=self.cse_width_m)
 

@@ -88,10 +88,10 @@ def add_tip_args(p: argparse.ArgumentParser, model: bool = True) -> None:
                    help="cone (capped by the apex sphere, tangent to it) or sphere (the apex "
                         "sphere alone); default: the model's (cone)")
     g.add_argument("--cone-angle", type=float, default=None, metavar="DEG",
-                   help="the cone's half-angle, degrees, in (0, 90) (default: the model's, 20)")
+                   help="the cone's half-angle, degrees, in (0, 90) (default: the model's)")
     g.add_argument("--tip-radius", type=float, default=None, metavar="M",
                    help="the apex sphere's radius, m, > 0 and at most the sample "
-                        "heightfield's longer side's half (default: the model's, 7e-9)")
+                        "heightfield's longer side's half (default: the model's)")
     p.formatter_class = argparse.RawDescriptionHelpFormatter  # the table as laid out
     p.epilog = probe_table()
 

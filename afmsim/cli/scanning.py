@@ -158,7 +158,7 @@ def _scan_config(args: argparse.Namespace, plant, **extra):
     if hasattr(args, "slow_axis"):
         kw["slow_axis"] = args.slow_axis
     cfg = ScanConfig(size_m=args.size, lines=args.lines, pixels=args.pixels,
-                     speed_m_s=args.speed, height_m=height, setpoint=args.setpoint,
+                     speed_m_s=args.speed, height_m=height, setpoint_ratio=args.setpoint,
                      **kw, **extra)
     cfg.validate(plant)
     return cfg
@@ -424,7 +424,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
     print(plant.tip_description)
     print(f"{name} scan of {what}: {_lines_text(cfg)} x {cfg.pixels} px, "
           f"{cfg.size_m * 1e6:g} um at {cfg.speed_m_s * 1e6:g} um/s, setpoint "
-          f"{cfg.setpoint:g} of the free amplitude")
+          f"{cfg.setpoint_ratio:g} of the free amplitude")
     print(f"engage: {r.engage['time_s'] * 1e3:.1f} ms, peak force "
           f"{r.engage['peak_force_n'] * 1e9:.1f} nN")
     rows = [("CSE (Eq. 11)", s["cse"], ""), ("error RMS", s["error_rms_m"] * 1e9, "nm"),
