@@ -33,17 +33,18 @@ SPEED = 3e-6           # m/s, along the line
 Z_FREE = 10e-6 - 100e-9  # 100 nm above the flat sample's surface at 10 um
 
 
-def child(probe: dict, case: str, ticks: int) -> None:
-    """Run in valgrind: `ticks` servo ticks of one case from a reset."""
+def child(probe: dict, case: str, ticks: int, **plant_kwargs) -> None:
+    """Run in valgrind: `ticks` servo ticks of one case from a reset (plant_kwargs: more of
+    Plant's, bench_instrument.py's instrument)."""
     from afmsim import Plant, flat
 
     if case == "tapping":
-        plant = Plant(probe=probe)
+        plant = Plant(probe=probe, **plant_kwargs)
         plant.reset(Z_TAPPING, 0.0, -1.5e-6)
         for i in range(ticks):
             plant.step(Z_TAPPING, 0.0, -1.5e-6 + SPEED * (i + 1) * plant.servo_period_s)
     else:
-        plant = Plant(probe=probe, sample=flat())
+        plant = Plant(probe=probe, sample=flat(), **plant_kwargs)
         plant.reset(Z_FREE)
         for _ in range(ticks):
             plant.step(Z_FREE)

@@ -16,23 +16,13 @@ import shutil
 import sys
 from concurrent.futures import ThreadPoolExecutor
 
-from bench_instructions import SPEED, Z_FREE, Z_TAPPING, callgrind
+from bench_instructions import callgrind
+from bench_instructions import child as instructions_child
 
 
 def child(instrument: str, case: str, ticks: int) -> None:
-    """Run in valgrind: `ticks` servo ticks of one case from a reset."""
-    from afmsim import Plant, flat
-
-    if case == "tapping":
-        plant = Plant(instrument=instrument)
-        plant.reset(Z_TAPPING, 0.0, -1.5e-6)
-        for i in range(ticks):
-            plant.step(Z_TAPPING, 0.0, -1.5e-6 + SPEED * (i + 1) * plant.servo_period_s)
-    else:
-        plant = Plant(instrument=instrument, sample=flat())
-        plant.reset(Z_FREE)
-        for _ in range(ticks):
-            plant.step(Z_FREE)
+    """Run in valgrind: bench_instructions' child on the instrument."""
+    instructions_child({}, case, ticks, instrument=instrument)
 
 
 def per_tick(instrument: str, case: str, ticks: int) -> float:
