@@ -63,7 +63,8 @@ enum { AFM_PLANT_SET_X = 1, AFM_PLANT_SET_Y = 2 };
 
 /* The layout of the plant in m (d: its data, with the probe's constants): the actuators,
  * joints and sensors named stage_z, scanner_x, scanner_y, the afmsim.probe sensor named
- * probe, the servo period's MuJoCo steps and the probe's state addresses. 0, or -1 with the reason in msg (n bytes). */
+ * probe, the servo period's MuJoCo steps, the probe's state addresses and constants. 0, or
+ * -1 with the reason in msg (n bytes). */
 int afm_plant_layout_init(const mjModel* m, const mjData* d, afm_plant_layout* p, char* msg,
                           int n);
 
