@@ -455,7 +455,7 @@ class Plant:
         n, adr = self.layout.burst_n, self.layout.probe_burst
         if n == 0:
             raise ValueError("the probe keeps no deflection burst (burst_samples = 0)")
-        # the averaged tick leaves its burst to be written when read
+        # the averaged steps leave their burst to be written when read
         self._lib.afmsim_probe_burst_flush(self.model._address, self.data._address)
         s = self.data.plugin_state
         count = int(s[self.plugin_state_index("burst_count")])

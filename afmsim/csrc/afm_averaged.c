@@ -329,16 +329,28 @@ void afm_lowpass_ramp_apply(int order, const double* p, const double* q0, const 
 /* the lock-in over an interval of the exact flow                            */
 
 /* the forced response of section r (1..order) to x_j = c rho^j: c (alpha rho /
- * (rho - beta))^r rho^j, at j = 0 (f0) and j = m (fm; rm = rho^m), added into f0[], fm[] */
-static void forced(double complex c, double complex rho, double complex rm, double alpha,
-                   int order, double complex* f0, double complex* fm) {
-  const double complex h = alpha * rho / (rho - (1.0 - alpha));
+ * (rho - beta))^r rho^j, at j = 0 (f0) and j = m (fm; rm = rho^m), added into f0[], fm[];
+ * h: the section's gain alpha rho / (rho - beta) */
+static void forced(double complex c, double complex h, double complex rm, int order,
+                   double complex* f0, double complex* fm) {
   double complex hr = c;
   for (int r = 0; r < order; r++) {
     hr *= h;
     f0[r] += hr;
     fm[r] += hr * rm;
   }
+}
+
+/* a / b in the plain formula (libm's __divdc3 guards against overflows that the flow's
+ * values, rates of 1e7 /s at most, cannot reach, at the cost of a call) */
+static double complex cdiv(double complex a, double complex b) {
+  const double br = creal(b), bi = cimag(b), n = br * br + bi * bi;
+  return CMPLX((creal(a) * br + cimag(a) * bi) / n, (cimag(a) * br - creal(a) * bi) / n);
+}
+
+/* a section's gain alpha rho / (rho - beta) at rho */
+static double complex gain(double alpha, double complex rho) {
+  return cdiv(alpha * rho, rho - (1.0 - alpha));
 }
 
 /* e^z for the flow's exponents: 1 at 0, cos + i sin on the imaginary axis (libm's cexp
@@ -353,40 +365,81 @@ static double complex exp_flow(double complex z) {
   return CMPLX(g * cs, g * sn);
 }
 
-void afm_lockin_interval(const afm_envelope* e, double kc, double ks, double z0, double c0,
-                         double s0, double q, double v, int order, double alpha, double hs,
-                         double tau1, int m, double* xs, double* ys) {
+/* the terms of the drive's three exponentials (e^{i w t}, e^{2 i w t}, 1), which only the
+ * drive frequency and the interval's sampling set: kept while those stay */
+static void drive_terms(afm_lockin_drive* c, double w, double alpha, double hs, double tau1,
+                        int m) {
+  if (c->m == m && c->w == w && c->alpha == alpha && c->hs == hs && c->tau1 == tau1) return;
+  c->w = w;
+  c->alpha = alpha;
+  c->hs = hs;
+  c->tau1 = tau1;
+  c->m = m;
+  const double complex rho = exp_flow(I * w * hs), lead = exp_flow(I * w * (tau1 - hs));
+  const double complex rm = exp_flow(I * w * (hs * m));
+  const double complex v[6] = {rho, lead, rm, gain(alpha, rho), gain(alpha, rho * rho),
+                               gain(alpha, 1.0)};
+  for (int k = 0; k < 6; k++) {
+    c->z[2 * k] = creal(v[k]);
+    c->z[2 * k + 1] = cimag(v[k]);
+  }
+  c->bm = pow(1.0 - alpha, m);
+}
+
+void afm_lockin_interval(const afm_envelope* e, afm_lockin_drive* dc, double kc, double ks,
+                         double z0, double c0, double s0, double q, double v, int order,
+                         double alpha, double hs, double tau1, int m, double* xs,
+                         double* ys) {
   if (m <= 0) return;
   const double w = e->omega, mass = e->m;
   const double kk = e->k - kc, cc = mass * e->omega0 / e->q + ks / w;
   double w2 = kk / mass;
   const double g = 0.5 * cc / mass;
   if (fabs(g * g - w2) < 1e-9 * (g * g + fabs(w2))) w2 *= 1.0 + 1e-6;  /* off the double root */
-  const double complex root = csqrt((double complex)(g * g - w2));
+  const double disc = g * g - w2;
+  const double complex root = disc < 0.0 ? CMPLX(0.0, sqrt(-disc)) : sqrt(disc);
   const double complex l1 = -g + root, l2 = -g - root;
-  const double complex u = e->fd / (kk - mass * w * w + I * w * cc);  /* the drive's U */
-  const double complex ea = c0 + I * s0;                              /* e^{i theta_a} */
+  const double complex u = cdiv(e->fd, kk - mass * w * w + I * w * cc);  /* the drive's U */
+  const double complex ea = c0 + I * s0;                                 /* e^{i theta_a} */
   const double qp = z0 + creal(u * ea), vp = creal(I * w * u * ea);
   const double dq = q - qp, dv = v - vp;
-  const double complex c1 = (dv - l2 * dq) / (l1 - l2), c2 = dq - c1;
+  const double complex c1 = cdiv(dv - l2 * dq, l1 - l2), c2 = dq - c1;
   /* q e^{i theta} = z0 E e^{i w t} + (U/2) E^2 e^{2 i w t} + conj(U)/2
    *                 + c1 E e^{(l1 + i w) t} + c2 E e^{(l2 + i w) t} */
-  const double complex coef[5] = {z0 * ea, 0.5 * u * ea * ea, 0.5 * conj(u), c1 * ea, c2 * ea};
-  const double complex sig[5] = {I * w, 2.0 * I * w, 0.0, l1 + I * w, l2 + I * w};
+  drive_terms(dc, w, alpha, hs, tau1, m);
   double complex f0[AFM_MAX_LP_ORDER] = {0}, fm[AFM_MAX_LP_ORDER] = {0};
-  for (int k = 0; k < 5; k++) {
-    const double complex rho = exp_flow(sig[k] * hs);
-    forced(coef[k] * exp_flow(sig[k] * (tau1 - hs)), rho, exp_flow(sig[k] * (hs * m)), alpha,
-           order, f0, fm);
+  double complex dz[6];
+  for (int k = 0; k < 6; k++) dz[k] = CMPLX(dc->z[2 * k], dc->z[2 * k + 1]);
+  const double complex lead = dz[1], rm1 = dz[2];
+  forced(z0 * ea * lead, dz[3], rm1, order, f0, fm);
+  forced(0.5 * u * ea * ea * (lead * lead), dz[4], rm1 * rm1, order, f0, fm);
+  forced(0.5 * conj(u), dz[5], 1.0, order, f0, fm);
+  /* the free response's two: under-damped, e^{(l + i w) t} = e^{-g t} e^{i w t}
+   * e^{+-i w_d t}, with the drive's part kept */
+  const double complex sig[2] = {l1 + I * w, l2 + I * w}, cf[2] = {c1 * ea, c2 * ea};
+  double complex rho[2], rm[2];
+  if (disc < 0.0) {
+    const double wd = cimag(root), eh = exp(-g * hs), ehm = exp(-g * (hs * m));
+    const double complex p = exp_flow(I * wd * hs), pm = exp_flow(I * wd * (hs * m));
+    rho[0] = eh * dz[0] * p;
+    rho[1] = eh * dz[0] * conj(p);
+    rm[0] = ehm * rm1 * pm;
+    rm[1] = ehm * rm1 * conj(pm);
+  } else {
+    for (int k = 0; k < 2; k++) {
+      rho[k] = exp_flow(sig[k] * hs);
+      rm[k] = exp_flow(sig[k] * (hs * m));
+    }
   }
+  for (int k = 0; k < 2; k++)
+    forced(cf[k] * exp_flow(sig[k] * (tau1 - hs)), gain(alpha, rho[k]), rm[k], order, f0, fm);
   /* the homogeneous part over m samples: section r gains beta^m alpha^d C(m+d-1, d) of
    * section r - d's deviation from the forced response */
-  const double beta = 1.0 - alpha, bm = pow(beta, m);
   double complex y[AFM_MAX_LP_ORDER];
   for (int r = 0; r < order; r++) y[r] = xs[r] + I * ys[r] - f0[r];
   for (int r = order - 1; r >= 0; r--) {
     double complex acc = 0.0;
-    double coefd = bm;
+    double coefd = dc->bm;
     for (int d = 0; d <= r; d++) {
       acc += coefd * y[r - d];
       coefd *= alpha * (m + d) / (d + 1);

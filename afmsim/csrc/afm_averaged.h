@@ -92,14 +92,28 @@ void afm_envelope_step(const afm_envelope* e, double kc, double ks, double z0, d
                        double c0, double s0, double c1, double s1, double* q, double* v,
                        double* e_out);
 
+/* The lock-in's terms that depend only on the drive frequency and an interval's
+ * sampling (afm_lockin_interval's: kept across the intervals of a tick while those stay;
+ * m = -1 for none yet). */
+typedef struct {
+  double w, alpha, hs, tau1;
+  int m;
+  /* (re, im) of e^{i w hs}, e^{i w (tau1 - hs)}, e^{i w hs m} and the sections' gains
+   * alpha rho / (rho - 1 + alpha) at rho = e^{i w hs}, its square and 1 */
+  double z[12];
+  double bm;  /* (1 - alpha)^m */
+} afm_lockin_drive;
+
 /* The lock-in's cascades (order sections of factor alpha: X in xs, Y in ys) over the m
  * samples of an interval of the flow of afm_envelope_step (the same kc, ks, z0; the
  * state (q, v) and phase (c0, s0) at its start), the first tau1 after its start, spaced
  * hs: fed q cos(theta) and q sin(theta) exactly, in closed form (the flow's five
- * exponentials through the cascade's forced and free responses). */
-void afm_lockin_interval(const afm_envelope* e, double kc, double ks, double z0, double c0,
-                         double s0, double q, double v, int order, double alpha, double hs,
-                         double tau1, int m, double* xs, double* ys);
+ * exponentials through the cascade's forced and free responses). dc: the drive's terms,
+ * recomputed where they do not match. */
+void afm_lockin_interval(const afm_envelope* e, afm_lockin_drive* dc, double kc, double ks,
+                         double z0, double c0, double s0, double q, double v, int order,
+                         double alpha, double hs, double tau1, int m, double* xs,
+                         double* ys);
 
 /* A cascade of `order` equal sections (afm_lowpass_step, factor alpha) over n samples
  * whose input is the ramp x_j = x0 + (x1 - x0) j / n, j = 1..n, in closed form:

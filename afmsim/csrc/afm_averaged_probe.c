@@ -12,10 +12,12 @@
  * (docs/physics.md, "The averaged tick"). */
 #define AVG_TICK_TOL 0.03
 
-/* the largest number of intervals a MuJoCo step is split into; a tick, into intervals
- * no shorter than its MuJoCo steps: where those do not agree, the tick's steps take
- * over, each split finer (trying the tick's 64 would cost 127 intervals first) */
-#define AVG_MAX_SPLIT 64
+/* A tick tries first the intervals the last one took, and half as many where those
+ * agreed 10 times closer than they must: the midpoint rule's error over an interval
+ * grows as its length cubed, so half as many would then agree within 0.8 of the
+ * tolerance. In steady tapping the contact makes one interval, or two, disagree in 3 of
+ * 4 ticks, which the split's halving from one retried every tick. */
+#define AVG_SPLIT_DOWN 0.1
 
 /* The averaged probe's steady error grows as 1/Q: the force that holds the amplitude
  * against the drive's k A_free / Q, and its harmonics that move the tip off the harmonic
@@ -149,7 +151,7 @@ static void thermal_kick(const afm_data* a, avg_step* S, const double f[4], doub
  * cycle left the table's validity (then S, q and v are to be discarded). */
 static int envelope_steps(const afm_data* a, avg_step* S, double* q, double* v, double dt,
                           long ns, int n, double c, double sn, int thermal, double tol,
-                          double* lx, double* ly) {
+                          afm_lockin_drive* dc, double* lx, double* ly, double* worst) {
   const double h = dt / n, w = S->env.omega, hc = dt / ns;
   const double cr = cos(w * h), sr = sin(w * h);
   for (int i = 0; i < n; i++) {
@@ -164,10 +166,12 @@ static int envelope_steps(const afm_data* a, avg_step* S, double* q, double* v, 
     cycle_at(a, S, 0.5 * (u0r + u1r), 0.5 * (u0i + u1i), t + 0.5 * h, &cm, &dm);
     double nq = *q, nv = *v;
     afm_envelope_step(&S->env, cm.kc, cm.ks, S->z0, h, c, sn, c1, s1, &nq, &nv, f);
-    if (S->invalid || hypot(nq - pq, (nv - pv) / w) > tol) return -1;
+    const double miss = hypot(nq - pq, (nv - pv) / w);
+    if (S->invalid || miss > tol) return -1;
+    if (miss > *worst) *worst = miss;
     /* the lock-in's samples in (t, t + h]: j in (i N / n, (i + 1) N / n] */
     const long ja = (long)i * ns / n + 1, jb = (long)(i + 1) * ns / n;
-    afm_lockin_interval(&S->env, cm.kc, cm.ks, S->z0, c, sn, *q, *v, a->lockin_order,
+    afm_lockin_interval(&S->env, dc, cm.kc, cm.ks, S->z0, c, sn, *q, *v, a->lockin_order,
                         a->alpha_lockin, hc, ja * hc - t, (int)(jb - ja + 1), lx, ly);
     if (thermal) thermal_kick(a, S, f, &nq, &nv);
     *q = nq;
@@ -222,57 +226,76 @@ static void burst_write(const afm_data* a, mjtNum* st, double count0, double th0
   }
 }
 
-/* the pending burst's slots (AFM_BURST_PEND_N) */
-enum { P_ON, P_TH0, P_W, P_DT, P_N, P_U0, P_U1 = P_U0 + 3 };
+/* a pending segment's slots: the sample count at its start, the drive phase there, the
+ * drive's angular frequency, its length in s and in samples, the envelope (u_r, u_i, z0)
+ * at its start and at its end */
+enum { G_COUNT0, G_TH0, G_W, G_DT, G_N, G_U0, G_U1 = G_U0 + 3 };
 
-/* The burst of a step of n samples: written now, or, for a tick whose samples fill the
- * ring (all of it the reader will see), left pending until read: writing the ring costs
- * more than the rest of the averaged tick. */
+/* The burst of a step of n samples, left pending until read: writing the ring costs more
+ * than the rest of an averaged step. The segments the ring's last burst_n samples no
+ * longer reach are dropped; where all AFM_BURST_SEGS are taken, they are written first. */
 static void burst_fill(const afm_data* a, mjtNum* st, double th0, double w, double dt, long n,
-                       const double u0[3], const double u1[3], int tick) {
+                       const double u0[3], const double u1[3]) {
   mjtNum* s = st + a->nscalar_adr;
-  const double count0 = s[S_BURST_COUNT];
-  s[S_BURST_COUNT] = count0 + (double)n;
-  if (tick && a->pend_n && n >= a->burst_n) {
-    mjtNum* p = st + a->pend_adr;
-    p[P_ON] = 1.0;
-    p[P_TH0] = th0;
-    p[P_W] = w;
-    p[P_DT] = dt;
-    p[P_N] = (double)n;
-    memcpy(p + P_U0, u0, 3 * sizeof(double));
-    memcpy(p + P_U1, u1, 3 * sizeof(double));
-    return;
+  mjtNum* p = st + a->pend_adr;
+  const double count0 = s[S_BURST_COUNT], end = count0 + (double)n;
+  s[S_BURST_COUNT] = end;
+  int k = (int)p[0], gone = 0;
+  while (gone < k && p[1 + gone * AFM_BURST_SEG_N + G_COUNT0] +
+                         p[1 + gone * AFM_BURST_SEG_N + G_N] <= end - a->burst_n)
+    gone++;
+  if (gone) {
+    k -= gone;
+    memmove(p + 1, p + 1 + gone * AFM_BURST_SEG_N, sizeof(mjtNum) * k * AFM_BURST_SEG_N);
   }
-  afm_probe_burst_flush(a, st);
-  burst_write(a, st, count0, th0, w, dt, n, u0, u1);
+  p[0] = k;
+  if (k == AFM_BURST_SEGS) {
+    afm_probe_burst_flush(a, st);
+    k = 0;
+  }
+  mjtNum* g = p + 1 + k * AFM_BURST_SEG_N;
+  g[G_COUNT0] = count0;
+  g[G_TH0] = th0;
+  g[G_W] = w;
+  g[G_DT] = dt;
+  g[G_N] = (double)n;
+  memcpy(g + G_U0, u0, 3 * sizeof(double));
+  memcpy(g + G_U1, u1, 3 * sizeof(double));
+  p[0] = k + 1;
 }
 
 void afm_probe_burst_flush(const afm_data* a, mjtNum* st) {
   if (!a->pend_n) return;
   mjtNum* p = st + a->pend_adr;
-  if (!p[P_ON]) return;
-  const long n = (long)p[P_N];
-  burst_write(a, st, st[a->nscalar_adr + S_BURST_COUNT] - (double)n, p[P_TH0], p[P_W],
-              p[P_DT], n, p + P_U0, p + P_U1);
-  p[P_ON] = 0.0;
+  for (int k = 0; k < (int)p[0]; k++) {
+    const mjtNum* g = p + 1 + k * AFM_BURST_SEG_N;
+    burst_write(a, st, g[G_COUNT0], g[G_TH0], g[G_W], g[G_DT], (long)g[G_N], g + G_U0,
+                g + G_U1);
+  }
+  p[0] = 0.0;
 }
 
 int afm_probe_burst_check(const afm_data* a, const mjtNum* st, char* msg, int n) {
   const mjtNum* p = st + a->pend_adr;
-  if (p[P_ON] != 0.0 && p[P_ON] != 1.0)
-    return afm_bad_state(msg, n, "probe state: burst_pending = %g is not 0 or 1", p[P_ON]);
-  if (!p[P_ON]) return 0;
-  const double count = st[a->nscalar_adr + S_BURST_COUNT];
-  if (!afm_whole_in(p[P_N], a->burst_n, count) || !(p[P_DT] > 0.0 && p[P_DT] < 1.0) ||
-      !(p[P_W] > 0.0 && p[P_W] < 1e12) || !(fabs(p[P_TH0]) < 1e3))
-    return afm_bad_state(msg, n, "probe state: the pending burst's %g samples over %g s at "
-                         "%g rad/s from phase %g are not a servo period's", p[P_N], p[P_DT],
-                         p[P_W], p[P_TH0]);
-  for (int i = P_U0; i < P_U1 + 3; i++)
-    if (!(fabs(p[i]) <= AFM_MAX_DEFLECTION))
-      return afm_bad_state(msg, n, "probe state: the pending burst's envelope value %g is "
-                           "not finite within +-%g m", p[i], AFM_MAX_DEFLECTION);
+  if (!afm_whole_in(p[0], 0, AFM_BURST_SEGS))
+    return afm_bad_state(msg, n, "probe state: burst_pending = %g is not a whole number in "
+                         "[0, %d]", p[0], AFM_BURST_SEGS);
+  double next = st[a->nscalar_adr + S_BURST_COUNT];
+  for (int k = (int)p[0] - 1; k >= 0; k--) {  /* from the newest, which ends at the count */
+    const mjtNum* g = p + 1 + k * AFM_BURST_SEG_N;
+    if (!afm_whole_in(g[G_N], 1, 1e7) || g[G_COUNT0] + g[G_N] != next || g[G_COUNT0] < 0.0 ||
+        !(g[G_DT] > 0.0 && g[G_DT] < 1.0) || !(g[G_W] > 0.0 && g[G_W] < 1e12) ||
+        !(fabs(g[G_TH0]) < 1e3))
+      return afm_bad_state(msg, n, "probe state: the pending burst's segment %d (%g samples "
+                           "from %g, over %g s at %g rad/s from phase %g) does not end where "
+                           "the next one starts (%g)", k, g[G_N], g[G_COUNT0], g[G_DT], g[G_W],
+                           g[G_TH0], next);
+    for (int i = G_U0; i < G_U1 + 3; i++)
+      if (!(fabs(g[i]) <= AFM_MAX_DEFLECTION))
+        return afm_bad_state(msg, n, "probe state: the pending burst's envelope value %g is "
+                             "not finite within +-%g m", g[i], AFM_MAX_DEFLECTION);
+    next = g[G_COUNT0];
+  }
   return 0;
 }
 
@@ -437,6 +460,7 @@ static void full_step(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st
     ripple_states(a, st, u, s[S_THETA], s[S_DRIVE_W], 1.0);
     s[S_CPH_ON] = 0.0;  /* the contact integrator lays out any contact afresh */
   }
+  afm_probe_burst_flush(a, st);  /* the averaged steps' burst, before the samples of this */
   afm_probe_advance_fast(m, d, a, st);
   s[S_AVG_FULL] += 1.0;
   s[S_AVG_LAST] = 1.0;
@@ -476,15 +500,20 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
   double q, v, lx[AFM_MAX_LP_ORDER], ly[AFM_MAX_LP_ORDER];
   mjtNum* li = st + a->li_adr;
   const int lo = a->lockin_order;
-  const int max_split = nsub > 1 && nsub < AVG_MAX_SPLIT ? nsub : AVG_MAX_SPLIT;
-  for (int n = 1;; n *= 2) {  /* halve the intervals until the predictor agrees */
+  const int max_split = nsub > 1 && nsub < AFM_AVG_MAX_SPLIT ? nsub : AFM_AVG_MAX_SPLIT;
+  afm_lockin_drive dc = {.m = -1};
+  const int tick = nsub > 1;
+  double worst = 0.0;
+  int n = tick && s[S_AVG_SPLIT] > 1.0 ? (int)s[S_AVG_SPLIT] : 1;
+  for (;; n *= 2) {  /* halve the intervals until the predictor agrees */
     if (n > max_split) return -1;  /* the envelope moves too fast for the cycle */
+    worst = 0.0;
     S = S0;
     q = x[0];
     v = x[1];
     memcpy(lx, li, sizeof(double) * lo);
     memcpy(ly, li + lo, sizeof(double) * lo);
-    if (!envelope_steps(a, &S, &q, &v, dt, ns, n, c0, s0, thermal, tol, lx, ly)) break;
+    if (!envelope_steps(a, &S, &q, &v, dt, ns, n, c0, s0, thermal, tol, &dc, lx, ly, &worst)) break;
     if (S.invalid) return -1;  /* no split can bring it back into the table */
   }
   if (s[S_AVG_LAST]) {  /* back from full resolution: the ripple out of the states */
@@ -494,6 +523,7 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
     s[S_AVG_LAST] = 0.0;
   }
   s[S_VALID] = 1.0;
+  if (tick) s[S_AVG_SPLIT] = n > 1 && worst <= AVG_SPLIT_DOWN * tol ? n / 2 : n;
   x[0] = q;
   x[1] = v;
   memcpy(li, lx, sizeof(double) * lo);
@@ -504,7 +534,7 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
   afm_envelope_of(&S.env, q, v, S.z0, c1, s1, &u1[0], &u1[1]);
   u1[2] = S.z0;
   demod_envelope(a, st, nsub > 1, u0, u1);
-  if (a->burst_n) burst_fill(a, st, th0, S.env.omega, dt, ns, u0, u1, nsub > 1);
+  if (a->burst_n) burst_fill(a, st, th0, S.env.omega, dt, ns, u0, u1);
   avg_end(a, &S, s, u1, q, v, dt, &g);
   demod_outputs(a, st, u1, s[S_THETA], S.env.omega);
   s[S_STEP] += nsub - 1;  /* the servo period's bookkeeping counts MuJoCo steps */
@@ -514,7 +544,7 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
 
 /* The hybrid switch: averaged steps while the averaging holds; where it fails (the cycle
  * deeper than the table, the contact law's guard; an amplitude beyond it; the envelope
- * moving too fast for the predictor to agree within AVG_MAX_SPLIT intervals) the fast
+ * moving too fast for the predictor to agree within AFM_AVG_MAX_SPLIT intervals) the fast
  * mode's full resolution, from the same modal state, for AFM_AVG_HOLD_STEPS steps. */
 void afm_probe_advance_averaged(const mjModel* m, mjData* d, const afm_data* a, mjtNum* st) {
   mjtNum* s = st + a->nscalar_adr;

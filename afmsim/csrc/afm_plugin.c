@@ -323,10 +323,7 @@ void afm_probe_step(const mjModel* m, mjData* d, int inst) {
     return;
   }
   if (a->reference) advance_reference(m, d, a, st);
-  else if (a->averaged) {
-    afm_probe_burst_flush(a, st);  /* the averaged tick's burst, before newer samples */
-    afm_probe_advance_averaged(m, d, a, st);
-  }
+  else if (a->averaged) afm_probe_advance_averaged(m, d, a, st);
   else afm_probe_advance_fast(m, d, a, st);
 }
 
@@ -465,10 +462,12 @@ static int check_probe(const afm_data* a, const mjtNum* st, char* msg, int n) {
                          "in contact)", s[S_CPH_ON], s[S_CPH_TON], s[S_CPH_TGRID], s[S_CPH_HK],
                          a->cant.h);
   if (!afm_whole_in(s[S_AVG_FULL], 0, max_count) ||
-      !afm_whole_in(s[S_AVG_HOLD], 0, AFM_AVG_HOLD_STEPS) || !afm_whole_in(s[S_AVG_LAST], 0, 1))
+      !afm_whole_in(s[S_AVG_HOLD], 0, AFM_AVG_HOLD_STEPS) || !afm_whole_in(s[S_AVG_LAST], 0, 1) ||
+      !afm_whole_in(s[S_AVG_SPLIT], 0, AFM_AVG_MAX_SPLIT))
     return afm_bad_state(msg, n, "probe state: full_steps = %g must be a whole number in "
-                         "[0, 2^53], full_hold = %g in [0, %d], full_last = %g 0 or 1",
-                         s[S_AVG_FULL], s[S_AVG_HOLD], AFM_AVG_HOLD_STEPS, s[S_AVG_LAST]);
+                         "[0, 2^53], full_hold = %g in [0, %d], full_last = %g 0 or 1, "
+                         "tick_split = %g in [0, %d]", s[S_AVG_FULL], s[S_AVG_HOLD],
+                         AFM_AVG_HOLD_STEPS, s[S_AVG_LAST], s[S_AVG_SPLIT], AFM_AVG_MAX_SPLIT);
   return check_demodulators(a, st, msg, n);
 }
 

@@ -104,16 +104,25 @@ enum { AFM_PROBE_OUTPUTS(AFM_OUTPUT_ENUM) AFM_NSENSOR };
   X(S_AVG_FULL, "full_steps")   /* MuJoCo steps taken at full resolution */              \
   X(S_AVG_HOLD, "full_hold")    /* steps still to take at full resolution */             \
   X(S_AVG_LAST, "full_last")    /* 1 where the last step was at full resolution */       \
+  X(S_AVG_SPLIT, "tick_split")  /* the intervals the next averaged tick tries first */   \
   X(S_NSCALAR, "nscalar")       /* their count */
 
-/* fidelity averaged: the pending burst's slots (a flag, the drive phase at its start, the
- * drive's angular frequency, its length in s and in samples, the envelope (u_r, u_i,
- * z0) at its start and end) */
-#define AFM_BURST_PEND_N 11
+/* fidelity averaged: the burst's pending segments, written when read (their count, then
+ * AFM_BURST_SEGS of AFM_BURST_SEG_N slots: afm_averaged_probe.c); 16 hold a ring of up to
+ * 15 MuJoCo steps' samples (the default's is a tick's, 10), a longer ring is written every
+ * 16 steps */
+#define AFM_BURST_SEGS 16
+#define AFM_BURST_SEG_N 11
+#define AFM_BURST_PEND_N (1 + AFM_BURST_SEGS * AFM_BURST_SEG_N)
 
 /* fidelity averaged: the MuJoCo steps at full resolution after the averaging last failed,
  * before it is tried again */
 #define AFM_AVG_HOLD_STEPS 50
+
+/* fidelity averaged: the largest number of intervals a MuJoCo step is split into; a tick,
+ * into intervals no shorter than its MuJoCo steps: where those do not agree, the tick's
+ * steps take over, each split finer (trying the tick's 64 would cost 127 intervals first) */
+#define AFM_AVG_MAX_SPLIT 64
 
 #define AFM_SLOT_ENUM(slot, name) slot,
 enum { AFM_PROBE_SLOTS(AFM_SLOT_ENUM) };
@@ -197,7 +206,7 @@ typedef struct {
   int xadr, nscalar_adr, li_adr, rms_adr, burst_adr, burst_n;
   afm_instrument inst;  /* the instrument's imperfections (afm_instrument.h) */
   int det_adr, det_n;   /* the detector's state, after the burst (det_n 0: off) */
-  /* fidelity averaged with a burst: the last tick's burst, written when read (pend_n 0:
+  /* fidelity averaged with a burst: the averaged steps' burst, written when read (pend_n 0:
    * none; AFM_BURST_PEND_N slots after the detector's: afm_averaged_probe.c) */
   int pend_adr, pend_n;
   /* fidelity averaged (afm_averaged_probe.c) */
@@ -359,7 +368,7 @@ void afm_probe_advance_averaged(const mjModel* m, mjData* d, const afm_data* a, 
  * averaged, the period's bookkeeping not at its start, at full resolution, the
  * averaging failing). */
 int afm_probe_tick_averaged(const mjModel* m, mjData* d, int inst, int nstep);
-/* afm_averaged_probe.c: the averaged tick's burst into the ring where it is pending
+/* afm_averaged_probe.c: the averaged steps' burst into the ring where it is pending
  * (hosts call it before they read the ring: afmsim_probe_burst_flush); a restored
  * state's pending burst checked (-1, msg, where it is not one) */
 void afm_probe_burst_flush(const afm_data* a, mjtNum* st);

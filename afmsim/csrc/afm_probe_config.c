@@ -72,7 +72,7 @@ static int layout(const mjModel* m, int inst, afm_data* a) {
     return -1;
   a->det_adr = a->burst_adr + a->burst_n;
   a->det_n = afm_detector_state_size(dens, corner);
-  /* the averaged tick's burst, written when read (afm_averaged_probe.c) */
+  /* the averaged steps' burst, written when read (afm_averaged_probe.c) */
   a->pend_adr = a->det_adr + a->det_n;
   const int averaged = !strcmp(cfg_string(m, inst, "fidelity", "full"), "averaged");
   a->pend_n = averaged && a->burst_n ? AFM_BURST_PEND_N : 0;

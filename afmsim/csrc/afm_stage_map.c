@@ -44,7 +44,8 @@ static void mat_vec(int n, const double* a, const double* x, double* y) {
 }
 
 /* The step's map by differences about the state x0 under force f0 (exact up to rounding
- * where the step is affine): a, the input columns and the constant c. */
+ * where the step is affine): a (and where it is nonzero), the input columns and the
+ * constant c. */
 static void step_map(const mjModel* m, mjData* d, afm_plant_layout* p, const double* x0,
                      double f0) {
   afm_stage_map* s = &p->map;
@@ -70,6 +71,15 @@ static void step_map(const mjModel* m, mjData* d, afm_plant_layout* p, const dou
   }
   mat_vec(n, s->a, x0, y);
   for (int i = 0; i < n; i++) s->c[i] = y0[i] - y[i] - s->bz[i] * f0;
+  /* the joints are coupled in blocks (each slide joint's qpos and qvel): the steps sum
+   * only a's nonzero entries (a sum without its exact zeros is the same double) */
+  int nz = 0;
+  for (int i = 0; i < n; i++) {
+    s->row[i] = nz;
+    for (int j = 0; j < n; j++)
+      if (s->a[i * n + j] != 0.0) s->col[nz++] = j;
+  }
+  s->row[n] = nz;
 }
 
 /* the sensor at sensordata index adr reads joint j's qpos and nothing else */
@@ -196,7 +206,11 @@ void afm_stage_map_steps(const mjModel* m, mjData* d, const afm_plant_layout* p,
      * move the joints; the servo then steps on that length */
     const double fz = *force;
     d->actuator_length[act] = s->gear * x[zq];
-    mat_vec(n, s->a, x, y);
+    for (int i = 0; i < n; i++) {
+      double v = 0.0;
+      for (int e = s->row[i]; e < s->row[i + 1]; e++) v += s->a[i * n + s->col[e]] * x[s->col[e]];
+      y[i] = v;
+    }
     for (int i = 0; i < n; i++) x[i] = y[i] + s->bz[i] * fz + in[i];
     afm_servo_step(m, d, s->servo);
     d->time += m->opt.timestep;
