@@ -155,8 +155,10 @@ class StageMap(ctypes.Structure):
                 ("err", ctypes.c_double), ("a", ctypes.c_double * (MAP_MAXN * MAP_MAXN)),
                 ("bz", ctypes.c_double * MAP_MAXN), ("bx", ctypes.c_double * MAP_MAXN),
                 ("by", ctypes.c_double * MAP_MAXN), ("bf", ctypes.c_double * MAP_MAXN),
-                ("c", ctypes.c_double * MAP_MAXN), ("row", ctypes.c_int * (MAP_MAXN + 1)),
-                ("col", ctypes.c_int * (MAP_MAXN * MAP_MAXN))]
+                ("c", ctypes.c_double * MAP_MAXN), ("nz", ctypes.c_int),
+                ("nz_row", ctypes.c_int * (MAP_MAXN * MAP_MAXN)),
+                ("nz_col", ctypes.c_int * (MAP_MAXN * MAP_MAXN)),
+                ("nz_val", ctypes.c_double * (MAP_MAXN * MAP_MAXN))]
 
 
 class PlantLayout(ctypes.Structure):

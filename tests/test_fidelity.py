@@ -318,6 +318,57 @@ def test_averaged_tick_burst_is_the_envelope_and_restores():
     assert after[0] == again[0] and np.array_equal(after[1], again[1])
 
 
+def test_averaged_burst_segments_are_the_ring_written_at_once():
+    # Every averaged step leaves its burst pending (a tick's, or each MuJoCo step's of a
+    # tick that falls back; up to 16 segments, then written), written before a step at
+    # full resolution or when read: a press into contact (fallbacks and full steps) read
+    # every tick and read only at the end gives the same ticks and the same ring, sample
+    # for sample, with the detector's noise keyed by sample count; for a ring of a tick
+    # and one of 100 MuJoCo steps (whose segments overflow the 16). A state saved with
+    # segments pending restores to the same ticks and ring.
+    zs = [TOUCH_Z + 10e-9] * 20 + [TOUCH_Z - 25e-9] * 30 + [TOUCH_Z + 10e-9] * 20
+    probe = {"detector_noise_density": 5e-13}
+    for nb in (1400, 14000):
+        runs = []
+        for read_each in (True, False):
+            p = Plant(fidelity="averaged", probe={**probe, "burst_samples": nb})
+            p.reset(zs[0])
+            ms = []
+            for z in zs:
+                ms.append(p.step(z))
+                if read_each:
+                    p.deflection_burst()
+            runs.append((ms, p.deflection_burst()[1]))
+            assert p.full_resolution_steps > 0  # the press went through the fallback
+        assert runs[0][0] == runs[1][0] and np.array_equal(runs[0][1], runs[1][1])
+    p = Plant(fidelity="averaged", probe={**probe, "burst_samples": 14000})
+    p.reset(zs[0])
+    for z in zs[:23]:
+        p.step(z)
+    state = p.get_state()
+    after = [p.step(z) for z in zs[23:40]], p.deflection_burst()[1]
+    p.set_state(state)
+    again = [p.step(z) for z in zs[23:40]], p.deflection_burst()[1]
+    assert after[0] == again[0] and np.array_equal(after[1], again[1])
+
+
+def test_averaged_tick_split_is_checked_on_restore():
+    # a tick starts from the split the last one took: a restored state's must be a whole
+    # number of intervals within the largest split (64)
+    p = Plant(fidelity="averaged")
+    p.reset(TOUCH_Z - 5e-9)
+    for _ in range(5):
+        p.step(TOUCH_Z - 5e-9)
+    state = p.get_state()
+    assert state[p.state_index("tick_split")] in (1, 2, 4, 8)
+    for bad in (2.5, 65.0, -1.0):
+        tampered = state.copy()
+        tampered[p.state_index("tick_split")] = bad
+        with pytest.raises(ValueError, match=r"tick_split = .* in \[0, 64\]"):
+            p.set_state(tampered)
+    assert np.array_equal(p.get_state(), state)
+
+
 def test_averaged_amplitude_adc_reads_whole_steps():
     # the amplitude ADC reads the averaged probe's amplitudes as at full resolution
     bits, full = 10, 100e-9

@@ -25,6 +25,8 @@
  * to 1000 (benchmarks/study_validity.py), within its 0.2 % from here up. */
 #define AVG_MIN_Q 300.0
 
+static void drive_constants(afm_data* a, double w);
+
 int afm_probe_averaged_prepare(afm_data* a) {
   if (a->reference)
     FAIL("afmsim.probe: fidelity averaged replaces the fast cantilever; mode=reference "
@@ -84,6 +86,7 @@ int afm_probe_averaged_prepare(afm_data* a) {
   afm_lowpass_ramp(a->rms_order, a->alpha_rms, a->ncoarse, a->rms_p, a->rms_q0, a->rms_q1);
   afm_lowpass_ramp(a->rms_order, a->alpha_rms, a->ncoarse * a->steps_per_servo, a->rms_tp,
                    a->rms_tq0, a->rms_tq1);
+  drive_constants(a, key.omega);
   /* the detector's floor near the drive: its white part and the 1/f part's top */
   const afm_instrument* in = &a->inst;
   a->det_var = in->det_on ? in->det_white * in->det_white + in->det_pink_in * in->det_pink_in
@@ -171,8 +174,9 @@ static int envelope_steps(const afm_data* a, avg_step* S, double* q, double* v, 
     if (miss > *worst) *worst = miss;
     /* the lock-in's samples in (t, t + h]: j in (i N / n, (i + 1) N / n] */
     const long ja = (long)i * ns / n + 1, jb = (long)(i + 1) * ns / n;
+    const double tau1 = ns % n ? ja * hc - t : hc;  /* (even splits: each interval's) */
     afm_lockin_interval(&S->env, dc, cm.kc, cm.ks, S->z0, c, sn, *q, *v, a->lockin_order,
-                        a->alpha_lockin, hc, ja * hc - t, (int)(jb - ja + 1), lx, ly);
+                        a->alpha_lockin, hc, tau1, (int)(jb - ja + 1), lx, ly);
     if (thermal) thermal_kick(a, S, f, &nq, &nv);
     *q = nq;
     *v = nv;
@@ -389,18 +393,26 @@ static void ripple_states(const afm_data* a, mjtNum* st, const double u[3], doub
 /* The demodulators' outputs: the lock-in's from its states (fed exactly), the RMS
  * converter's from its envelope state plus the steady ripple its filter leaves of z^2's
  * harmonics, (u^2/2) e^{2 i theta} and 2 z0 u e^{i theta}, as the full plant's samples
- * carry it. */
-static void demod_outputs(const afm_data* a, mjtNum* st, const double u1[3], double th,
-                          double w) {
-  const double hc = a->timestep / a->ncoarse, c2 = cos(2.0 * th), s2 = sin(2.0 * th);
+ * carry it; (c1, s1) = (cos, sin)(theta), the drive phase now. */
+static void demod_outputs(const afm_data* a, mjtNum* st, const double u1[3], double c1,
+                          double s1, double w) {
+  const double hc = a->timestep / a->ncoarse, c2 = c1 * c1 - s1 * s1, s2 = 2.0 * s1 * c1;
   double hr, hi;
   const mjtNum* li = st + a->li_adr;
   const double x = li[a->lockin_order - 1], y = li[2 * a->lockin_order - 1];
-  cascade_response(a->rms_order, a->alpha_rms, 2.0 * w, hc, &hr, &hi);
+  double resp[4];  /* at 2 w and w */
+  if (w == a->rms_w) {
+    memcpy(resp, a->rms_resp, sizeof(resp));
+  } else {
+    cascade_response(a->rms_order, a->alpha_rms, 2.0 * w, hc, &resp[0], &resp[1]);
+    cascade_response(a->rms_order, a->alpha_rms, w, hc, &resp[2], &resp[3]);
+  }
+  hr = resp[0];
+  hi = resp[1];
   const double qr = 0.5 * (u1[0] * u1[0] - u1[1] * u1[1]), qi = u1[0] * u1[1];
   double r = st[a->rms_adr + a->rms_order - 1] + hr * (qr * c2 - qi * s2) - hi * (qr * s2 + qi * c2);
-  cascade_response(a->rms_order, a->alpha_rms, w, hc, &hr, &hi);
-  const double c1 = cos(th), s1 = sin(th);
+  hr = resp[2];
+  hi = resp[3];
   r += 2.0 * u1[2] * (hr * (u1[0] * c1 - u1[1] * s1) - hi * (u1[0] * s1 + u1[1] * c1));
   mjtNum* s = st + a->nscalar_adr;
   s[S_LI_AMP] = 2.0 * sqrt(x * x + y * y);
@@ -410,6 +422,28 @@ static void demod_outputs(const afm_data* a, mjtNum* st, const double u1[3], dou
     s[S_LI_AMP] = afm_adc(&a->inst, s[S_LI_AMP]);
     s[S_RMS_AMP] = afm_adc(&a->inst, s[S_RMS_AMP]);
   }
+}
+
+/* The demodulators' constants at the drive frequency w the probe is built with: the
+ * lock-in's drive terms over even splits of a step and a tick, the RMS converter's
+ * response at w and 2 w (recomputed where the drive is set to another) */
+static void drive_constants(afm_data* a, double w) {
+  for (int t = 0; t < 2; t++) {
+    const int nsub = t ? a->steps_per_servo : 1;
+    const long ns = (long)a->ncoarse * nsub;
+    const double hc = a->timestep * nsub / ns;
+    for (int l = 0; l < AFM_AVG_SPLIT_LEVELS; l++) {
+      afm_lockin_drive* c = &a->lockin_drive[t][l];
+      c->m = -1;
+      if (ns % (1L << l) == 0)
+        afm_lockin_drive_terms(c, w, a->alpha_lockin, hc, hc, (int)(ns >> l));
+    }
+  }
+  a->rms_w = w;
+  const double hc = a->timestep / a->ncoarse;
+  cascade_response(a->rms_order, a->alpha_rms, 2.0 * a->rms_w, hc, &a->rms_resp[0],
+                   &a->rms_resp[1]);
+  cascade_response(a->rms_order, a->alpha_rms, a->rms_w, hc, &a->rms_resp[2], &a->rms_resp[3]);
 }
 
 /* the tip's state at the step's end: the mode's (q, v), the gap, the force there (JKR's
@@ -501,13 +535,15 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
   mjtNum* li = st + a->li_adr;
   const int lo = a->lockin_order;
   const int max_split = nsub > 1 && nsub < AFM_AVG_MAX_SPLIT ? nsub : AFM_AVG_MAX_SPLIT;
-  afm_lockin_drive dc = {.m = -1};
   const int tick = nsub > 1;
   double worst = 0.0;
   int n = tick && s[S_AVG_SPLIT] > 1.0 ? (int)s[S_AVG_SPLIT] : 1;
   for (;; n *= 2) {  /* halve the intervals until the predictor agrees */
     if (n > max_split) return -1;  /* the envelope moves too fast for the cycle */
     worst = 0.0;
+    int level = 0;
+    while (level < AFM_AVG_SPLIT_LEVELS - 1 && (1 << level) < n) level++;
+    afm_lockin_drive dc = a->lockin_drive[tick][level];  /* (recomputed if it does not fit) */
     S = S0;
     q = x[0];
     v = x[1];
@@ -536,7 +572,7 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
   demod_envelope(a, st, nsub > 1, u0, u1);
   if (a->burst_n) burst_fill(a, st, th0, S.env.omega, dt, ns, u0, u1);
   avg_end(a, &S, s, u1, q, v, dt, &g);
-  demod_outputs(a, st, u1, s[S_THETA], S.env.omega);
+  demod_outputs(a, st, u1, c1, s1, S.env.omega);
   s[S_STEP] += nsub - 1;  /* the servo period's bookkeeping counts MuJoCo steps */
   afm_probe_servo_tick(a, s);
   return 0;

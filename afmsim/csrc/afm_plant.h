@@ -66,8 +66,9 @@ typedef struct {
   double a[AFM_MAP_MAXN * AFM_MAP_MAXN];  /* row-major */
   double bz[AFM_MAP_MAXN], bx[AFM_MAP_MAXN], by[AFM_MAP_MAXN], bf[AFM_MAP_MAXN],
       c[AFM_MAP_MAXN];
-  /* a's nonzero entries: row i's columns col[row[i]] .. col[row[i + 1] - 1] */
-  int row[AFM_MAP_MAXN + 1], col[AFM_MAP_MAXN * AFM_MAP_MAXN];
+  /* a's nz nonzero entries, row by row: a[nz_row[e]][nz_col[e]] = nz_val[e] */
+  int nz, nz_row[AFM_MAP_MAXN * AFM_MAP_MAXN], nz_col[AFM_MAP_MAXN * AFM_MAP_MAXN];
+  double nz_val[AFM_MAP_MAXN * AFM_MAP_MAXN];
 } afm_stage_map;
 
 /* The plant's layout: the MuJoCo steps of one servo period, the actuators and joints of

@@ -123,6 +123,7 @@ enum { AFM_PROBE_OUTPUTS(AFM_OUTPUT_ENUM) AFM_NSENSOR };
  * into intervals no shorter than its MuJoCo steps: where those do not agree, the tick's
  * steps take over, each split finer (trying the tick's 64 would cost 127 intervals first) */
 #define AFM_AVG_MAX_SPLIT 64
+#define AFM_AVG_SPLIT_LEVELS 7  /* 1, 2, 4, ... 64 */
 
 #define AFM_SLOT_ENUM(slot, name) slot,
 enum { AFM_PROBE_SLOTS(AFM_SLOT_ENUM) };
@@ -226,6 +227,12 @@ typedef struct {
   /* ... and over one servo period (the plant core's averaged tick) */
   double rms_tp[AFM_MAX_LP_ORDER * AFM_MAX_LP_ORDER], rms_tq0[AFM_MAX_LP_ORDER],
       rms_tq1[AFM_MAX_LP_ORDER];
+  /* the lock-in's drive terms at the drive frequency the probe was built with, for a
+   * MuJoCo step [0] and a servo period [1] split in 1, 2, 4, ... AFM_AVG_MAX_SPLIT equal
+   * intervals (m -1 where the samples do not split evenly) */
+  afm_lockin_drive lockin_drive[2][AFM_AVG_SPLIT_LEVELS];
+  /* the RMS converter's response (re, im) at that drive frequency w and at 2 w */
+  double rms_w, rms_resp[4];
 } afm_data;
 
 typedef struct {

@@ -73,13 +73,14 @@ static void step_map(const mjModel* m, mjData* d, afm_plant_layout* p, const dou
   for (int i = 0; i < n; i++) s->c[i] = y0[i] - y[i] - s->bz[i] * f0;
   /* the joints are coupled in blocks (each slide joint's qpos and qvel): the steps sum
    * only a's nonzero entries (a sum without its exact zeros is the same double) */
-  int nz = 0;
-  for (int i = 0; i < n; i++) {
-    s->row[i] = nz;
+  s->nz = 0;
+  for (int i = 0; i < n; i++)
     for (int j = 0; j < n; j++)
-      if (s->a[i * n + j] != 0.0) s->col[nz++] = j;
-  }
-  s->row[n] = nz;
+      if (s->a[i * n + j] != 0.0) {
+        s->nz_row[s->nz] = i;
+        s->nz_col[s->nz] = j;
+        s->nz_val[s->nz++] = s->a[i * n + j];
+      }
 }
 
 /* the sensor at sensordata index adr reads joint j's qpos and nothing else */
@@ -206,11 +207,8 @@ void afm_stage_map_steps(const mjModel* m, mjData* d, const afm_plant_layout* p,
      * move the joints; the servo then steps on that length */
     const double fz = *force;
     d->actuator_length[act] = s->gear * x[zq];
-    for (int i = 0; i < n; i++) {
-      double v = 0.0;
-      for (int e = s->row[i]; e < s->row[i + 1]; e++) v += s->a[i * n + s->col[e]] * x[s->col[e]];
-      y[i] = v;
-    }
+    for (int i = 0; i < n; i++) y[i] = 0.0;
+    for (int e = 0; e < s->nz; e++) y[s->nz_row[e]] += s->nz_val[e] * x[s->nz_col[e]];
     for (int i = 0; i < n; i++) x[i] = y[i] + s->bz[i] * fz + in[i];
     afm_servo_step(m, d, s->servo);
     d->time += m->opt.timestep;
