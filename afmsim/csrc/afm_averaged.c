@@ -375,21 +375,11 @@ void afm_lockin_drive_terms(afm_lockin_drive* c, double w, double alpha, double 
   c->m = m;
   const double complex rho = exp_flow(I * w * hs), lead = exp_flow(I * w * (tau1 - hs));
   const double complex rm = exp_flow(I * w * (hs * m));
-  const double complex v[3] = {rho, lead, rm};
-  for (int k = 0; k < 3; k++) {
+  const double complex v[6] = {rho, lead, rm, gain(alpha, rho), gain(alpha, rho * rho),
+                               gain(alpha, 1.0)};
+  for (int k = 0; k < 6; k++) {
     c->z[2 * k] = creal(v[k]);
     c->z[2 * k + 1] = cimag(v[k]);
-  }
-  const double complex h[3] = {gain(alpha, rho), gain(alpha, rho * rho), gain(alpha, 1.0)};
-  const double complex hm[3] = {rm, rm * rm, 1.0};
-  for (int k = 0; k < 3; k++) {
-    double complex hr = 1.0;
-    for (int r = 0; r < AFM_MAX_LP_ORDER; r++) {
-      hr *= h[k];
-      const double complex g = hr * hm[k];
-      const double x[4] = {creal(hr), cimag(hr), creal(g), cimag(g)};
-      memcpy(c->gp[k][r], x, sizeof(x));
-    }
   }
   double coefd = pow(1.0 - alpha, m);
   for (int d = 0; d < AFM_MAX_LP_ORDER; d++) {
@@ -420,17 +410,12 @@ void afm_lockin_interval(const afm_envelope* e, afm_lockin_drive* dc, double kc,
    *                 + c1 E e^{(l1 + i w) t} + c2 E e^{(l2 + i w) t} */
   afm_lockin_drive_terms(dc, w, alpha, hs, tau1, m);
   double complex f0[AFM_MAX_LP_ORDER] = {0}, fm[AFM_MAX_LP_ORDER] = {0};
-  double complex dz[3];
-  for (int k = 0; k < 3; k++) dz[k] = CMPLX(dc->z[2 * k], dc->z[2 * k + 1]);
+  double complex dz[6];
+  for (int k = 0; k < 6; k++) dz[k] = CMPLX(dc->z[2 * k], dc->z[2 * k + 1]);
   const double complex lead = dz[1], rm1 = dz[2];
-  const double complex cd[3] = {z0 * ea * lead, 0.5 * u * ea * ea * (lead * lead),
-                                0.5 * conj(u)};
-  for (int k = 0; k < 3; k++)
-    for (int r = 0; r < order; r++) {
-      const double* g = dc->gp[k][r];
-      f0[r] += cd[k] * CMPLX(g[0], g[1]);
-      fm[r] += cd[k] * CMPLX(g[2], g[3]);
-    }
+  forced(z0 * ea * lead, dz[3], rm1, order, f0, fm);
+  forced(0.5 * u * ea * ea * (lead * lead), dz[4], rm1 * rm1, order, f0, fm);
+  forced(0.5 * conj(u), dz[5], 1.0, order, f0, fm);
   /* the free response's two: under-damped, e^{(l + i w) t} = e^{-g t} e^{i w t}
    * e^{+-i w_d t}, with the drive's part kept */
   const double complex sig[2] = {l1 + I * w, l2 + I * w}, cf[2] = {c1 * ea, c2 * ea};

@@ -98,12 +98,9 @@ void afm_envelope_step(const afm_envelope* e, double kc, double ks, double z0, d
 typedef struct {
   double w, alpha, hs, tau1;
   int m;
-  /* (re, im) of e^{i w hs}, e^{i w (tau1 - hs)}, e^{i w hs m} */
-  double z[6];
-  /* for each of the three (rho = e^{i w hs}, its square, 1): the sections' gains
-   * h = alpha rho / (rho - 1 + alpha) to the powers 1 .. AFM_MAX_LP_ORDER, and those
-   * times rho^m, (re, im, re, im) */
-  double gp[3][AFM_MAX_LP_ORDER][4];
+  /* (re, im) of e^{i w hs}, e^{i w (tau1 - hs)}, e^{i w hs m} and the sections' gains
+   * alpha rho / (rho - 1 + alpha) at rho = e^{i w hs}, its square and 1 */
+  double z[12];
   double hom[AFM_MAX_LP_ORDER];  /* (1 - alpha)^m alpha^d C(m + d - 1, d), d = 0, 1, ... */
 } afm_lockin_drive;
 
