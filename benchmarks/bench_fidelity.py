@@ -1,7 +1,7 @@
 """The averaged probe's shadow harness: both fidelities on the same work, each comparison
 printed with its tolerance (issue 33), and the speed-ups of the closed-loop scans through
-the compiled loop (the scanned lines after the same engage), the Python loop and the plant
-FMU (--skip-python leaves the last two out).
+the compiled loop (the scanned lines after the same engage, medians of 3 runs of each
+fidelity), the Python loop and the plant FMU (--skip-python leaves the last two out).
 
     python benchmarks/bench_fidelity.py [--lines 9] [--skip-python] [--stage]
 
@@ -174,19 +174,27 @@ def stage_at_coarser_steps() -> None:
               f"{np.max(np.abs(np.degrees(np.angle(r)))):7.2f} deg")
 
 
-def scans(design, lines: int, python: bool) -> None:
+def scans(design, lines: int, python: bool, repeats: int = 3) -> None:
+    """The default grating at 3 and 21 um/s at both fidelities, compared; the wall time of
+    the lines after the first (after the engage), each fidelity's median of `repeats`
+    runs, alternated (the averaged 9 lines at 3 um/s take a third of a second, which a
+    busy machine's other work moves by a fifth)."""
+    import statistics
+
     print(f"closed-loop scans of the default grating, PI + RC, {lines} lines:")
     for speed in (3e-6, 21e-6):
         cfg = ScanConfig(lines=lines, speed_m_s=speed)
-        res, wall, frac = {}, {}, 0.0
-        for fid in ("full", "averaged"):
-            plant = Plant(fidelity=fid)
-            stamps = []
-            r = scan(plant, cfg, design=design,
-                     on_line=lambda *a, s=stamps: s.append(time.perf_counter()))
-            res[fid] = r
-            wall[fid] = stamps[-1] - stamps[0]  # the lines after the first, after the engage
-            frac = r.full_resolution_fraction
+        res, walls, frac = {}, {"full": [], "averaged": []}, 0.0
+        for _ in range(repeats):
+            for fid in ("full", "averaged"):
+                plant = Plant(fidelity=fid)
+                stamps = []
+                r = scan(plant, cfg, design=design,
+                         on_line=lambda *a, s=stamps: s.append(time.perf_counter()))
+                res[fid] = r
+                walls[fid].append(stamps[-1] - stamps[0])
+                frac = r.full_resolution_fraction
+        wall = {fid: statistics.median(w) for fid, w in walls.items()}
         sim = (lines - 1) * res["full"].meta["ticks_per_line"] * 2e-4
         f, a = res["full"].summary, res["averaged"].summary
         tag = f"{speed * 1e6:g} um/s"
@@ -198,7 +206,8 @@ def scans(design, lines: int, python: bool) -> None:
               0.01)
         print(f"  averaged speed-up at {tag}: {wall['full'] / wall['averaged']:.1f}x "
               f"(full {sim / wall['full']:.2f}, averaged {sim / wall['averaged']:.2f} "
-              f"simulated s per wall s; full resolution {frac:.3f} of the steps)")
+              f"simulated s per wall s, medians of {repeats}; full resolution {frac:.3f} of "
+              f"the steps)")
         if python:
             short = ScanConfig(lines=2, speed_m_s=speed)
             t = {}
