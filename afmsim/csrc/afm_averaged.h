@@ -93,8 +93,8 @@ void afm_envelope_step(const afm_envelope* e, double kc, double ks, double z0, d
                        double* e_out);
 
 /* The lock-in's terms that depend only on the drive frequency and an interval's
- * sampling (afm_lockin_interval's: kept across the intervals of a tick while those stay;
- * m = -1 for none yet). */
+ * sampling (afm_lockin_interval's, kept while those stay: the probe builds them for its
+ * drive frequency and even splits, afm_data's lockin_drive; m = -1 for none). */
 typedef struct {
   double w, alpha, hs, tau1;
   int m;

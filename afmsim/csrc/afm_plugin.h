@@ -109,7 +109,7 @@ enum { AFM_PROBE_OUTPUTS(AFM_OUTPUT_ENUM) AFM_NSENSOR };
 
 /* fidelity averaged: the burst's pending segments, written when read (their count, then
  * AFM_BURST_SEGS of AFM_BURST_SEG_N slots: afm_averaged_probe.c); 16 hold a ring of up to
- * 15 MuJoCo steps' samples (the default's is a tick's, 10), a longer ring is written every
+ * 16 MuJoCo steps' samples (the default's is a tick's, 10), a longer ring is written every
  * 16 steps */
 #define AFM_BURST_SEGS 16
 #define AFM_BURST_SEG_N 11
