@@ -328,6 +328,13 @@ void afm_lowpass_ramp_apply(int order, const double* p, const double* q0, const 
 /* ------------------------------------------------------------------------ */
 /* the lock-in over an interval of the exact flow                            */
 
+/* a b as C99's product gives it for finite values, without its check for NaN results
+ * (whose recovery, __muldc3, the flow's finite values never need) */
+static inline double complex cmul(double complex a, double complex b) {
+  return CMPLX(creal(a) * creal(b) - cimag(a) * cimag(b),
+               creal(a) * cimag(b) + cimag(a) * creal(b));
+}
+
 /* the forced response of section r (1..order) to x_j = c rho^j: c (alpha rho /
  * (rho - beta))^r rho^j, at j = 0 (f0) and j = m (fm; rm = rho^m), added into f0[], fm[];
  * h: the section's gain alpha rho / (rho - beta) */
@@ -335,9 +342,9 @@ static void forced(double complex c, double complex h, double complex rm, int or
                    double complex* f0, double complex* fm) {
   double complex hr = c;
   for (int r = 0; r < order; r++) {
-    hr *= h;
+    hr = cmul(hr, h);
     f0[r] += hr;
-    fm[r] += hr * rm;
+    fm[r] += cmul(hr, rm);
   }
 }
 
@@ -403,7 +410,7 @@ void afm_lockin_interval(const afm_envelope* e, afm_lockin_drive* dc, double kc,
   const double complex l1 = -g + root, l2 = -g - root;
   const double complex u = cdiv(e->fd, kk - mass * w * w + I * w * cc);  /* the drive's U */
   const double complex ea = c0 + I * s0;                                 /* e^{i theta_a} */
-  const double qp = z0 + creal(u * ea), vp = creal(I * w * u * ea);
+  const double qp = z0 + creal(cmul(u, ea)), vp = creal(cmul(cmul(I * w, u), ea));
   const double dq = q - qp, dv = v - vp;
   const double complex c1 = cdiv(dv - l2 * dq, l1 - l2), c2 = dq - c1;
   /* q e^{i theta} = z0 E e^{i w t} + (U/2) E^2 e^{2 i w t} + conj(U)/2
@@ -413,20 +420,21 @@ void afm_lockin_interval(const afm_envelope* e, afm_lockin_drive* dc, double kc,
   double complex dz[6];
   for (int k = 0; k < 6; k++) dz[k] = CMPLX(dc->z[2 * k], dc->z[2 * k + 1]);
   const double complex lead = dz[1], rm1 = dz[2];
-  forced(z0 * ea * lead, dz[3], rm1, order, f0, fm);
-  forced(0.5 * u * ea * ea * (lead * lead), dz[4], rm1 * rm1, order, f0, fm);
+  forced(cmul(z0 * ea, lead), dz[3], rm1, order, f0, fm);
+  forced(cmul(cmul(cmul(0.5 * u, ea), ea), cmul(lead, lead)), dz[4], cmul(rm1, rm1), order,
+         f0, fm);
   forced(0.5 * conj(u), dz[5], 1.0, order, f0, fm);
   /* the free response's two: under-damped, e^{(l + i w) t} = e^{-g t} e^{i w t}
    * e^{+-i w_d t}, with the drive's part kept */
-  const double complex sig[2] = {l1 + I * w, l2 + I * w}, cf[2] = {c1 * ea, c2 * ea};
+  const double complex sig[2] = {l1 + I * w, l2 + I * w}, cf[2] = {cmul(c1, ea), cmul(c2, ea)};
   double complex rho[2], rm[2];
   if (disc < 0.0) {
     const double wd = cimag(root), eh = exp(-g * hs), ehm = exp(-g * (hs * m));
     const double complex p = exp_flow(I * wd * hs), pm = exp_flow(I * wd * (hs * m));
-    rho[0] = eh * dz[0] * p;
-    rho[1] = eh * dz[0] * conj(p);
-    rm[0] = ehm * rm1 * pm;
-    rm[1] = ehm * rm1 * conj(pm);
+    rho[0] = cmul(eh * dz[0], p);
+    rho[1] = cmul(eh * dz[0], conj(p));
+    rm[0] = cmul(ehm * rm1, pm);
+    rm[1] = cmul(ehm * rm1, conj(pm));
   } else {
     for (int k = 0; k < 2; k++) {
       rho[k] = exp_flow(sig[k] * hs);
@@ -434,7 +442,8 @@ void afm_lockin_interval(const afm_envelope* e, afm_lockin_drive* dc, double kc,
     }
   }
   for (int k = 0; k < 2; k++)
-    forced(cf[k] * exp_flow(sig[k] * (tau1 - hs)), gain(alpha, rho[k]), rm[k], order, f0, fm);
+    forced(cmul(cf[k], exp_flow(sig[k] * (tau1 - hs))), gain(alpha, rho[k]), rm[k], order, f0,
+           fm);
   /* the homogeneous part over m samples: section r gains beta^m alpha^d C(m+d-1, d) of
    * section r - d's deviation from the forced response */
   double complex y[AFM_MAX_LP_ORDER];
