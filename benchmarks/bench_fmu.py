@@ -57,7 +57,8 @@ class FmuRun:
     def __init__(self, path: str, raw: bool = False, fidelity: str | None = None) -> None:
         self.raw, self.fidelity = raw, fidelity
         self.md = read_model_description(path)
-        self.dir = extract(path)
+        # unzipped beside the FMU, in the caller's temporary folder that removes both
+        self.dir = extract(path, tempfile.mkdtemp(dir=os.path.dirname(path)))
         self.fmi3 = self.md.fmiVersion.startswith("3")
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import sys
+import tempfile
 
 import numpy as np
 
@@ -32,7 +33,9 @@ def open_loop_command(k: int, z0: float) -> float:
 
 class FmpyFMU:
     """An FMU run through FMPy's low-level classes (FMI 2.0 or 3.0). log: FMI 3.0's
-    logMessage callback (FMPy's default logger for FMI 2.0)."""
+    logMessage callback (FMPy's default logger for FMI 2.0). The FMU is unzipped into
+    a temporary folder removed with the object or at the process's exit: FMPy's own
+    extract() leaves its folder behind (8 MB each, hundreds a suite run)."""
 
     def __init__(self, path: str, name: str, log=None) -> None:
         from fmpy import extract, read_model_description
@@ -43,7 +46,8 @@ class FmpyFMU:
         self.fmi3 = md.fmiVersion.startswith("3")
         self.vr = {v.name: v.valueReference for v in md.modelVariables}
         cls = FMU3Slave if self.fmi3 else FMU2Slave
-        self.fmu = cls(guid=md.guid, unzipDirectory=extract(str(path)),
+        self.unzipped = tempfile.TemporaryDirectory(prefix="afmsim-test-fmu-")
+        self.fmu = cls(guid=md.guid, unzipDirectory=extract(str(path), self.unzipped.name),
                        modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
         if self.fmi3:
             self.fmu.instantiate(logMessage=log)

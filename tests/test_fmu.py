@@ -439,7 +439,7 @@ def test_tip_parameters_match_the_python_plant(fmus, tip):
     assert (got > 1e-9) == (probe["tip_shape"] == "cone")  # the sphere stays on the floor
 
 
-def test_controller_refuses_an_unstable_filter(fmus):
+def test_controller_refuses_an_unstable_filter(fmus, tmp_path):
     md = read_model_description(str(fmus["controller", "3.0"]))
     vr = {v.name: v.valueReference for v in md.modelVariables}
     messages = []
@@ -447,7 +447,7 @@ def test_controller_refuses_an_unstable_filter(fmus):
     def log(env, status, category, message):
         messages.append(message.decode())
 
-    f = FMU3Slave(guid=md.guid, unzipDirectory=extract(str(fmus["controller", "3.0"])),
+    f = FMU3Slave(guid=md.guid, unzipDirectory=extract(str(fmus["controller", "3.0"]), tmp_path),
                   modelIdentifier="afmsim_controller", instanceName="c")
     f.instantiate(logMessage=log)
     f.enterInitializationMode()

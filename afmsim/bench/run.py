@@ -14,7 +14,6 @@ Each runs the scenario's fidelity (the Gymnasium and FMU paths on the ideal inst
 from __future__ import annotations
 
 import json
-import shutil
 import tempfile
 import time
 from collections.abc import Callable
@@ -178,8 +177,10 @@ class _Fmu:
 
         md = read_model_description(str(path))
         self.vr = {v.name: v.valueReference for v in md.modelVariables}
-        self.dir = extract(str(path))
-        self.fmu = FMU3Slave(guid=md.guid, unzipDirectory=self.dir,
+        # removed by close(), or with the object if instantiating fails
+        self.unzipped = tempfile.TemporaryDirectory(prefix="afmsim-bench-fmu-")
+        self.fmu = FMU3Slave(guid=md.guid, unzipDirectory=extract(str(path),
+                                                                self.unzipped.name),
                              modelIdentifier=md.coSimulation.modelIdentifier,
                              instanceName=name)
         self.fmu.instantiate()
@@ -210,7 +211,7 @@ class _Fmu:
             self.fmu.terminate()
             self.fmu.freeInstance()
         finally:
-            shutil.rmtree(self.dir, ignore_errors=True)
+            self.unzipped.cleanup()
 
 
 class _FmuMeasurement:
