@@ -254,13 +254,16 @@ void afm_envelope_of(const afm_envelope* e, double q, double v, double z0, doubl
 
 /* e^{M h} of M = [[0, 1], [-w2, -2 g]]: under-, critically or over-damped, or unstable
  * (w2 < 0: an attraction stronger than the lever) */
-static void oscillator_flow(double w2, double g, double h, double out[4]) {
+static void oscillator_flow(double w2, double g, double h, afm_flow* out) {
   const double disc = w2 - g * g;
   double c, s;  /* the even and odd parts: cos(wd h) and sin(wd h) / wd, or their limits */
+  out->wd = 0.0;
   if (disc > 1e-12 * (fabs(w2) + g * g)) {
     const double wd = sqrt(disc);
     c = cos(wd * h);
-    s = sin(wd * h) / wd;
+    out->sn = sin(wd * h);
+    out->wd = wd;
+    s = out->sn / wd;
   } else if (disc < -1e-12 * (fabs(w2) + g * g)) {
     const double kap = sqrt(-disc);
     c = cosh(kap * h);
@@ -270,15 +273,19 @@ static void oscillator_flow(double w2, double g, double h, double out[4]) {
     s = h;
   }
   const double ex = exp(-g * h);
-  out[0] = ex * (c + g * s);
-  out[1] = ex * s;
-  out[2] = -ex * w2 * s;
-  out[3] = ex * (c - g * s);
+  out->f[0] = ex * (c + g * s);
+  out->f[1] = ex * s;
+  out->f[2] = -ex * w2 * s;
+  out->f[3] = ex * (c - g * s);
+  out->h = h;
+  out->g = g;
+  out->ex = ex;
+  out->cs = c;
 }
 
 void afm_envelope_step(const afm_envelope* e, double kc, double ks, double z0, double h,
                        double c0, double s0, double c1, double s1, double* q, double* v,
-                       double* e_out) {
+                       afm_flow* flow) {
   const double w = e->omega, m = e->m;
   const double kk = e->k - kc, cc = e->m * e->omega0 / e->q + ks / w;
   /* the drive's steady response U = F_d / (k' - m w^2 + i w c') */
@@ -287,12 +294,13 @@ void afm_envelope_step(const afm_envelope* e, double kc, double ks, double z0, d
   /* q_p = z0 + Re(U e^{i theta}), v_p = Re(i w U e^{i theta}) */
   const double qp0 = z0 + ur * c0 - ui * s0, vp0 = -w * (ur * s0 + ui * c0);
   const double qp1 = z0 + ur * c1 - ui * s1, vp1 = -w * (ur * s1 + ui * c1);
-  double f[4];
-  oscillator_flow(kk / m, 0.5 * cc / m, h, f);
+  afm_flow fl;
+  afm_flow* o = flow ? flow : &fl;
+  oscillator_flow(kk / m, 0.5 * cc / m, h, o);
+  const double* f = o->f;
   const double dq = *q - qp0, dv = *v - vp0;
   *q = qp1 + f[0] * dq + f[1] * dv;
   *v = vp1 + f[2] * dq + f[3] * dv;
-  if (e_out) memcpy(e_out, f, sizeof(f));
 }
 
 /* ------------------------------------------------------------------------ */
@@ -395,10 +403,10 @@ void afm_lockin_drive_terms(afm_lockin_drive* c, double w, double alpha, double 
   }
 }
 
-void afm_lockin_interval(const afm_envelope* e, afm_lockin_drive* dc, double kc, double ks,
-                         double z0, double c0, double s0, double q, double v, int order,
-                         double alpha, double hs, double tau1, int m, double* xs,
-                         double* ys) {
+void afm_lockin_interval(const afm_envelope* e, afm_lockin_drive* dc, const afm_flow* flow,
+                         double kc, double ks, double z0, double c0, double s0, double q,
+                         double v, int order, double alpha, double hs, double tau1, int m,
+                         double* xs, double* ys) {
   if (m <= 0) return;
   const double w = e->omega, mass = e->m;
   const double kk = e->k - kc, cc = mass * e->omega0 / e->q + ks / w;
@@ -429,8 +437,13 @@ void afm_lockin_interval(const afm_envelope* e, afm_lockin_drive* dc, double kc,
   const double complex sig[2] = {l1 + I * w, l2 + I * w}, cf[2] = {cmul(c1, ea), cmul(c2, ea)};
   double complex rho[2], rm[2];
   if (disc < 0.0) {
-    const double wd = cimag(root), eh = exp(-g * hs), ehm = exp(-g * (hs * m));
-    const double complex p = exp_flow(I * wd * hs), pm = exp_flow(I * wd * (hs * m));
+    const double wd = cimag(root), hm = hs * m, eh = exp(-g * hs);
+    /* the flow's own over the interval where it spans the m samples: the same doubles */
+    const int same = flow && flow->h == hm && flow->g == g && flow->wd == wd &&
+                     fabs(wd * hm) > AFM_SMALL_ANGLE;
+    const double ehm = same ? flow->ex : exp(-g * hm);
+    const double complex p = exp_flow(I * wd * hs),
+                         pm = same ? CMPLX(flow->cs, flow->sn) : exp_flow(I * wd * hm);
     rho[0] = cmul(eh * dz[0], p);
     rho[1] = cmul(eh * dz[0], conj(p));
     rm[0] = cmul(ehm * rm1, pm);

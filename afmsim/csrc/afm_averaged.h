@@ -85,12 +85,20 @@ typedef struct {
 void afm_envelope_of(const afm_envelope* e, double q, double v, double z0, double c, double s,
                      double* ur, double* ui);
 
+/* The free flow of an interval: its 2x2 propagator over h (row-major), and the
+ * exponentials it took, e^{-g h} and (cos, sin)(w_d h) at the damping rate g (1/s) and
+ * damped frequency w_d (rad/s; 0 where not under-damped), for the lock-in's interval. */
+typedef struct {
+  double f[4];
+  double h, g, wd, ex, cs, sn;
+} afm_flow;
+
 /* One interval h (s) of the mode's state (q, v) (m, m/s) from drive phase (c0, s0) to
  * (c1, s1), the cycle integrals (kc, ks) (N/m) and the mean deflection z0 = F0 / k (m)
- * frozen. e_out (may be NULL): the flow's 2x2 propagator over h, row-major. */
+ * frozen. flow (may be NULL): the interval's free flow. */
 void afm_envelope_step(const afm_envelope* e, double kc, double ks, double z0, double h,
                        double c0, double s0, double c1, double s1, double* q, double* v,
-                       double* e_out);
+                       afm_flow* flow);
 
 /* The lock-in's terms that depend only on the drive frequency and an interval's
  * sampling (afm_lockin_interval's, kept while those stay: the probe builds them for its
@@ -114,11 +122,12 @@ void afm_lockin_drive_terms(afm_lockin_drive* c, double w, double alpha, double 
  * state (q, v) and phase (c0, s0) at its start), the first tau1 after its start, spaced
  * hs: fed q cos(theta) and q sin(theta) exactly, in closed form (the flow's five
  * exponentials through the cascade's forced and free responses). dc: the drive's terms,
- * recomputed where they do not match. */
-void afm_lockin_interval(const afm_envelope* e, afm_lockin_drive* dc, double kc, double ks,
-                         double z0, double c0, double s0, double q, double v, int order,
-                         double alpha, double hs, double tau1, int m, double* xs,
-                         double* ys);
+ * recomputed where they do not match; flow (may be NULL): afm_envelope_step's of the
+ * interval, whose exponentials over m samples are taken where they are those. */
+void afm_lockin_interval(const afm_envelope* e, afm_lockin_drive* dc, const afm_flow* flow,
+                         double kc, double ks, double z0, double c0, double s0, double q,
+                         double v, int order, double alpha, double hs, double tau1, int m,
+                         double* xs, double* ys);
 
 /* A cascade of `order` equal sections (afm_lowpass_step, factor alpha) over n samples
  * whose input is the ramp x_j = x0 + (x1 - x0) j / n, j = 1..n, in closed form:

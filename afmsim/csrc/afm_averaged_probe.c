@@ -160,7 +160,8 @@ static int envelope_steps(const afm_data* a, avg_step* S, double* q, double* v, 
   for (int i = 0; i < n; i++) {
     const double t = i * h, c1 = c * cr - sn * sr, s1 = sn * cr + c * sr;
     afm_cycle c0, cm;
-    double d0, dm, u0r, u0i, u1r, u1i, f[4];
+    double d0, dm, u0r, u0i, u1r, u1i;
+    afm_flow fl;
     afm_envelope_of(&S->env, *q, *v, S->z0, c, sn, &u0r, &u0i);
     cycle_at(a, S, u0r, u0i, t, &c0, &d0);
     double pq = *q, pv = *v;
@@ -168,16 +169,16 @@ static int envelope_steps(const afm_data* a, avg_step* S, double* q, double* v, 
     afm_envelope_of(&S->env, pq, pv, S->z0, c1, s1, &u1r, &u1i);
     cycle_at(a, S, 0.5 * (u0r + u1r), 0.5 * (u0i + u1i), t + 0.5 * h, &cm, &dm);
     double nq = *q, nv = *v;
-    afm_envelope_step(&S->env, cm.kc, cm.ks, S->z0, h, c, sn, c1, s1, &nq, &nv, f);
+    afm_envelope_step(&S->env, cm.kc, cm.ks, S->z0, h, c, sn, c1, s1, &nq, &nv, &fl);
     const double miss = hypot(nq - pq, (nv - pv) / w);
     if (S->invalid || miss > tol) return -1;
     if (miss > *worst) *worst = miss;
     /* the lock-in's samples in (t, t + h]: j in (i N / n, (i + 1) N / n] */
     const long ja = (long)i * ns / n + 1, jb = (long)(i + 1) * ns / n;
     const double tau1 = ns % n ? ja * hc - t : hc;  /* (even splits: each interval's) */
-    afm_lockin_interval(&S->env, dc, cm.kc, cm.ks, S->z0, c, sn, *q, *v, a->lockin_order,
-                        a->alpha_lockin, hc, tau1, (int)(jb - ja + 1), lx, ly);
-    if (thermal) thermal_kick(a, S, f, &nq, &nv);
+    afm_lockin_interval(&S->env, dc, &fl, cm.kc, cm.ks, S->z0, c, sn, *q, *v,
+                        a->lockin_order, a->alpha_lockin, hc, tau1, (int)(jb - ja + 1), lx, ly);
+    if (thermal) thermal_kick(a, S, fl.f, &nq, &nv);
     *q = nq;
     *v = nv;
     c = c1;
