@@ -74,6 +74,13 @@ def free_lever() -> None:
     check("free lever: transients' amplitude / A_free", float(d.max()), 1e-6)
 
 
+# ticks at each point of the steady curves: 100 of the free envelope's time constants
+# 2Q / w0 at the default Q (44 at Q 1000). Near the touch the tip settles onto the
+# repulsive branch slowly (2 nm past it, the closest approach still moves 30 pm after 25
+# ticks and 0.02 pm after 100): fewer compare two transients, not two steady states
+CURVE_TICKS = 200
+
+
 def curves(name: str, probe: dict) -> None:
     print(f"approach and retract, {name}:")
     steps = [-5, 0, 2, 5, 10, 20, 30, 20, 10, 5, 2, 0, -5]
@@ -81,7 +88,7 @@ def curves(name: str, probe: dict) -> None:
 
     def run(p: Plant) -> np.ndarray:
         p.reset(zs[0])
-        return _trace(p, zs, 25)[24::25]
+        return _trace(p, zs, CURVE_TICKS)[CURVE_TICKS - 1::CURVE_TICKS]
     f, a, p = both(probe, run)
     check(f"{name}: amplitude / A_free", float(np.max(np.abs(a[:, 0] - f[:, 0])) / A_FREE),
           2e-3)
@@ -92,7 +99,7 @@ def curves(name: str, probe: dict) -> None:
     con = f[:, 3] > 1e-9
     check(f"{name}: peak force (relative)", float(np.max(np.abs(a[con, 3] / f[con, 3] - 1))),
           0.05)
-    frac = p.full_resolution_steps / (len(zs) * 25 * p.steps_per_tick)
+    frac = p.full_resolution_steps / (len(zs) * CURVE_TICKS * p.steps_per_tick)
     print(f"  {name}: share of MuJoCo steps at full resolution {frac:.3f}")
 
 

@@ -7,8 +7,8 @@ against its tolerance (the scan's figures within 3 %, the image within 1 % of th
 height RMS; the image's difference split into its mean offset and the rest) with the
 averaged plant's share of full-resolution MuJoCo steps and the wall-time ratio of the
 scanned lines after the first. Then the approach and retract curves at the default and
-the extremes of Q and of the stiffness: bench_fidelity.curves as it is (25 ticks a
-point) and the same path held STEADY_TICKS ticks a point (its steady states).
+the extremes of Q and of the stiffness: bench_fidelity.curves' path and comparisons, each
+point's stage height kept with the worst of each.
 
     python benchmarks/study_validity.py [--lines 4] [--workers 2] [--axes setpoint speed
         step stiffness q] [--no-curves] [--no-corners] [--out study-validity]
@@ -26,12 +26,9 @@ Wall-time ratios on a shared machine scatter (bench_fidelity.py's notes: by 2x).
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
 import math
 import os
-import re
 import sys
 import time
 import warnings
@@ -69,9 +66,8 @@ CURVES = (("dmt", {}), ("dmt, q 5", {"q": 5.0}), ("dmt, q 50", {"q": 50.0}),
 CURVE_STEPS_NM = (-5, 0, 2, 5, 10, 20, 30, 20, 10, 5, 2, 0, -5)
 CURVE_TOL = {"amplitude / A_free": 2e-3, "phase (deg)": 0.2, "mean force (relative)": 0.02,
              "peak force (relative)": 0.05}
-#: the steady curves' ticks a point: 100 of the free envelope's time constants 2Q / w0
-#: at the default Q, 44 at Q 1000 (bench_fidelity's 25 are 5.5 of them at Q 1000)
-STEADY_TICKS = 200
+#: the steady curves' ticks a point, bench_fidelity's
+STEADY_TICKS = bench_fidelity.CURVE_TICKS
 
 
 def defaults() -> dict[str, float]:
@@ -142,24 +138,6 @@ def scan_point(job: dict) -> dict:
             "guard_averaged": a["contact_guard_periods"]}
 
 
-def curve_point(job: dict) -> dict:
-    """bench_fidelity.curves on one probe: its comparisons, recorded by standing in for
-    bench_fidelity.check (which keeps only whether each holds), and the share it prints."""
-    comps: list[tuple[str, float, float]] = []
-
-    def record(name: str, value: float, tol: float, unit: str = "") -> None:
-        comps.append((name.split(": ", 1)[1], float(value), float(tol)))
-
-    bench_fidelity.check = record  # this worker's own module: no other run sees it
-    text = io.StringIO()
-    with warnings.catch_warnings(), contextlib.redirect_stdout(text):
-        warnings.simplefilter("ignore")
-        bench_fidelity.curves(job["label"], probe_overrides(job["values"], job["default"]))
-    share = re.search(r"full resolution ([0-9.eE+-]+)", text.getvalue())
-    return {"kind": "curve", "axis": "curves", "value": job["label"], "comparisons": comps,
-            "full_resolution": float(share.group(1)) if share else math.nan}
-
-
 def steady_curve(job: dict) -> dict:
     """bench_fidelity.curves' path and comparisons on its steady states: each stage
     height held STEADY_TICKS ticks, its last tick compared (the issue asks steady curves);
@@ -198,8 +176,7 @@ def run_job(job: dict) -> dict:
     """One job; its failure (a divergence, an invalid point) is a row that says so."""
     t0 = time.perf_counter()
     try:
-        row = {"scan": scan_point, "curve": curve_point, "steady": steady_curve}[
-            job["kind"]](job)
+        row = {"scan": scan_point, "steady": steady_curve}[job["kind"]](job)
     except (ValueError, RuntimeError, FloatingPointError) as e:
         row = {"kind": job["kind"], "axis": job["axis"],
                "value": job.get("value", job.get("label")), "values": job.get("values"),
@@ -224,9 +201,8 @@ def jobs(axes: list[str], lines: int, curves: bool, corners: bool, design) -> li
         job |= {"lines": lines, "design": design, "default": default}
     out.sort(key=lambda j: j["values"]["speed"])
     if curves:
-        for kind, axis in (("steady", "steady curves"), ("curve", "curves")):
-            out += [{"kind": kind, "axis": axis, "label": label, "values": values,
-                     "default": default} for label, values in CURVES]
+        out += [{"kind": "steady", "axis": "steady curves", "label": label,
+                 "values": values, "default": default} for label, values in CURVES]
     return out
 
 
@@ -279,7 +255,7 @@ def markdown(rows: list[dict], axes: list[str]) -> str:
         unit = f" ({UNITS[axis]})" if UNITS[axis] else ""
         out += [f"| {axis}{unit} | {SCAN_HEAD}"]
         out += [table_row(r, f"{r['values'][axis]:g}") for r in mine] + [""]
-    for axis in ("corners", "steady curves", "curves"):
+    for axis in ("corners", "steady curves"):
         order = [label for label, _ in CURVES] + [corner_label(c) for c in CORNERS]
         mine = sorted((r for r in rows if r["axis"] == axis),
                       key=lambda r: order.index(r["value"]))
