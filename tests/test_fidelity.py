@@ -122,6 +122,34 @@ def test_steady_tapping_matches_the_full_plant():
     assert np.all(np.abs(a[1:, 3] / f[1:, 3] - 1) < 0.05)
 
 
+def test_steady_state_is_its_paths_harmonic_balance():
+    # The averaged plant's steady state 10 nm past the touch against an independent
+    # solution of its own model: the single-mode lever's harmonic balance on the harmonic
+    # path (benchmarks/study_harmonics.py: 2048 nodes on the cycle, the plugin's force law
+    # sampled every 0.01 pm). They agree within 0.1 pm of amplitude and 0.02 pm of closest
+    # approach; the bound, 0.5 pm, is the table's: its mean force's interpolation bound,
+    # 1e-11 N (test_table_interpolation_error_is_bounded), is 0.24 pm of mean deflection.
+    # (The full plant's steady state is the periodic orbit's instead, 44 pm lower here.)
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import study_harmonics as sh
+
+    p = Plant(fidelity="averaged")
+    p.reset(TOUCH_Z - 5e-9)
+    for _ in range(sh.CURVE_TICKS):
+        m = p.step(TOUCH_Z + 10e-9)
+    amp, closest, z0 = m.lockin_amplitude_m, m.min_gap_m, m.mean_force_n / K
+    force, stiffness = sh.force_law(p, -30e-9, 2 * A_FREE + 30e-9)
+    pc = p.probe_constants
+    orbit = sh.Orbit(force, stiffness, pc.k_n_m, pc.q, pc.free_amplitude_m, 2048)
+    rest = closest - z0 + amp  # the stage's gap at rest, from the plant's own state
+    balanced = orbit.steady_amplitude(amp, rest, "harmonic")
+    assert abs(balanced - amp) < 0.5e-12
+    assert abs(orbit.path(balanced, rest, "harmonic").min() - closest) < 0.5e-12
+
+
 def test_hybrid_switch_hands_over_and_back():
     # LJ's steep wall makes the envelope too fast for the averaged step near it: those
     # steps go to the full integrator, from the same modal state, and come back; the
