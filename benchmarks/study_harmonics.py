@@ -183,7 +183,11 @@ def _run(args: argparse.Namespace) -> None:
           "| plant   harmonic shifted orbit")
     for i, s in enumerate(STEPS_NM):
         fa, av = pts["full"][i], pts["averaged"][i]
-        rest = av[1] - av[2] / pc.k_n_m + av[0]  # the averaged plant's: D - z0 + A
+        # the averaged plant's D - z0 + A: its lock-in's reading carries the filter's 2 w
+        # ripple, sampled at the same phase each tick (70 whole cycles: +0.76 pm at 10 nm,
+        # over the geometry's gap - deflection), which this carries into each balance's
+        # amplitude as the full plant's reading carries it: like compared with like
+        rest = av[1] - av[2] / pc.k_n_m + av[0]
         cols = {"plant": (av[0], av[1], av[3])}
         for kind in PATHS:
             amp = orbit.steady_amplitude(av[0], rest, kind)

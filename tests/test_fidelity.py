@@ -144,7 +144,9 @@ def test_steady_state_is_its_paths_harmonic_balance():
     force, stiffness = sh.force_law(p, -30e-9, 2 * A_FREE + 30e-9)
     pc = p.probe_constants
     orbit = sh.Orbit(force, stiffness, pc.k_n_m, pc.q, pc.free_amplitude_m, 2048)
-    rest = closest - z0 + amp  # the stage's gap at rest, from the plant's own state
+    # the stage's gap at rest as the plant's readings give it (the lock-in's carries its
+    # filter's 2 w ripple, +0.76 pm over the geometry's gap - deflection, into the balance)
+    rest = closest - z0 + amp
     balanced = orbit.steady_amplitude(amp, rest, "harmonic")
     assert abs(balanced - amp) < 0.5e-12
     assert abs(orbit.path(balanced, rest, "harmonic").min() - closest) < 0.5e-12
