@@ -1,18 +1,23 @@
-"""Why the averaged probe's steady amplitude reads high and its peak force low, and what
-would remove it (docs/physics.md, "The harmonic path's error").
+"""The averaged probe's steady state against the single-mode lever's harmonic balance, on
+the harmonic path and on its periodic orbit (docs/physics.md, "The harmonic path's
+error"): why the averaged probe integrates its cycle over the orbit.
 
 At points of a steady approach curve, both fidelities as bench_fidelity.py's curves, and
-the single-mode lever's steady state at the averaged plant's stage geometry by harmonic
-balance: the drive's response A = |F_d / (k - m w^2 + i w c - K_c)| (the drive at the
-resonance, the plant's default) with K_c the force's in-phase first harmonic per unit
-amplitude, the mean deflection F0 / k, the force the plugin's own law (sampled through
-afmsim_cycle_check at zero amplitude), over three paths:
+the lever's steady state at the same stage geometry (the gap at rest, gap - deflection)
+by harmonic balance: the drive's response A = |F_d / (k - m w^2 + i w c - K_c)| (the drive
+at the resonance, the plant's default) with K_c the force's in-phase first harmonic per
+unit amplitude, the mean deflection F0 / k, the force the plugin's own law (sampled
+through afmsim_cycle_check at zero amplitude), over three paths:
 
-- harmonic: z0 + A cos(psi), the averaged probe's cycle integrals;
+- harmonic: z0 + A cos(psi), the averaged probe's cycle integrals before the orbit's;
 - shifted: that path moved by the higher harmonics' deflection at its closest approach;
 - orbit: the path the higher harmonics make, z0 + A cos(psi) + delta(psi), delta the
   mode's quasi-static response F_n / (k (1 - n^2)) to each harmonic n >= 2 of the force
   on that path (self-consistent: the single-mode lever's periodic orbit itself).
+
+The amplitudes are the lock-in's readings less its filter's 2 w ripple (sampled at the
+same phase each tick, 70 whole cycles: its reading less the envelope on the averaged
+plant, about +0.8 pm), taken from both plants' readings alike.
 
     python benchmarks/study_harmonics.py [--law dmt|hertz|lj] [--nodes N]
 """
@@ -21,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import math
 import os
 import sys
 import warnings
@@ -41,18 +47,28 @@ PATHS = ("harmonic", "shifted", "orbit")
 
 
 def steady_points(probe: dict) -> dict[str, np.ndarray]:
-    """(lock-in amplitude, smallest gap, mean force, peak force) after the harness's
-    CURVE_TICKS (steady) at each of STEPS_NM, from 5 nm short of the touch, at both
-    fidelities."""
+    """(lock-in amplitude, smallest gap, mean force, peak force, gap at rest, the lock-in's
+    ripple) after the harness's CURVE_TICKS (steady) at each of STEPS_NM, from 5 nm short
+    of the touch, at both fidelities (the ripple: the averaged plant's reading less its
+    envelope, m; nan at full resolution)."""
     out = {}
     for fid in ("full", "averaged"):
         p = Plant(fidelity=fid, probe=probe)
         p.reset(TOUCH_Z - 5e-9)
+        k = p.probe_constants.k_n_m
         rows = []
         for s in STEPS_NM:
             for _ in range(CURVE_TICKS):
                 m = p.step(TOUCH_Z + s * 1e-9)
-            rows.append((m.lockin_amplitude_m, m.min_gap_m, m.mean_force_n, m.peak_force_n))
+            ripple = math.nan
+            if fid == "averaged":
+                st = p.get_state()
+                z0 = st[p.state_index("force_step_mean")] / k
+                w = st[p.state_index("drive_omega")]
+                ripple = m.lockin_amplitude_m - math.hypot(m.deflection_m - z0,
+                                                           m.tip_velocity_m_s / w)
+            rows.append((m.lockin_amplitude_m, m.min_gap_m, m.mean_force_n, m.peak_force_n,
+                         m.gap_m - m.deflection_m, ripple))
         out[fid] = np.array(rows)
     return out
 
@@ -183,16 +199,14 @@ def _run(args: argparse.Namespace) -> None:
           "| plant   harmonic shifted orbit")
     for i, s in enumerate(STEPS_NM):
         fa, av = pts["full"][i], pts["averaged"][i]
-        # the averaged plant's D - z0 + A: its lock-in's reading carries the filter's 2 w
-        # ripple, sampled at the same phase each tick (70 whole cycles: +0.76 pm at 10 nm,
-        # over the geometry's gap - deflection), which this carries into each balance's
-        # amplitude as the full plant's reading carries it: like compared with like
-        rest = av[1] - av[2] / pc.k_n_m + av[0]
-        cols = {"plant": (av[0], av[1], av[3])}
+        rest, ripple = av[4], av[5]
+        cols = {"plant": (av[0] - ripple, av[1], av[3])}
         for kind in PATHS:
-            amp = orbit.steady_amplitude(av[0], rest, kind)
+            amp = orbit.steady_amplitude(av[0] - ripple, rest, kind)
             gap = orbit.path(amp, rest, kind)
             cols[kind] = (amp, gap.min(), force(gap).max())
+        fa = fa.copy()
+        fa[0] -= ripple  # (the full plant's reading carries the same ripple)
         da = " ".join(f"{(c[0] - fa[0]) * 1e12:+7.1f}" for c in cols.values())
         dd = " ".join(f"{(c[1] - fa[1]) * 1e12:+7.2f}" for c in cols.values())
         dp = " ".join(f"{c[2] / fa[3] - 1:+7.2%}" for c in cols.values())

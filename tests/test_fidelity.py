@@ -122,34 +122,27 @@ def test_steady_tapping_matches_the_full_plant():
     assert np.all(np.abs(a[1:, 3] / f[1:, 3] - 1) < 0.05)
 
 
-def test_steady_state_is_its_paths_harmonic_balance():
-    # The averaged plant's steady state 10 nm past the touch against an independent
-    # solution of its own model: the single-mode lever's harmonic balance on the harmonic
-    # path (benchmarks/study_harmonics.py: 2048 nodes on the cycle, the plugin's force law
-    # sampled every 0.01 pm). They agree within 0.1 pm of amplitude and 0.02 pm of closest
-    # approach; the bound, 0.5 pm, is the table's: its mean force's interpolation bound,
-    # 1e-11 N (test_table_interpolation_error_is_bounded), is 0.24 pm of mean deflection.
-    # (The full plant's steady state is the periodic orbit's instead, 44 pm lower here.)
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    import study_harmonics as sh
-
-    p = Plant(fidelity="averaged")
-    p.reset(TOUCH_Z - 5e-9)
-    for _ in range(sh.CURVE_TICKS):
-        m = p.step(TOUCH_Z + 10e-9)
-    amp, closest, z0 = m.lockin_amplitude_m, m.min_gap_m, m.mean_force_n / K
-    force, stiffness = sh.force_law(p, -30e-9, 2 * A_FREE + 30e-9)
-    pc = p.probe_constants
-    orbit = sh.Orbit(force, stiffness, pc.k_n_m, pc.q, pc.free_amplitude_m, 2048)
-    # the stage's gap at rest as the plant's readings give it (the lock-in's carries its
-    # filter's 2 w ripple, +0.76 pm over the geometry's gap - deflection, into the balance)
-    rest = closest - z0 + amp
-    balanced = orbit.steady_amplitude(amp, rest, "harmonic")
-    assert abs(balanced - amp) < 0.5e-12
-    assert abs(orbit.path(balanced, rest, "harmonic").min() - closest) < 0.5e-12
+@pytest.mark.parametrize("law", ["dmt", "jkr"])
+def test_steady_state_is_the_orbits(law):
+    # Steady tapping 2 to 20 nm past the touch (200 ticks a point): the averaged probe's
+    # cycle integrals over the lever's periodic orbit (the higher harmonics' quasi-static
+    # response shaping the path) give the full plant's steady state within 0.25 pm of
+    # amplitude, 0.2 pm of closest approach and 0.1 % of the peak force (on the harmonic
+    # path: 19 to 57 pm, 2 to 5 pm and 0.9 to 1.4 %). Bounds: 1 pm (the table's mean force
+    # bound, 1e-11 N, is 0.24 pm of mean deflection, here taken 4 times), 0.3 % of the
+    # peak (the table's 1e-10 N of 30 to 60 nN, taken 4 times; about 1 pm of closest
+    # approach), 0.1 % of the mean force.
+    res = {}
+    for fid in ("full", "averaged"):
+        p = Plant(fidelity=fid, probe={"force_model": law})
+        p.reset(TOUCH_Z - 5e-9)
+        res[fid] = _run(p, [TOUCH_Z + s * 1e-9 for s in (2, 5, 10, 20)], 200)
+        if fid == "averaged":
+            assert p.full_resolution_steps == 0
+    f, a = res["full"], res["averaged"]
+    assert np.all(np.abs(a[:, 0] - f[:, 0]) < 1e-12)
+    assert np.all(np.abs(a[:, 2] / f[:, 2] - 1) < 1e-3)
+    assert np.all(np.abs(a[:, 3] / f[:, 3] - 1) < 3e-3)
 
 
 def test_hybrid_switch_hands_over_and_back():

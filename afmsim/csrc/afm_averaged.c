@@ -44,28 +44,90 @@ static int jkr_branch(const afm_cycle_key* key, double closest, double amp, doub
   return ascending ? gap <= key->pulloff_gap : gap <= 0.0;
 }
 
-typedef struct { double s0, sc, ss, pdis, fmax; } cycle_sums;
+/* The cycle's quadrature nodes, in increasing psi over [0, 2 pi]. */
+#define AVG_MAX_NODES (2 * 9 * 16)
+typedef struct {
+  int n;
+  double psi[AVG_MAX_NODES], w[AVG_MAX_NODES], c[AVG_MAX_NODES], s[AVG_MAX_NODES];
+  unsigned char up[AVG_MAX_NODES];
+} cycle_nodes;
 
-/* Gauss-Legendre over psi in [lo, hi], mapped by psi = mid + half (3t - t^3) / 2 so that
- * the nodes cluster at both ends, where the force's kinks and square-root onsets lie */
-static void piece(const afm_cycle_key* key, double amp, double closest, double lo, double hi,
-                  int ascending, cycle_sums* s) {
-  const afm_force_params* p = &key->force;
-  const double mid = 0.5 * (lo + hi), half = 0.5 * (hi - lo);
-  for (int i = 0; i < 16; i++) {
-    const double t = i < 8 ? -kNode[7 - i] : kNode[i - 8];
-    const double w = kWeight[i < 8 ? 7 - i : i - 8] * half * 1.5 * (1.0 - t * t);
-    const double psi = mid + half * 0.5 * t * (3.0 - t * t);
-    const double c = cos(psi), sn = sin(psi);
-    const double gap = closest + amp * (1.0 + c), rate = -amp * key->omega * sn;
-    const int jc = jkr_branch(key, closest, amp, gap, ascending);
-    const double f = afm_force(p, gap, rate, jc);
-    s->s0 += w * f;
-    s->sc += w * f * c;
-    s->ss += w * f * sn;
-    if (p->viscosity > 0.0) s->pdis += w * afm_dissipated_power(p, gap, rate);
-    if (f > s->fmax) s->fmax = f;
+/* The orbit's shape from the force f at the nodes: the mode's quasi-static response to
+ * the force's harmonics n >= 2, delta(psi) = -(1 / (pi k)) sum_j w_j f_j G(psi - psi_j),
+ * G(d) = sum over n >= 2 of cos(n d) / (n^2 - 1) = 1/2 + cos(d)/4 + d sin(d)/2 -
+ * (pi/2) sign(d) sin(d) on |d| < 2 pi: separable in psi and psi_j but for the sign, which
+ * the prefix sums below take (O(N) a node set, not O(N^2)). */
+typedef struct {
+  const cycle_nodes* nd;
+  double pc[AVG_MAX_NODES + 1], ps[AVG_MAX_NODES + 1];  /* prefix sums of w f cos, w f sin */
+  double s0, sc, ss, spc, sps;                          /* and the totals, w f psi cos ... */
+  double scale;                                          /* -1 / (pi k) */
+  int zero;                                              /* no shape yet (the harmonic path) */
+} orbit_shape;
+
+static void shape_build(orbit_shape* o, const cycle_nodes* nd, const double* f, double k) {
+  o->nd = nd;
+  o->zero = 0;
+  o->scale = -1.0 / (M_PI * k);
+  o->s0 = o->sc = o->ss = o->spc = o->sps = 0.0;
+  o->pc[0] = o->ps[0] = 0.0;
+  for (int j = 0; j < nd->n; j++) {
+    const double wf = nd->w[j] * f[j], c = nd->c[j], sn = nd->s[j];
+    o->s0 += wf;
+    o->sc += wf * c;
+    o->ss += wf * sn;
+    o->spc += wf * nd->psi[j] * c;
+    o->sps += wf * nd->psi[j] * sn;
+    o->pc[j + 1] = o->sc;
+    o->ps[j + 1] = o->ss;
   }
+}
+
+/* delta and its psi-derivative (m, m/rad) at psi (cos c, sin sn), lo of o's nodes below */
+static void shape_eval(const orbit_shape* o, double psi, double c, double sn, int lo,
+                       double* d, double* dd) {
+  const double cb = o->pc[lo], sb = o->ps[lo], ca = o->sc - cb, sa = o->ss - sb;
+  const double cosd = c * o->sc + sn * o->ss, sind = sn * o->sc - c * o->ss;
+  const double dsind = psi * sind - (sn * o->spc - c * o->sps);
+  const double dcosd = psi * cosd - (c * o->spc + sn * o->sps);
+  const double sg_sind = sn * (cb - ca) - c * (sb - sa), sg_cosd = c * (cb - ca) + sn * (sb - sa);
+  *d = o->scale * (0.5 * o->s0 + 0.25 * cosd + 0.5 * dsind - 0.5 * M_PI * sg_sind);
+  *dd = o->scale * (-0.25 * sind + 0.5 * (sind + dcosd) - 0.5 * M_PI * sg_cosd);
+}
+
+/* delta(psi) (m) and its psi-derivative (m/rad) */
+static void shape_at(const orbit_shape* o, double psi, double* d, double* dd) {
+  if (o->zero) { *d = *dd = 0.0; return; }
+  int lo = 0, hi = o->nd->n;  /* the nodes below psi: [0, lo) */
+  while (lo < hi) {
+    const int mid = (lo + hi) / 2;
+    if (o->nd->psi[mid] < psi) lo = mid + 1; else hi = mid;
+  }
+  shape_eval(o, psi, cos(psi), sin(psi), lo, d, dd);
+}
+
+/* the orbit's gap at psi: D + A (1 + cos psi) + delta(psi) - delta(pi), and its rate */
+static double orbit_gap(const orbit_shape* o, double amp, double closest, double dpi,
+                        double psi, double omega, double* rate) {
+  double d, dd;
+  shape_at(o, psi, &d, &dd);
+  *rate = omega * (-amp * sin(psi) + dd);
+  return closest + amp * (1.0 + cos(psi)) + d - dpi;
+}
+
+/* the psi in one half (down: [0, pi], up: [pi, 2 pi]) where the orbit's gap is g */
+static double orbit_cross(const orbit_shape* o, double amp, double closest, double dpi,
+                          double g, int up) {
+  double psi = acos((g - closest - amp) / amp), r;
+  if (up) psi = 2.0 * M_PI - psi;
+  for (int it = 0; it < 6 && !o->zero; it++) {
+    const double s = orbit_gap(o, amp, closest, dpi, psi, 1.0, &r) - closest -
+                     amp * (1.0 + cos(psi));
+    double x = (g - closest - s - amp) / amp;
+    x = x < -1.0 ? -1.0 : x > 1.0 ? 1.0 : x;
+    psi = up ? 2.0 * M_PI - acos(x) : acos(x);
+  }
+  return psi;
 }
 
 static int cmp_double(const void* x, const void* y) {
@@ -73,26 +135,59 @@ static int cmp_double(const void* x, const void* y) {
   return (a > b) - (a < b);
 }
 
-/* one half of the cycle (down: psi in [0, pi], up: [pi, 2 pi]) in pieces split where
- * the gap crosses the law's kinks and jumps and a few grading gaps of its attraction */
-static void half_cycle(const afm_cycle_key* key, double amp, double closest, int up,
-                       cycle_sums* s) {
+/* Gauss-Legendre on the pieces of each half between the psi where the gap crosses the
+ * law's kinks and jumps and a few grading gaps of its attraction, mapped by psi = mid +
+ * half (3t - t^3) / 2 so that the nodes cluster at both ends, where the force's kinks and
+ * square-root onsets lie */
+static void cycle_nodes_build(const afm_cycle_key* key, const orbit_shape* o, double amp,
+                              double closest, double dpi, cycle_nodes* nd) {
   const double gc = contact_gap(&key->force);
   const double gaps[8] = {gc, gc + 0.3e-9, gc + 2e-9, gc + 10e-9, gc - 0.05e-9, gc - 0.2e-9,
                           0.0, key->pulloff_gap};
   const int ng = key->force.model == AFM_FORCE_JKR ? 8 : 6;
-  double br[10];
-  int nb = 0;
-  br[nb++] = up ? M_PI : 0.0;
-  br[nb++] = up ? 2.0 * M_PI : M_PI;
-  for (int i = 0; i < ng; i++) {
-    if (!(gaps[i] > closest && gaps[i] < closest + 2.0 * amp)) continue;
-    const double psi = acos((gaps[i] - closest - amp) / amp);
-    br[nb++] = up ? 2.0 * M_PI - psi : psi;
+  nd->n = 0;
+  for (int up = 0; up < 2; up++) {
+    double br[10];
+    int nb = 0;
+    br[nb++] = up ? M_PI : 0.0;
+    br[nb++] = up ? 2.0 * M_PI : M_PI;
+    for (int i = 0; i < ng; i++)
+      if (gaps[i] > closest && gaps[i] < closest + 2.0 * amp)
+        br[nb++] = orbit_cross(o, amp, closest, dpi, gaps[i], up);
+    qsort(br, (size_t)nb, sizeof(double), cmp_double);
+    for (int b = 0; b + 1 < nb; b++) {
+      if (!(br[b + 1] > br[b])) continue;
+      const double mid = 0.5 * (br[b] + br[b + 1]), half = 0.5 * (br[b + 1] - br[b]);
+      for (int i = 0; i < 16; i++) {
+        const double t = i < 8 ? -kNode[7 - i] : kNode[i - 8];
+        nd->w[nd->n] = kWeight[i < 8 ? 7 - i : i - 8] * half * 1.5 * (1.0 - t * t);
+        const double psi = nd->psi[nd->n] = mid + half * 0.5 * t * (3.0 - t * t);
+        nd->c[nd->n] = cos(psi);
+        nd->s[nd->n] = sin(psi);
+        nd->up[nd->n++] = (unsigned char)up;
+      }
+    }
   }
-  qsort(br, (size_t)nb, sizeof(double), cmp_double);
-  for (int i = 0; i + 1 < nb; i++)
-    if (br[i + 1] > br[i]) piece(key, amp, closest, br[i], br[i + 1], up, s);
+}
+
+/* the force at the nodes on the orbit (o's shape, walked in psi order; the harmonic path
+ * where it has none), and the gap rate there (1/s times m) */
+static void cycle_forces(const afm_cycle_key* key, const orbit_shape* o, double amp,
+                         double closest, double dpi, const cycle_nodes* nd, double* f,
+                         double* gaps, double* rates) {
+  int lo = 0;
+  for (int j = 0; j < nd->n; j++) {
+    double d = 0.0, dd = 0.0;
+    if (!o->zero) {
+      while (lo < o->nd->n && o->nd->psi[lo] < nd->psi[j]) lo++;
+      shape_eval(o, nd->psi[j], nd->c[j], nd->s[j], lo, &d, &dd);
+    }
+    const double gap = closest + amp * (1.0 + nd->c[j]) + d - dpi;
+    const double rate = key->omega * (-amp * nd->s[j] + dd);
+    f[j] = afm_force(&key->force, gap, rate, jkr_branch(key, closest, amp, gap, nd->up[j]));
+    gaps[j] = gap;
+    rates[j] = rate;
+  }
 }
 
 /* The largest force at the path's ends, the closest approach and the top (at rest): a
@@ -105,19 +200,67 @@ static double path_ends_peak(const afm_cycle_key* key, double amp, double closes
   return fc > ft ? fc : ft;
 }
 
+/* The orbit's fixed point: the force on the harmonic path, then on the path its higher
+ * harmonics' response makes, until the shape's deflection at the closest approach
+ * settles to AVG_ORBIT_SETTLED of itself (the closest approach is held at D, so only
+ * the shape near it feeds back: the integrals then agree with 8 rounds' to 1e-7 on DMT,
+ * 1e-5 on LJ's wall), at most AVG_ORBIT_ITERS rounds. Where the shape does not settle
+ * (a wall far stiffer than the lever, deep in the table) the harmonic path's integrals
+ * stand. */
+#define AVG_ORBIT_ITERS 8
+#define AVG_ORBIT_SETTLED 1e-4
+/* a shape below this at the closest approach (m) leaves the harmonic path's integrals */
+#define AVG_ORBIT_NEGLIGIBLE 1e-16
 void afm_cycle_integrals(const afm_cycle_key* key, double amp, double closest, afm_cycle* out) {
   const double a = amp > AVG_TINY_AMPLITUDE ? amp : AVG_TINY_AMPLITUDE;
-  cycle_sums s = {0.0, 0.0, 0.0, 0.0, -INFINITY};
-  half_cycle(key, a, closest, 0, &s);
-  half_cycle(key, a, closest, 1, &s);
+  static _Thread_local cycle_nodes nd[2];
+  static _Thread_local double f[2][AVG_MAX_NODES], gap[AVG_MAX_NODES], rate[AVG_MAX_NODES];
+  orbit_shape o;
+  o.zero = 1;
+  int cur = 0;
+  double dpi = 0.0, dd, last = 0.0;
+  cycle_nodes_build(key, &o, a, closest, 0.0, &nd[cur]);
+  cycle_forces(key, &o, a, closest, 0.0, &nd[cur], f[cur], gap, rate);
+  for (int it = 0; it < AVG_ORBIT_ITERS && key->stiffness > 0.0; it++) {
+    shape_build(&o, &nd[cur], f[cur], key->stiffness);
+    shape_at(&o, M_PI, &dpi, &dd);
+    if (it == 0 && fabs(dpi) < AVG_ORBIT_NEGLIGIBLE) {
+      o.zero = 1;
+      dpi = 0.0;
+      break;
+    }
+    if (!(fabs(dpi) < 0.1 * a) || (it > 1 && fabs(dpi - last) > 0.5 * fabs(last))) {
+      o.zero = 1;  /* not settling: the harmonic path's */
+      dpi = 0.0;
+      cycle_nodes_build(key, &o, a, closest, 0.0, &nd[cur]);
+      cycle_forces(key, &o, a, closest, 0.0, &nd[cur], f[cur], gap, rate);
+      break;
+    }
+    if (it > 0 && fabs(dpi - last) <= AVG_ORBIT_SETTLED * fabs(dpi)) break;
+    last = dpi;
+    cycle_nodes_build(key, &o, a, closest, dpi, &nd[1 - cur]);
+    cycle_forces(key, &o, a, closest, dpi, &nd[1 - cur], f[1 - cur], gap, rate);
+    cur = 1 - cur;
+  }
+  const cycle_nodes* n = &nd[cur];
+  double s0 = 0.0, sc = 0.0, ss = 0.0, pdis = 0.0, fmax = -INFINITY;
+  for (int j = 0; j < n->n; j++) {
+    const double w = n->w[j], fj = f[cur][j];
+    s0 += w * fj;
+    sc += w * fj * n->c[j];
+    ss += w * fj * n->s[j];
+    if (fj > fmax) fmax = fj;
+    if (key->force.viscosity > 0.0) pdis += w * afm_dissipated_power(&key->force, gap[j], rate[j]);
+  }
   /* the path's ends (the nodes miss them): a conservative law's peak */
   const double fe = path_ends_peak(key, a, closest);
-  if (fe > s.fmax) s.fmax = fe;
-  out->mean = s.s0 / (2.0 * M_PI);
-  out->kc = s.sc / (M_PI * a);
-  out->ks = s.ss / (M_PI * a);
-  out->fmax = s.fmax;
-  out->edis = s.pdis / key->omega;
+  if (fe > fmax) fmax = fe;
+  out->mean = s0 / (2.0 * M_PI);
+  out->kc = sc / (M_PI * a);
+  out->ks = ss / (M_PI * a);
+  out->fmax = fmax;
+  out->edis = pdis / key->omega;
+  out->dgap = dpi;
   if (key->force.model == AFM_FORCE_JKR && closest <= 0.0 &&
       closest + 2.0 * a > key->pulloff_gap)
     out->edis += key->jkr_loop;  /* the loop closes once a cycle */
@@ -210,6 +353,7 @@ int afm_cycle_lookup(const afm_cycle_table* t, double amp, double closest, afm_c
     const double dd = 1e-12 + 1e-6 * fabs(closest);
     afm_cycle_integrals(key, amp, closest + dd, &up);
     out->dmean = (up.mean - out->mean) / dd;
+    out->ddgap = (up.dgap - out->dgap) / dd;
     return 0;
   }
   double x = amp / t->da, y = (asinh((closest - t->contact_gap) / t->d_scale) - t->s_low) / t->ds;
@@ -236,8 +380,11 @@ int afm_cycle_lookup(const afm_cycle_table* t, double amp, double closest, afm_c
   const double a = amp > AVG_TINY_AMPLITUDE ? amp : AVG_TINY_AMPLITUDE;
   out->fmax = key->force.viscosity > 0.0 ? BILINEAR(fmax) : path_ends_peak(key, a, closest);
   out->edis = BILINEAR(edis);
+  out->dgap = BILINEAR(dgap);
 #undef BILINEAR
   out->dmean = ((1 - fx) * (c01->mean - c00->mean) + fx * (c11->mean - c10->mean)) /
+               (t->d[j + 1] - t->d[j]);
+  out->ddgap = ((1 - fx) * (c01->dgap - c00->dgap) + fx * (c11->dgap - c10->dgap)) /
                (t->d[j + 1] - t->d[j]);
   return 1;
 }

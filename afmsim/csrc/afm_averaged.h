@@ -1,8 +1,9 @@
 /* afmsim: the averaged (slow-flow) first mode, pure C (no MuJoCo).
  *
- * Over the harmonic path of the tip, gap(psi) = D + A (1 + cos psi), gap rate
- * -A w sin psi (psi = 0 at the top of the cycle, D the closest approach, A the
- * amplitude), the tip-sample force is replaced by its cycle integrals: the mean force,
+ * Over the tip's periodic orbit, gap(psi) = D + A (1 + cos psi) + s(psi) (psi = 0 at the
+ * top of the cycle, D the closest approach, A the amplitude, s the shape the mode's
+ * quasi-static response to the force's higher harmonics gives it, s(pi) = 0), the
+ * tip-sample force is replaced by its cycle integrals: the mean force,
  * the in-phase and quadrature first harmonics (per unit amplitude, regular as A -> 0),
  * the peak force and the energy dissipated per cycle. They are tabulated over (A, D)
  * once per probe configuration (cached for the process) and interpolated; outside the
@@ -30,12 +31,18 @@ typedef struct {
   double fmax;   /* largest force on the path, N */
   double edis;   /* energy dissipated per cycle (Kelvin-Voigt and JKR's loop), J */
   double dmean;  /* d<F>/dD, N/m (afm_cycle_lookup only): the mean force's stiffness */
+  double dgap;   /* the orbit's closest approach less the harmonic path's, m: the
+                  * higher harmonics' deflection there (negative where the contact
+                  * pushes: the tip dips under the harmonic path) */
+  double ddgap;  /* d(dgap)/dD (afm_cycle_lookup only) */
 } afm_cycle;
 
 /* What the cycle integrals depend on besides (A, D). */
 typedef struct {
   afm_force_params force;  /* prepared */
   double omega;            /* drive angular frequency the path's rate uses, rad/s */
+  double stiffness;        /* the mode's, N/m: its quasi-static response to the force's
+                            * higher harmonics, which shape the orbit */
   double pulloff_gap;      /* JKR: gap at which contact breaks, m (> 0); else 0 */
   double jkr_loop;         /* JKR: energy lost per contact cycle, J; else 0 */
   double a_max;            /* the table's largest amplitude, m */

@@ -47,6 +47,7 @@ int afm_probe_averaged_prepare(afm_data* a) {
   memset(&key, 0, sizeof(key));  /* (compared bytewise by the cache: no stray padding) */
   key.force = a->force;
   key.omega = 2.0 * M_PI * a->drive_frequency;
+  key.stiffness = a->k1;
   key.pulloff_gap = a->jkr_pulloff_gap;
   key.jkr_loop = a->jkr_loop;
   const double thermal = sqrt(AFM_BOLTZMANN * a->temperature / a->k1);
@@ -104,26 +105,41 @@ typedef struct {
   afm_envelope env;
   double tip_rest, surf0, surf_rate;  /* m, m, m/s */
   double z0;                          /* mean deflection, m (quasi-static: F0 / k) */
+  double dg;                          /* the orbit's closest approach less the harmonic
+                                       * path's (afm_cycle's dgap), m */
   double impulse, work, fmax, gmin;   /* the step's sums and extrema */
   uint64_t ctr;
   int invalid;                        /* the cycle left the table's validity */
 } avg_step;
 
-/* the cycle at envelope (ur, ui) at interval time t; the mean deflection follows it by
- * a Newton step on k z0 = F0(D(z0)) (a fixed point would diverge where the repulsion's
- * mean stiffness exceeds k: LJ's wall) */
+/* the cycle at envelope (ur, ui) at interval time t. The mean deflection z0 and the
+ * orbit's closest approach D follow it by Newton steps on k z0 = F0(D) and D = D_h + z0 +
+ * dgap(D), D_h the harmonic path's closest approach less z0 (a fixed point would diverge
+ * where the repulsion's mean stiffness exceeds k: LJ's wall). Where the pair has no
+ * well-posed solution (the orbit's closest approach at a fixed amplitude answering the
+ * stage more than 10 times over) the averaging is invalid. */
 static void cycle_at(const afm_data* a, avg_step* S, double ur, double ui, double t,
                      afm_cycle* c, double* closest) {
   const double amp = sqrt(ur * ur + ui * ui);
   const double rest = S->tip_rest - (S->surf0 + S->surf_rate * t) - amp;
-  for (int it = 0; it < 4; it++) {
-    *closest = rest + S->z0;
-    afm_cycle_lookup(a->cycles, amp, *closest, c);
-    const double slope = a->k1 - (c->dmean < 0.0 ? c->dmean : 0.0);
-    const double dz = (c->mean - a->k1 * S->z0) / slope;
+  const double k = a->k1;
+  double d = rest + S->z0 + S->dg;
+  for (int it = 0; it < 6; it++) {
+    afm_cycle_lookup(a->cycles, amp, d, c);
+    const double r1 = k * S->z0 - c->mean, r2 = d - (rest + S->z0 + c->dgap);
+    const double fd = c->dmean < 0.0 ? c->dmean : 0.0, gd = c->ddgap;
+    const double det = k * (1.0 - gd) - fd;
+    if (!(det > 0.1 * k)) {
+      S->invalid = 1;
+      break;
+    }
+    const double dd = -(r1 + k * r2) / det, dz = (1.0 - gd) * dd + r2;
     S->z0 += dz;
-    if (fabs(dz) <= 1e-3 * a->avg_tol) break;
+    d += dd;
+    S->dg = d - rest - S->z0;
+    if (fabs(dz) <= 1e-3 * a->avg_tol && fabs(dd) <= 1e-3 * a->avg_tol) break;
   }
+  *closest = d;
   /* deeper than the table (the contact law's guard) or beyond its amplitudes */
   if (*closest < a->cycles->key.d_low || amp > a->cycles->key.a_max) S->invalid = 1;
 }
@@ -522,6 +538,7 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
   S0.surf0 = surf_prev;
   S0.surf_rate = (g.surface - surf_prev) / dt;
   S0.z0 = s[S_FAVG] / a->k1;
+  S0.dg = 0.0;
   S0.impulse = S0.work = 0.0;
   S0.fmax = s[S_ACC_FMAX];
   S0.gmin = s[S_ACC_GMIN];
