@@ -19,10 +19,11 @@
  * 4 ticks, which the split's halving from one retried every tick. */
 #define AVG_SPLIT_DOWN 0.1
 
-/* The averaged probe's steady error grows as 1/Q: the force that holds the amplitude
- * against the drive's k A_free / Q, and its harmonics that move the tip off the harmonic
- * path, grow as Q falls; Q times the amplitude's error is 0.33 to 0.57 of A_free from Q 5
- * to 1000 (benchmarks/study_validity.py), within its 0.2 % from here up. */
+/* On the harmonic path the averaged probe's steady error grew as 1/Q: the force that
+ * holds the amplitude against the drive's k A_free / Q, and its harmonics that move the
+ * tip off that path, grow as Q falls; Q times the amplitude's error was 0.33 to 0.57 of
+ * A_free from Q 5 to 1000 (benchmarks/study_validity.py), within its 0.2 % from here up.
+ * The orbit takes those harmonics in, but is validated from here up only. */
 #define AVG_MIN_Q 300.0
 
 static void drive_constants(afm_data* a, double w);
@@ -37,10 +38,9 @@ int afm_probe_averaged_prepare(afm_data* a) {
          "force within each cycle, which the average over the cycle removes",
          a->cant.nmodes);
   if (a->q1 < AVG_MIN_Q)
-    FAIL("afmsim.probe: fidelity averaged needs q >= %g (got q=%g): its steady error grows "
-         "as 1/Q (the amplitude's about 0.5 / Q of A_free, the mean and peak forces' 2 to "
-         "4 / Q of themselves), past its tolerances below that (docs/physics.md, \"Validity map\"); use fidelity full",
-         AVG_MIN_Q, a->q1);
+    FAIL("afmsim.probe: fidelity averaged needs q >= %g (got q=%g): it is validated against "
+         "the full plant from there up (below, its error grew as 1/Q on the harmonic path: "
+         "docs/physics.md, \"Validity map\"); use fidelity full", AVG_MIN_Q, a->q1);
   const double w0 = a->cant.omega[0];
   a->env = (afm_envelope){a->k1, a->cant.mass[0], w0, a->q1, w0, 0.0};
   afm_cycle_key key;
