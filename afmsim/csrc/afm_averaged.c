@@ -1,5 +1,5 @@
 /* afmsim: the averaged first mode (see afm_averaged.h): the cycle integrals of the
- * tip-sample force over the harmonic path, their table and its cache, and the
+ * tip-sample force over the tip's periodic orbit, their table and its cache, and the
  * envelope's exponential step. Pure C. */
 #include "afm_averaged.h"
 
@@ -204,7 +204,7 @@ static double path_ends_peak(const afm_cycle_key* key, double amp, double closes
  * harmonics' response makes, until the shape's deflection at the closest approach
  * settles to AVG_ORBIT_SETTLED of itself (the closest approach is held at D, so only
  * the shape near it feeds back: the integrals then agree with 8 rounds' to 1e-7 on DMT,
- * 1e-5 on LJ's wall), at most AVG_ORBIT_ITERS rounds. Where the shape does not settle
+ * 2e-6 on LJ's wall), at most AVG_ORBIT_ITERS rounds. Where the shape does not settle
  * (a wall far stiffer than the lever, deep in the table) the harmonic path's integrals
  * stand. */
 #define AVG_ORBIT_ITERS 8
