@@ -106,24 +106,15 @@ static void shape_at(const orbit_shape* o, double psi, double* d, double* dd) {
   shape_eval(o, psi, cos(psi), sin(psi), lo, d, dd);
 }
 
-/* the orbit's gap at psi: D + A (1 + cos psi) + delta(psi) - delta(pi), and its rate */
-static double orbit_gap(const orbit_shape* o, double amp, double closest, double dpi,
-                        double psi, double omega, double* rate) {
-  double d, dd;
-  shape_at(o, psi, &d, &dd);
-  *rate = omega * (-amp * sin(psi) + dd);
-  return closest + amp * (1.0 + cos(psi)) + d - dpi;
-}
-
-/* the psi in one half (down: [0, pi], up: [pi, 2 pi]) where the orbit's gap is g */
+/* the psi in one half (down: [0, pi], up: [pi, 2 pi]) where the orbit's gap, D + A (1 +
+ * cos psi) + delta(psi) - delta(pi), is g */
 static double orbit_cross(const orbit_shape* o, double amp, double closest, double dpi,
                           double g, int up) {
-  double psi = acos((g - closest - amp) / amp), r;
+  double psi = acos((g - closest - amp) / amp), d, dd;
   if (up) psi = 2.0 * M_PI - psi;
   for (int it = 0; it < 6 && !o->zero; it++) {
-    const double s = orbit_gap(o, amp, closest, dpi, psi, 1.0, &r) - closest -
-                     amp * (1.0 + cos(psi));
-    double x = (g - closest - s - amp) / amp;
+    shape_at(o, psi, &d, &dd);
+    double x = (g - closest - (d - dpi) - amp) / amp;
     x = x < -1.0 ? -1.0 : x > 1.0 ? 1.0 : x;
     psi = up ? 2.0 * M_PI - acos(x) : acos(x);
   }
