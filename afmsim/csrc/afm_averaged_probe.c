@@ -107,6 +107,8 @@ typedef struct {
   double z0;                          /* mean deflection, m (quasi-static: F0 / k) */
   double dg;                          /* the orbit's closest approach less the harmonic
                                        * path's (afm_cycle's dgap), m */
+  double rest, dd_rest, dz_rest;      /* the last solve's D_h + z0 (m), and how D and z0
+                                       * answered it there (Newton's linearisation) */
   double impulse, work, fmax, gmin;   /* the step's sums and extrema */
   uint64_t ctr;
   int invalid;                        /* the cycle left the table's validity */
@@ -126,6 +128,12 @@ static void cycle_at(const afm_data* a, avg_step* S, double ur, double ui, doubl
   const double amp = sqrt(ur * ur + ui * ui);
   const double rest = S->tip_rest - (S->surf0 + S->surf_rate * t) - amp;
   const double k = a->k1;
+  if (S->dd_rest != 0.0) {  /* the last solve's linearisation moves (z0, D) with D_h */
+    const double dr = rest - S->rest;
+    S->z0 += S->dz_rest * dr;
+    S->dg += (S->dd_rest - S->dz_rest - 1.0) * dr;
+  }
+  S->rest = rest;
   double d = rest + S->z0 + S->dg;
   for (int it = 0; it < 6; it++) {
     afm_cycle_lookup(a->cycles, amp, d, c);
@@ -137,6 +145,8 @@ static void cycle_at(const afm_data* a, avg_step* S, double ur, double ui, doubl
       break;
     }
     const double dd = -(r1 + k * r2) / det, dz = (1.0 - gd) * dd + r2;
+    S->dd_rest = k / det;
+    S->dz_rest = (1.0 - gd) * k / det - 1.0;
     S->z0 += dz;
     d += dd;
     S->dg = d - rest - S->z0;
@@ -558,6 +568,7 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
   S0.surf_rate = (g.surface - surf_prev) / dt;
   S0.z0 = mean_deflection(a, s);
   S0.dg = 0.0;
+  S0.rest = S0.dd_rest = S0.dz_rest = 0.0;
   S0.impulse = S0.work = 0.0;
   S0.fmax = s[S_ACC_FMAX];
   S0.gmin = s[S_ACC_GMIN];
