@@ -107,7 +107,7 @@ typedef struct {
   double z0;                          /* mean deflection, m (quasi-static: F0 / k) */
   double dg;                          /* the orbit's closest approach less the harmonic
                                        * path's (afm_cycle's dgap), m */
-  double rest, dd_rest, dz_rest;      /* the last solve's D_h + z0 (m), and how D and z0
+  double rest, dd_rest, dz_rest;      /* the last solve's D_h (m), and how D and z0
                                        * answered it there (Newton's linearisation) */
   double impulse, work, fmax, gmin;   /* the step's sums and extrema */
   uint64_t ctr;
@@ -117,12 +117,9 @@ typedef struct {
 /* the cycle at envelope (ur, ui) at interval time t. The mean deflection z0 and the
  * orbit's closest approach D follow it by Newton steps on k z0 = F0(D) and D = D_h + z0 +
  * dgap(D), D_h the harmonic path's closest approach less z0 (a fixed point would diverge
- * where the repulsion's mean stiffness exceeds k: LJ's wall). The averaging is invalid
- * where the orbit's closest approach answers its own shift 0.9 times over or more
- * (dgap' >= 0.9): below, the pair's determinant k (1 - dgap') - F0' (F0' <= 0) is over
- * 0.1 k and the mean deflection's stiffness k - F0' / (1 - dgap') over k; past dgap' = 1
- * (LJ's wall) that stiffness can change sign, and the mean the mode's state carries
- * (envelope_steps) would follow an unstable root. */
+ * where the repulsion's mean stiffness exceeds k: LJ's wall). Where the pair has no
+ * well-posed solution (the orbit's closest approach at a fixed amplitude answering the
+ * stage more than 10 times over) the averaging is invalid. */
 static void cycle_at(const afm_data* a, avg_step* S, double ur, double ui, double t,
                      afm_cycle* c, double* closest) {
   const double amp = sqrt(ur * ur + ui * ui);
@@ -140,7 +137,7 @@ static void cycle_at(const afm_data* a, avg_step* S, double ur, double ui, doubl
     const double r1 = k * S->z0 - c->mean, r2 = d - (rest + S->z0 + c->dgap);
     const double fd = c->dmean < 0.0 ? c->dmean : 0.0, gd = c->ddgap;
     const double det = k * (1.0 - gd) - fd;
-    if (!(gd < 0.9)) {
+    if (!(det > 0.1 * k)) {
       S->invalid = 1;
       break;
     }
@@ -178,13 +175,7 @@ static void thermal_kick(const afm_data* a, avg_step* S, const double f[4], doub
 
 /* The step of length dt (ns demodulator samples) in n equal intervals from the drive
  * phase (c, sn), each by the exact flow with the cycle integrals at its midpoint (the
- * predictor's). The mean deflection follows the mean force (z0 = F0 / k, quasi-static):
- * where a lookup moves z0, the mode's q moves with it and the oscillation q - z0 is kept
- * (keeping q instead kicked the oscillation by each move, at the drive's phase: coherent
- * over intervals of whole cycles, a 2 w ripple in the envelope over shorter ones, and the
- * predictor's miss, which took the move as its own, stalled at the tolerance where the
- * tip meets a wall: docs/physics.md, "The averaged tick"). The miss compares the
- * oscillations. Returns 0, or
+ * predictor's); returns 0, or
  * -1 where an interval's predictor and corrector differ by more than avg_tol or the
  * cycle left the table's validity (then S, q and v are to be discarded). */
 static int envelope_steps(const afm_data* a, avg_step* S, double* q, double* v, double dt,
@@ -198,18 +189,14 @@ static int envelope_steps(const afm_data* a, avg_step* S, double* q, double* v, 
     double d0, dm, u0r, u0i, u1r, u1i;
     afm_flow fl;
     afm_envelope_of(&S->env, *q, *v, S->z0, c, sn, &u0r, &u0i);
-    double zb = S->z0;
     cycle_at(a, S, u0r, u0i, t, &c0, &d0);
-    *q += S->z0 - zb;
     double pq = *q, pv = *v;
     afm_envelope_step(&S->env, c0.kc, c0.ks, S->z0, h, c, sn, c1, s1, &pq, &pv, NULL);
     afm_envelope_of(&S->env, pq, pv, S->z0, c1, s1, &u1r, &u1i);
-    zb = S->z0;
     cycle_at(a, S, 0.5 * (u0r + u1r), 0.5 * (u0i + u1i), t + 0.5 * h, &cm, &dm);
-    *q += S->z0 - zb;
     double nq = *q, nv = *v;
     afm_envelope_step(&S->env, cm.kc, cm.ks, S->z0, h, c, sn, c1, s1, &nq, &nv, &fl);
-    const double miss = hypot((nq - S->z0) - (pq - zb), (nv - pv) / w);
+    const double miss = hypot(nq - pq, (nv - pv) / w);
     if (S->invalid || miss > tol) return -1;
     if (miss > *worst) *worst = miss;
     /* the lock-in's samples in (t, t + h]: j in (i N / n, (i + 1) N / n] */
@@ -514,17 +501,11 @@ static void avg_end(const afm_data* a, avg_step* S, mjtNum* s, const double u1[3
   s[S_SURF_PREV] = g->surface;
 }
 
-/* the mean deflection now: the averaged step's own, or where the last step was at full
- * resolution (or none was taken) its mean force over k */
-static double mean_deflection(const afm_data* a, const mjtNum* s) {
-  return s[S_VALID] && !s[S_AVG_LAST] ? s[S_AVG_Z0] : s[S_FAVG] / a->k1;
-}
-
-/* the envelope (u, z0) of the state now */
+/* the envelope (u, z0) of the state now, from the mean force of the last step */
 static void envelope_now(const afm_data* a, const mjtNum* st, double u[3]) {
   const mjtNum* s = st + a->nscalar_adr;
   const mjtNum* x = st + a->xadr;
-  u[2] = mean_deflection(a, s);
+  u[2] = s[S_FAVG] / a->k1;
   afm_envelope e = a->env;
   e.omega = s[S_DRIVE_W];
   afm_envelope_of(&e, x[0], x[1], u[2], cos(s[S_THETA]), sin(s[S_THETA]), &u[0], &u[1]);
@@ -566,7 +547,7 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
   S0.tip_rest = g.tip[2];
   S0.surf0 = surf_prev;
   S0.surf_rate = (g.surface - surf_prev) / dt;
-  S0.z0 = mean_deflection(a, s);
+  S0.z0 = s[S_FAVG] / a->k1;
   S0.dg = 0.0;
   S0.rest = S0.dd_rest = S0.dz_rest = 0.0;
   S0.impulse = S0.work = 0.0;
@@ -577,17 +558,6 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
   const double th0 = s[S_THETA], c0 = cos(th0), s0 = sin(th0);
   double u0[3] = {0.0, 0.0, S0.z0};
   afm_envelope_of(&S0.env, x[0], x[1], S0.z0, c0, s0, &u0[0], &u0[1]);
-  if (!s[S_VALID] || s[S_AVG_LAST]) {  /* the handover: z0 and u of the same state */
-    for (int r = 0; r < 3; r++) {
-      afm_cycle cc;
-      double dd;
-      cycle_at(a, &S0, u0[0], u0[1], 0.0, &cc, &dd);
-      if (S0.invalid) break;
-      afm_envelope_of(&S0.env, x[0], x[1], S0.z0, c0, s0, &u0[0], &u0[1]);
-    }
-    S0.invalid = 0;
-    u0[2] = S0.z0;
-  }
   const int thermal = a->temperature > 0.0;
   avg_step S;
   double q, v, lx[AFM_MAX_LP_ORDER], ly[AFM_MAX_LP_ORDER];
@@ -631,7 +601,6 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
   demod_envelope(a, st, nsub > 1, u0, u1);
   if (a->burst_n) burst_fill(a, st, th0, S.env.omega, dt, ns, u0, u1);
   avg_end(a, &S, s, u1, q, v, dt, &g);
-  s[S_AVG_Z0] = S.z0;
   demod_outputs(a, st, u1, c1, s1, S.env.omega);
   s[S_STEP] += nsub - 1;  /* the servo period's bookkeeping counts MuJoCo steps */
   afm_probe_servo_tick(a, s);

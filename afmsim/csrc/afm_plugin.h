@@ -105,7 +105,6 @@ enum { AFM_PROBE_OUTPUTS(AFM_OUTPUT_ENUM) AFM_NSENSOR };
   X(S_AVG_HOLD, "full_hold")    /* steps still to take at full resolution */             \
   X(S_AVG_LAST, "full_last")    /* 1 where the last step was at full resolution */       \
   X(S_AVG_SPLIT, "tick_split")  /* the intervals the next averaged tick tries first */   \
-  X(S_AVG_Z0, "mean_deflection") /* the last averaged step's mean deflection z0, m */   \
   X(S_NSCALAR, "nscalar")       /* their count */
 
 /* fidelity averaged: the burst's pending segments, written when read (their count, then
