@@ -336,9 +336,34 @@ void afm_cycle_table_release(afm_cycle_table* t) {
   if (left == 0) { free(t->v); free(t->d); free(t); }
 }
 
+/* whether the table holds (amp, closest) */
+static int in_table(const afm_cycle_key* key, double amp, double closest) {
+  return amp <= key->a_max && closest >= key->d_low && closest <= key->d_high;
+}
+
+/* the peak where it lies at the path's ends (no viscosity): exactly, else the table's */
+static int exact_peak(const afm_cycle_key* key, double amp, double closest) {
+  return key->force.viscosity <= 0.0 && in_table(key, amp, closest);
+}
+
+static double ends_peak(const afm_cycle_key* key, double amp, double closest) {
+  return path_ends_peak(key, amp > AVG_TINY_AMPLITUDE ? amp : AVG_TINY_AMPLITUDE, closest);
+}
+
 int afm_cycle_lookup(const afm_cycle_table* t, double amp, double closest, afm_cycle* out) {
+  const int in = afm_cycle_lookup_bare(t, amp, closest, out);
+  if (exact_peak(&t->key, amp, closest)) out->fmax = ends_peak(&t->key, amp, closest);
+  return in;
+}
+
+double afm_cycle_peak(const afm_cycle_table* t, double amp, double closest, const afm_cycle* c) {
+  return exact_peak(&t->key, amp, closest) ? ends_peak(&t->key, amp, closest) : c->fmax;
+}
+
+int afm_cycle_lookup_bare(const afm_cycle_table* t, double amp, double closest,
+                          afm_cycle* out) {
   const afm_cycle_key* key = &t->key;
-  if (!(amp <= key->a_max && closest >= key->d_low && closest <= key->d_high)) {
+  if (!in_table(key, amp, closest)) {
     afm_cycle_integrals(key, amp, closest, out);
     afm_cycle up;
     const double dd = 1e-12 + 1e-6 * fabs(closest);
@@ -367,9 +392,7 @@ int afm_cycle_lookup(const afm_cycle_table* t, double amp, double closest, afm_c
   out->mean = BILINEAR(mean);
   out->kc = BILINEAR(kc);
   out->ks = BILINEAR(ks);
-  /* the peak exactly where it lies at the path's ends (no viscosity), else the table's */
-  const double a = amp > AVG_TINY_AMPLITUDE ? amp : AVG_TINY_AMPLITUDE;
-  out->fmax = key->force.viscosity > 0.0 ? BILINEAR(fmax) : path_ends_peak(key, a, closest);
+  out->fmax = BILINEAR(fmax);  /* (afm_cycle_lookup puts the exact one where it can) */
   out->edis = BILINEAR(edis);
   out->dgap = BILINEAR(dgap);
 #undef BILINEAR
@@ -562,7 +585,8 @@ void afm_lockin_interval(const afm_envelope* e, afm_lockin_drive* dc, const afm_
   /* q e^{i theta} = z0 E e^{i w t} + (U/2) E^2 e^{2 i w t} + conj(U)/2
    *                 + c1 E e^{(l1 + i w) t} + c2 E e^{(l2 + i w) t} */
   afm_lockin_drive_terms(dc, w, alpha, hs, tau1, m);
-  double complex f0[AFM_MAX_LP_ORDER] = {0}, fm[AFM_MAX_LP_ORDER] = {0};
+  double complex f0[AFM_MAX_LP_ORDER], fm[AFM_MAX_LP_ORDER];
+  for (int r = 0; r < order; r++) f0[r] = fm[r] = 0.0;
   double complex dz[6];
   for (int k = 0; k < 6; k++) dz[k] = CMPLX(dc->z[2 * k], dc->z[2 * k + 1]);
   const double complex lead = dz[1], rm1 = dz[2];

@@ -77,6 +77,14 @@ void afm_cycle_table_release(afm_cycle_table* t);
  * Returns 1 where the table gave them, 0 where quadrature did. */
 int afm_cycle_lookup(const afm_cycle_table* t, double amp, double closest, afm_cycle* out);
 
+/* afm_cycle_lookup less its exact peak (the path ends' force, for the laws without
+ * viscosity inside the table): out->fmax is the table's there, and afm_cycle_peak(t, amp,
+ * closest, out) afm_cycle_lookup's. The averaged probe's Newton steps take many lookups
+ * and keep the peak of few. */
+int afm_cycle_lookup_bare(const afm_cycle_table* t, double amp, double closest,
+                          afm_cycle* out);
+double afm_cycle_peak(const afm_cycle_table* t, double amp, double closest, const afm_cycle* c);
+
 /* The first mode's slow flow. Over an interval the force is its describing function,
  * F ~ F0 + K_c (q - z0) - (K_s / w) dq/dt (the harmonic balance of the cycle integrals),
  * with (F0, K_c, K_s) frozen: the mode is then a linear oscillator of stiffness k - K_c

@@ -120,9 +120,21 @@ typedef struct {
  * where the repulsion's mean stiffness exceeds k: LJ's wall). Where the pair has no
  * well-posed solution (the orbit's closest approach at a fixed amplitude answering the
  * stage more than 10 times over) the averaging is invalid. */
+typedef struct {
+  afm_cycle c;       /* the integrals, their peak the table's (avg_peak: the exact one) */
+  double amp, at;    /* the amplitude and closest approach they were looked up at, m */
+  double closest;    /* the solve's closest approach, m */
+} avg_cycle;
+
+static double avg_peak(const afm_data* a, const avg_cycle* c) {
+  return afm_cycle_peak(a->cycles, c->amp, c->at, &c->c);
+}
+
 static void cycle_at(const afm_data* a, avg_step* S, double ur, double ui, double t,
-                     afm_cycle* c, double* closest) {
+                     avg_cycle* out) {
+  afm_cycle* c = &out->c;
   const double amp = sqrt(ur * ur + ui * ui);
+  out->amp = amp;
   const double rest = S->tip_rest - (S->surf0 + S->surf_rate * t) - amp;
   const double k = a->k1;
   if (S->dd_rest != 0.0) {  /* the last solve's linearisation moves (z0, D) with D_h */
@@ -133,7 +145,8 @@ static void cycle_at(const afm_data* a, avg_step* S, double ur, double ui, doubl
   S->rest = rest;
   double d = rest + S->z0 + S->dg;
   for (int it = 0; it < 6; it++) {
-    afm_cycle_lookup(a->cycles, amp, d, c);
+    afm_cycle_lookup_bare(a->cycles, amp, d, c);
+    out->at = d;
     const double r1 = k * S->z0 - c->mean, r2 = d - (rest + S->z0 + c->dgap);
     const double fd = c->dmean < 0.0 ? c->dmean : 0.0, gd = c->ddgap;
     const double det = k * (1.0 - gd) - fd;
@@ -149,9 +162,9 @@ static void cycle_at(const afm_data* a, avg_step* S, double ur, double ui, doubl
     S->dg = d - rest - S->z0;
     if (fabs(dz) <= 1e-3 * a->avg_tol && fabs(dd) <= 1e-3 * a->avg_tol) break;
   }
-  *closest = d;
+  out->closest = d;
   /* deeper than the table (the contact law's guard) or beyond its amplitudes */
-  if (*closest < a->cycles->key.d_low || amp > a->cycles->key.a_max) S->invalid = 1;
+  if (d < a->cycles->key.d_low || amp > a->cycles->key.a_max) S->invalid = 1;
 }
 
 /* the thermal increment of an interval whose flow is f: Gaussian, of covariance
@@ -175,46 +188,54 @@ static void thermal_kick(const afm_data* a, avg_step* S, const double f[4], doub
 
 /* The step of length dt (ns demodulator samples) in n equal intervals from the drive
  * phase (c, sn), each by the exact flow with the cycle integrals at its midpoint (the
- * predictor's); returns 0, or
+ * predictor's); first: the cycle at the step's start, envelope (u0r, u0i), which every
+ * split shares (S carries its solve); returns 0, or
  * -1 where an interval's predictor and corrector differ by more than avg_tol or the
  * cycle left the table's validity (then S, q and v are to be discarded). */
 static int envelope_steps(const afm_data* a, avg_step* S, double* q, double* v, double dt,
                           long ns, int n, double c, double sn, int thermal, double tol,
+                          const avg_cycle* first, double u0r, double u0i,
                           afm_lockin_drive* dc, double* lx, double* ly, double* worst) {
   const double h = dt / n, w = S->env.omega, hc = dt / ns;
   const double cr = cos(w * h), sr = sin(w * h);
   for (int i = 0; i < n; i++) {
     const double t = i * h, c1 = c * cr - sn * sr, s1 = sn * cr + c * sr;
-    afm_cycle c0, cm;
-    double d0, dm, u0r, u0i, u1r, u1i;
+    avg_cycle c0, cm;
+    double u1r, u1i;
     afm_flow fl;
-    afm_envelope_of(&S->env, *q, *v, S->z0, c, sn, &u0r, &u0i);
-    cycle_at(a, S, u0r, u0i, t, &c0, &d0);
+    if (i) {
+      afm_envelope_of(&S->env, *q, *v, S->z0, c, sn, &u0r, &u0i);
+      cycle_at(a, S, u0r, u0i, t, &c0);
+    } else {
+      c0 = *first;
+    }
     double pq = *q, pv = *v;
-    afm_envelope_step(&S->env, c0.kc, c0.ks, S->z0, h, c, sn, c1, s1, &pq, &pv, NULL);
+    afm_envelope_step(&S->env, c0.c.kc, c0.c.ks, S->z0, h, c, sn, c1, s1, &pq, &pv, NULL);
     afm_envelope_of(&S->env, pq, pv, S->z0, c1, s1, &u1r, &u1i);
-    cycle_at(a, S, 0.5 * (u0r + u1r), 0.5 * (u0i + u1i), t + 0.5 * h, &cm, &dm);
+    cycle_at(a, S, 0.5 * (u0r + u1r), 0.5 * (u0i + u1i), t + 0.5 * h, &cm);
     double nq = *q, nv = *v;
-    afm_envelope_step(&S->env, cm.kc, cm.ks, S->z0, h, c, sn, c1, s1, &nq, &nv, &fl);
-    const double miss = hypot(nq - pq, (nv - pv) / w);
+    afm_envelope_step(&S->env, cm.c.kc, cm.c.ks, S->z0, h, c, sn, c1, s1, &nq, &nv, &fl);
+    const double eq = nq - pq, ev = (nv - pv) / w;
+    const double miss = sqrt(eq * eq + ev * ev);  /* (hypot guards overflows pm never reach) */
     if (S->invalid || miss > tol) return -1;
     if (miss > *worst) *worst = miss;
     /* the lock-in's samples in (t, t + h]: j in (i N / n, (i + 1) N / n] */
     const long ja = (long)i * ns / n + 1, jb = (long)(i + 1) * ns / n;
     const double tau1 = ns % n ? ja * hc - t : hc;  /* (even splits: each interval's) */
-    afm_lockin_interval(&S->env, dc, &fl, cm.kc, cm.ks, S->z0, c, sn, *q, *v,
+    afm_lockin_interval(&S->env, dc, &fl, cm.c.kc, cm.c.ks, S->z0, c, sn, *q, *v,
                         a->lockin_order, a->alpha_lockin, hc, tau1, (int)(jb - ja + 1), lx, ly);
     if (thermal) thermal_kick(a, S, fl.f, &nq, &nv);
     *q = nq;
     *v = nv;
     c = c1;
     sn = s1;
-    S->impulse += cm.mean * h;
-    S->work += cm.edis * w * h / (2.0 * M_PI);
-    if (c0.fmax > S->fmax) S->fmax = c0.fmax;
-    if (cm.fmax > S->fmax) S->fmax = cm.fmax;
-    if (d0 < S->gmin) S->gmin = d0;
-    if (dm < S->gmin) S->gmin = dm;
+    S->impulse += cm.c.mean * h;
+    S->work += cm.c.edis * w * h / (2.0 * M_PI);
+    const double p0 = avg_peak(a, &c0), pm = avg_peak(a, &cm);
+    if (p0 > S->fmax) S->fmax = p0;
+    if (pm > S->fmax) S->fmax = pm;
+    if (c0.closest < S->gmin) S->gmin = c0.closest;
+    if (cm.closest < S->gmin) S->gmin = cm.closest;
   }
   return 0;
 }
@@ -567,6 +588,9 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
   const int tick = nsub > 1;
   double worst = 0.0;
   int n = tick && s[S_AVG_SPLIT] > 1.0 ? (int)s[S_AVG_SPLIT] : 1;
+  avg_cycle first;
+  cycle_at(a, &S0, u0[0], u0[1], 0.0, &first);
+  if (S0.invalid) return -1;  /* no split can bring it back into the table */
   for (;; n *= 2) {  /* halve the intervals until the predictor agrees */
     if (n > max_split) return -1;  /* the envelope moves too fast for the cycle */
     worst = 0.0;
@@ -578,7 +602,9 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
     v = x[1];
     memcpy(lx, li, sizeof(double) * lo);
     memcpy(ly, li + lo, sizeof(double) * lo);
-    if (!envelope_steps(a, &S, &q, &v, dt, ns, n, c0, s0, thermal, tol, &dc, lx, ly, &worst)) break;
+    if (!envelope_steps(a, &S, &q, &v, dt, ns, n, c0, s0, thermal, tol, &first, u0[0], u0[1],
+                        &dc, lx, ly, &worst))
+      break;
     if (S.invalid) return -1;  /* no split can bring it back into the table */
   }
   if (s[S_AVG_LAST]) {  /* back from full resolution: the ripple out of the states */
