@@ -15,9 +15,14 @@
 /* A tick tries first the intervals the last one took, and half as many where those
  * agreed 10 times closer than they must: the midpoint rule's error over an interval
  * grows as its length cubed, so half as many would then agree within 0.8 of the
- * tolerance. In steady tapping the contact makes one interval, or two, disagree in 3 of
- * 4 ticks, which the split's halving from one retried every tick. */
+ * tolerance. (With the explicit midpoint, steady tapping made one interval, or two,
+ * disagree in 3 of 4 ticks, which the split's halving from one retried every tick; at the
+ * implicit midpoint 93 % of the ticks at 3 um/s take one.) */
 #define AVG_SPLIT_DOWN 0.1
+
+/* The amplitude step of the implicit midpoint's difference quotient, of A_free: small
+ * against the envelope's change over an interval, large against the lookups' rounding */
+#define AVG_NEWTON_DA 1e-6
 
 /* On the harmonic path the averaged probe's steady error grew as 1/Q: the force that
  * holds the amplitude against the drive's k A_free / Q, and its harmonics that move the
@@ -186,15 +191,56 @@ static void thermal_kick(const afm_data* a, avg_step* S, const double f[4], doub
   *v += l21 * z[0] + l22 * z[1];
 }
 
+/* An interval's end envelope taken from the corrector's to the implicit midpoint's: y
+ * with y = G(y), G(x) the end of the flow over h from (q, v) with the cycle at the
+ * midpoint of u0 and x. With the cycle explicit at the predicted midpoint the scheme is
+ * unstable past about 50 us in contact (the integrals answer the amplitude faster than
+ * the interval resolves: docs/physics.md, "The averaged tick"). The cycle depends on the
+ * envelope through its amplitude alone, so G's Jacobian is g n^T / 2 (n the midpoint's
+ * direction, g = dG/dA by a difference quotient) and one Newton step solves its rank-one
+ * system by Sherman-Morrison. On entry (nq, nv) = G(x) at the predictor's end x; on
+ * return (nq, nv), cm and fl are the flow, cycle and free flow at y's midpoint; returns
+ * y's disagreement with its own flow's end, m (infinite where the step is ill-posed). */
+static double implicit_midpoint(const afm_data* a, avg_step* S, double q, double v, double h,
+                                double t, const double ph[4], double u0r, double u0i,
+                                double xr, double xi, double* nq, double* nv, avg_cycle* cm,
+                                afm_flow* fl) {
+  const double c = ph[0], sn = ph[1], c1 = ph[2], s1 = ph[3];
+  double gr, gi, hr, hi;
+  afm_envelope_of(&S->env, *nq, *nv, S->z0, c1, s1, &gr, &gi);
+  const double mr = 0.5 * (u0r + xr), mi = 0.5 * (u0i + xi), am = sqrt(mr * mr + mi * mi);
+  const double da = AVG_NEWTON_DA * a->free_amplitude;
+  if (!(am > da)) return HUGE_VAL;  /* no direction to take the amplitude along */
+  const double sc = (am + da) / am;
+  avg_cycle cp;
+  cycle_at(a, S, mr * sc, mi * sc, t + 0.5 * h, &cp);
+  double pq = q, pv = v;
+  afm_envelope_step(&S->env, cp.c.kc, cp.c.ks, S->z0, h, c, sn, c1, s1, &pq, &pv, NULL);
+  afm_envelope_of(&S->env, pq, pv, S->z0, c1, s1, &hr, &hi);
+  const double g0 = (hr - gr) / da, g1 = (hi - gi) / da, n0 = mr / am, n1 = mi / am;
+  const double r0 = gr - xr, r1 = gi - xi, den = 1.0 - 0.5 * (n0 * g0 + n1 * g1);
+  if (!(den > 0.1)) return HUGE_VAL;  /* the step would magnify the residual tenfold */
+  const double f = 0.5 * (n0 * r0 + n1 * r1) / den;
+  const double yr = xr + r0 + g0 * f, yi = xi + r1 + g1 * f;
+  cycle_at(a, S, 0.5 * (u0r + yr), 0.5 * (u0i + yi), t + 0.5 * h, cm);
+  *nq = q;
+  *nv = v;
+  afm_envelope_step(&S->env, cm->c.kc, cm->c.ks, S->z0, h, c, sn, c1, s1, nq, nv, fl);
+  double er, ei;
+  afm_envelope_of(&S->env, *nq, *nv, S->z0, c1, s1, &er, &ei);
+  return sqrt((er - yr) * (er - yr) + (ei - yi) * (ei - yi));
+}
+
 /* The step of length dt (ns demodulator samples) in n equal intervals from the drive
  * phase (c, sn), each by the exact flow with the cycle integrals at its midpoint (the
- * predictor's); first: the cycle at the step's start, envelope (u0r, u0i), which every
- * split shares (S carries its solve); returns 0, or
+ * predictor's; implicit: at the implicit midpoint's, for the tick); first: the cycle at
+ * the step's start, envelope (u0r, u0i), which every split shares (S carries its solve);
+ * returns 0, or
  * -1 where an interval's predictor and corrector differ by more than avg_tol or the
  * cycle left the table's validity (then S, q and v are to be discarded). */
 static int envelope_steps(const afm_data* a, avg_step* S, double* q, double* v, double dt,
-                          long ns, int n, double c, double sn, int thermal, double tol,
-                          const avg_cycle* first, double u0r, double u0i,
+                          long ns, int n, double c, double sn, int thermal, int implicit,
+                          double tol, const avg_cycle* first, double u0r, double u0i,
                           afm_lockin_drive* dc, double* lx, double* ly, double* worst) {
   const double h = dt / n, w = S->env.omega, hc = dt / ns;
   const double cr = cos(w * h), sr = sin(w * h);
@@ -216,7 +262,13 @@ static int envelope_steps(const afm_data* a, avg_step* S, double* q, double* v, 
     double nq = *q, nv = *v;
     afm_envelope_step(&S->env, cm.c.kc, cm.c.ks, S->z0, h, c, sn, c1, s1, &nq, &nv, &fl);
     const double eq = nq - pq, ev = (nv - pv) / w;
-    const double miss = sqrt(eq * eq + ev * ev);  /* (hypot guards overflows pm never reach) */
+    double miss = sqrt(eq * eq + ev * ev);  /* (hypot guards overflows pm never reach) */
+    if (implicit && !S->invalid && miss <= tol) {
+      const double ph[4] = {c, sn, c1, s1};
+      const double res = implicit_midpoint(a, S, *q, *v, h, t, ph, u0r, u0i, u1r, u1i, &nq,
+                                           &nv, &cm, &fl);
+      if (res > miss) miss = res;
+    }
     if (S->invalid || miss > tol) return -1;
     if (miss > *worst) *worst = miss;
     /* the lock-in's samples in (t, t + h]: j in (i N / n, (i + 1) N / n] */
@@ -602,8 +654,8 @@ static int averaged_interval(const mjModel* m, mjData* d, const afm_data* a, mjt
     v = x[1];
     memcpy(lx, li, sizeof(double) * lo);
     memcpy(ly, li + lo, sizeof(double) * lo);
-    if (!envelope_steps(a, &S, &q, &v, dt, ns, n, c0, s0, thermal, tol, &first, u0[0], u0[1],
-                        &dc, lx, ly, &worst))
+    if (!envelope_steps(a, &S, &q, &v, dt, ns, n, c0, s0, thermal, tick, tol, &first, u0[0],
+                        u0[1], &dc, lx, ly, &worst))
       break;
     if (S.invalid) return -1;  /* no split can bring it back into the table */
   }
