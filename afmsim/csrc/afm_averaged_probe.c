@@ -200,7 +200,9 @@ static void thermal_kick(const afm_data* a, avg_step* S, const double f[4], doub
  * direction, g = dG/dA by a difference quotient) and one Newton step solves its rank-one
  * system by Sherman-Morrison. On entry (nq, nv) = G(x) at the predictor's end x; on
  * return (nq, nv), cm and fl are the flow, cycle and free flow at y's midpoint; returns
- * y's disagreement with its own flow's end, m (infinite where the step is ill-posed). */
+ * y's disagreement with its own flow's end, m (infinite where the step is ill-posed; 0,
+ * the corrector's end kept, where the midpoint's amplitude is too small to have a
+ * direction). */
 static double implicit_midpoint(const afm_data* a, avg_step* S, double q, double v, double h,
                                 double t, const double ph[4], double u0r, double u0i,
                                 double xr, double xi, double* nq, double* nv, avg_cycle* cm,
@@ -210,7 +212,7 @@ static double implicit_midpoint(const afm_data* a, avg_step* S, double q, double
   afm_envelope_of(&S->env, *nq, *nv, S->z0, c1, s1, &gr, &gi);
   const double mr = 0.5 * (u0r + xr), mi = 0.5 * (u0i + xi), am = sqrt(mr * mr + mi * mi);
   const double da = AVG_NEWTON_DA * a->free_amplitude;
-  if (!(am > da)) return HUGE_VAL;  /* no direction to take the amplitude along */
+  if (!(am > da)) return 0.0;  /* no amplitude to take a direction from: the corrector's */
   const double sc = (am + da) / am;
   avg_cycle cp;
   cycle_at(a, S, mr * sc, mi * sc, t + 0.5 * h, &cp);
